@@ -1,0 +1,240 @@
+"""Traversal input: the frames of one recorded walk, in recording order.
+
+A traversal is an image folder (frames sorted by name), a video file (decoded with OpenCV), or a
+TUM-style list file (``timestamp path`` per line, ``#`` comments). Selection options are applied in this
+order: ``frames`` (a range of recording positions), then ``every``, then ``max_frames``.
+
+pycolmap reads frames from files, so a video is decoded once into ``frames_dir`` (PNG, lossless);
+image folders and lists are used in place.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from mapper.errors import InputError
+
+IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
+VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg")
+LIST_EXTENSIONS = (".txt", ".csv")
+
+
+@dataclass(frozen=True)
+class FrameRange:
+    """Half-open range ``[start, end)`` of 0-based positions in recording order (Python slice rules)."""
+
+    start: int | None = None
+    end: int | None = None
+
+    @classmethod
+    def parse(cls, text: str) -> "FrameRange":
+        """Parse ``START:END`` (either side may be empty), e.g. ``0:100``, ``50:``, ``:200``."""
+        if ":" not in text:
+            raise InputError(f"--frames {text!r}: expected START:END, e.g. 0:100 or 50: (0-based, END excluded)")
+        start_text, end_text = text.split(":", 1)
+        try:
+            start = int(start_text) if start_text.strip() else None
+            end = int(end_text) if end_text.strip() else None
+        except ValueError:
+            raise InputError(f"--frames {text!r}: START and END must be integers, e.g. 0:100") from None
+        if (start is not None and start < 0) or (end is not None and end < 0):
+            raise InputError(f"--frames {text!r}: positions count from 0 and cannot be negative")
+        if start is not None and end is not None and end <= start:
+            raise InputError(f"--frames {text!r}: END must be greater than START")
+        return cls(start, end)
+
+    def __str__(self) -> str:
+        return f"{'' if self.start is None else self.start}:{'' if self.end is None else self.end}"
+
+
+@dataclass(kw_only=True)
+class TraversalOptions:
+    """How to read a traversal."""
+
+    frames: FrameRange = field(default_factory=FrameRange)  # positions to keep; default: all
+    every: int = 1  # keep every N-th frame of the selected range (1 = all)
+    max_frames: int | None = None  # stop after this many frames (None = no limit)
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One frame of the walk."""
+
+    index: int  # position in the selected traversal, 0-based, recording order
+    name: str  # file name relative to ``Traversal.image_dir`` (what pycolmap and the outputs call it)
+    source_index: int  # position in the full recording before selection (video frame number, list line)
+    timestamp: float | None  # seconds, when the source says (video: frame / fps; TUM list); else None
+
+
+@dataclass
+class Traversal:
+    """The selected frames of one recording, all of one size, readable by name."""
+
+    source: Path
+    kind: str  # "images" | "video" | "list"
+    image_dir: Path  # folder that holds every frame's file under ``Frame.name``
+    frames: list[Frame]
+    width: int
+    height: int
+
+    def path(self, frame: Frame) -> Path:
+        return self.image_dir / frame.name
+
+    def read(self, frame: Frame, grayscale: bool = False) -> np.ndarray:
+        """The frame's pixels (BGR uint8, or one channel when ``grayscale``)."""
+        flag = cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR
+        image = cv2.imread(str(self.path(frame)), flag)
+        if image is None:
+            raise InputError(f"cannot read frame {frame.name} from {self.image_dir}: the file is missing or not an image")
+        return image
+
+    def names(self) -> list[str]:
+        return [frame.name for frame in self.frames]
+
+    def fingerprint(self) -> str:
+        """SHA-256 over the frame names, sizes and file contents, to tell inputs apart in manifests."""
+        digest = hashlib.sha256()
+        for frame in self.frames:
+            digest.update(frame.name.encode())
+            digest.update(self.path(frame).read_bytes())
+        return digest.hexdigest()
+
+
+def open_traversal(source: str | os.PathLike, options: TraversalOptions | None = None,
+                   frames_dir: str | os.PathLike | None = None) -> Traversal:
+    """Open an image folder, a video or a TUM-style list, apply the selection, check every frame.
+
+    ``frames_dir`` is where a video's frames are decoded; it is required for videos.
+    """
+    options = options or TraversalOptions()
+    if options.every < 1:
+        raise InputError(f"--every {options.every}: must be 1 or more")
+    if options.max_frames is not None and options.max_frames < 1:
+        raise InputError(f"--max-frames {options.max_frames}: must be 1 or more")
+    source = Path(source)
+    if not source.exists():
+        raise InputError(f"traversal {source} does not exist: give an image folder, a video file or a list file")
+    if source.is_dir():
+        return _open_image_folder(source, options)
+    suffix = source.suffix.lower()
+    if suffix in LIST_EXTENSIONS:
+        return _open_list(source, options)
+    if suffix in VIDEO_EXTENSIONS or _looks_like_video(source):
+        if frames_dir is None:
+            raise InputError("reading a video needs a folder for its frames (frames_dir)")
+        return _open_video(source, options, Path(frames_dir))
+    raise InputError(
+        f"traversal {source}: not a folder, a video ({', '.join(VIDEO_EXTENSIONS)}) or a list file "
+        f"({', '.join(LIST_EXTENSIONS)})")
+
+
+def _select(positions: list[int], options: TraversalOptions) -> list[int]:
+    """Apply frames, every, max_frames to recording positions, in that order."""
+    chosen = positions[options.frames.start:options.frames.end][::options.every]
+    if options.max_frames is not None:
+        chosen = chosen[:options.max_frames]
+    return chosen
+
+
+def _open_image_folder(folder: Path, options: TraversalOptions) -> Traversal:
+    names = sorted(p.name for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS)
+    if not names:
+        raise InputError(f"image folder {folder} holds no images ({', '.join(IMAGE_EXTENSIONS)})")
+    kept = _select(list(range(len(names))), options)
+    if not kept:
+        raise InputError(f"the selection (--frames {options.frames}, --every {options.every}) keeps none of "
+                         f"the {len(names)} frames in {folder}")
+    frames = [Frame(index=i, name=names[p], source_index=p, timestamp=None) for i, p in enumerate(kept)]
+    return _checked(Traversal(source=folder, kind="images", image_dir=folder, frames=frames, width=0, height=0))
+
+
+def _open_list(list_file: Path, options: TraversalOptions) -> Traversal:
+    """TUM RGB-D style: ``timestamp relative/path.png`` per line; paths relative to the list's folder."""
+    entries: list[tuple[float, str]] = []
+    for line_no, line in enumerate(list_file.read_text().splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.replace(",", " ").split()
+        if len(parts) < 2:
+            raise InputError(f"{list_file}:{line_no}: expected 'TIMESTAMP PATH', got {line!r}")
+        try:
+            timestamp = float(parts[0])
+        except ValueError:
+            raise InputError(f"{list_file}:{line_no}: timestamp {parts[0]!r} is not a number") from None
+        entries.append((timestamp, parts[1]))
+    if not entries:
+        raise InputError(f"list file {list_file} names no frames")
+    names = [path for _, path in entries]
+    if len(set(names)) != len(names):
+        raise InputError(f"list file {list_file} names a frame twice")
+    kept = _select(list(range(len(entries))), options)
+    if not kept:
+        raise InputError(f"the selection keeps none of the {len(entries)} frames in {list_file}")
+    frames = [Frame(index=i, name=entries[p][1], source_index=p, timestamp=entries[p][0]) for i, p in enumerate(kept)]
+    return _checked(Traversal(source=list_file, kind="list", image_dir=list_file.parent, frames=frames,
+                              width=0, height=0))
+
+
+def _looks_like_video(path: Path) -> bool:
+    capture = cv2.VideoCapture(str(path))
+    try:
+        return capture.isOpened() and capture.get(cv2.CAP_PROP_FRAME_COUNT) > 1
+    finally:
+        capture.release()
+
+
+def _open_video(video: Path, options: TraversalOptions, frames_dir: Path) -> Traversal:
+    capture = cv2.VideoCapture(str(video))
+    if not capture.isOpened():
+        raise InputError(f"cannot open video {video} with OpenCV: is it a video file in a format FFmpeg reads?")
+    fps = capture.get(cv2.CAP_PROP_FPS) or 0.0
+    frames_dir.mkdir(parents=True, exist_ok=True)
+    start = options.frames.start or 0
+    end = options.frames.end
+    frames: list[Frame] = []
+    position = 0
+    try:
+        while end is None or position < end:
+            ok, image = capture.read()
+            if not ok:
+                break
+            keep = position >= start and (position - start) % options.every == 0
+            if keep:
+                name = f"{position:06d}.png"
+                cv2.imwrite(str(frames_dir / name), image)
+                timestamp = position / fps if fps > 0 else None
+                frames.append(Frame(index=len(frames), name=name, source_index=position, timestamp=timestamp))
+                if options.max_frames is not None and len(frames) >= options.max_frames:
+                    break
+            position += 1
+    finally:
+        capture.release()
+    if not frames:
+        raise InputError(f"video {video}: no frames decoded for the selection (read {position} frames)")
+    return _checked(Traversal(source=video, kind="video", image_dir=frames_dir, frames=frames, width=0, height=0))
+
+
+def _checked(traversal: Traversal) -> Traversal:
+    """Read every frame's size once; all frames must exist, decode and share one size."""
+    size: tuple[int, int] | None = None
+    for frame in traversal.frames:
+        path = traversal.path(frame)
+        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if image is None:
+            raise InputError(f"frame {frame.name}: cannot read {path} as an image (missing, empty or corrupt)")
+        frame_size = (image.shape[1], image.shape[0])
+        if size is None:
+            size = frame_size
+        elif frame_size != size:
+            raise InputError(f"frame {frame.name} is {frame_size[0]}x{frame_size[1]} but the first frame is "
+                             f"{size[0]}x{size[1]}: one traversal must come from one camera at one size")
+    assert size is not None  # frames is never empty here
+    traversal.width, traversal.height = size
+    return traversal
