@@ -71,6 +71,11 @@ class DetectorOptions:
     # "nearest_member" = distance to the cluster's nearest cell (single linkage: a poster of any size stays one
     # cluster). "centre" = distance to the cluster's mean cell (clusters stay within ~3 cells of their centre).
     cluster_distance: ClusterDistance = "nearest_member"
+    # True: a cell closer than the join distance to several clusters merges them (single linkage: one blob = one
+    # cluster, whatever the scan order). False: the paper read literally, the cell joins only the nearest cluster;
+    # a blob that widens by >= 3 cells from one row to the next then splits into strips (on rendered posters only
+    # 10-27 % of frames get a box with IoU >= 0.3 per poster, see docs/detector.md).
+    cluster_merge: bool = True
 
     # --- 5. boxes --------------------------------------------------------------------------------------
     min_cluster_cells: int = 8  # drop clusters with fewer cells; 0 = keep all

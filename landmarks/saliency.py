@@ -95,14 +95,19 @@ def _causal_offsets(join_distance: float) -> list[tuple[int, int, float]]:
     return sorted(offsets, key=lambda o: o[2])
 
 
-def cluster_cells(mask: np.ndarray, join_distance: float = 3.0,
-                  distance: str = "nearest_member") -> tuple[np.ndarray, int]:
+def cluster_cells(mask: np.ndarray, join_distance: float = 3.0, distance: str = "nearest_member",
+                  merge: bool = False) -> tuple[np.ndarray, int]:
     """The paper's sequential clustering of the non-zero cells, visited in raster order (row by row).
 
     Each cell joins the nearest existing cluster when closer than ``join_distance`` (cells, Euclidean), else it
     starts a new one; ties go to the cluster created first. Returns a label image (-1 = no cluster; labels are
-    creation order) and the number of clusters. ``distance`` is "nearest_member" (distance to the cluster's
+    in creation order) and the number of clusters. ``distance`` is "nearest_member" (distance to the cluster's
     nearest cell) or "centre" (to the mean of its cells so far).
+
+    ``merge``: a cell closer than the join distance to several clusters merges them all (with "nearest_member"
+    this is single-linkage clustering, independent of the scan order). Without it (the literal paper) the cell
+    joins only the nearest, and a blob that widens by 3 cells or more from one row to the next splits into
+    strips that never rejoin.
 
     "nearest_member" is computed without a Python loop over cells and gives exactly the sequential result: the
     nearest member of any cluster is one of the earlier cells within the join distance, so each cell's
@@ -111,7 +116,7 @@ def cluster_cells(mask: np.ndarray, join_distance: float = 3.0,
     different clusters at the same distance are re-pointed to the older cluster until nothing changes.
     """
     if distance == "centre":
-        return _cluster_by_centre(mask, join_distance)
+        return _cluster_by_centre(mask, join_distance, merge)
     if distance != "nearest_member":
         raise ValueError(f"cluster distance {distance!r}: use 'nearest_member' or 'centre'")
     rows, cols = mask.shape
@@ -129,6 +134,9 @@ def cluster_cells(mask: np.ndarray, join_distance: float = 3.0,
         if offsets else np.full((0, count), -1, np.int64)
     squared = np.array([o[2] for o in offsets])[:, None] if offsets else np.zeros((0, 1))
     present = neighbour >= 0
+    if merge:
+        labels[cell_row, cell_col] = _linked_components(count, neighbour, present)
+        return labels, int(labels.max()) + 1
     nearest = np.where(present, squared, np.inf).min(axis=0) if offsets else np.full(count, np.inf)
     is_root = ~np.isfinite(nearest)
     candidate = present & (squared == nearest[None, :])  # every earlier neighbour at the nearest distance
@@ -139,13 +147,7 @@ def cluster_cells(mask: np.ndarray, join_distance: float = 3.0,
     tie_cells = np.nonzero(candidate.sum(axis=0) > 1)[0]
     tie_candidates = np.where(candidate[:, tie_cells], neighbour[:, tie_cells], -1)
     for _ in range(count + 1):  # converges in a few rounds; count + 1 bounds it
-        root = parent.copy()
-        while True:
-            jumped = root[root]
-            if np.array_equal(jumped, root):
-                break
-            root = jumped
-        cluster = cluster_of_root[root]
+        cluster = cluster_of_root[_jump_to_roots(parent)]
         if len(tie_cells) == 0:
             break
         candidate_cluster = np.where(tie_candidates >= 0, cluster[np.maximum(tie_candidates, 0)], np.iinfo(np.int64).max)
@@ -157,27 +159,68 @@ def cluster_cells(mask: np.ndarray, join_distance: float = 3.0,
     return labels, int(is_root.sum())
 
 
-def _cluster_by_centre(mask: np.ndarray, join_distance: float) -> tuple[np.ndarray, int]:
+def _jump_to_roots(parent: np.ndarray) -> np.ndarray:
+    """Follow parent pointers (each pointing to an earlier or the same cell) to the roots."""
+    while True:
+        jumped = parent[parent]
+        if np.array_equal(jumped, parent):
+            return parent
+        parent = jumped
+
+
+def _linked_components(count: int, neighbour: np.ndarray, present: np.ndarray) -> np.ndarray:
+    """Cluster of every cell when any two cells closer than the join distance share a cluster (single
+    linkage), numbered by each cluster's first cell in raster order. Hook-and-jump union of the neighbour pairs."""
+    cell = np.broadcast_to(np.arange(count), neighbour.shape)[present]
+    other = neighbour[present]
+    root = np.arange(count)
+    while True:
+        root_a, root_b = root[cell], root[other]
+        differ = root_a != root_b
+        if not differ.any():
+            break
+        # Hook the larger root under the smaller, so every root stays the first cell of its cluster.
+        np.minimum.at(root, np.maximum(root_a, root_b)[differ], np.minimum(root_a, root_b)[differ])
+        root = _jump_to_roots(root)
+    _, cluster = np.unique(root, return_inverse=True)
+    return cluster.astype(np.int32)
+
+
+def _cluster_by_centre(mask: np.ndarray, join_distance: float, merge: bool) -> tuple[np.ndarray, int]:
     """Sequential clustering by distance to the cluster centres (the mean of their cells so far)."""
-    labels = np.full(mask.shape, -1, np.int32)
     cell_row, cell_col = np.nonzero(mask)
+    owner = np.full(len(cell_row), -1)  # cluster of each cell, by cell order
     sums = np.zeros((len(cell_row), 2))
     sizes = np.zeros(len(cell_row))
+    alive = np.zeros(len(cell_row), bool)  # clusters not merged into an older one
     clusters = 0
-    for row, col in zip(cell_row.tolist(), cell_col.tolist()):
+    for i, (row, col) in enumerate(zip(cell_row.tolist(), cell_col.tolist())):
+        target = -1
         if clusters:
-            centres = sums[:clusters] / sizes[:clusters, None]
+            live = np.nonzero(alive[:clusters])[0]
+            centres = sums[live] / sizes[live, None]
             gaps = np.hypot(centres[:, 0] - row, centres[:, 1] - col)
-            nearest = int(gaps.argmin())
-            if gaps[nearest] < join_distance:
-                sums[nearest] += (row, col)
-                sizes[nearest] += 1
-                labels[row, col] = nearest
-                continue
-        sums[clusters] = (row, col)
-        sizes[clusters] = 1
-        labels[row, col] = clusters
-        clusters += 1
+            near = live[gaps < join_distance]
+            if len(near):
+                target = int(live[gaps.argmin()]) if not merge else int(near.min())
+                if merge and len(near) > 1:
+                    for other in near[near != target].tolist():
+                        owner[owner == other] = target
+                        sums[target] += sums[other]
+                        sizes[target] += sizes[other]
+                        alive[other] = False
+        if target < 0:
+            target = clusters
+            alive[target] = True
+            clusters += 1
+        owner[i] = target
+        sums[target] += (row, col)
+        sizes[target] += 1
+    labels = np.full(mask.shape, -1, np.int32)
+    if len(cell_row):
+        _, renumbered = np.unique(owner, return_inverse=True)  # surviving clusters, in creation order
+        labels[cell_row, cell_col] = renumbered
+        clusters = int(renumbered.max()) + 1
     return labels, clusters
 
 
@@ -227,5 +270,6 @@ def landmark_boxes(xy: np.ndarray, levels: np.ndarray, frame_size: tuple[int, in
     saliency = saliency_map(xy, levels, frame_size, options)
     salient = threshold_saliency(normalise_saliency(saliency, options.normalise_outliers),
                                  options.saliency_threshold)
-    labels, n_clusters = cluster_cells(salient, options.cluster_join_distance, options.cluster_distance)
+    labels, n_clusters = cluster_cells(salient, options.cluster_join_distance, options.cluster_distance,
+                                       options.cluster_merge)
     return cluster_boxes(labels, n_clusters, frame_size, options)

@@ -106,6 +106,15 @@ class Traversal:
         return digest.hexdigest()
 
 
+def longest_missing_run(names: list[str], missing: set[str]) -> int:
+    """Most consecutive entries of ``names`` (recording order) that are in ``missing``."""
+    best = run = 0
+    for name in names:
+        run = run + 1 if name in missing else 0
+        best = max(best, run)
+    return best
+
+
 def open_traversal(source: str | os.PathLike, options: TraversalOptions | None = None,
                    frames_dir: str | os.PathLike | None = None) -> Traversal:
     """Open an image folder, a video or a TUM-style list, apply the selection, check every frame.

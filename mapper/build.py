@@ -1,0 +1,237 @@
+"""``lmap build``: one recorded walk in, one map folder out.
+
+The pipeline reads as a list of steps. Everything is written into a staging folder beside OUT
+(``OUT.partial``) and renamed to OUT only when every output exists, with ``manifest.json`` written last:
+an interrupted or failed run never leaves an OUT that looks complete (its logs stay in ``OUT.partial``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+from mapper import __version__, sfm
+from mapper.camera import CameraModel, resolve_camera
+from mapper.console import info, warn
+from mapper.errors import InputError
+from mapper.poses import (Similarity, format_pose_lines, read_pose_file, robust_umeyama, write_text_atomic)
+from mapper.traversal import Traversal, TraversalOptions, open_traversal
+
+MANIFEST = "manifest.json"
+DEPENDENCIES = ("pycolmap", "opencv-contrib-python-headless", "open3d", "scikit-learn", "numpy", "scipy",
+                "trimesh", "click", "matplotlib", "pyyaml")
+
+
+@dataclass(kw_only=True)
+class BuildOptions:
+    """Everything ``lmap build`` can be told."""
+
+    traversal: TraversalOptions = field(default_factory=TraversalOptions)
+    sfm: sfm.SfmOptions = field(default_factory=sfm.SfmOptions)
+    calibration: str | None = None  # calibration file (K text, OpenCV YAML/XML, ROS camera_info)
+    camera: str | None = None  # "MODEL W H p1,p2,..." in COLMAP's convention
+    align_to: str | None = None  # pose priors (NAME + 16 numbers, world_from_cam, metres) to Sim3-align to
+    progress: bool = True  # progress bars on stderr
+
+
+@dataclass
+class Alignment:
+    """How the map was moved onto the pose priors."""
+
+    source: str
+    frames_used: int
+    frames_rejected: int
+    scale: float
+    residual_rmse: float  # metres, camera centres after alignment (inliers)
+    residual_max: float
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class BuildResult:
+    out_dir: Path
+    manifest: dict
+
+
+def staging_dir_for(out_dir: Path) -> Path:
+    return out_dir.with_name(out_dir.name + ".partial")
+
+
+def check_output_dir(out_dir: Path) -> None:
+    """OUT may be new, empty, or an earlier lmap build (replaced only when this one succeeds)."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InputError(f"output {out_dir} exists and is not a folder")
+    if out_dir.is_dir() and any(out_dir.iterdir()) and not (out_dir / MANIFEST).is_file():
+        raise InputError(f"output folder {out_dir} is not empty and is not an lmap build (no {MANIFEST}); "
+                         "choose a new -o folder or empty this one")
+
+
+def build(traversal_path: str | Path, out_dir: str | Path, options: BuildOptions) -> BuildResult:
+    out_dir = Path(out_dir)
+    check_output_dir(out_dir)
+    staging = staging_dir_for(out_dir)
+    if staging.exists():
+        shutil.rmtree(staging)
+    (staging / "logs").mkdir(parents=True)
+    log = staging / "logs" / "pycolmap.log"
+    seconds: dict[str, float] = {}
+    started = time.perf_counter()
+
+    t0 = time.perf_counter()
+    traversal = open_traversal(traversal_path, options.traversal, frames_dir=staging / "frames")
+    camera = resolve_camera(options.calibration, options.camera, traversal.width, traversal.height)
+    priors = read_pose_file(options.align_to) if options.align_to else None
+    if not camera.calibrated:
+        warn("no calibration given: the focal length is guessed from the image size and refined by SfM; "
+             "give --calibration or --camera for a reliable map")
+    if len(traversal.frames) < 3:
+        raise InputError(f"a walk needs at least 3 frames, {traversal.source} gives {len(traversal.frames)}")
+    fingerprint = traversal.fingerprint()
+    seconds["read_input"] = time.perf_counter() - t0
+    info(f"{len(traversal.frames)} frames {traversal.width}x{traversal.height} from {traversal.source}; "
+         f"camera {camera.describe()} ({camera.source})")
+
+    database = staging / "database.db"
+    stage = sfm.extract_features(database, traversal, camera, options.sfm, log, options.progress)
+    seconds["features"] = stage.seconds
+    stage, match_counts = sfm.match_walk(database, traversal.names(), options.sfm, staging / "work", log,
+                                         options.progress)
+    seconds["matching"] = stage.seconds
+    t0 = time.perf_counter()
+    reconstruction, report = sfm.reconstruct_walk(database, traversal, camera, staging, options.sfm, log,
+                                                  options.progress)
+    report.counts.update(match_counts)
+    seconds["mapping"] = time.perf_counter() - t0
+
+    alignment = None
+    if priors is not None:
+        t0 = time.perf_counter()
+        alignment = align_to_priors(reconstruction, priors, options.align_to)
+        seconds["alignment"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    world_from_cam = sfm.world_from_cam_poses(reconstruction)
+    registered_names = [n for n in traversal.names() if n in world_from_cam]
+    sfm.write_model(reconstruction, staging / "sparse")
+    write_text_atomic(staging / "keyframes.txt",
+                      "# NAME + row-major 4x4 world_from_cam, map frame"
+                      f" ({'metres' if alignment else 'SfM units, unscaled'})\n"
+                      + format_pose_lines(world_from_cam, registered_names))
+    sfm.export_ply(reconstruction, staging / "points.ply")
+    shutil.rmtree(staging / "work", ignore_errors=True)
+    seconds["write_outputs"] = time.perf_counter() - t0
+    seconds["total"] = time.perf_counter() - started
+
+    manifest = make_manifest(traversal, camera, options, fingerprint, report, alignment, seconds,
+                             registered_names)
+    write_text_atomic(staging / MANIFEST, json.dumps(manifest, indent=2) + "\n")
+    publish(staging, out_dir)
+    print_summary(out_dir, manifest)
+    return BuildResult(out_dir, manifest)
+
+
+def align_to_priors(reconstruction, priors: dict[str, np.ndarray], source: str) -> Alignment:
+    """Sim3-align the model's camera centres onto the priors' (robust to a few bad priors)."""
+    world_from_cam = sfm.world_from_cam_poses(reconstruction)
+    common = sorted(set(world_from_cam) & set(priors))
+    if len(common) < 3:
+        raise InputError(f"--align-to {source}: only {len(common)} of the {len(world_from_cam)} mapped frames "
+                         "have a pose there; the pose file must name the frames (e.g. 00003.jpg)")
+    src = np.array([world_from_cam[n][:3, 3] for n in common])
+    tgt = np.array([priors[n][:3, 3] for n in common])
+    if np.linalg.matrix_rank(tgt - tgt.mean(0), tol=1e-6) < 2:
+        raise InputError(f"--align-to {source}: the prior camera centres lie on a line or a point; "
+                         "a similarity needs a trajectory that spans at least a plane")
+    sim, inliers = robust_umeyama(src, tgt)
+    residuals = np.linalg.norm(sim.apply(src) - tgt, axis=1)[inliers]
+    sfm.apply_sim3(reconstruction, sim.matrix())
+    return Alignment(source=str(source), frames_used=int(inliers.sum()), frames_rejected=int((~inliers).sum()),
+                     scale=sim.scale, residual_rmse=float(np.sqrt(np.mean(residuals ** 2))),
+                     residual_max=float(residuals.max()))
+
+
+def dependency_versions() -> dict[str, str]:
+    versions = {"python": platform.python_version(), "landmark-mapper": __version__}
+    for name in DEPENDENCIES:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    versions.update(sfm.versions())
+    return versions
+
+
+def make_manifest(traversal: Traversal, camera: CameraModel, options: BuildOptions, fingerprint: str,
+                  report: sfm.SfmReport, alignment: Alignment | None, seconds: dict[str, float],
+                  registered_names: list[str]) -> dict:
+    options_dict = asdict(options)
+    options_dict["traversal"]["frames"] = str(options.traversal.frames)
+    return {
+        "tool": "landmark-mapper",
+        "version": __version__,
+        "created_unix": time.time(),
+        "versions": dependency_versions(),
+        "input": {"source": str(traversal.source), "kind": traversal.kind, "frames": len(traversal.frames),
+                  "width": traversal.width, "height": traversal.height, "sha256": fingerprint,
+                  "frame_names": traversal.names()},
+        "options": options_dict,
+        "camera": camera.to_dict(),
+        "units": "metres" if alignment else "unscaled SfM units",
+        "alignment": alignment.to_dict() if alignment else None,
+        "sfm": report.to_dict(),
+        "counts": {"frames": len(traversal.frames), "registered_frames": len(registered_names),
+                   "unregistered_frames": len(traversal.frames) - len(registered_names),
+                   "longest_unregistered_run": report.longest_gap(traversal.names()),
+                   "points": report.num_points, "fragments": len(report.fragments)},
+        "seconds": {k: round(v, 3) for k, v in seconds.items()},
+        "outputs": {"model": "sparse/", "keyframes": "keyframes.txt", "points": "points.ply",
+                    "database": "database.db", "logs": "logs/"},
+    }
+
+
+def publish(staging: Path, out_dir: Path) -> None:
+    """Swap the finished staging folder into place (renames only; the old build is removed last)."""
+    old = None
+    if out_dir.exists():
+        old = out_dir.with_name(out_dir.name + ".old")
+        if old.exists():
+            shutil.rmtree(old)
+        os.replace(out_dir, old)
+    os.replace(staging, out_dir)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def print_summary(out_dir: Path, manifest: dict) -> None:
+    counts = manifest["counts"]
+    sfm_report = manifest["sfm"]
+    lines = [f"map written to {out_dir}/",
+             f"  frames registered   {counts['registered_frames']}/{counts['frames']}"
+             f" (longest unregistered run {counts['longest_unregistered_run']})",
+             f"  fragments           {counts['fragments']} mapped, "
+             f"{sum(1 for b in sfm_report['bridges'] if b['joined_to'])} bridged into one model",
+             f"  points              {counts['points']}  (mean track length {sfm_report['mean_track_length']:.1f}, "
+             f"reprojection error {sfm_report['mean_reprojection_error_px']:.2f} px)",
+             f"  units               {manifest['units']}"]
+    if manifest["alignment"]:
+        a = manifest["alignment"]
+        lines.append(f"  alignment residual  {a['residual_rmse']:.3f} m RMSE over {a['frames_used']} frames "
+                     f"(max {a['residual_max']:.3f} m)")
+    for frame in sfm_report["unregistered"][:10]:
+        lines.append(f"  unregistered {frame['name']}: {frame['reason']} (features {frame['features']}, "
+                     f"verified pairs {frame['verified_pairs']}, best inliers {frame['best_inliers']})")
+    if len(sfm_report["unregistered"]) > 10:
+        lines.append(f"  ... and {len(sfm_report['unregistered']) - 10} more unregistered (see manifest.json)")
+    lines.append("  seconds             " + ", ".join(f"{k} {v:.1f}" for k, v in manifest["seconds"].items()))
+    for line in lines:
+        info(line)

@@ -1,0 +1,141 @@
+"""The ``lmap`` command line. It parses and calls; the work is in the step modules.
+
+Exit codes: 0 success, 1 a problem with the input or the data (a one-line ``error:`` message, no
+traceback), 2 a usage error (click's own message).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+from pathlib import Path
+
+import click
+
+from mapper import __version__
+from mapper.errors import LmapError
+
+CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
+
+
+def user_errors(command):
+    """Turn LmapError into ``error: ...`` + exit 1, and Ctrl-C into exit 130, without tracebacks."""
+
+    @functools.wraps(command)
+    def wrapper(*args, **kwargs):
+        try:
+            return command(*args, **kwargs)
+        except LmapError as error:
+            click.echo(f"error: {error}", err=True)
+            sys.exit(1)
+        except KeyboardInterrupt:
+            click.echo("interrupted: nothing was published (partial work stays in OUT.partial)", err=True)
+            sys.exit(130)
+
+    return wrapper
+
+
+def traversal_options(command):
+    """--frames / --every / --max-frames, shared by every command that reads a traversal."""
+    command = click.option("--max-frames", type=click.IntRange(min=1), default=None,
+                           help="Stop after this many frames.")(command)
+    command = click.option("--every", type=click.IntRange(min=1), default=1, show_default=True,
+                           help="Keep every N-th frame.")(command)
+    command = click.option("--frames", "frame_range", default=None, metavar="START:END",
+                           help="Recording positions to keep, 0-based, END excluded (e.g. 0:100, 50:).")(command)
+    return command
+
+
+def camera_options(command):
+    command = click.option("--camera", default=None, metavar='"MODEL W H p1,p2,..."',
+                           help="Camera in COLMAP's model names, parameter order and pixel convention "
+                                '(top-left pixel centre at 0.5,0.5), e.g. "PINHOLE 640 480 535.4,539.2,320.1,247.6".')(command)
+    command = click.option("--calibration", type=click.Path(dir_okay=False), default=None,
+                           help="Calibration file: 3x3 K text, OpenCV YAML/XML (camera_matrix, "
+                                "distortion_coefficients) or ROS camera_info YAML (OpenCV pixel convention).")(command)
+    return command
+
+
+def make_traversal_options(frame_range, every, max_frames):
+    from mapper.traversal import FrameRange, TraversalOptions
+
+    frames = FrameRange.parse(frame_range) if frame_range else FrameRange()
+    return TraversalOptions(frames=frames, every=every, max_frames=max_frames)
+
+
+@click.group(context_settings=CONTEXT, epilog="""\b
+Examples:
+  lmap build samples/hololens-000/images --calibration samples/hololens-000/K.txt -o out/demo
+  lmap evaluate-map out/demo --gt samples/hololens-000/poses.txt
+  lmap COMMAND --help     (every command has its own examples)
+""")
+@click.version_option(__version__, prog_name="lmap")
+def main():
+    """landmark-mapper: build a landmark map from one recorded walk, offline.
+
+    A walk (image folder, video or TUM-style list) is reconstructed with pycolmap into ONE point map;
+    the frames' poses, the points and a manifest of what happened are written to the output folder.
+    """
+
+
+@main.command(context_settings=CONTEXT, epilog="""\b
+Examples:
+  lmap build samples/hololens-000/images --calibration samples/hololens-000/K.txt -o out/demo
+  lmap build walk.mp4 --every 3 --camera "PINHOLE 640 480 535.4,539.2,320.6,248.1" -o out/walk
+  lmap build frames/ --calibration cam.yaml --align-to odometry.txt --frames 0:500 -o out/site
+\b
+Writes OUT/sparse/ (COLMAP binary model), OUT/keyframes.txt (NAME + 16 numbers, row-major
+world_from_cam), OUT/points.ply, OUT/database.db, OUT/manifest.json and OUT/logs/.
+Work happens in OUT.partial; OUT is replaced only when the build has finished.
+""")
+@click.argument("traversal", type=click.Path(exists=True))
+@click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False),
+              help="Output folder (new, empty, or an earlier lmap build, which is replaced).")
+@camera_options
+@traversal_options
+@click.option("--align-to", type=click.Path(dir_okay=False, exists=True), default=None,
+              help="Pose priors (NAME + 16 numbers, row-major world_from_cam, metres): Sim3-align the map "
+                   "to them so it is metric and in their frame.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Random seed (same input + seed = same map).")
+@click.option("--quiet", is_flag=True, help="No progress bars.")
+@user_errors
+def build(traversal, out_dir, calibration, camera, frame_range, every, max_frames, align_to, seed, quiet):
+    """Reconstruct one recorded walk into one map.
+
+    TRAVERSAL is an image folder (frames in name order), a video file, or a TUM-style list file
+    ("timestamp path" per line).
+    """
+    from mapper.build import BuildOptions, build as run_build
+    from mapper.sfm import SfmOptions
+
+    options = BuildOptions(traversal=make_traversal_options(frame_range, every, max_frames),
+                           sfm=SfmOptions(seed=seed), calibration=calibration, camera=camera,
+                           align_to=align_to, progress=not quiet)
+    options.sfm.retrieval.seed = seed
+    run_build(traversal, Path(out_dir), options)
+
+
+@main.command("evaluate-map", context_settings=CONTEXT, epilog="""\b
+Examples:
+  lmap evaluate-map out/demo --gt samples/hololens-000/poses.txt
+  lmap evaluate-map out/demo --gt poses.txt --json > eval.json
+""")
+@click.argument("out_dir", type=click.Path(exists=True, file_okay=False))
+@click.option("--gt", "ground_truth", required=True, type=click.Path(exists=True, dir_okay=False),
+              help="Ground-truth poses: NAME + 16 numbers (row-major world_from_cam) per line.")
+@click.option("--json", "as_json", is_flag=True, help="Print JSON instead of text.")
+@user_errors
+def evaluate_map(out_dir, ground_truth, as_json):
+    """Registered frames, longest unregistered run and ATE of a built map against ground truth.
+
+    ATE is the RMSE of the camera centres after a Sim3 alignment of the map onto the ground truth.
+    """
+    from mapper.evaluate import evaluate_map as run_evaluate
+
+    result = run_evaluate(Path(out_dir), Path(ground_truth))
+    click.echo(json.dumps(result.to_dict(), indent=2) if as_json else result.format())
+
+
+if __name__ == "__main__":
+    main()

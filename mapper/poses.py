@@ -1,0 +1,152 @@
+"""Pose files and similarity alignment.
+
+The pose-file format shared by ``../shared/data`` and our outputs: one line per frame,
+``NAME m00 m01 m02 m03 m10 ... m33``, the row-major 4x4 **world_from_cam** (camera-to-world) matrix.
+Lines starting with ``#`` are comments.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mapper.errors import InputError
+
+
+def read_pose_file(path: str | Path) -> dict[str, np.ndarray]:
+    """``{name: 4x4 world_from_cam}``; a clear error for any malformed line."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"pose file {path} does not exist")
+    poses: dict[str, np.ndarray] = {}
+    for line_no, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
+        text = line.strip()
+        if not text or text.startswith("#"):
+            continue
+        parts = text.split()
+        if len(parts) != 17:
+            raise InputError(f"{path}:{line_no}: expected NAME and 16 numbers (row-major 4x4 world_from_cam), "
+                             f"got {len(parts)} fields")
+        try:
+            matrix = np.array([float(v) for v in parts[1:]]).reshape(4, 4)
+        except ValueError:
+            raise InputError(f"{path}:{line_no}: the 16 matrix entries must be numbers") from None
+        if not np.all(np.isfinite(matrix)) or not np.allclose(matrix[3], [0, 0, 0, 1], atol=1e-6):
+            raise InputError(f"{path}:{line_no}: the last row of a pose must be 0 0 0 1")
+        rotation = matrix[:3, :3]
+        if not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-3) or np.linalg.det(rotation) < 0:
+            raise InputError(f"{path}:{line_no}: the upper-left 3x3 block is not a rotation")
+        if parts[0] in poses:
+            raise InputError(f"{path}:{line_no}: frame {parts[0]} appears twice")
+        poses[parts[0]] = matrix
+    if not poses:
+        raise InputError(f"pose file {path} holds no poses")
+    return poses
+
+
+def format_pose_lines(poses: dict[str, np.ndarray], names: list[str] | None = None) -> str:
+    names = names if names is not None else sorted(poses)
+    return "".join(name + " " + " ".join(f"{v:.9g}" for v in poses[name].reshape(-1)) + "\n" for name in names)
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write via a temporary file in the same folder, then rename: never a half-written file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as handle:
+            handle.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+@dataclass
+class Similarity:
+    """``target = scale * rotation @ source + translation``."""
+
+    scale: float
+    rotation: np.ndarray
+    translation: np.ndarray
+
+    def matrix(self) -> np.ndarray:
+        """3x4 ``[s*R | t]``."""
+        return np.hstack([self.scale * self.rotation, self.translation[:, None]])
+
+    def apply(self, points: np.ndarray) -> np.ndarray:
+        return self.scale * points @ self.rotation.T + self.translation
+
+    def apply_pose(self, world_from_cam: np.ndarray) -> np.ndarray:
+        """A camera pose moved into the target frame (rotation composed, centre transformed, no scale in R)."""
+        moved = np.eye(4)
+        moved[:3, :3] = self.rotation @ world_from_cam[:3, :3]
+        moved[:3, 3] = self.apply(world_from_cam[:3, 3][None])[0]
+        return moved
+
+
+def umeyama(source: np.ndarray, target: np.ndarray, with_scale: bool = True) -> Similarity:
+    """Least-squares similarity (Umeyama 1991) taking ``source`` points onto ``target`` points."""
+    source = np.asarray(source, dtype=float)
+    target = np.asarray(target, dtype=float)
+    if len(source) < 3:
+        raise InputError(f"aligning needs at least 3 common frames, found {len(source)}")
+    mu_s, mu_t = source.mean(0), target.mean(0)
+    s0, t0 = source - mu_s, target - mu_t
+    covariance = t0.T @ s0 / len(source)
+    U, S, Vt = np.linalg.svd(covariance)
+    D = np.eye(3)
+    D[2, 2] = np.sign(np.linalg.det(U @ Vt)) or 1.0
+    rotation = U @ D @ Vt
+    variance = (s0 ** 2).sum() / len(source)
+    if variance <= 1e-18:
+        raise InputError("aligning needs frames that moved: all the camera centres coincide")
+    scale = float(np.trace(np.diag(S) @ D) / variance) if with_scale else 1.0
+    translation = mu_t - scale * rotation @ mu_s
+    return Similarity(scale, rotation, translation)
+
+
+def robust_umeyama(source: np.ndarray, target: np.ndarray, threshold: float | None = None,
+                   iterations: int = 3) -> tuple[Similarity, np.ndarray]:
+    """Umeyama, then refit on the centres within ``threshold`` (default: 3x the median residual)."""
+    inliers = np.ones(len(source), dtype=bool)
+    sim = umeyama(source, target)
+    for _ in range(iterations):
+        residuals = np.linalg.norm(sim.apply(source) - target, axis=1)
+        limit = threshold if threshold is not None else max(3.0 * float(np.median(residuals)), 1e-9)
+        new = residuals <= limit
+        if new.sum() < 3 or np.array_equal(new, inliers):
+            break
+        inliers = new
+        sim = umeyama(source[inliers], target[inliers])
+    return sim, inliers
+
+
+@dataclass
+class TrajectoryError:
+    """Absolute trajectory error after a Sim3 alignment of estimated onto reference camera centres."""
+
+    rmse: float
+    median: float
+    max: float
+    num_frames: int
+    alignment: Similarity
+    per_frame: dict[str, float]
+
+
+def trajectory_error(estimated: dict[str, np.ndarray], reference: dict[str, np.ndarray]) -> TrajectoryError:
+    names = sorted(set(estimated) & set(reference))
+    if len(names) < 3:
+        raise InputError(f"only {len(names)} frames are in both the map and the ground truth; "
+                         "check that the pose file names the same frames (e.g. 00003.jpg)")
+    source = np.array([estimated[n][:3, 3] for n in names])
+    target = np.array([reference[n][:3, 3] for n in names])
+    sim = umeyama(source, target)
+    errors = np.linalg.norm(sim.apply(source) - target, axis=1)
+    return TrajectoryError(rmse=float(np.sqrt(np.mean(errors ** 2))), median=float(np.median(errors)),
+                           max=float(errors.max()), num_frames=len(names), alignment=sim,
+                           per_frame=dict(zip(names, errors.tolist())))

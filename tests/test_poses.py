@@ -1,0 +1,82 @@
+"""Pose files and Sim3 alignment against known transforms."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from mapper.errors import InputError
+from mapper.poses import (format_pose_lines, read_pose_file, robust_umeyama, trajectory_error, umeyama)
+
+
+def random_poses(n, seed=0):
+    rng = np.random.default_rng(seed)
+    poses = {}
+    for i in range(n):
+        pose = np.eye(4)
+        pose[:3, :3] = Rotation.from_rotvec(rng.normal(0, 0.3, 3)).as_matrix()
+        pose[:3, 3] = [i * 0.1, np.sin(i / 3.0), rng.normal(0, 0.2)]
+        poses[f"{i:05d}.jpg"] = pose
+    return poses
+
+
+def test_round_trip(tmp_path):
+    poses = random_poses(10)
+    path = tmp_path / "poses.txt"
+    path.write_text("# comment\n" + format_pose_lines(poses))
+    loaded = read_pose_file(path)
+    assert list(loaded) == sorted(poses)
+    for name in poses:
+        np.testing.assert_allclose(loaded[name], poses[name], atol=1e-8)
+
+
+@pytest.mark.parametrize("line, message", [
+    ("a 1 2 3", "NAME and 16 numbers"),
+    ("a " + " ".join(["x"] * 16), "must be numbers"),
+    ("a 1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 2", "last row"),
+    ("a 2 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1", "not a rotation"),
+])
+def test_bad_pose_lines(tmp_path, line, message):
+    path = tmp_path / "p.txt"
+    path.write_text(line + "\n")
+    with pytest.raises(InputError, match=message):
+        read_pose_file(path)
+
+
+def test_umeyama_recovers_known_similarity():
+    rng = np.random.default_rng(1)
+    source = rng.normal(size=(50, 3))
+    rotation = Rotation.from_rotvec([0.3, -1.0, 0.5]).as_matrix()
+    target = 2.5 * source @ rotation.T + [1.0, -2.0, 3.0]
+    sim = umeyama(source, target)
+    assert sim.scale == pytest.approx(2.5)
+    np.testing.assert_allclose(sim.rotation, rotation, atol=1e-9)
+    np.testing.assert_allclose(sim.apply(source), target, atol=1e-9)
+
+
+def test_robust_umeyama_ignores_outliers():
+    rng = np.random.default_rng(2)
+    source = rng.normal(size=(40, 3))
+    target = 0.5 * source + [0.0, 1.0, 0.0]
+    target[:4] += 5.0  # four bad priors
+    sim, inliers = robust_umeyama(source, target)
+    assert not inliers[:4].any() and inliers[4:].all()
+    assert sim.scale == pytest.approx(0.5, rel=1e-6)
+
+
+def test_trajectory_error_is_zero_for_a_similar_copy():
+    poses = random_poses(20)
+    rotation = Rotation.from_rotvec([0.0, 0.7, 0.0]).as_matrix()
+    moved = {}
+    for name, pose in poses.items():
+        copy = np.eye(4)
+        copy[:3, :3] = rotation @ pose[:3, :3]
+        copy[:3, 3] = 3.0 * rotation @ pose[:3, 3] + 1.0
+        moved[name] = copy
+    error = trajectory_error(moved, poses)
+    assert error.rmse < 1e-9 and error.num_frames == 20
+    moved["00005.jpg"][:3, 3] += 3.0  # 1 m in the reference frame after the 1/3 scale
+    assert trajectory_error(moved, poses).max > 0.5
+    with pytest.raises(InputError, match="only 0 frames"):
+        trajectory_error({"x": np.eye(4)}, poses)

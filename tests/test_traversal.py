@@ -1,0 +1,94 @@
+"""Traversal input: folders, videos, lists, selection, recording order, clear errors."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from mapper.errors import InputError
+from mapper.traversal import FrameRange, TraversalOptions, longest_missing_run, open_traversal
+
+
+def write_frames(folder, count, size=(64, 48), names=None):
+    folder.mkdir(parents=True, exist_ok=True)
+    names = names or [f"{i:04d}.png" for i in range(count)]
+    for i, name in enumerate(names):
+        image = np.full((size[1], size[0], 3), 10 * i % 255, np.uint8)
+        cv2.imwrite(str(folder / name), image)
+    return names
+
+
+def test_folder_sorted_by_name(tmp_path):
+    write_frames(tmp_path / "f", 0, names=["0010.png", "0002.png", "0001.jpg"])
+    (tmp_path / "f" / "notes.txt").write_text("not an image")
+    traversal = open_traversal(tmp_path / "f")
+    assert traversal.names() == ["0001.jpg", "0002.png", "0010.png"]
+    assert (traversal.width, traversal.height) == (64, 48)
+    assert [f.index for f in traversal.frames] == [0, 1, 2]
+
+
+def test_selection_order_frames_then_every_then_max(tmp_path):
+    write_frames(tmp_path / "f", 20)
+    options = TraversalOptions(frames=FrameRange.parse("3:15"), every=4, max_frames=2)
+    traversal = open_traversal(tmp_path / "f", options)
+    assert traversal.names() == ["0003.png", "0007.png"]
+    assert [f.source_index for f in traversal.frames] == [3, 7]
+
+
+def test_video_decoded_in_order(tmp_path):
+    video = tmp_path / "walk.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (64, 48))
+    for i in range(12):
+        frame = np.zeros((48, 64, 3), np.uint8)
+        cv2.putText(frame, str(i), (5, 40), cv2.FONT_HERSHEY_SIMPLEX, 1.2, (255, 255, 255), 2)
+        frame[:, :, 1] = i * 20  # the frame number, readable back from the green channel
+        writer.write(frame)
+    writer.release()
+    options = TraversalOptions(frames=FrameRange.parse("2:"), every=3, max_frames=3)
+    traversal = open_traversal(video, options, frames_dir=tmp_path / "frames")
+    assert traversal.kind == "video"
+    assert [f.source_index for f in traversal.frames] == [2, 5, 8]
+    assert traversal.frames[1].timestamp == pytest.approx(0.5)
+    greens = [int(np.median(traversal.read(f)[:, :, 1])) for f in traversal.frames]
+    assert greens == sorted(greens) and abs(greens[0] - 40) <= 6
+
+
+def test_tum_list(tmp_path):
+    write_frames(tmp_path / "rgb", 3)
+    (tmp_path / "rgb.txt").write_text("# timestamp filename\n1.0 rgb/0000.png\n1.5 rgb/0001.png\n2.0 rgb/0002.png\n")
+    traversal = open_traversal(tmp_path / "rgb.txt")
+    assert traversal.names() == ["rgb/0000.png", "rgb/0001.png", "rgb/0002.png"]
+    assert [f.timestamp for f in traversal.frames] == [1.0, 1.5, 2.0]
+
+
+@pytest.mark.parametrize("text, message", [("5", "START:END"), ("a:b", "integers"), ("5:2", "greater"),
+                                           ("-1:4", "negative")])
+def test_bad_frame_range(text, message):
+    with pytest.raises(InputError, match=message):
+        FrameRange.parse(text)
+
+
+def test_errors(tmp_path):
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(InputError, match="holds no images"):
+        open_traversal(tmp_path / "empty")
+    with pytest.raises(InputError, match="does not exist"):
+        open_traversal(tmp_path / "nowhere")
+    write_frames(tmp_path / "mixed", 2)
+    cv2.imwrite(str(tmp_path / "mixed" / "0009.png"), np.zeros((10, 10, 3), np.uint8))
+    with pytest.raises(InputError, match="one camera at one size"):
+        open_traversal(tmp_path / "mixed")
+    (tmp_path / "broken").mkdir()
+    (tmp_path / "broken" / "0001.jpg").write_bytes(b"not a jpeg")
+    with pytest.raises(InputError, match="cannot read"):
+        open_traversal(tmp_path / "broken")
+    write_frames(tmp_path / "few", 3)
+    with pytest.raises(InputError, match="keeps none"):
+        open_traversal(tmp_path / "few", TraversalOptions(frames=FrameRange.parse("10:")))
+
+
+def test_longest_missing_run():
+    names = list("abcdefg")
+    assert longest_missing_run(names, {"b", "c", "e", "f", "g"}) == 3
+    assert longest_missing_run(names, set()) == 0
