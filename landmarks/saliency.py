@@ -113,7 +113,9 @@ def cluster_cells(mask: np.ndarray, join_distance: float = 3.0, distance: str = 
     nearest member of any cluster is one of the earlier cells within the join distance, so each cell's
     nearest cluster is the cluster of its nearest earlier neighbour. Cells point to that neighbour (a forest
     whose roots start clusters), labels follow by pointer jumping, and the rare cells with two neighbours of
-    different clusters at the same distance are re-pointed to the older cluster until nothing changes.
+    different clusters at the same distance are re-pointed to the older cluster until nothing changes. With
+    ``merge`` the clusters are the connected components of the "closer than the join distance" graph
+    (hook-and-jump union over the same neighbour table). "centre" is a plain loop over the cells.
     """
     if distance == "centre":
         return _cluster_by_centre(mask, join_distance, merge)
@@ -126,18 +128,20 @@ def cluster_cells(mask: np.ndarray, join_distance: float = 3.0, distance: str = 
     if count == 0:
         return labels, 0
     offsets = _causal_offsets(join_distance)
+    if not offsets:  # join distance <= 1: no two cells are close enough, every cell is a cluster
+        labels[cell_row, cell_col] = np.arange(count)
+        return labels, count
     reach = math.ceil(join_distance)
     cell_index = np.full((rows + 2 * reach, cols + 2 * reach), -1, np.int64)
     cell_index[cell_row + reach, cell_col + reach] = np.arange(count)
     # neighbour[k, i]: index of the cell at offset k before cell i (-1: none), offsets sorted by distance.
-    neighbour = np.stack([cell_index[cell_row + reach + dr, cell_col + reach + dc] for dr, dc, _ in offsets]) \
-        if offsets else np.full((0, count), -1, np.int64)
-    squared = np.array([o[2] for o in offsets])[:, None] if offsets else np.zeros((0, 1))
+    neighbour = np.stack([cell_index[cell_row + reach + dr, cell_col + reach + dc] for dr, dc, _ in offsets])
+    squared = np.array([o[2] for o in offsets])[:, None]
     present = neighbour >= 0
     if merge:
         labels[cell_row, cell_col] = _linked_components(count, neighbour, present)
         return labels, int(labels.max()) + 1
-    nearest = np.where(present, squared, np.inf).min(axis=0) if offsets else np.full(count, np.inf)
+    nearest = np.where(present, squared, np.inf).min(axis=0)
     is_root = ~np.isfinite(nearest)
     candidate = present & (squared == nearest[None, :])  # every earlier neighbour at the nearest distance
     parent = np.arange(count)

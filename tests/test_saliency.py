@@ -37,6 +37,26 @@ def reference_clusters(mask: np.ndarray, join_distance: float, distance: str) ->
     return labels, len(clusters)
 
 
+def reference_single_linkage(mask: np.ndarray, join_distance: float) -> tuple[np.ndarray, int]:
+    """Connected components of the cells under "closer than join_distance", numbered by first cell."""
+    cells = list(zip(*np.nonzero(mask)))
+    labels = np.full(mask.shape, -1)
+    n = 0
+    for start in cells:
+        if labels[start] >= 0:
+            continue
+        labels[start] = n
+        stack = [start]
+        while stack:
+            a = stack.pop()
+            for b in cells:
+                if labels[b] < 0 and math.hypot(a[0] - b[0], a[1] - b[1]) < join_distance:
+                    labels[b] = n
+                    stack.append(b)
+        n += 1
+    return labels, n
+
+
 def mask_from(cells: list[tuple[int, int]], shape=(36, 54)) -> np.ndarray:
     mask = np.zeros(shape, bool)
     for r, c in cells:
@@ -46,7 +66,7 @@ def mask_from(cells: list[tuple[int, int]], shape=(36, 54)) -> np.ndarray:
 
 def boxes_of(mask: np.ndarray, **changes) -> list:
     options = DetectorOptions(**changes)
-    labels, n = cluster_cells(mask, options.cluster_join_distance, options.cluster_distance)
+    labels, n = cluster_cells(mask, options.cluster_join_distance, options.cluster_distance, options.cluster_merge)
     return cluster_boxes(labels, n, FRAME, options)
 
 
@@ -139,12 +159,36 @@ def test_join_distance_is_strictly_below_3():
     assert DetectorOptions().cluster_join_distance == 3.0
 
 
-def test_sequential_clustering_never_merges_two_clusters():
+def test_literal_sequential_clustering_never_merges_two_clusters():
     # (0,0) and (0,5) start two clusters; (1,2) and (1,3) join the first, although (1,3) is within 2.3 cells
     # of the second: connected components would give one cluster, the paper's sequential rule gives two.
     labels, n = cluster_cells(mask_from([(0, 0), (0, 5), (1, 2), (1, 3)]), 3.0)
     assert n == 2
     assert labels[0, 0] == labels[1, 2] == labels[1, 3] == 0 and labels[0, 5] == 1
+    labels, n = cluster_cells(mask_from([(0, 0), (0, 5), (1, 2), (1, 3)]), 3.0, merge=True)
+    assert n == 1  # the default (cluster_merge): the bridging cell merges them
+
+
+def test_literal_rule_splits_a_widening_blob_merge_keeps_it_whole():
+    # A diamond: each row is 3+ cells wider than the one above on both sides, so the literal rule starts a new
+    # cluster on the left of every widening row and the blob ends up in vertical strips.
+    mask = np.zeros((20, 40), bool)
+    for r, half in enumerate([1, 4, 7, 10, 10, 7, 4, 1]):
+        mask[5 + r, 20 - half:20 + half + 1] = True
+    assert cluster_cells(mask, 3.0, merge=False)[1] > 1
+    assert cluster_cells(mask, 3.0, merge=True)[1] == 1
+    assert DetectorOptions().cluster_merge
+
+
+@pytest.mark.parametrize("join", [1.0, 1.5, 2.0, 3.0, 3.5])
+def test_merged_clustering_equals_single_linkage(join):
+    rng = np.random.default_rng(5)
+    for trial in range(30):
+        mask = rng.random((int(rng.integers(3, 20)), int(rng.integers(3, 20)))) < rng.uniform(0.05, 0.5)
+        labels, n = cluster_cells(mask, join, "nearest_member", merge=True)
+        ref_labels, ref_n = reference_single_linkage(mask, join)
+        assert n == ref_n
+        np.testing.assert_array_equal(labels, ref_labels)
 
 
 def test_nearest_member_keeps_a_long_object_whole_centre_splits_it():
