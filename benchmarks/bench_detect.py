@@ -37,6 +37,7 @@ VARIANTS = {
     "lk_weights=log (numpy weighted LK)": {"lk_weights": "log"},
     "lk_refine_to_level0=False": {"lk_refine_to_level0": False},
     "saliency_scale_offset=0 (level 0 adds 0)": {"saliency_scale_offset": 0},
+    "cluster_merge=False (literal sequential)": {"cluster_merge": False},
     "cluster_distance=centre": {"cluster_distance": "centre"},
     "inherit_track_ids=False": {"inherit_track_ids": False},
 }
