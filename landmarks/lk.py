@@ -56,12 +56,14 @@ class LevelImages:
 
     def __init__(self, level: np.ndarray) -> None:
         self.image = level.astype(np.float32)
-        self.grad_x = cv2.Scharr(self.image, cv2.CV_32F, 1, 0, scale=1 / 32)
-        self.grad_y = cv2.Scharr(self.image, cv2.CV_32F, 0, 1, scale=1 / 32)
+        grad_x = cv2.Scharr(self.image, cv2.CV_32F, 1, 0, scale=1 / 32)
+        grad_y = cv2.Scharr(self.image, cv2.CV_32F, 0, 1, scale=1 / 32)
+        self.stacked = cv2.merge([self.image, grad_x, grad_y])  # (H, W, 3): sampled in one remap
 
 
 def _sample(image: np.ndarray, map_x: np.ndarray, map_y: np.ndarray) -> np.ndarray:
-    """Bilinear samples of ``image`` at (map_x, map_y), both (N, K) float32; border pixels repeat."""
+    """Bilinear samples of ``image`` (one or more channels) at (map_x, map_y), both (N, K) float32; border
+    pixels repeat."""
     if len(map_x) <= _REMAP_MAX_ROWS:
         return cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     return np.concatenate([_sample(image, map_x[i:i + _REMAP_MAX_ROWS], map_y[i:i + _REMAP_MAX_ROWS])
@@ -93,34 +95,38 @@ class WeightedLK:
         height, width = next_image.shape
         map_x = prev_pts[:, 0:1] + self.offset_x
         map_y = prev_pts[:, 1:2] + self.offset_y
-        template = _sample(prev.image, map_x, map_y)
-        gx = _sample(prev.grad_x, map_x, map_y)
-        gy = _sample(prev.grad_y, map_x, map_y)
+        # One bilinear pass over [image, grad_x, grad_y] stacked as channels: (N, K, 3).
+        template, gx, gy = np.ascontiguousarray(_sample(prev.stacked, map_x, map_y).transpose(2, 0, 1))
         w = self.weights
-        gxx = (w * gx * gx).sum(1)
-        gxy = (w * gx * gy).sum(1)
-        gyy = (w * gy * gy).sum(1)
+        weighted_gx, weighted_gy = w * gx, w * gy
+        gxx = np.einsum("ij,ij->i", weighted_gx, gx)
+        gxy = np.einsum("ij,ij->i", weighted_gx, gy)
+        gyy = np.einsum("ij,ij->i", weighted_gy, gy)
         det = gxx * gyy - gxy * gxy
         min_eigen = (gxx + gyy - np.sqrt((gxx - gyy) ** 2 + 4 * gxy ** 2)) / 2
         # OpenCV's scale: Scharr derivatives x32 squared, times 2^-20, per window pixel.
         found = (min_eigen * (32.0 ** 2 / 2 ** 20) / len(w) >= s.min_eigen_threshold) & (np.abs(det) > 1e-6)
         pts = guess.astype(np.float32).copy()
         active = np.nonzero(found)[0]
+        # Per active point: the template, weighted gradients and inverse of G, compressed as points converge.
+        template, weighted_gx, weighted_gy = template[active], weighted_gx[active], weighted_gy[active]
+        inv_xx, inv_xy, inv_yy = gyy[active] / det[active], -gxy[active] / det[active], gxx[active] / det[active]
         for _ in range(s.max_iterations):
             if len(active) == 0:
                 break
             q = pts[active]
             moved = _sample(next_image, q[:, 0:1] + self.offset_x, q[:, 1:2] + self.offset_y)
-            error = template[active] - moved
-            bx = (w * error * gx[active]).sum(1)
-            by = (w * error * gy[active]).sum(1)
-            d = det[active]
-            step_x = (gyy[active] * bx - gxy[active] * by) / d
-            step_y = (gxx[active] * by - gxy[active] * bx) / d
+            error = template - moved
+            bx = np.einsum("ij,ij->i", error, weighted_gx)
+            by = np.einsum("ij,ij->i", error, weighted_gy)
+            step_x = inv_xx * bx + inv_xy * by
+            step_y = inv_xy * bx + inv_yy * by
             pts[active, 0] += step_x
             pts[active, 1] += step_y
-            still_moving = step_x ** 2 + step_y ** 2 > s.epsilon ** 2
-            active = active[still_moving]
+            moving = step_x ** 2 + step_y ** 2 > s.epsilon ** 2
+            active = active[moving]
+            template, weighted_gx, weighted_gy = template[moving], weighted_gx[moving], weighted_gy[moving]
+            inv_xx, inv_xy, inv_yy = inv_xx[moving], inv_xy[moving], inv_yy[moving]
         inside = (pts[:, 0] >= 0) & (pts[:, 0] <= width - 1) & (pts[:, 1] >= 0) & (pts[:, 1] <= height - 1)
         return pts, found & inside
 
