@@ -37,9 +37,10 @@ class DetectorOptions:
     lk_window: int = 7  # least-squares window side (pixels of the level), odd
     lk_max_iterations: int = 4  # Gauss-Newton iterations per level at most
     lk_epsilon: float = 0.1  # stop iterating a point when its update is shorter than this (pixels of the level)
-    # "uniform" = OpenCV's calcOpticalFlowPyrLK run level by level on our pyramid (unweighted window; fast).
-    # "log" = our numpy LK with logarithmic window weights w(r) = ln(2 + r_max - r), r = distance of the window
-    # pixel from the window centre, r_max = the corner's distance (centre ~1.9, corner ln 2 ~0.7).
+    # The paper's LK is "weighted, logarithmic weights" (undefined); OpenCV's is unweighted. The top-down loop over
+    # the paper's pyramid is ours either way. "uniform" (default) = OpenCV's single-level LK on each level: same
+    # accuracy as "log" on rendered frames (0.053 vs 0.056 px median) at twice the speed. "log" = our numpy LK
+    # with window weights w(r) = ln(2 + r_max - r), r = distance from the window centre (centre 1.9, corner 0.69).
     lk_weights: LKWeights = "uniform"
     lk_min_eigen_threshold: float = 1e-4  # lose a point whose window is flat (OpenCV's minEigThreshold); 0 = never
     # True: every point is refined top-down through all levels to level 0 (the paper's "for each pyramid level (top
@@ -56,8 +57,9 @@ class DetectorOptions:
 
     # --- 3. saliency map -------------------------------------------------------------------------------
     saliency_downscale: int = 10  # the map is this many times smaller than the frame (one cell = 10x10 px)
-    # scale = pyramid level of the point + this offset. 1: level 0 (the frame) counts as scale 1 and adds 1 to a 3x3
-    # window, level 3 adds 4 to a 9x9 window. 0: the literal reading, where level-0 points add 0 (ignored).
+    # scale = pyramid level of the point + this offset (the paper's "scale = level" leaves level-0 points adding 0).
+    # 1 (default, levels counted from 1): a level-0 point adds 1 to a 3x3 window, a level-3 point 4 to a 9x9 one.
+    # 0: the literal reading, frame-resolution corners ignored.
     saliency_scale_offset: int = 1
     # Window of a point = (2*scale + 1) x (2*scale + 1) cells centred on the point's cell (radius = scale): our
     # reading of the paper's "(scale x scale + 1)"; cells outside the map are skipped.
@@ -68,8 +70,9 @@ class DetectorOptions:
 
     # --- 4. clustering ---------------------------------------------------------------------------------
     cluster_join_distance: float = 3.0  # a cell joins the nearest cluster if closer than this (cells), else starts one
-    # "nearest_member" = distance to the cluster's nearest cell (single linkage: a poster of any size stays one
-    # cluster). "centre" = distance to the cluster's mean cell (clusters stay within ~3 cells of their centre).
+    # Distance from a cell to a cluster (the paper does not say): "nearest_member" (default) = to the cluster's
+    # nearest cell, so a poster of any size can stay one cluster. "centre" = to the cluster's mean cell: clusters
+    # cannot grow beyond ~3 cells from their centre and posters break into many small boxes.
     cluster_distance: ClusterDistance = "nearest_member"
     # True: a cell closer than the join distance to several clusters merges them (single linkage: one blob = one
     # cluster, whatever the scan order). False: the paper read literally, the cell joins only the nearest cluster;
