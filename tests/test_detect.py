@@ -75,6 +75,13 @@ def test_run_detection_on_hololens(tmp_path, hololens_dir):  # skipped with a re
     assert summary.mean_points_per_frame > 100 and summary.boxes > 0
 
 
+def test_run_detection_on_the_shipped_sample(tmp_path, sample_dir):
+    traversal = open_traversal(sample_dir / "images", TraversalOptions(max_frames=12))
+    summary = run_detection(traversal, tmp_path, overlays=True, progress=False)
+    check_output(tmp_path, traversal, summary, overlays=True)
+    assert summary.frames == 12 and summary.detection_frames == 3 and summary.boxes > 0
+
+
 def test_run_detection_refuses_bad_input(tmp_path):
     frames_dir = tmp_path / "tiny"
     frames_dir.mkdir()
