@@ -349,7 +349,13 @@ def _map_fragment(database_path: Path, image_dir: Path, work_dir: Path, pair: Pa
     pipeline = _pipeline_options(options, refine_intrinsics)
     pipeline.init_image_id1 = pair.image_id1
     pipeline.init_image_id2 = pair.image_id2
-    pipeline.mapper.init_min_tri_angle = min(options.init_good_angle_deg, 0.8 * pair.tri_angle_deg)
+    # The pair was screened here (general geometry, parallax), so COLMAP's own screening is relaxed: its
+    # forward-motion test rejects exactly the pairs a walk or a drive offers, and a refused pair must fail
+    # once, not be retried (with a fixed pair COLMAP otherwise loops init_num_trials x max_num_models times).
+    pipeline.mapper.init_min_tri_angle = min(options.init_good_angle_deg, 0.5 * pair.tri_angle_deg)
+    pipeline.mapper.init_max_forward_motion = 1.0
+    pipeline.init_num_trials = 1
+    pipeline.max_num_models = 1
     pipeline.image_names = image_names
     if work_dir.exists():
         shutil.rmtree(work_dir)
