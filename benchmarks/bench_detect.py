@@ -86,7 +86,7 @@ def main() -> None:
     if args.variants:
         print("\nvariant                                      frames/s  boxes/frame  repeatability")
         for name, change in VARIANTS.items():
-            seconds, outputs = time_runs(lambda: LandmarkDetector(replace(options, **change)), frames, 1)
+            seconds, outputs = time_runs(lambda change=change: LandmarkDetector(replace(options, **change)), frames, 1)
             rep, comp = box_repeatability([d.boxes for d in outputs])
             print(f"{name:<44} {n / seconds:8.1f}  {sum(len(d.boxes) for d in outputs) / n:11.2f}  "
                   f"{100 * rep / max(1, comp):12.1f} %")

@@ -18,11 +18,14 @@ from pathlib import Path
 
 import numpy as np
 
+from landmarks.options import DetectorOptions
 from mapper import __version__, sfm
 from mapper.camera import CameraModel, resolve_camera
 from mapper.console import info, warn
+from mapper.detect import run_detection
 from mapper.errors import InputError
-from mapper.poses import (Similarity, format_pose_lines, read_pose_file, robust_umeyama, write_text_atomic)
+from export.files import write_text_atomic
+from mapper.poses import format_pose_lines, read_pose_file, robust_umeyama
 from mapper.traversal import Traversal, TraversalOptions, open_traversal
 
 MANIFEST = "manifest.json"
@@ -38,6 +41,7 @@ class BuildOptions:
     sfm: sfm.SfmOptions = field(default_factory=sfm.SfmOptions)
     calibration: str | None = None  # calibration file (K text, OpenCV YAML/XML, ROS camera_info)
     camera: str | None = None  # "MODEL W H p1,p2,..." in COLMAP's convention
+    detector: DetectorOptions = field(default_factory=DetectorOptions)  # the live detector (paper 3.1)
     align_to: str | None = None  # pose priors (NAME + 16 numbers, world_from_cam, metres) to Sim3-align to
     progress: bool = True  # progress bars on stderr
 
@@ -113,6 +117,9 @@ def build(traversal_path: str | Path, out_dir: str | Path, options: BuildOptions
     report.counts.update(match_counts)
     seconds["mapping"] = time.perf_counter() - t0
 
+    detection = run_detection(traversal, staging, options.detector, progress=options.progress)
+    seconds["detect_landmarks"] = detection.detector_seconds
+
     alignment = None
     if priors is not None:
         t0 = time.perf_counter()
@@ -134,6 +141,9 @@ def build(traversal_path: str | Path, out_dir: str | Path, options: BuildOptions
 
     manifest = make_manifest(traversal, camera, options, fingerprint, report, alignment, seconds,
                              registered_names)
+    manifest["detection"] = {k: v for k, v in detection.to_dict().items() if k != "options"}
+    manifest["detection"].update({k: Path(v).name for k, v in manifest["detection"].items()
+                                  if k in ("detections", "tracks", "contact_sheet") and v})
     write_text_atomic(staging / MANIFEST, json.dumps(manifest, indent=2) + "\n")
     publish(staging, out_dir)
     print_summary(out_dir, manifest)
@@ -195,7 +205,8 @@ def make_manifest(traversal: Traversal, camera: CameraModel, options: BuildOptio
                    "points": report.num_points, "fragments": len(report.fragments)},
         "seconds": {k: round(v, 3) for k, v in seconds.items()},
         "outputs": {"model": "sparse/", "keyframes": "keyframes.txt", "points": "points.ply",
-                    "database": "database.db", "logs": "logs/"},
+                    "database": "database.db", "detections": "detections.jsonl", "tracks": "tracks.npz",
+                    "logs": "logs/"},
     }
 
 
@@ -232,6 +243,10 @@ def print_summary(out_dir: Path, manifest: dict) -> None:
                      f"verified pairs {frame['verified_pairs']}, best inliers {frame['best_inliers']})")
     if len(sfm_report["unregistered"]) > 10:
         lines.append(f"  ... and {len(sfm_report['unregistered']) - 10} more unregistered (see manifest.json)")
+    detection = manifest.get("detection")
+    if detection:
+        lines.append(f"  landmark boxes      {detection['mean_boxes_per_frame']:.2f} per frame, detector "
+                     f"{detection['frames_per_second']:.0f} frames/s")
     lines.append("  seconds             " + ", ".join(f"{k} {v:.1f}" for k, v in manifest["seconds"].items()))
     for line in lines:
         info(line)

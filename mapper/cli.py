@@ -116,6 +116,42 @@ def build(traversal, out_dir, calibration, camera, frame_range, every, max_frame
     run_build(traversal, Path(out_dir), options)
 
 
+@main.command(context_settings=CONTEXT, epilog="""\b
+Examples:
+  lmap detect samples/hololens-000/images -o out/detect --overlays
+  lmap detect walk.mp4 --every 2 --max-frames 300 -o out/walk-detect
+\b
+Writes OUT/detections.jsonl (one line per frame: frame, index, detected, points, boxes in frame
+pixels), OUT/tracks.npz (points with track ids), OUT/detections_contact_sheet.png and, with
+--overlays, OUT/overlays/ (every frame with its points and boxes drawn).
+""")
+@click.argument("traversal", type=click.Path(exists=True))
+@click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Output folder.")
+@camera_options
+@traversal_options
+@click.option("--overlays", is_flag=True, help="Also draw every frame's points and boxes into OUT/overlays/.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@user_errors
+def detect(traversal, out_dir, calibration, camera, frame_range, every, max_frames, overlays, quiet):
+    """Run the paper's live landmark detector on every frame of a traversal.
+
+    FAST on an image pyramid on the first and every 5th frame, pyramidal Lucas-Kanade tracking in
+    between, saliency map, clustering and landmark boxes on every frame, exactly as a robot runs it
+    live. The detector works in pixels: a calibration, when given, is only checked against the frames.
+    """
+    from mapper.camera import resolve_camera
+    from mapper.detect import run_detection
+    from mapper.traversal import open_traversal
+
+    out = Path(out_dir)
+    source = open_traversal(traversal, make_traversal_options(frame_range, every, max_frames),
+                            frames_dir=out / "frames")
+    if calibration or camera:
+        resolve_camera(calibration, camera, source.width, source.height)
+    summary = run_detection(source, out, overlays=overlays, progress=not quiet)
+    click.echo(summary.format_summary())
+
+
 @main.command("evaluate-map", context_settings=CONTEXT, epilog="""\b
 Examples:
   lmap evaluate-map out/demo --gt samples/hololens-000/poses.txt

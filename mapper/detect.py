@@ -19,7 +19,6 @@ from __future__ import annotations
 import io
 import json
 import os
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from export.files import write_bytes_atomic
 from landmarks.detector import FrameDetections, LandmarkDetector
 from landmarks.options import DetectorOptions
 from landmarks.pyramid import pyramid_levels
@@ -160,10 +160,10 @@ def run_detection(traversal: Traversal, out_dir: str | os.PathLike, options: Det
     detections_path = out_dir / DETECTIONS_FILE
     tracks_path = out_dir / TRACKS_FILE
     contact_sheet_path = out_dir / CONTACT_SHEET_FILE
-    _write_atomic(detections_path, "".join(json.dumps(detection_record(name, d)) + "\n"
+    write_bytes_atomic(detections_path, "".join(json.dumps(detection_record(name, d)) + "\n"
                                            for name, d in zip(names, detections)).encode())
-    _write_atomic(tracks_path, _tracks_npz_bytes(names, detections))
-    _write_atomic(contact_sheet_path, _png_bytes(contact_sheet(traversal, detections)))
+    write_bytes_atomic(tracks_path, _tracks_npz_bytes(names, detections))
+    write_bytes_atomic(contact_sheet_path, _png_bytes(contact_sheet(traversal, detections)))
     repeated, compared = box_repeatability([d.boxes for d in detections])
     return DetectionSummary(
         frames=len(detections), detection_frames=sum(d.detected for d in detections),
@@ -283,18 +283,3 @@ def _png_bytes(image: np.ndarray) -> bytes:
     if not ok:
         raise InputError("could not encode the contact sheet as PNG")
     return encoded.tobytes()
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to a temporary file beside ``path``, then rename it into place."""
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(handle, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(temporary, path)
-    except BaseException:
-        if os.path.exists(temporary):
-            os.unlink(temporary)
-        raise

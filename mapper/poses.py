@@ -7,8 +7,6 @@ Lines starting with ``#`` are comments.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -51,19 +49,6 @@ def read_pose_file(path: str | Path) -> dict[str, np.ndarray]:
 def format_pose_lines(poses: dict[str, np.ndarray], names: list[str] | None = None) -> str:
     names = names if names is not None else sorted(poses)
     return "".join(name + " " + " ".join(f"{v:.9g}" for v in poses[name].reshape(-1)) + "\n" for name in names)
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    """Write via a temporary file in the same folder, then rename: never a half-written file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as handle:
-            handle.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 @dataclass
@@ -112,12 +97,17 @@ def umeyama(source: np.ndarray, target: np.ndarray, with_scale: bool = True) -> 
 
 def robust_umeyama(source: np.ndarray, target: np.ndarray, threshold: float | None = None,
                    iterations: int = 3) -> tuple[Similarity, np.ndarray]:
-    """Umeyama, then refit on the centres within ``threshold`` (default: 3x the median residual)."""
+    """Umeyama, then refit on the centres within ``threshold``.
+
+    Default threshold: 3x the median residual, but never under 2 % of the target trajectory's extent, so
+    that a well-fitting map does not lose frames to noise-level residuals.
+    """
     inliers = np.ones(len(source), dtype=bool)
     sim = umeyama(source, target)
+    extent = float(np.linalg.norm(target.max(0) - target.min(0)))
     for _ in range(iterations):
         residuals = np.linalg.norm(sim.apply(source) - target, axis=1)
-        limit = threshold if threshold is not None else max(3.0 * float(np.median(residuals)), 1e-9)
+        limit = threshold if threshold is not None else max(3.0 * float(np.median(residuals)), 0.02 * extent)
         new = residuals <= limit
         if new.sum() < 3 or np.array_equal(new, inliers):
             break

@@ -23,7 +23,6 @@ Steps (each a function taking options, inputs and an output location):
 
 from __future__ import annotations
 
-import math
 import shutil
 import time
 from collections.abc import Callable
@@ -402,11 +401,11 @@ def reconstruct_walk(database_path: Path, traversal: Traversal, camera: CameraMo
                 break
             tried.add((pair.image_id1, pair.image_id2))
             offered = _offered_names(names, registered, options.bridge_margin)
-            counter = {"n": 0}
+            counter = {"n": 0, "before": len(registered)}
 
-            def on_image(counter=counter) -> None:
+            def on_image(counter=counter) -> None:  # called by pycolmap after each registered frame
                 counter["n"] += 1
-                stage.set(len(registered) + counter["n"])
+                stage.set(counter["before"] + counter["n"])
 
             model = _map_fragment(database_path, traversal.image_dir, work / f"{attempt:02d}", pair, offered,
                                   options, refine, on_image, log_path)

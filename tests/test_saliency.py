@@ -183,7 +183,7 @@ def test_literal_rule_splits_a_widening_blob_merge_keeps_it_whole():
 @pytest.mark.parametrize("join", [1.0, 1.5, 2.0, 3.0, 3.5])
 def test_merged_clustering_equals_single_linkage(join):
     rng = np.random.default_rng(5)
-    for trial in range(30):
+    for _ in range(30):
         mask = rng.random((int(rng.integers(3, 20)), int(rng.integers(3, 20)))) < rng.uniform(0.05, 0.5)
         labels, n = cluster_cells(mask, join, "nearest_member", merge=True)
         ref_labels, ref_n = reference_single_linkage(mask, join)

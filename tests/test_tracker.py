@@ -116,7 +116,8 @@ def test_threshold_30_is_strict():
     image = np.full((21, 21), 100, np.uint8)
     for dx, dy in CIRCLE_16[:12]:
         image[10 + dy, 10 + dx] = 130  # exactly +30: not brighter than centre + 30
-    detect = lambda img: (10, 10) in set(map(tuple, FastDetector(30).detect(img).astype(int).tolist()))
+    def detect(img):
+        return (10, 10) in set(map(tuple, FastDetector(30).detect(img).astype(int).tolist()))
     assert not detect(image)
     for dx, dy in CIRCLE_16[:12]:
         image[10 + dy, 10 + dx] = 131
