@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
+from landmarks.types import Keyframe, MapCamera, PointMap
 from mapper.camera import CameraModel
 from mapper.console import Stage, native_log_to, warn
 from mapper.errors import ReconstructionError
@@ -654,6 +655,60 @@ def points_xyz_rgb(reconstruction: pycolmap.Reconstruction) -> tuple[np.ndarray,
     xyz = np.array([reconstruction.points3D[i].xyz for i in ids]).reshape(-1, 3)
     rgb = np.array([reconstruction.points3D[i].color for i in ids], dtype=np.uint8).reshape(-1, 3)
     return xyz, rgb
+
+
+def point_map(reconstruction: pycolmap.Reconstruction, database_path: Path, names: list[str],
+              timestamps: dict[str, float | None] | None = None) -> PointMap:
+    """The model as plain arrays for the landmark steps: points, tracks, one descriptor per point.
+
+    ``names`` gives the recording order; keyframes are the registered frames in that order. Each point's
+    descriptor is the medoid of its track's SIFT descriptors (the observation closest to all others),
+    what localization later matches query features against.
+    """
+    order = {name: i for i, name in enumerate(names)}
+    images = sorted((im for im in reconstruction.images.values() if im.has_pose), key=lambda im: order[im.name])
+    camera = next(iter(reconstruction.cameras.values()))
+    map_camera = MapCamera(camera_id=int(camera.camera_id), model=camera.model.name, width=int(camera.width),
+                           height=int(camera.height), params=np.asarray(camera.params, dtype=np.float64))
+    keyframes = [Keyframe(keyframe_id=k, name=im.name, index=order[im.name], camera_id=int(im.camera_id),
+                          world_from_cam=np.vstack([im.cam_from_world().inverse().matrix(), [0, 0, 0, 1]]),
+                          timestamp=(timestamps or {}).get(im.name)) for k, im in enumerate(images)]
+    point_ids = np.array(sorted(reconstruction.point3D_ids()), dtype=np.int64)
+    index_of = {int(pid): i for i, pid in enumerate(point_ids)}
+    obs_frame, obs_point, obs_xy, obs_keypoint = [], [], [], []
+    for k, image in enumerate(images):
+        for idx, point2D in enumerate(image.points2D):
+            if point2D.has_point3D():
+                obs_frame.append(k)
+                obs_point.append(index_of[int(point2D.point3D_id)])
+                obs_xy.append(np.asarray(point2D.xy) - 0.5)  # COLMAP -> OpenCV pixel origin
+                obs_keypoint.append(idx)
+    obs_frame_a = np.asarray(obs_frame, dtype=np.int32)
+    obs_point_a = np.asarray(obs_point, dtype=np.int32)
+    descriptors = np.zeros((len(point_ids), 128), dtype=np.uint8)
+    db = pycolmap.Database.open(database_path)
+    try:
+        per_frame = [np.asarray(db.read_descriptors(im.image_id).data) for im in images]
+    finally:
+        db.close()
+    track_descriptors: list[list[np.ndarray]] = [[] for _ in point_ids]
+    for k, p, kp in zip(obs_frame, obs_point, obs_keypoint):
+        track_descriptors[p].append(per_frame[k][kp])
+    for p, track in enumerate(track_descriptors):
+        stack = np.asarray(track, dtype=np.float32)
+        if len(stack) <= 2:
+            descriptors[p] = stack[0]
+            continue
+        distances = np.linalg.norm(stack[:, None, :] - stack[None, :, :], axis=2).sum(1)
+        descriptors[p] = stack[int(np.argmin(distances))]
+    points = [reconstruction.points3D[int(pid)] for pid in point_ids]
+    return PointMap(point_ids=point_ids,
+                    xyz=np.array([pt.xyz for pt in points], dtype=np.float64).reshape(-1, 3),
+                    rgb=np.array([pt.color for pt in points], dtype=np.uint8).reshape(-1, 3),
+                    reprojection_error=np.array([pt.error for pt in points], dtype=np.float64),
+                    descriptors=descriptors, obs_frame=obs_frame_a, obs_point=obs_point_a,
+                    obs_xy=np.asarray(obs_xy, dtype=np.float32).reshape(-1, 2), keyframes=keyframes,
+                    camera=map_camera)
 
 
 def apply_sim3(reconstruction: pycolmap.Reconstruction, new_from_old: np.ndarray) -> None:

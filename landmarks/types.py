@@ -1,0 +1,165 @@
+"""The landmark map's data types, shared by the builder (``landmarks``), the map file (``export``) and
+localization (``mapper.localize``). Plain dataclasses of numpy arrays: no pycolmap, no I/O.
+
+Conventions (the map file documents the same):
+
+* poses are 4x4 ``world_from_cam`` (camera-to-world), row-major when flattened;
+* pixels: OpenCV convention, the centre of the top-left pixel is (0, 0); boxes are ``(x0, y0, x1, y1)`` with a
+  point inside when ``x0 <= x < x1`` and ``y0 <= y < y1``;
+* camera intrinsics are stored as COLMAP writes them (model name, parameter order, top-left pixel centre at
+  (0.5, 0.5)) because that is what every SfM tool reads; ``MapCamera.opencv_K`` converts;
+* lengths are in map units: metres when ``LandmarkMap.units == "metres"`` (built with ``--align-to``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+KIND_PLANAR = "planar"  # a poster, sign, facade element: points on one plane, with a normal
+KIND_COMPACT = "compact"  # a 3-D object: furniture, a plant, a crate
+
+EDGE_COVISIBILITY = "covisibility"  # two landmarks seen from the same keyframes; weight = shared keyframes
+EDGE_ROUTE = "route"  # consecutive landmarks along the recorded walk; weight = 1 / frames between them
+
+
+@dataclass
+class MapCamera:
+    camera_id: int
+    model: str  # COLMAP model name, e.g. PINHOLE
+    width: int
+    height: int
+    params: np.ndarray  # float64, COLMAP order and pixel convention
+
+    def opencv_K(self) -> np.ndarray:
+        """3x3 K in OpenCV pixels (pinhole part only)."""
+        p = self.params
+        if self.model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE"):
+            fx = fy = p[0]
+            cx, cy = p[1], p[2]
+        else:
+            fx, fy, cx, cy = p[0], p[1], p[2], p[3]
+        return np.array([[fx, 0.0, cx - 0.5], [0.0, fy, cy - 0.5], [0.0, 0.0, 1.0]])
+
+
+@dataclass
+class Keyframe:
+    """An observation point: a registered frame of the walk."""
+
+    keyframe_id: int
+    name: str  # frame name in the traversal
+    index: int  # position in recording order
+    camera_id: int
+    world_from_cam: np.ndarray  # (4, 4) float64
+    timestamp: float | None = None  # seconds, when the recording says
+
+
+@dataclass
+class LandmarkPoint:
+    """A 3-D point of a landmark, with what localization matches against."""
+
+    point_id: int  # the SfM point id (stable within one build)
+    landmark_id: int
+    xyz: np.ndarray  # (3,) float64, map frame
+    rgb: np.ndarray  # (3,) uint8
+    descriptor: np.ndarray  # (128,) uint8 SIFT descriptor (one representative observation's)
+    num_observations: int  # frames that observe it in the SfM model
+
+
+@dataclass
+class LandmarkView:
+    """One detector box of one keyframe that belongs to a landmark: the landmark-observation edge."""
+
+    landmark_id: int
+    keyframe_id: int
+    box: tuple[float, float, float, float]  # detector box in that frame, pixels (OpenCV convention)
+    num_points: int  # landmark points observed inside the box
+    bearing_cam: np.ndarray  # (3,) unit vector from the camera to the landmark centre, camera frame
+    distance: float  # camera centre to landmark centre, map units
+
+
+@dataclass
+class Patch:
+    """A representative image patch of a landmark (paper 3.2), from one keyframe."""
+
+    patch_id: int
+    landmark_id: int
+    keyframe_id: int
+    box: tuple[float, float, float, float]  # where it was cut, pixels of that keyframe
+    png: bytes  # the patch image, PNG (BGR order inside the PNG as OpenCV writes it: standard RGB PNG)
+    hsv_histogram: np.ndarray  # float32, normalised to sum 1; layout in ``HSV_HISTOGRAM_BINS``
+    num_merged: int  # views of the landmark this patch stands for
+
+
+HSV_HISTOGRAM_BINS = (16, 4, 4)  # hue x saturation x value bins, flattened row-major (hue slowest)
+
+
+@dataclass
+class Landmark:
+    """A physical landmark: one spatial cluster of labelled map points and all its views."""
+
+    landmark_id: int
+    kind: str  # KIND_PLANAR or KIND_COMPACT
+    center: np.ndarray  # (3,) map frame
+    axes: np.ndarray  # (3, 3) columns = the oriented box's axes (unit, right-handed), map frame
+    extent: np.ndarray  # (3,) full side lengths along ``axes``, map units
+    normal: np.ndarray | None  # (3,) unit normal for planar landmarks, pointing towards the cameras that saw it
+    colour_name: str  # dominant colour, a plain word ("red", "blue", "grey", ...)
+    hsv_histogram: np.ndarray  # float32 mean HSV histogram of its views (``HSV_HISTOGRAM_BINS``)
+    size: float  # largest extent, map units (metres on a metric map)
+    num_views: int  # detector boxes merged into this landmark
+    keyframe_ids: list[int] = field(default_factory=list)  # keyframes that see it (sorted)
+    point_ids: list[int] = field(default_factory=list)  # its LandmarkPoint ids
+
+
+@dataclass
+class Edge:
+    """A landmark-landmark edge of the topology, with relative geometry so a robot can go from a to b."""
+
+    kind: str  # EDGE_COVISIBILITY or EDGE_ROUTE
+    landmark_a: int
+    landmark_b: int
+    weight: float
+    offset: np.ndarray  # (3,) center_b - center_a, map frame, map units
+    distance: float  # |offset|
+
+
+@dataclass
+class LandmarkMap:
+    """Everything the map file holds."""
+
+    units: str  # "metres" or "unscaled"
+    cameras: list[MapCamera]
+    keyframes: list[Keyframe]
+    landmarks: list[Landmark]
+    points: list[LandmarkPoint]
+    views: list[LandmarkView]
+    patches: list[Patch]
+    edges: list[Edge]
+    meta: dict[str, str] = field(default_factory=dict)  # tool version, source, build options, ...
+
+
+@dataclass
+class PointMap:
+    """The SfM model as plain arrays: what the landmark steps read (no pycolmap in ``landmarks``).
+
+    Observations are the model's tracks: observation k says frame ``obs_frame[k]`` sees point
+    ``obs_point[k]`` (an index into the point arrays) at pixel ``obs_xy[k]`` (OpenCV convention).
+    """
+
+    point_ids: np.ndarray  # (N,) int64 SfM point ids
+    xyz: np.ndarray  # (N, 3) float64, map frame
+    rgb: np.ndarray  # (N, 3) uint8
+    reprojection_error: np.ndarray  # (N,) float64 px, mean over the track
+    descriptors: np.ndarray  # (N, 128) uint8: the medoid of the track's SIFT descriptors
+    obs_frame: np.ndarray  # (M,) int32 keyframe index (position in ``keyframes``)
+    obs_point: np.ndarray  # (M,) int32 index into the point arrays
+    obs_xy: np.ndarray  # (M, 2) float32 pixels, OpenCV convention
+    keyframes: list[Keyframe]  # registered frames in recording order
+    camera: MapCamera
+
+    def observations_of_frame(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
+        """(point indices, pixel positions) observed in keyframe ``frame``."""
+        mask = self.obs_frame == frame
+        return self.obs_point[mask], self.obs_xy[mask]
