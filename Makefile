@@ -32,6 +32,7 @@ test-all: setup
 	$(BIN)/python -m pytest -m ''
 
 bench: setup
+	$(BIN)/python benchmarks/bench_detect.py
 	$(BIN)/python benchmarks/bench_mapper.py --data $(DATA)
 
 clean:

@@ -50,7 +50,7 @@ class SfmOptions:
     seed: int = 0  # seeds RANSAC, k-means and the mapper: same input + same seed = same map
     num_threads: int = -1  # -1 = all cores
     # features
-    max_num_features: int = 8192  # SIFT features kept per frame
+    max_num_features: int = 4096  # SIFT features kept per frame (matching cost grows with its square)
     sift_peak_threshold: float = 0.002  # COLMAP's default 0.0067 finds ~500 features on plain office walls; lower = more
     # matching
     sequential_overlap: int = 12  # each frame is matched with the next N frames

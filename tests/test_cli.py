@@ -143,3 +143,23 @@ def test_detect_command(tmp_path, sample_dir):
     lines = (tmp_path / "d" / "detections.jsonl").read_text().splitlines()
     assert len(lines) == 12 and json.loads(lines[0])["detected"] is True
     assert len(os.listdir(tmp_path / "d" / "overlays")) == 12
+
+
+def test_same_seed_same_map(sample_build, sample_dir, tmp_path):
+    out = tmp_path / "again"
+    result = run("build", sample_dir / "images", "--calibration", sample_dir / "K.txt", "--frames", "0:25",
+                 "--align-to", sample_dir / "poses.txt", "-o", out, "--quiet")
+    assert result.exit_code == 0, result.output
+    assert (out / "keyframes.txt").read_text() == (sample_build / "keyframes.txt").read_text()
+
+
+def test_uncalibrated_build_estimates_the_focal_length(sample_dir, tmp_path):
+    result = CliRunner().invoke(main, ["build", str(sample_dir / "images"), "--frames", "0:25", "-o",
+                                       str(tmp_path / "o"), "--quiet"])
+    assert result.exit_code == 0, result.output
+    manifest = json.loads((tmp_path / "o" / "manifest.json").read_text())
+    assert manifest["camera"]["calibrated"] is False and manifest["units"] == "unscaled SfM units"
+    model = sfm.read_model(tmp_path / "o" / "sparse")
+    focal = next(iter(model.cameras.values())).params[0]
+    assert manifest["counts"]["registered_frames"] >= 20
+    assert abs(focal - 495.5) / 495.5 < 0.15  # refined from the 648 px guess towards the true 495.5 px
