@@ -1,0 +1,266 @@
+"""The landmark map file's schema: one SQLite file, documented in ``docs/map-format.md``.
+
+This module is the single source of the format: the SQL that creates the tables, the version numbers,
+the conventions written into ``meta`` and the layout of every blob. The writer, the reader, the validator
+and the docs all follow it; ``tests/test_mapfile.py`` checks the docs against it.
+
+Versioning: ``MAJOR.MINOR``. A minor version only adds (tables, columns, meta keys); a reader accepts any
+newer minor of its major and ignores what it does not know. A major version breaks compatibility; a reader
+refuses a major it does not know. The version is stored twice: ``meta.schema_version`` (text, "1.0") and
+``PRAGMA user_version`` (integer ``MAJOR * 1000 + MINOR``, readable before any table is opened).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+FORMAT_NAME = "landmark-map"
+SCHEMA_MAJOR = 1
+SCHEMA_MINOR = 0
+SCHEMA_VERSION = f"{SCHEMA_MAJOR}.{SCHEMA_MINOR}"
+MAP_SUFFIX = ".lmap"
+
+UNITS = ("metres", "unscaled")  # metres only when the build was aligned to metric pose priors
+
+
+def encode_user_version(major: int, minor: int) -> int:
+    """``PRAGMA user_version`` of a schema version: MAJOR * 1000 + MINOR (minor < 1000)."""
+    if not (0 <= minor < 1000 and major >= 0):
+        raise ValueError(f"schema version {major}.{minor} cannot be encoded")
+    return major * 1000 + minor
+
+
+def decode_user_version(user_version: int) -> tuple[int, int]:
+    return divmod(int(user_version), 1000)
+
+
+# Conventions, written into ``meta`` so that a file explains itself. Fixed for major version 1.
+CONVENTIONS: dict[str, str] = {
+    "pose_convention": "world_from_cam",
+    "pose_layout": "4x4 float64 row-major, little-endian; x_world = world_from_cam @ [x_cam, 1]",
+    "quaternion_order": "none: rotations are stored as matrices",
+    "camera_frame": "x right, y down, z forward (OpenCV/COLMAP)",
+    "pixel_origin": "opencv: top-left pixel centre at (0,0); boxes x0,y0,x1,y1 with x0<=x<x1, y0<=y<y1",
+    "camera_params": "colmap: COLMAP model parameter order, top-left pixel centre at (0.5,0.5)",
+    "byte_order": "little",
+    "hsv_histogram_bins": "16,4,4",  # hue x saturation x value, flattened row-major (hue slowest)
+}
+
+# Keys of ``meta`` that the format owns; everything else in ``meta`` is the producer's (build info).
+RESERVED_META_KEYS = frozenset({"format", "schema_version", "units", *CONVENTIONS})
+REQUIRED_META_KEYS = ("format", "schema_version", "units", "tool_version", *CONVENTIONS)
+
+
+@dataclass(frozen=True)
+class BlobLayout:
+    """A blob column: a little-endian array of a fixed dtype and shape (None = length set by the row)."""
+
+    table: str
+    column: str
+    dtype: str  # numpy dtype string, explicit byte order
+    shape: tuple[int | None, ...]
+    meaning: str
+
+    @property
+    def itemsize(self) -> int:
+        return {"<f8": 8, "<f4": 4, "u1": 1}[self.dtype]
+
+    @property
+    def nbytes(self) -> int | None:
+        """Fixed byte length, or None when the row decides (camera params, PNG)."""
+        if None in self.shape:
+            return None
+        count = 1
+        for n in self.shape:
+            count *= n
+        return count * self.itemsize
+
+
+HSV_HISTOGRAM_SHAPE = (16, 4, 4)
+
+BLOBS: tuple[BlobLayout, ...] = (
+    BlobLayout("cameras", "params", "<f8", (None,),
+               "COLMAP camera parameters; the count is fixed by the model (COLMAP_MODEL_NUM_PARAMS)"),
+    BlobLayout("keyframes", "world_from_cam", "<f8", (4, 4), "camera-to-world pose, row-major"),
+    BlobLayout("landmarks", "axes", "<f8", (3, 3),
+               "row-major 3x3 matrix whose COLUMNS are the oriented box's unit axes (right-handed)"),
+    BlobLayout("landmarks", "hsv_histogram", "<f4", HSV_HISTOGRAM_SHAPE,
+               "mean HSV histogram of the landmark's views, sums to 1"),
+    BlobLayout("landmark_points", "descriptor", "u1", (128,), "SIFT descriptor, COLMAP's uint8 scaling"),
+    BlobLayout("patches", "png", "u1", (None,), "a PNG image file (8-bit, 3 channels as written)"),
+    BlobLayout("patches", "hsv_histogram", "<f4", HSV_HISTOGRAM_SHAPE, "HSV histogram of the patch, sums to 1"),
+)
+
+
+def blob_layout(table: str, column: str) -> BlobLayout:
+    for layout in BLOBS:
+        if layout.table == table and layout.column == column:
+            return layout
+    raise KeyError(f"{table}.{column} is not a blob column")
+
+
+# Parameter count of every COLMAP camera model (COLMAP's src/colmap/sensor/models.h).
+COLMAP_MODEL_NUM_PARAMS: dict[str, int] = {
+    "SIMPLE_PINHOLE": 3,
+    "PINHOLE": 4,
+    "SIMPLE_RADIAL": 4,
+    "RADIAL": 5,
+    "OPENCV": 8,
+    "OPENCV_FISHEYE": 8,
+    "FULL_OPENCV": 12,
+    "FOV": 5,
+    "SIMPLE_RADIAL_FISHEYE": 4,
+    "RADIAL_FISHEYE": 5,
+    "THIN_PRISM_FISHEYE": 12,
+    "RAD_TAN_THIN_PRISM_FISHEYE": 16,
+}
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+# Tables in dependency order (a table only references tables before it).
+TABLES = ("meta", "cameras", "keyframes", "landmarks", "landmark_points", "landmark_views", "patches",
+          "landmark_edges")
+
+SCHEMA_SQL = """
+CREATE TABLE meta (
+    key   TEXT PRIMARY KEY NOT NULL,
+    value TEXT NOT NULL
+);
+
+CREATE TABLE cameras (
+    camera_id INTEGER PRIMARY KEY,
+    model     TEXT NOT NULL,
+    width     INTEGER NOT NULL CHECK (width > 0),
+    height    INTEGER NOT NULL CHECK (height > 0),
+    params    BLOB NOT NULL
+);
+
+CREATE TABLE keyframes (
+    keyframe_id    INTEGER PRIMARY KEY,
+    name           TEXT NOT NULL UNIQUE,
+    frame_index    INTEGER NOT NULL,
+    camera_id      INTEGER NOT NULL REFERENCES cameras (camera_id),
+    timestamp      REAL,
+    world_from_cam BLOB NOT NULL
+);
+
+CREATE TABLE landmarks (
+    landmark_id   INTEGER PRIMARY KEY,
+    kind          TEXT NOT NULL,
+    center_x      REAL NOT NULL,
+    center_y      REAL NOT NULL,
+    center_z      REAL NOT NULL,
+    axes          BLOB NOT NULL,
+    extent_x      REAL NOT NULL CHECK (extent_x >= 0),
+    extent_y      REAL NOT NULL CHECK (extent_y >= 0),
+    extent_z      REAL NOT NULL CHECK (extent_z >= 0),
+    normal_x      REAL,
+    normal_y      REAL,
+    normal_z      REAL,
+    colour_name   TEXT NOT NULL,
+    hsv_histogram BLOB NOT NULL,
+    size          REAL NOT NULL CHECK (size >= 0),
+    num_views     INTEGER NOT NULL CHECK (num_views >= 0),
+    CHECK ((normal_x IS NULL) = (normal_y IS NULL) AND (normal_y IS NULL) = (normal_z IS NULL))
+);
+
+CREATE TABLE landmark_points (
+    point_id         INTEGER PRIMARY KEY,
+    landmark_id      INTEGER NOT NULL REFERENCES landmarks (landmark_id),
+    x                REAL NOT NULL,
+    y                REAL NOT NULL,
+    z                REAL NOT NULL,
+    red              INTEGER NOT NULL CHECK (red BETWEEN 0 AND 255),
+    green            INTEGER NOT NULL CHECK (green BETWEEN 0 AND 255),
+    blue             INTEGER NOT NULL CHECK (blue BETWEEN 0 AND 255),
+    descriptor       BLOB NOT NULL,
+    num_observations INTEGER NOT NULL CHECK (num_observations >= 0)
+);
+CREATE INDEX landmark_points_by_landmark ON landmark_points (landmark_id);
+
+CREATE TABLE landmark_views (
+    view_id     INTEGER PRIMARY KEY,
+    landmark_id INTEGER NOT NULL REFERENCES landmarks (landmark_id),
+    keyframe_id INTEGER NOT NULL REFERENCES keyframes (keyframe_id),
+    box_x0      REAL NOT NULL,
+    box_y0      REAL NOT NULL,
+    box_x1      REAL NOT NULL,
+    box_y1      REAL NOT NULL,
+    num_points  INTEGER NOT NULL CHECK (num_points >= 0),
+    bearing_x   REAL NOT NULL,
+    bearing_y   REAL NOT NULL,
+    bearing_z   REAL NOT NULL,
+    distance    REAL NOT NULL CHECK (distance >= 0)
+);
+CREATE INDEX landmark_views_by_landmark ON landmark_views (landmark_id);
+CREATE INDEX landmark_views_by_keyframe ON landmark_views (keyframe_id);
+
+CREATE TABLE patches (
+    patch_id      INTEGER PRIMARY KEY,
+    landmark_id   INTEGER NOT NULL REFERENCES landmarks (landmark_id),
+    keyframe_id   INTEGER NOT NULL REFERENCES keyframes (keyframe_id),
+    box_x0        REAL NOT NULL,
+    box_y0        REAL NOT NULL,
+    box_x1        REAL NOT NULL,
+    box_y1        REAL NOT NULL,
+    width         INTEGER NOT NULL CHECK (width > 0),
+    height        INTEGER NOT NULL CHECK (height > 0),
+    png           BLOB NOT NULL,
+    hsv_histogram BLOB NOT NULL,
+    num_merged    INTEGER NOT NULL CHECK (num_merged >= 0)
+);
+CREATE INDEX patches_by_landmark ON patches (landmark_id);
+
+CREATE TABLE landmark_edges (
+    edge_id    INTEGER PRIMARY KEY,
+    kind       TEXT NOT NULL,
+    landmark_a INTEGER NOT NULL REFERENCES landmarks (landmark_id),
+    landmark_b INTEGER NOT NULL REFERENCES landmarks (landmark_id),
+    weight     REAL NOT NULL,
+    offset_x   REAL NOT NULL,
+    offset_y   REAL NOT NULL,
+    offset_z   REAL NOT NULL,
+    offset_a_x REAL NOT NULL,
+    offset_a_y REAL NOT NULL,
+    offset_a_z REAL NOT NULL,
+    distance   REAL NOT NULL CHECK (distance >= 0),
+    UNIQUE (kind, landmark_a, landmark_b),
+    CHECK (landmark_a != landmark_b)
+);
+CREATE INDEX landmark_edges_by_a ON landmark_edges (landmark_a);
+CREATE INDEX landmark_edges_by_b ON landmark_edges (landmark_b);
+"""
+
+PRIMARY_KEYS: dict[str, str] = {
+    "meta": "key",
+    "cameras": "camera_id",
+    "keyframes": "keyframe_id",
+    "landmarks": "landmark_id",
+    "landmark_points": "point_id",
+    "landmark_views": "view_id",
+    "patches": "patch_id",
+    "landmark_edges": "edge_id",
+}
+
+
+@dataclass(frozen=True)
+class Reference:
+    """``table.column`` holds an id of ``parent.parent_column`` (checked by the validator, and declared as a
+    foreign key in the SQL so that SQLite tools show the relation)."""
+
+    table: str
+    column: str
+    parent: str
+    parent_column: str
+
+
+REFERENCES: tuple[Reference, ...] = (
+    Reference("keyframes", "camera_id", "cameras", "camera_id"),
+    Reference("landmark_points", "landmark_id", "landmarks", "landmark_id"),
+    Reference("landmark_views", "landmark_id", "landmarks", "landmark_id"),
+    Reference("landmark_views", "keyframe_id", "keyframes", "keyframe_id"),
+    Reference("patches", "landmark_id", "landmarks", "landmark_id"),
+    Reference("patches", "keyframe_id", "keyframes", "keyframe_id"),
+    Reference("landmark_edges", "landmark_a", "landmarks", "landmark_id"),
+    Reference("landmark_edges", "landmark_b", "landmarks", "landmark_id"),
+)
