@@ -26,6 +26,7 @@ import numpy as np
 
 from export import schema
 from export.errors import MapFileError, MapFormatError, MapVersionError
+from export.files import new_file_mode
 from landmarks.types import (
     Edge,
     Keyframe,
@@ -179,6 +180,7 @@ def write_map(landmark_map: LandmarkMap, path: str | os.PathLike, *, tool_versio
     os.close(handle)
     temporary = Path(temporary_name)
     try:
+        os.chmod(temporary, new_file_mode())
         _write_database(temporary, landmark_map, meta)
         with open(temporary, "rb") as f:
             os.fsync(f.fileno())
