@@ -186,10 +186,12 @@ def parse_camera_string(text: str) -> CameraModel:
                        source="--camera")
 
 
-def load_calibration(path: str | Path, width: int | None = None, height: int | None = None) -> CameraModel:
+def load_calibration(path: str | Path, width: int | None = None, height: int | None = None,
+                     check_size: bool = True) -> CameraModel:
     """Read a K text file, an OpenCV FileStorage YAML/XML or a ROS camera_info YAML.
 
-    ``width``/``height`` are the traversal's frame size: used when the file has none, checked when it has.
+    ``width``/``height`` are the frames' size: used when the file has none, checked when it has one (unless
+    ``check_size`` is off: the file's own size then wins).
     """
     path = Path(path)
     if not path.is_file():
@@ -205,7 +207,7 @@ def load_calibration(path: str | Path, width: int | None = None, height: int | N
         fisheye = False
     else:
         K, distortion, file_size, fisheye = _parse_ros_yaml(path, text)
-    if file_size is not None and width is not None and (file_size != (width, height)):
+    if check_size and file_size is not None and width is not None and (file_size != (width, height)):
         raise InputError(f"calibration {path} is for {file_size[0]}x{file_size[1]} images but the frames are "
                          f"{width}x{height}: calibrate at the recording's size or resize the frames")
     size = file_size or (width, height)
@@ -312,3 +314,15 @@ def resolve_camera(calibration: str | Path | None, camera: str | None, width: in
     if calibration:
         return load_calibration(calibration, width, height)
     return estimated_camera(width, height)
+
+
+
+def query_camera(calibration: str | Path | None, camera: str | None, default_width: int,
+                 default_height: int) -> CameraModel:
+    """A localization query's camera. Its size may differ from the map's; a calibration file without a
+    size takes ``default_width`` x ``default_height`` (the map camera's)."""
+    if calibration and camera:
+        raise InputError("give --calibration or --camera, not both")
+    if camera:
+        return parse_camera_string(camera)
+    return load_calibration(calibration, default_width, default_height, check_size=False)

@@ -173,5 +173,74 @@ def evaluate_map(out_dir, ground_truth, as_json):
     click.echo(json.dumps(result.to_dict(), indent=2) if as_json else result.format())
 
 
+@main.command(context_settings=CONTEXT, epilog="""\b
+Examples:
+  lmap localize out/site/map.lmap queries/ -o results.jsonl
+  lmap localize out/site/map.lmap q1.jpg q2.jpg --calibration robot_cam.yaml -o results.jsonl
+  lmap localize out/site/map.lmap walk.mp4 -o results-full.jsonl --against full
+\b
+One JSON line per query: image, localized, world_from_cam (16 numbers, row-major, map frame) or
+null, landmarks (ids recognised), nearest_keyframe, inliers, time_ms, reason (when not localized).
+A query that cannot be localized says why; it never gets a guessed pose.
+""")
+@click.argument("map_path", metavar="MAP", type=click.Path(exists=True, dir_okay=False))
+@click.argument("queries", nargs=-1, required=True, type=click.Path(exists=True))
+@click.option("-o", "--out", "results_path", required=True, type=click.Path(dir_okay=False),
+              help="Results file (JSON lines), written when every query is done.")
+@camera_options
+@click.option("--against", type=click.Choice(["landmarks", "full"]), default="landmarks", show_default=True,
+              help="landmarks: the map file's landmark points, checked by landmark consistency; full: every "
+                   "point of the SfM model beside the map with all its descriptors (the plain baseline).")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@user_errors
+def localize(map_path, queries, results_path, calibration, camera, against, quiet):
+    """Localize query images against a prebuilt map.
+
+    QUERIES are image files, image folders or videos. The camera defaults to the map's; give
+    --calibration or --camera when the robot's camera differs.
+    """
+    import tempfile
+
+    from export.files import write_text_atomic
+    from mapper.localize import Localizer, format_results_summary, localize_queries, query_images
+
+    map_file = Path(map_path)
+    if against == "full":
+        localizer = Localizer.from_full_model(map_file.parent)
+    else:
+        localizer = Localizer.from_map(map_file)
+    if calibration or camera:
+        from mapper.camera import query_camera
+
+        localizer.set_camera(query_camera(calibration, camera, localizer.camera.width, localizer.camera.height))
+    with tempfile.TemporaryDirectory(prefix="lmap-queries-") as frames_dir:
+        results = localize_queries(localizer, query_images(list(queries), Path(frames_dir)), progress=not quiet)
+    write_text_atomic(Path(results_path), "".join(json.dumps(r.to_record()) + "\n" for r in results))
+    click.echo(format_results_summary(results))
+
+
+@main.command(context_settings=CONTEXT, epilog="""\b
+Examples:
+  lmap evaluate results.jsonl --gt poses.txt
+  lmap evaluate results.jsonl --gt poses.txt --map out/site/map.lmap --json
+""")
+@click.argument("results_path", metavar="RESULTS", type=click.Path(exists=True, dir_okay=False))
+@click.option("--gt", "ground_truth", required=True, type=click.Path(exists=True, dir_okay=False),
+              help="Ground-truth poses of the queries: NAME + 16 numbers (row-major world_from_cam).")
+@click.option("--map", "map_path", type=click.Path(exists=True), default=None,
+              help="The map (map.lmap or its build folder): Sim3-align its keyframes onto the ground truth "
+                   "first (needed when the map was not built with --align-to on the same frame).")
+@click.option("--json", "as_json", is_flag=True, help="Print JSON instead of text.")
+@user_errors
+def evaluate(results_path, ground_truth, map_path, as_json):
+    """Localization errors against ground truth: medians, recall at (0.05 m, 5 deg), (0.10 m, 5 deg),
+    (0.25 m, 5 deg), (0.5 m, 10 deg), gross errors and failures (counted as failures)."""
+    from mapper.evaluate import evaluate_localization, map_keyframe_poses
+
+    keyframes = map_keyframe_poses(Path(map_path)) if map_path else None
+    result = evaluate_localization(Path(results_path), Path(ground_truth), keyframes)
+    click.echo(json.dumps(result.to_dict(), indent=2) if as_json else result.format())
+
+
 if __name__ == "__main__":
     main()

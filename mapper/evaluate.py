@@ -60,3 +60,122 @@ def evaluate_map(out_dir: Path, ground_truth: Path) -> MapEvaluation:
                          longest_unregistered_run=longest_missing_run(names, set(names) - set(keyframes)),
                          ate_rmse_m=ate.rmse, ate_median_m=ate.median, ate_max_m=ate.max,
                          sim3_scale=ate.alignment.scale, units=manifest.get("units", "unknown"))
+
+
+RECALL_THRESHOLDS = ((0.05, 5.0), (0.10, 5.0), (0.25, 5.0), (0.5, 10.0))  # (metres, degrees)
+GROSS_ERROR = (0.5, 10.0)  # localized but off by more than this (either) is a gross error
+
+
+@dataclass
+class LocalizationEvaluation:
+    queries: int
+    localized: int
+    failures: int  # not localized: counted as failures, never given a pose
+    gross_errors: int  # localized but off by > 0.5 m or > 10 deg
+    median_translation_m: float  # over localized queries
+    median_rotation_deg: float
+    recall: dict  # "0.25m/5deg" -> share of ALL queries within both thresholds
+    median_ms: float
+    aligned_with_map_keyframes: bool
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def format(self) -> str:
+        lines = [f"queries                 {self.queries}",
+                 f"localized / failures    {self.localized} / {self.failures}",
+                 f"gross errors            {self.gross_errors}  (localized, off by > {GROSS_ERROR[0]} m or "
+                 f"> {GROSS_ERROR[1]:.0f} deg)",
+                 f"median error            {self.median_translation_m:.3f} m, {self.median_rotation_deg:.2f} deg",
+                 "recall                  " + ", ".join(f"{k} {100 * v:.1f} %" for k, v in self.recall.items()),
+                 f"median time             {self.median_ms:.0f} ms per query"]
+        return "\n".join(lines)
+
+
+def read_results(path: Path) -> list[dict]:
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"results file {path} does not exist")
+    records = []
+    for line_no, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError as error:
+            raise InputError(f"{path}:{line_no}: not a JSON line ({error.msg})") from None
+        if "image" not in record or "localized" not in record:
+            raise InputError(f"{path}:{line_no}: a result needs 'image' and 'localized'")
+        records.append(record)
+    if not records:
+        raise InputError(f"results file {path} holds no results")
+    return records
+
+
+def rotation_error_deg(a, b) -> float:
+    import numpy as np
+
+    relative = a[:3, :3].T @ b[:3, :3]
+    return float(np.degrees(np.arccos(np.clip((np.trace(relative) - 1) / 2, -1.0, 1.0))))
+
+
+def evaluate_localization(results_path: Path, ground_truth: Path,
+                          map_keyframes: dict | None = None) -> LocalizationEvaluation:
+    """Errors of localized queries against ground truth; failures count as failures.
+
+    With ``map_keyframes`` (name -> world_from_cam of the map), the map frame is first Sim3-aligned onto the
+    ground truth using the keyframes only (never the queries' own ground truth).
+    """
+    import numpy as np
+
+    from mapper.poses import umeyama
+
+    records = read_results(results_path)
+    reference = read_pose_file(ground_truth)
+    missing = [r["image"] for r in records if r["image"] not in reference]
+    if missing:
+        raise InputError(f"{len(missing)} queries have no ground truth in {ground_truth} (first: {missing[0]})")
+    query_names = {r["image"] for r in records}
+    sim = None
+    if map_keyframes:
+        common = sorted((set(map_keyframes) & set(reference)) - query_names)
+        if len(common) < 3:
+            raise InputError("fewer than 3 map keyframes have ground truth to align the map with")
+        sim = umeyama(np.array([map_keyframes[n][:3, 3] for n in common]),
+                      np.array([reference[n][:3, 3] for n in common]))
+    translation, rotation, times = [], [], []
+    within = {f"{m:g}m/{d:g}deg": 0 for m, d in RECALL_THRESHOLDS}
+    gross = 0
+    for record in records:
+        if record.get("time_ms") is not None:
+            times.append(float(record["time_ms"]))
+        if not record["localized"]:
+            continue
+        pose = np.array(record["world_from_cam"], dtype=float).reshape(4, 4)
+        if sim is not None:
+            pose = sim.apply_pose(pose)
+        truth = reference[record["image"]]
+        t_err = float(np.linalg.norm(pose[:3, 3] - truth[:3, 3]))
+        r_err = rotation_error_deg(pose, truth)
+        translation.append(t_err)
+        rotation.append(r_err)
+        for (metres, degrees), key in zip(RECALL_THRESHOLDS, within):
+            within[key] += int(t_err <= metres and r_err <= degrees)
+        gross += int(t_err > GROSS_ERROR[0] or r_err > GROSS_ERROR[1])
+    n = len(records)
+    return LocalizationEvaluation(
+        queries=n, localized=len(translation), failures=n - len(translation), gross_errors=gross,
+        median_translation_m=float(np.median(translation)) if translation else float("nan"),
+        median_rotation_deg=float(np.median(rotation)) if rotation else float("nan"),
+        recall={k: v / n for k, v in within.items()}, median_ms=float(np.median(times)) if times else float("nan"),
+        aligned_with_map_keyframes=sim is not None)
+
+
+def map_keyframe_poses(map_path: Path) -> dict:
+    """name -> world_from_cam of a map's keyframes: from map.lmap, or from a build folder's keyframes.txt."""
+    map_path = Path(map_path)
+    if map_path.is_dir():
+        return read_pose_file(map_path / "keyframes.txt")
+    from export.topomap import read_map
+
+    return {k.name: k.world_from_cam for k in read_map(map_path).keyframes}

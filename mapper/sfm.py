@@ -711,6 +711,88 @@ def point_map(reconstruction: pycolmap.Reconstruction, database_path: Path, name
                     camera=map_camera)
 
 
+class QueryFeatureExtractor:
+    """SIFT on a query image, with the map's descriptor (pycolmap's, uint8) for localization.
+
+    ``first_octave=0`` skips the 2x upsampled octave the map was built with: 5x faster on one core
+    (60 vs 300 ms at 540x360), losing only the smallest-scale features.
+    """
+
+    def __init__(self, max_num_features: int = 4096, peak_threshold: float = 0.002, first_octave: int = 0,
+                 num_threads: int = 1) -> None:
+        options = pycolmap.FeatureExtractionOptions()
+        options.num_threads = num_threads
+        options.sift.max_num_features = max_num_features
+        options.sift.peak_threshold = peak_threshold
+        options.sift.first_octave = first_octave
+        with native_log_to(None):
+            self._extractor = pycolmap.FeatureExtractor.create(options, pycolmap.Device.cpu)
+
+    def extract(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(keypoints (n, 2) float64 in OpenCV pixels, descriptors (n, 128) uint8)."""
+        keypoints, descriptors = self._extractor.extract_from_uint8_array(np.ascontiguousarray(gray))
+        xy = pycolmap.keypoints_to_matrix(keypoints)[:, :2].astype(np.float64) - 0.5  # COLMAP -> OpenCV origin
+        return xy, np.asarray(descriptors.data, dtype=np.uint8).reshape(-1, 128)
+
+
+@dataclass
+class AbsolutePose:
+    cam_from_world: np.ndarray  # (3, 4)
+    inliers: np.ndarray  # (n,) bool over the given correspondences
+
+    @property
+    def num_inliers(self) -> int:
+        return int(self.inliers.sum())
+
+    def world_from_cam(self) -> np.ndarray:
+        pose = np.vstack([self.cam_from_world, [0, 0, 0, 1]])
+        return np.linalg.inv(pose)
+
+
+def estimate_absolute_pose(points2D: np.ndarray, points3D: np.ndarray, camera: MapCamera,
+                           max_error_px: float = 8.0, seed: int = 0) -> AbsolutePose | None:
+    """LO-RANSAC PnP + non-linear refinement (pycolmap); 2-D points in OpenCV pixels. None: no pose."""
+    if len(points2D) < 4:
+        return None
+    colmap_camera = pycolmap.Camera(model=camera.model, width=camera.width, height=camera.height,
+                                    params=list(camera.params))
+    estimation = pycolmap.AbsolutePoseEstimationOptions()
+    estimation.ransac.max_error = max_error_px
+    estimation.ransac.random_seed = seed
+    result = pycolmap.estimate_and_refine_absolute_pose(np.asarray(points2D, dtype=np.float64) + 0.5,
+                                                        np.asarray(points3D, dtype=np.float64), colmap_camera,
+                                                        estimation)
+    if result is None:
+        return None
+    return AbsolutePose(cam_from_world=np.asarray(result["cam_from_world"].matrix()),
+                        inliers=np.asarray(result["inlier_mask"], dtype=bool))
+
+
+def full_point_index(sparse_dir: Path, database_path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every point of a model with EVERY descriptor of its track: the plain point-map baseline.
+
+    Returns (xyz (N, 3) per point, descriptors (M, 128) uint8, descriptor_point (M,) index into xyz).
+    """
+    reconstruction = read_model(sparse_dir)
+    point_ids = sorted(reconstruction.point3D_ids())
+    index_of = {pid: i for i, pid in enumerate(point_ids)}
+    xyz = np.array([reconstruction.points3D[pid].xyz for pid in point_ids]).reshape(-1, 3)
+    descriptors, owners = [], []
+    db = pycolmap.Database.open(database_path)
+    try:
+        for image in reconstruction.images.values():
+            if not image.has_pose:
+                continue
+            image_descriptors = np.asarray(db.read_descriptors(image.image_id).data, dtype=np.uint8)
+            for idx, point2D in enumerate(image.points2D):
+                if point2D.has_point3D():
+                    descriptors.append(image_descriptors[idx])
+                    owners.append(index_of[point2D.point3D_id])
+    finally:
+        db.close()
+    return xyz, np.asarray(descriptors, dtype=np.uint8).reshape(-1, 128), np.asarray(owners, dtype=np.int64)
+
+
 def apply_sim3(reconstruction: pycolmap.Reconstruction, new_from_old: np.ndarray) -> None:
     """Move the whole model (poses and points) by a 3x4 similarity ``s*R | t``."""
     reconstruction.transform(pycolmap.Sim3d(np.asarray(new_from_old, dtype=float)[:3]))

@@ -1,0 +1,312 @@
+"""Localization against a prebuilt map: what a robot runs with the map file and a camera.
+
+    localizer = Localizer.from_map("out/site/map.lmap")          # the landmark map (the product)
+    result = localizer.localize(gray_or_bgr_image, name="q.jpg")  # LocalizationResult
+
+Landmark-guided (default):
+
+1. the robot's live detector runs on the query (its landmark boxes, paper 3.1);
+2. query SIFT features are matched (FLANN, ratio test) to the points of the map's landmarks;
+3. landmarks are recognised by their votes: matches that land on a landmark's points, counted twice when the
+   query keypoint lies inside one of the detector's boxes (the same object found again by the same detector);
+4. the pose is estimated with pycolmap's LO-RANSAC PnP + refinement on the matches of the recognised landmarks;
+5. it is accepted only when the inliers are enough AND come from at least ``min_landmarks`` distinct
+   landmarks that all lie in front of the camera and inside the image: a consistent view of several
+   landmarks, not a patch of repeated texture. Otherwise the query is "not localized", with the reason; a
+   pose is never guessed.
+
+``Localizer.from_full_model`` is the plain point-map baseline: every SfM point with every descriptor of its
+track, the same matcher and PnP, accepted on inliers alone (no landmarks).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from landmarks.detector import LandmarkDetector
+from landmarks.options import DetectorOptions
+from landmarks.types import Keyframe, LandmarkMap, MapCamera
+from mapper import sfm
+from mapper.errors import InputError
+
+
+@dataclass(kw_only=True)
+class LocalizeOptions:
+    """Localization. Every threshold is in pixels or counts, so it works on metric and unscaled maps."""
+
+    ratio: float = 0.8  # Lowe's ratio test on the two nearest map descriptors (1.0 turns it off)
+    flann_checks: int = 64  # FLANN kd-tree leaves visited per query descriptor (more = slower, more exact)
+    max_features: int = 4096  # SIFT features per query
+    pnp_max_error_px: float = 8.0  # RANSAC inlier threshold of the PnP
+    min_inliers: int = 30  # PnP inliers needed to accept a pose
+    min_inlier_ratio: float = 0.25  # inliers / matches used needed to accept a pose
+    min_landmarks: int = 2  # distinct landmarks the inliers must come from (landmark map only; 0 turns it off)
+    min_inliers_per_landmark: int = 5  # inliers that make a landmark "seen" in the query
+    min_votes: int = 3  # matches a landmark needs to be a recognition candidate
+    max_candidate_landmarks: int = 12  # landmarks (by votes) whose matches go into the PnP
+    box_vote_weight: float = 2.0  # a match inside a detector box counts this much (1.0 turns boxes off)
+    min_image_std: float = 2.0  # grey-level standard deviation under which an image is "blank" (black, white)
+    seed: int = 0  # RANSAC seed
+
+
+@dataclass
+class LocalizationResult:
+    image: str
+    localized: bool
+    world_from_cam: np.ndarray | None  # (4, 4) in the map's frame, or None
+    landmarks: list[int] = field(default_factory=list)  # ids recognised (with >= min_inliers_per_landmark)
+    nearest_keyframe: str | None = None
+    inliers: int = 0
+    matches: int = 0
+    time_ms: float = 0.0
+    reason: str | None = None  # why not localized
+
+    def to_record(self) -> dict:
+        return {"image": self.image, "localized": self.localized,
+                "world_from_cam": None if self.world_from_cam is None
+                else [float(v) for v in self.world_from_cam.reshape(-1)],
+                "landmarks": [int(i) for i in self.landmarks], "nearest_keyframe": self.nearest_keyframe,
+                "inliers": int(self.inliers), "matches": int(self.matches), "time_ms": round(self.time_ms, 2),
+                "reason": self.reason}
+
+
+class Localizer:
+    """Localize single images against one map (landmark points, or every SfM point for the baseline)."""
+
+    def __init__(self, *, point_xyz: np.ndarray, descriptors: np.ndarray, descriptor_point: np.ndarray,
+                 point_landmark: np.ndarray | None, keyframes: list[Keyframe], camera: MapCamera,
+                 options: LocalizeOptions | None = None, detector_options: DetectorOptions | None = None,
+                 kind: str = "landmarks") -> None:
+        self.options = options or LocalizeOptions()
+        self.kind = kind
+        self.camera = camera
+        self.point_xyz = np.asarray(point_xyz, dtype=np.float64)
+        self.descriptor_point = np.asarray(descriptor_point, dtype=np.int64)
+        self.point_landmark = point_landmark  # (N,) landmark id per point, or None (full baseline)
+        self.keyframes = keyframes
+        self._keyframe_centres = np.array([k.world_from_cam[:3, 3] for k in keyframes]).reshape(-1, 3)
+        self._keyframe_axes = np.array([k.world_from_cam[:3, 2] for k in keyframes]).reshape(-1, 3)
+        if len(descriptors) < 2:
+            raise InputError(f"the map holds {len(descriptors)} descriptors: nothing to localize against")
+        self._matcher = cv2.FlannBasedMatcher(dict(algorithm=1, trees=4), dict(checks=self.options.flann_checks))
+        self._matcher.add([np.asarray(descriptors, dtype=np.float32)])
+        self._matcher.train()
+        self._features = sfm.QueryFeatureExtractor(max_num_features=self.options.max_features)
+        self._detector_options = detector_options or DetectorOptions()
+
+    def set_camera(self, camera) -> None:
+        """Use another query camera (a mapper.camera.CameraModel or a MapCamera)."""
+        if not isinstance(camera, MapCamera):
+            camera = MapCamera(camera_id=1, model=camera.model, width=camera.width, height=camera.height,
+                               params=np.asarray(camera.params, dtype=np.float64))
+        self.camera = camera
+
+    # ---------------------------------------------------------------------------------------- constructors
+
+    @classmethod
+    def from_landmark_map(cls, landmark_map: LandmarkMap, options: LocalizeOptions | None = None,
+                          camera: MapCamera | None = None) -> "Localizer":
+        if not landmark_map.points:
+            raise InputError("the map holds no landmark points: rebuild it, or localize --against full")
+        xyz = np.array([p.xyz for p in landmark_map.points])
+        descriptors = np.array([p.descriptor for p in landmark_map.points], dtype=np.uint8)
+        owners = np.arange(len(xyz))
+        point_landmark = np.array([p.landmark_id for p in landmark_map.points], dtype=np.int64)
+        return cls(point_xyz=xyz, descriptors=descriptors, descriptor_point=owners, point_landmark=point_landmark,
+                   keyframes=landmark_map.keyframes, camera=camera or landmark_map.cameras[0], options=options,
+                   kind="landmarks")
+
+    @classmethod
+    def from_map(cls, map_path: str | Path, options: LocalizeOptions | None = None,
+                 camera: MapCamera | None = None) -> "Localizer":
+        from export.topomap import read_map
+
+        return cls.from_landmark_map(read_map(map_path), options, camera)
+
+    @classmethod
+    def from_full_model(cls, build_dir: str | Path, options: LocalizeOptions | None = None,
+                        camera: MapCamera | None = None) -> "Localizer":
+        """The plain baseline: OUT/sparse + OUT/database.db of a build, every point and descriptor."""
+        build_dir = Path(build_dir)
+        if not (build_dir / "sparse").is_dir() or not (build_dir / "database.db").is_file():
+            raise InputError(f"--against full needs the build folder's sparse/ and database.db beside the map; "
+                             f"{build_dir} has not both")
+        xyz, descriptors, owners = sfm.full_point_index(build_dir / "sparse", build_dir / "database.db")
+        model = sfm.read_model(build_dir / "sparse")
+        names = [im.name for im in model.images.values()]
+        point_map = sfm.point_map(model, build_dir / "database.db", sorted(names))
+        options = options or LocalizeOptions()
+        return cls(point_xyz=xyz, descriptors=descriptors, descriptor_point=owners, point_landmark=None,
+                   keyframes=point_map.keyframes, camera=camera or point_map.camera, options=options, kind="full")
+
+    # ---------------------------------------------------------------------------------------- localize
+
+    def localize(self, image: np.ndarray, name: str = "") -> LocalizationResult:
+        start = time.perf_counter()
+        result = self._localize(image, name)
+        result.time_ms = 1000.0 * (time.perf_counter() - start)
+        return result
+
+    def _fail(self, name: str, reason: str, **figures) -> LocalizationResult:
+        return LocalizationResult(image=name, localized=False, world_from_cam=None, reason=reason, **figures)
+
+    def _localize(self, image: np.ndarray, name: str) -> LocalizationResult:
+        o = self.options
+        gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        height, width = gray.shape
+        if (width, height) != (self.camera.width, self.camera.height):
+            return self._fail(name, f"image is {width}x{height} but the camera is {self.camera.width}x"
+                                    f"{self.camera.height}: give the query camera's calibration")
+        if float(gray.std()) < o.min_image_std:
+            return self._fail(name, f"blank image (grey-level std {gray.std():.1f})")
+        keypoints, descriptors = self._features.extract(gray)
+        if len(keypoints) < o.min_inliers:
+            return self._fail(name, f"too few features ({len(keypoints)} < {o.min_inliers})")
+        knn = self._matcher.knnMatch(descriptors.astype(np.float32), k=2)
+        query_idx, point_idx = [], []
+        for pair in knn:
+            if len(pair) == 2 and pair[0].distance < o.ratio * pair[1].distance:
+                query_idx.append(pair[0].queryIdx)
+                point_idx.append(self.descriptor_point[pair[0].trainIdx])
+        query_idx_a = np.asarray(query_idx, dtype=np.int64)
+        point_idx_a = np.asarray(point_idx, dtype=np.int64)
+        # One match per map point (the first, i.e. the best-ranked query feature keeps it).
+        _, unique = np.unique(point_idx_a, return_index=True)
+        query_idx_a, point_idx_a = query_idx_a[np.sort(unique)], point_idx_a[np.sort(unique)]
+        if len(query_idx_a) < o.min_inliers:
+            return self._fail(name, f"too few matches with the map ({len(query_idx_a)} < {o.min_inliers})",
+                              matches=len(query_idx_a))
+        if self.point_landmark is not None:
+            keep, candidates = self._recognise(gray, keypoints[query_idx_a], self.point_landmark[point_idx_a])
+            query_idx_a, point_idx_a = query_idx_a[keep], point_idx_a[keep]
+            if len(query_idx_a) < o.min_inliers:
+                return self._fail(name, f"too few matches on recognised landmarks ({len(query_idx_a)} on "
+                                        f"{len(candidates)} candidates)", matches=len(query_idx_a))
+        pose = sfm.estimate_absolute_pose(keypoints[query_idx_a], self.point_xyz[point_idx_a], self.camera,
+                                          o.pnp_max_error_px, o.seed)
+        matches = len(query_idx_a)
+        if pose is None:
+            return self._fail(name, "no pose: PnP RANSAC found no consistent solution", matches=matches)
+        inliers = pose.num_inliers
+        if inliers < o.min_inliers:
+            return self._fail(name, f"too few PnP inliers ({inliers} < {o.min_inliers})", inliers=inliers,
+                              matches=matches)
+        if inliers < o.min_inlier_ratio * matches:
+            return self._fail(name, f"inlier ratio {inliers / matches:.2f} < {o.min_inlier_ratio}",
+                              inliers=inliers, matches=matches)
+        world_from_cam = pose.world_from_cam()
+        seen: list[int] = []
+        if self.point_landmark is not None:
+            inlier_landmarks = self.point_landmark[point_idx_a[pose.inliers]]
+            ids, counts = np.unique(inlier_landmarks, return_counts=True)
+            seen = [int(i) for i, c in zip(ids, counts) if c >= o.min_inliers_per_landmark]
+            if len(seen) < o.min_landmarks:
+                return self._fail(name, f"inliers on {len(seen)} landmark(s) with >= {o.min_inliers_per_landmark} "
+                                        f"inliers; {o.min_landmarks} needed for a consistent view",
+                                  inliers=inliers, matches=matches, landmarks=seen)
+            problem = self._landmarks_inconsistent(seen, pose.cam_from_world)
+            if problem:
+                return self._fail(name, problem, inliers=inliers, matches=matches, landmarks=seen)
+        return LocalizationResult(image=name, localized=True, world_from_cam=world_from_cam, landmarks=seen,
+                                  nearest_keyframe=self._nearest_keyframe(world_from_cam), inliers=inliers,
+                                  matches=matches)
+
+    def _recognise(self, gray: np.ndarray, query_xy: np.ndarray, match_landmark: np.ndarray):
+        """Votes per landmark (box-weighted); keep the matches of the best ``max_candidate_landmarks``."""
+        o = self.options
+        detector = LandmarkDetector(self._detector_options)
+        boxes = detector.process(gray).boxes
+        inside = np.zeros(len(query_xy), dtype=bool)
+        for x0, y0, x1, y1 in boxes:
+            inside |= ((query_xy[:, 0] >= x0) & (query_xy[:, 0] < x1) & (query_xy[:, 1] >= y0) & (query_xy[:, 1] < y1))
+        weights = np.where(inside, o.box_vote_weight, 1.0)
+        ids, inverse = np.unique(match_landmark, return_inverse=True)
+        votes = np.bincount(inverse, weights=weights)
+        counts = np.bincount(inverse)
+        order = np.argsort(-votes, kind="stable")
+        candidates = [ids[i] for i in order[:o.max_candidate_landmarks] if counts[i] >= o.min_votes]
+        return np.isin(match_landmark, candidates), candidates
+
+    def _landmarks_inconsistent(self, landmark_ids: list[int], cam_from_world: np.ndarray) -> str | None:
+        """Every seen landmark's points must be mostly in front of the camera and inside the image."""
+        K = self.camera.opencv_K()
+        for landmark_id in landmark_ids:
+            xyz = self.point_xyz[self.point_landmark == landmark_id]
+            cam = xyz @ cam_from_world[:, :3].T + cam_from_world[:, 3]
+            in_front = cam[:, 2] > 0
+            if in_front.mean() < 0.5:
+                return f"landmark {landmark_id} would be behind the camera"
+            uv = cam[in_front] @ K.T
+            uv = uv[:, :2] / uv[:, 2:3]
+            visible = ((uv[:, 0] >= 0) & (uv[:, 0] < self.camera.width) & (uv[:, 1] >= 0)
+                       & (uv[:, 1] < self.camera.height))
+            if visible.mean() < 0.25:
+                return f"landmark {landmark_id} would fall outside the image"
+        return None
+
+    def _nearest_keyframe(self, world_from_cam: np.ndarray) -> str | None:
+        """The keyframe closest in position among those looking within 60 degrees of the query's direction."""
+        if not len(self.keyframes):
+            return None
+        facing = self._keyframe_axes @ world_from_cam[:3, 2] > np.cos(np.radians(60))
+        if not facing.any():
+            return None
+        distances = np.linalg.norm(self._keyframe_centres - world_from_cam[:3, 3], axis=1)
+        distances[~facing] = np.inf
+        return self.keyframes[int(np.argmin(distances))].name
+
+
+# -------------------------------------------------------------------------------------------- many queries
+
+def query_images(sources: list[str], frames_dir: Path) -> list[tuple[str, Path]]:
+    """(name, path) of every query: image files, image folders (sorted) or videos (decoded)."""
+    from mapper.traversal import IMAGE_EXTENSIONS, open_traversal
+
+    queries: list[tuple[str, Path]] = []
+    for source in sources:
+        path = Path(source)
+        if not path.exists():
+            raise InputError(f"query {path} does not exist")
+        if path.is_file() and path.suffix.lower() in IMAGE_EXTENSIONS:
+            queries.append((path.name, path))  # checked when read, so one bad file fails alone
+            continue
+        if path.is_dir():
+            names = sorted(p.name for p in path.iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS)
+            if not names:
+                raise InputError(f"query folder {path} holds no images")
+            queries.extend((name, path / name) for name in names)
+            continue
+        traversal = open_traversal(path, frames_dir=frames_dir / path.stem)
+        queries.extend((frame.name, traversal.path(frame)) for frame in traversal.frames)
+    return queries
+
+
+def localize_queries(localizer: Localizer, queries: list[tuple[str, Path]], progress: bool = True
+                     ) -> list[LocalizationResult]:
+    """Localize every query in order; an unreadable or unusable query fails alone, with its reason."""
+    from mapper.console import Stage
+
+    results = []
+    with Stage(f"localize ({localizer.kind})", len(queries), quiet=not progress) as stage:
+        for name, path in queries:
+            image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+            if image is None:
+                results.append(LocalizationResult(image=name, localized=False, world_from_cam=None,
+                                                  reason=f"cannot read {path} as an image"))
+            else:
+                results.append(localizer.localize(image, name))
+            stage.advance()
+    return results
+
+
+def format_results_summary(results: list[LocalizationResult]) -> str:
+    localized = [r for r in results if r.localized]
+    times = [r.time_ms for r in results if r.reason is None or "image" not in (r.reason or "")]
+    return (f"localized {len(localized)}/{len(results)} queries; median {np.median(times) if times else 0:.0f} ms "
+            f"per query; failures: " + (", ".join(sorted({(r.reason or '').split(' (')[0] for r in results
+                                                         if not r.localized})) or "none"))
