@@ -13,6 +13,7 @@ from pathlib import Path
 
 import click
 
+from export.errors import MapFileError
 from mapper import __version__
 from mapper.errors import LmapError
 
@@ -20,13 +21,14 @@ CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
 
 
 def user_errors(command):
-    """Turn LmapError into ``error: ...`` + exit 1, and Ctrl-C into exit 130, without tracebacks."""
+    """Turn LmapError (and a bad map file's MapFileError) into ``error: ...`` + exit 1, and Ctrl-C into
+    exit 130, without tracebacks."""
 
     @functools.wraps(command)
     def wrapper(*args, **kwargs):
         try:
             return command(*args, **kwargs)
-        except LmapError as error:
+        except (LmapError, MapFileError) as error:
             click.echo(f"error: {error}", err=True)
             sys.exit(1)
         except KeyboardInterrupt:
@@ -150,6 +152,81 @@ def detect(traversal, out_dir, calibration, camera, frame_range, every, max_fram
         resolve_camera(calibration, camera, source.width, source.height)
     summary = run_detection(source, out, overlays=overlays, progress=not quiet)
     click.echo(summary.format_summary())
+
+
+@main.command(context_settings=CONTEXT, epilog="""\b
+Examples:
+  lmap info out/demo/map.lmap
+  lmap info out/demo/map.lmap --json
+\b
+JSON keys: path, bytes, format, schema_version, tool_version, units, n_cameras, n_keyframes,
+n_landmarks, n_views, n_points, n_patches, n_edges, landmarks_by_kind, edges_by_kind, bytes_by_table.
+""")
+@click.argument("map_path", metavar="MAP", type=click.Path(exists=True, dir_okay=False))
+@click.option("--json", "as_json", is_flag=True, help="Print JSON instead of text.")
+@user_errors
+def info(map_path, as_json):
+    """What a map file holds: format version, units, counts and bytes.
+
+    Opens only the header, meta and counts; `lmap validate` checks the whole file.
+    """
+    from export.topomap import open_map
+
+    with open_map(map_path) as reader:
+        summary = reader.summary()
+    click.echo(json.dumps(summary.to_dict(), indent=2) if as_json else summary.format_text())
+
+
+@main.command(context_settings=CONTEXT, epilog="""\b
+Examples:
+  lmap validate out/demo/map.lmap
+  lmap validate robot/maps/*.lmap     (stops at the first bad one)
+""")
+@click.argument("map_paths", metavar="MAP...", nargs=-1, required=True,
+                type=click.Path(exists=True, dir_okay=False))
+@user_errors
+def validate(map_paths):
+    """Check map files: SQLite integrity, schema version, tables and columns, meta, value types,
+    blob sizes, references between tables.
+
+    Prints "ok ..." per valid map; exits 1 with the first problem found.
+    """
+    from export.topomap import validate_map
+
+    for map_path in map_paths:
+        summary = validate_map(map_path)
+        click.echo(f"ok {summary.path}: {summary.format} {summary.schema_version}, {summary.n_landmarks} "
+                   f"landmarks, {summary.n_keyframes} keyframes, {summary.n_points} points, "
+                   f"{summary.n_edges} edges")
+
+
+@main.command("export", context_settings=CONTEXT, epilog="""\b
+Examples:
+  lmap export out/demo/map.lmap --format glb -o demo.glb
+  lmap export out/demo/map.lmap --format json -o demo.json --with-patches
+  lmap export out/demo/map.lmap --format ply --colour-by landmark -o demo-points.ply
+\b
+json: meta, cameras, keyframes, landmarks (with views, points, patches), edges; SIFT descriptors
+      are omitted, patch PNGs too unless --with-patches (base64).
+glb:  landmark boxes coloured by kind, camera path and frusta, points.
+ply:  the landmark points (x y z double, red green blue, landmark_id).
+""")
+@click.argument("map_path", metavar="MAP", type=click.Path(exists=True, dir_okay=False))
+@click.option("--format", "export_format", required=True, type=click.Choice(["json", "glb", "ply"]),
+              help="Output format.")
+@click.option("-o", "--out", "out_path", required=True, type=click.Path(dir_okay=False),
+              help="Output file (written to a temporary file, then renamed).")
+@click.option("--with-patches", is_flag=True, help="json: include the patch images as base64 PNG.")
+@click.option("--colour-by", type=click.Choice(["rgb", "landmark"]), default="rgb", show_default=True,
+              help="ply: the points' own colours, or one colour per landmark.")
+@user_errors
+def export_command(map_path, export_format, out_path, with_patches, colour_by):
+    """Export a map file as JSON, GLB (3-D scene) or PLY (points)."""
+    from export.convert import export_map_file
+
+    written = export_map_file(map_path, out_path, export_format, include_patches=with_patches,
+                              colour_by=colour_by)
+    click.echo(f"wrote {written} ({written.stat().st_size} bytes)")
 
 
 @main.command("evaluate-map", context_settings=CONTEXT, epilog="""\b
