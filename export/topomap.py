@@ -216,7 +216,6 @@ def _write_database(file: Path, landmark_map: LandmarkMap, meta: dict[str, str])
         connection.execute("PRAGMA synchronous = OFF")
         connection.execute("PRAGMA foreign_keys = ON")
         connection.executescript(schema.SCHEMA_SQL)
-        connection.execute(f"PRAGMA user_version = {schema.encode_user_version(schema.SCHEMA_MAJOR, schema.SCHEMA_MINOR)}")
         connection.execute("BEGIN")
         for table, rows in _table_rows(landmark_map, meta):
             columns = _expected_columns()[table]
@@ -225,6 +224,9 @@ def _write_database(file: Path, landmark_map: LandmarkMap, meta: dict[str, str])
                 connection.executemany(sql, rows)
             except sqlite3.IntegrityError as error:
                 raise ValueError(f"map rejected by the schema in table {table}: {error}") from error
+        # The version goes in last, with the meta rows, in the same transaction: a file cut short before the
+        # commit is never mistaken for a map.
+        connection.execute(f"PRAGMA user_version = {schema.encode_user_version(schema.SCHEMA_MAJOR, schema.SCHEMA_MINOR)}")
         connection.execute("COMMIT")
     finally:
         connection.close()
@@ -232,8 +234,7 @@ def _write_database(file: Path, landmark_map: LandmarkMap, meta: dict[str, str])
 
 def _table_rows(landmark_map: LandmarkMap, meta: dict[str, str]) -> Iterator[tuple[str, Iterator[tuple]]]:
     """(table, rows) in the column order of ``_expected_columns``; rows are generated while inserting so
-    that a big map is never held twice in memory."""
-    yield "meta", iter(sorted(meta.items()))
+    that a big map is never held twice in memory. ``meta`` comes last (see ``_write_database``)."""
     yield "cameras", ((c.camera_id, c.model, int(c.width), int(c.height),
                        _encode(np.asarray(c.params, dtype=np.float64), schema.blob_layout("cameras", "params"),
                                f"camera {c.camera_id}"))
@@ -258,6 +259,7 @@ def _table_rows(landmark_map: LandmarkMap, meta: dict[str, str]) -> Iterator[tup
     axes_of = {lm.landmark_id: np.asarray(lm.axes, dtype=np.float64).reshape(3, 3) for lm in landmark_map.landmarks}
     yield "landmark_edges", (_edge_row(edge_id, e, axes_of[e.landmark_a])
                              for edge_id, e in enumerate(landmark_map.edges))
+    yield "meta", iter(sorted(meta.items()))
 
 
 def _landmark_row(lm: Landmark) -> tuple:
