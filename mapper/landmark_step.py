@@ -1,0 +1,410 @@
+"""Step: from the SfM point map and the detector's boxes to physical landmarks (issue 4; paper section 3 steps
+1-4 and 3.2).
+
+``build_landmarks`` runs, in order:
+
+1. ``landmarks.grouping.filter_point_map`` -- drop unreliable points, measure the point spacing (the length unit);
+2. ``landmarks.labeling.label_views`` -- every box's observed points get the view's id;
+3. ``landmarks.grouping.cluster_labelled_points`` + ``group_views`` -- 3-D clusters, views linked into landmarks,
+   straddling views split;
+4. ``landmarks.grouping.fit_plane`` -- planar or compact, normal towards the cameras;
+5. ``landmarks.patches`` -- every view's patch cut from its frame, combined (HSV + NCC), representatives kept;
+6. ``landmarks.describe`` -- the descriptor of each landmark, its views and the landmark-landmark edges,
+
+and writes ``OUT/landmarks_gallery.png`` (one row of representative patches per landmark, like the paper's
+Fig. 7), ``OUT/landmarks_topdown.png`` (landmarks over the trajectory, from above, like Fig. 2 and 4) and
+``OUT/landmarks_summary.json``. It returns the :class:`LandmarkMap` and a :class:`LandmarkSummary`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from export.files import write_bytes_atomic, write_text_atomic
+from landmarks.describe import (camera_centre, colour_name, covisibility_edges, landmark_view, max_baseline,
+                                oriented_box, route_edges)
+from landmarks.grouping import (Group, Grouping, PointFilter, cluster_labelled_points, filter_point_map, fit_plane,
+                                group_views, orient_towards, walk_down)
+from landmarks.labeling import Labelling, View, boxes_by_frame, label_views
+from landmarks.landmark_options import LandmarkOptions
+from landmarks.patches import (combine_patches, crop, hsv_histogram, ncc_vector, png_bytes,
+                               select_representatives)
+from landmarks.types import (EDGE_COVISIBILITY, EDGE_ROUTE, KIND_COMPACT, KIND_PLANAR, Landmark, LandmarkMap,
+                             LandmarkPoint, Patch, PointMap)
+from mapper.console import Stage
+from mapper.errors import InputError
+from mapper.traversal import Traversal
+
+GALLERY_FILE = "landmarks_gallery.png"
+TOPDOWN_FILE = "landmarks_topdown.png"
+SUMMARY_FILE = "landmarks_summary.json"
+UNITS = ("metres", "unscaled")
+KIND_COLOURS = {KIND_PLANAR: "tab:red", KIND_COMPACT: "tab:blue"}
+GALLERY_PATCH_HEIGHT = 72  # pixels of one patch in the gallery
+
+
+@dataclass
+class LandmarkSummary:
+    """What :func:`build_landmarks` found, with the figures issue 4 asks for."""
+
+    units: str
+    sfm_points: int  # points of the SfM model
+    filtered_points: int  # points left by the map filter
+    point_spacing: float  # map units
+    cluster_eps: float  # map units
+    boxes: int  # detector boxes read
+    boxes_unregistered: int
+    boxes_too_few_points: int
+    views: int  # views labelled (boxes with enough observed points)
+    views_split: int  # views over several distant objects, split
+    views_rejected: int  # views of DBSCAN noise or straddling views rejected
+    landmarks: int
+    planar: int
+    compact: int
+    landmark_points: int  # 3-D points kept in landmarks (what the map file stores)
+    landmark_views: int  # views kept in landmarks
+    patches: int  # representative patches kept
+    patches_in: int  # patches cut (one per kept view) before combination
+    median_views: float  # per landmark
+    median_keyframes: float  # distinct keyframes per landmark
+    baseline_share: float | None  # share of landmarks seen from keyframes >= baseline apart (None: unscaled map or none)
+    baseline: float  # that distance, metres (LandmarkOptions.baseline_metres)
+    covisibility_edges: int
+    route_edges: int
+    seconds: float
+    gallery_path: Path | None = None
+    topdown_path: Path | None = None
+    summary_path: Path | None = None
+    filter_counts: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def points_kept_share(self) -> float:
+        return self.landmark_points / self.sfm_points if self.sfm_points else 0.0
+
+    def to_dict(self) -> dict:
+        out = {k: (str(v) if isinstance(v, Path) else v) for k, v in self.__dict__.items()}
+        out["points_kept_share"] = self.points_kept_share
+        return out
+
+    def format_summary(self) -> str:
+        unit = "m" if self.units == "metres" else "units"
+        baseline = ("baseline share n/a (unscaled map)" if self.baseline_share is None
+                    else f"{100 * self.baseline_share:.0f} % seen from keyframes >= {self.baseline:.2f} m apart")
+        lines = [
+            f"landmarks: {self.landmarks} ({self.planar} planar, {self.compact} compact) from {self.views} views of "
+            f"{self.boxes} boxes; median {self.median_views:g} views and {self.median_keyframes:g} keyframes per "
+            f"landmark; {baseline}",
+            f"points: {self.landmark_points} landmark points of {self.sfm_points} SfM points "
+            f"({100 * self.points_kept_share:.1f} %); spacing {self.point_spacing:.3f} {unit}, "
+            f"DBSCAN eps {self.cluster_eps:.3f} {unit}",
+            f"views: {self.views_split} split (box over distant objects), {self.views_rejected} rejected; "
+            f"patches: {self.patches} kept of {self.patches_in}; edges: {self.covisibility_edges} co-visibility, "
+            f"{self.route_edges} route",
+        ]
+        written = [p for p in (self.gallery_path, self.topdown_path, self.summary_path) if p]
+        if written:
+            lines.append("wrote: " + ", ".join(str(p) for p in written))
+        return "\n".join(lines)
+
+
+def build_landmarks(point_map: PointMap, traversal: Traversal, detections: list[dict],
+                    options: LandmarkOptions | None = None, out_dir: str | os.PathLike | None = None,
+                    units: str = "unscaled", progress: bool = True) -> tuple[LandmarkMap, LandmarkSummary]:
+    """Landmarks of one walk: (the landmark map, its summary); writes the gallery, top-down plot and summary.
+
+    ``detections``: the records of ``detections.jsonl`` (``mapper.detect.read_detections``), frames named as in
+    ``point_map.keyframes``. ``units``: "metres" for a map aligned to metric priors, else "unscaled".
+    ``out_dir`` None writes nothing.
+    """
+    started = time.perf_counter()
+    options = options or LandmarkOptions()
+    try:
+        options.validate()
+    except ValueError as error:
+        raise InputError(str(error)) from None
+    if units not in UNITS:
+        raise InputError(f"units {units!r}: expected one of {', '.join(UNITS)}")
+    if len(point_map.xyz) <= options.spacing_neighbors:
+        raise InputError(f"the SfM model has {len(point_map.xyz)} points: too few to find landmarks "
+                         f"(at least {options.spacing_neighbors + 1})")
+
+    try:
+        point_filter = filter_point_map(point_map, options)
+    except ValueError as error:
+        raise InputError(f"landmarks: {error}") from None
+    labelling = label_views(point_map, boxes_by_frame(detections), options.min_view_points, options.box_grow,
+                            point_filter.keep)
+    spacing = point_filter.spacing
+    point_cluster = cluster_labelled_points(point_map.xyz, labelling.labelled_points(), options.cluster_eps * spacing,
+                                            options.cluster_min_samples, options.max_landmark_size * spacing,
+                                            options.split_shrink, options.split_min_eps * spacing)
+    grouping = group_views(labelling.views, point_cluster, point_map.xyz, point_filter.spacing, options)
+
+    crops = cut_patches(traversal, point_map, grouping.groups, options.patch_ncc_size, progress)
+    landmark_map = describe_groups(point_map, grouping, crops, point_filter.spacing, options, units)
+    summary = summarize(landmark_map, point_map, point_filter, labelling, grouping, options, units,
+                        patches_in=len(crops), seconds=time.perf_counter() - started)
+    if out_dir is not None:
+        out_dir = Path(out_dir)
+        summary.gallery_path = out_dir / GALLERY_FILE
+        summary.topdown_path = out_dir / TOPDOWN_FILE
+        summary.summary_path = out_dir / SUMMARY_FILE
+        write_bytes_atomic(summary.gallery_path, gallery_png(landmark_map))
+        write_bytes_atomic(summary.topdown_path, topdown_png(landmark_map, point_map, point_filter.keep))
+        write_text_atomic(summary.summary_path, json.dumps(summary.to_dict(), indent=2) + "\n")
+    return landmark_map, summary
+
+
+# ----------------------------------------------------------------------------------------- patches
+
+@dataclass
+class ViewPatch:
+    """The patch of one view, as the combination needs it."""
+
+    image: np.ndarray  # BGR crop of the view's box
+    histogram: np.ndarray  # HSV histogram
+    ncc: np.ndarray  # NCC vector (grey, resized, zero mean, unit norm)
+
+
+def cut_patches(traversal: Traversal, point_map: PointMap, groups: list[Group], ncc_size: int,
+                progress: bool = True) -> dict[int, ViewPatch]:
+    """view_id -> its patch, for every view of every group; each frame is read once."""
+    frames = {frame.name: frame for frame in traversal.frames}
+    views_by_keyframe: dict[int, list[View]] = {}
+    for group in groups:
+        for view in group.views:
+            views_by_keyframe.setdefault(view.keyframe, []).append(view)
+    patches: dict[int, ViewPatch] = {}
+    with Stage("landmark patches", total=len(views_by_keyframe), quiet=not progress) as stage:
+        for keyframe, views in sorted(views_by_keyframe.items()):
+            name = point_map.keyframes[keyframe].name
+            if name not in frames:
+                raise InputError(f"keyframe {name} of the map is not a frame of the traversal {traversal.source}")
+            image = traversal.read(frames[name])
+            for view in views:
+                patch = crop(image, view.box)
+                patches[view.view_id] = ViewPatch(patch, hsv_histogram(patch), ncc_vector(patch, ncc_size))
+            stage.advance()
+    return patches
+
+
+# ----------------------------------------------------------------------------------------- description
+
+def describe_groups(point_map: PointMap, grouping: Grouping, crops: dict[int, ViewPatch], spacing: float,
+                    options: LandmarkOptions, units: str) -> LandmarkMap:
+    """The landmark map: landmarks with points, views, patches, and the edges between them."""
+    keyframes = point_map.keyframes
+    track_length = np.bincount(point_map.obs_point, minlength=len(point_map.xyz))
+    landmarks, points, views, patches = [], [], [], []
+    frames_seen: dict[int, list[int]] = {}
+    for landmark_id, group in enumerate(grouping.groups):
+        xyz = point_map.xyz[group.points]
+        kf_ids = group.keyframes
+        camera_centres = np.array([camera_centre(keyframes[k]) for k in kf_ids])
+        plane = None
+        if len(xyz) >= options.plane_min_points:
+            plane = fit_plane(xyz, options.plane_threshold * spacing, options.plane_iterations, options.plane_seed)
+        planar = plane is not None and plane.is_planar(options.plane_min_inliers, options.plane_max_thickness)
+        normal = orient_towards(plane.normal, plane.point, camera_centres) if planar else None
+        centre, axes, extent = oriented_box(xyz, options.extent_percentile, normal)
+
+        view_histograms = np.array([crops[v.view_id].histogram for v in group.views])
+        mean_histogram = view_histograms.mean(0).astype(np.float32)
+        lm_patches = combine_landmark_patches(landmark_id, group, crops, keyframes, options, len(patches))
+        patches.extend(lm_patches)
+
+        landmarks.append(Landmark(
+            landmark_id=landmark_id, kind=KIND_PLANAR if planar else KIND_COMPACT, center=centre, axes=axes,
+            extent=extent, normal=normal, colour_name=colour_name(mean_histogram), hsv_histogram=mean_histogram,
+            size=float(extent.max()), num_views=len(group.views),
+            keyframe_ids=[keyframes[k].keyframe_id for k in kf_ids],
+            point_ids=[int(point_map.point_ids[i]) for i in group.points]))
+        for i in group.points:
+            points.append(LandmarkPoint(point_id=int(point_map.point_ids[i]), landmark_id=landmark_id,
+                                        xyz=point_map.xyz[i].copy(), rgb=point_map.rgb[i].copy(),
+                                        descriptor=point_map.descriptors[i].copy(),
+                                        num_observations=int(track_length[i])))
+        in_landmark = set(group.points.tolist())
+        for view in group.views:
+            num_points = sum(int(p) in in_landmark for p in view.points)
+            views.append(landmark_view(landmark_id, keyframes[view.keyframe], view.box, num_points, centre))
+        frames_seen[landmark_id] = [keyframes[k].index for k in kf_ids]
+
+    edges = covisibility_edges(landmarks, options.covisibility_min_keyframes)
+    edges += route_edges(landmarks, frames_seen, options.route_max_gap)
+    meta = {"landmark_options": json.dumps(options.to_dict(), sort_keys=True),
+            "landmark_point_spacing": f"{spacing:.6g}"}
+    return LandmarkMap(units=units, cameras=[point_map.camera], keyframes=list(keyframes), landmarks=landmarks,
+                       points=points, views=views, patches=patches, edges=edges, meta=meta)
+
+
+def combine_landmark_patches(landmark_id: int, group: Group, crops: dict[int, ViewPatch], keyframes: list,
+                             options: LandmarkOptions, first_patch_id: int) -> list[Patch]:
+    """Paper 3.2 on one landmark's view patches; one Patch per kept group (its medoid, the group's histogram)."""
+    group_views = [v for v in group.views if v.view_id in crops]
+    histograms = np.array([crops[v.view_id].histogram for v in group_views])
+    vectors = np.array([crops[v.view_id].ncc for v in group_views])
+    combined = combine_patches(histograms, vectors, options.patch_histogram_min, options.patch_ncc_min,
+                               options.patch_linkage)
+    view_keyframes = np.array([v.keyframe for v in group_views])
+    patches = []
+    for g in select_representatives(combined, view_keyframes, options.max_patches):
+        view = group_views[combined.representatives[g]]
+        patches.append(Patch(patch_id=first_patch_id + len(patches), landmark_id=landmark_id,
+                             keyframe_id=keyframes[view.keyframe].keyframe_id, box=view.box,
+                             png=png_bytes(crops[view.view_id].image, options.patch_max_side),
+                             hsv_histogram=combined.histograms[g], num_merged=len(combined.members[g])))
+    return patches
+
+
+# ----------------------------------------------------------------------------------------- summary
+
+def summarize(landmark_map: LandmarkMap, point_map: PointMap, point_filter: PointFilter, labelling: Labelling,
+              grouping: Grouping, options: LandmarkOptions, units: str, patches_in: int,
+              seconds: float) -> LandmarkSummary:
+    keyframe_by_id = {kf.keyframe_id: kf for kf in landmark_map.keyframes}
+    landmarks = landmark_map.landmarks
+    # A metric threshold means nothing on an unscaled map: the share is then not computed (None).
+    metric = units == "metres"
+    baselines = [max_baseline(np.array([camera_centre(keyframe_by_id[k]) for k in lm.keyframe_ids]))
+                 for lm in landmarks]
+    return LandmarkSummary(
+        units=units, sfm_points=len(point_map.xyz), filtered_points=point_filter.kept,
+        point_spacing=point_filter.spacing, cluster_eps=grouping.eps, boxes=labelling.boxes,
+        boxes_unregistered=labelling.boxes_unregistered, boxes_too_few_points=labelling.boxes_too_few_points,
+        views=len(labelling.views), views_split=grouping.views_split,
+        views_rejected=grouping.views_rejected_noise + grouping.views_rejected_straddling,
+        landmarks=len(landmarks), planar=sum(lm.kind == KIND_PLANAR for lm in landmarks),
+        compact=sum(lm.kind == KIND_COMPACT for lm in landmarks), landmark_points=len(landmark_map.points),
+        landmark_views=len(landmark_map.views), patches=len(landmark_map.patches), patches_in=patches_in,
+        median_views=float(np.median([lm.num_views for lm in landmarks])) if landmarks else 0.0,
+        median_keyframes=float(np.median([len(lm.keyframe_ids) for lm in landmarks])) if landmarks else 0.0,
+        baseline_share=float(np.mean([b >= options.baseline_metres for b in baselines]))
+        if landmarks and metric else None,
+        baseline=options.baseline_metres,
+        covisibility_edges=sum(e.kind == EDGE_COVISIBILITY for e in landmark_map.edges),
+        route_edges=sum(e.kind == EDGE_ROUTE for e in landmark_map.edges), seconds=seconds,
+        filter_counts={"reprojection": point_filter.dropped_reprojection,
+                       "short_track": point_filter.dropped_short_track,
+                       "outliers": point_filter.dropped_outliers, "isolated": point_filter.dropped_isolated})
+
+
+# ----------------------------------------------------------------------------------------- figures
+
+def _figure(width_in: float, height_in: float):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # Agg only: no display, no global backend
+    from matplotlib.figure import Figure
+    figure = Figure(figsize=(width_in, height_in), dpi=100)
+    FigureCanvasAgg(figure)
+    return figure
+
+
+def _figure_png(figure) -> bytes:
+    import io
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png")
+    return buffer.getvalue()
+
+
+def gallery_png(landmark_map: LandmarkMap) -> bytes:
+    """One row per landmark: its representative patches left to right (largest group first), like Fig. 7."""
+    patches_of: dict[int, list[Patch]] = {}
+    for patch in landmark_map.patches:
+        patches_of.setdefault(patch.landmark_id, []).append(patch)
+    unit = "m" if landmark_map.units == "metres" else "u"
+    rows, labels = [], []
+    for lm in landmark_map.landmarks:
+        tiles = []
+        for patch in patches_of.get(lm.landmark_id, []):
+            image = cv2.imdecode(np.frombuffer(patch.png, np.uint8), cv2.IMREAD_COLOR)
+            scale = GALLERY_PATCH_HEIGHT / image.shape[0]
+            tiles.append(cv2.resize(image, (max(1, round(image.shape[1] * scale)), GALLERY_PATCH_HEIGHT)))
+            tiles.append(np.full((GALLERY_PATCH_HEIGHT, 4, 3), 255, np.uint8))
+        rows.append(np.hstack(tiles) if tiles else np.full((GALLERY_PATCH_HEIGHT, 4, 3), 255, np.uint8))
+        labels.append(f"#{lm.landmark_id} {lm.kind}, {lm.colour_name}, {lm.size:.2f} {unit}, {lm.num_views} views")
+    if not rows:
+        figure = _figure(6, 1)
+        figure.text(0.5, 0.5, "no landmarks", ha="center", va="center")
+        return _figure_png(figure)
+    width = max(r.shape[1] for r in rows)
+    row_height_in = (GALLERY_PATCH_HEIGHT + 18) / 100
+    figure = _figure(max(6.0, width / 100 + 0.2), row_height_in * len(rows) + 0.4)
+    for i, (row, label) in enumerate(zip(rows, labels)):
+        bottom = 1 - (i + 1) * row_height_in / (row_height_in * len(rows) + 0.4)
+        axis = figure.add_axes((0.01, bottom, row.shape[1] / 100 / figure.get_figwidth(),
+                                GALLERY_PATCH_HEIGHT / 100 / figure.get_figheight()))
+        axis.imshow(cv2.cvtColor(row, cv2.COLOR_BGR2RGB), interpolation="nearest")
+        axis.set_axis_off()
+        figure.text(0.01, bottom + GALLERY_PATCH_HEIGHT / 100 / figure.get_figheight() + 0.002, label, fontsize=8,
+                    va="bottom")
+    return _figure_png(figure)
+
+
+def ground_axes(world_from_cam: np.ndarray) -> np.ndarray:
+    """(3, 2): the plane spanned by the two largest principal axes of the camera centres (the walk's floor plane),
+    ordered so that the plot is seen from above (right-handed with "up" towards the viewer)."""
+    centres = world_from_cam[:, :3, 3]
+    centred = centres - centres.mean(0)
+    values, vectors = np.linalg.eigh(centred.T @ centred)
+    axes = vectors[:, np.argsort(values)[::-1][:2]]
+    up = -walk_down(world_from_cam)
+    if np.cross(axes[:, 0], axes[:, 1]) @ up < 0:
+        axes[:, 1] = -axes[:, 1]
+    return axes
+
+
+def topdown_png(landmark_map: LandmarkMap, point_map: PointMap, keep: np.ndarray) -> bytes:
+    """Map points (grey), the trajectory, each landmark's footprint and id coloured by kind (red planar, blue compact)."""
+    world_from_cam = np.array([kf.world_from_cam for kf in landmark_map.keyframes]).reshape(-1, 4, 4)
+    centres = world_from_cam[:, :3, 3]
+    plane = ground_axes(world_from_cam) if len(centres) >= 3 else np.eye(3)[:, [0, 2]]
+    origin = centres.mean(0) if len(centres) else np.zeros(3)
+
+    def flat(xyz: np.ndarray) -> np.ndarray:
+        return (np.asarray(xyz).reshape(-1, 3) - origin) @ plane
+
+    figure = _figure(10, 10)
+    axis = figure.add_subplot(1, 1, 1)
+    background = flat(point_map.xyz[keep])
+    axis.scatter(background[:, 0], background[:, 1], s=0.2, c="0.82", linewidths=0, rasterized=True)
+    path = flat(centres)
+    axis.plot(path[:, 0], path[:, 1], "-", color="black", lw=1.0, label="trajectory")
+    if len(path):
+        axis.plot(*path[0], "o", color="black", ms=5)
+    xyz_of = {p.point_id: p.xyz for p in landmark_map.points}
+    for lm in landmark_map.landmarks:
+        colour = KIND_COLOURS.get(lm.kind, "tab:grey")
+        pts = flat(np.array([xyz_of[i] for i in lm.point_ids]))
+        axis.scatter(pts[:, 0], pts[:, 1], s=1.5, color=colour, linewidths=0, alpha=0.5)
+        corners = np.array([[sx, sy, sz] for sx in (-0.5, 0.5) for sy in (-0.5, 0.5) for sz in (-0.5, 0.5)])
+        footprint = flat(lm.center + (corners * lm.extent) @ lm.axes.T)
+        hull = footprint[_hull_order(footprint)]
+        axis.fill(hull[:, 0], hull[:, 1], facecolor="none", edgecolor=colour, lw=1.0)
+        c = flat(lm.center)[0]
+        if lm.normal is not None:
+            arrow = flat(lm.center + lm.normal * 0.5 * max(lm.size, 1e-9))[0] - c
+            axis.arrow(c[0], c[1], arrow[0], arrow[1], color=colour, width=0.0, head_width=0.04 * max(lm.size, 1e-9))
+        axis.text(c[0], c[1], str(lm.landmark_id), fontsize=7, color="black")
+    axis.plot([], [], "s", color=KIND_COLOURS[KIND_PLANAR], label="planar (arrow = normal)")
+    axis.plot([], [], "s", color=KIND_COLOURS[KIND_COMPACT], label="compact")
+    axis.legend(loc="upper right", fontsize=8)
+    axis.set_aspect("equal")
+    unit = "m" if landmark_map.units == "metres" else "map units"
+    axis.set_xlabel(f"first principal axis of the walk ({unit})")
+    axis.set_ylabel(f"second principal axis of the walk ({unit})")
+    axis.set_title(f"{len(landmark_map.landmarks)} landmarks over the walk, seen from above")
+    figure.tight_layout()
+    return _figure_png(figure)
+
+
+def _hull_order(xy: np.ndarray) -> np.ndarray:
+    """Indices of the 2-D convex hull of ``xy``, in order (all points when the hull is degenerate)."""
+    hull = cv2.convexHull(xy.astype(np.float32), returnPoints=False)
+    return hull.ravel() if hull is not None and len(hull) >= 3 else np.arange(len(xy))
