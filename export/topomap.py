@@ -573,14 +573,19 @@ class MapReader:
         rows = self._rows("SELECT point_id, landmark_id, x, y, z, red, green, blue, num_observations, descriptor "
                           "FROM landmark_points ORDER BY point_id")
         layout = schema.blob_layout("landmark_points", "descriptor")
-        if any(not isinstance(r[9], bytes) or len(r[9]) != layout.nbytes for r in rows):
-            bad = next(r for r in rows if not isinstance(r[9], bytes) or len(r[9]) != layout.nbytes)
-            _decode(bad[9], layout, f"point {bad[0]}")  # raises with the sizes
-        numbers = np.array([r[:9] for r in rows], dtype=np.float64).reshape(-1, 9)
-        descriptors = np.frombuffer(b"".join(r[9] for r in rows), dtype=np.uint8).reshape(-1, 128).copy()
-        return PointArrays(point_ids=numbers[:, 0].astype(np.int64), landmark_ids=numbers[:, 1].astype(np.int64),
-                           xyz=numbers[:, 2:5].copy(), rgb=numbers[:, 5:8].astype(np.uint8),
-                           descriptors=descriptors, num_observations=numbers[:, 8].astype(np.int64))
+        for row in rows:
+            if not isinstance(row[9], bytes) or len(row[9]) != layout.nbytes:
+                _decode(row[9], layout, f"point {row[0]}")  # raises, naming the sizes
+
+        def column(index: int, dtype) -> np.ndarray:
+            return np.array([row[index] for row in rows], dtype=dtype)
+
+        return PointArrays(point_ids=column(0, np.int64), landmark_ids=column(1, np.int64),
+                           xyz=np.array([row[2:5] for row in rows], dtype=np.float64).reshape(-1, 3),
+                           rgb=np.array([row[5:8] for row in rows], dtype=np.uint8).reshape(-1, 3),
+                           descriptors=np.frombuffer(b"".join(row[9] for row in rows), dtype=np.uint8)
+                           .reshape(-1, 128).copy(),
+                           num_observations=column(8, np.int64))
 
     def views(self) -> list[LandmarkView]:
         return [LandmarkView(landmark_id=lid, keyframe_id=kid, box=(x0, y0, x1, y1), num_points=num_points,
