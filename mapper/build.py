@@ -18,11 +18,15 @@ from pathlib import Path
 
 import numpy as np
 
+from export.glb import export_glb
+from export.topomap import write_map
+from landmarks.landmark_options import LandmarkOptions
 from landmarks.options import DetectorOptions
 from mapper import __version__, sfm
 from mapper.camera import CameraModel, resolve_camera
 from mapper.console import info, warn
-from mapper.detect import run_detection
+from mapper.detect import read_detections, run_detection
+from mapper.landmark_step import build_landmarks
 from mapper.errors import InputError
 from export.files import write_text_atomic
 from mapper.poses import format_pose_lines, read_pose_file, robust_umeyama
@@ -42,6 +46,7 @@ class BuildOptions:
     calibration: str | None = None  # calibration file (K text, OpenCV YAML/XML, ROS camera_info)
     camera: str | None = None  # "MODEL W H p1,p2,..." in COLMAP's convention
     detector: DetectorOptions = field(default_factory=DetectorOptions)  # the live detector (paper 3.1)
+    landmarks: LandmarkOptions = field(default_factory=LandmarkOptions)  # views -> landmarks (paper 3, 3.2)
     align_to: str | None = None  # pose priors (NAME + 16 numbers, world_from_cam, metres) to Sim3-align to
     progress: bool = True  # progress bars on stderr
 
@@ -127,6 +132,18 @@ def build(traversal_path: str | Path, out_dir: str | Path, options: BuildOptions
         seconds["alignment"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
+    units = "metres" if alignment else "unscaled"
+    point_map = sfm.point_map(reconstruction, database, traversal.names(),
+                              {f.name: f.timestamp for f in traversal.frames})
+    landmark_map, landmark_summary = build_landmarks(point_map, traversal, read_detections(staging),
+                                                     options.landmarks, staging, units, options.progress)
+    landmark_map.meta.update({"tool_version": __version__, "source": str(traversal.source),
+                              "source_sha256": fingerprint, "built_unix": f"{time.time():.0f}"})
+    map_summary = write_map(landmark_map, staging / "map.lmap", tool_version=__version__)
+    export_glb(landmark_map, staging / "map.glb")
+    seconds["landmarks_and_map"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
     world_from_cam = sfm.world_from_cam_poses(reconstruction)
     registered_names = [n for n in traversal.names() if n in world_from_cam]
     sfm.write_model(reconstruction, staging / "sparse")
@@ -141,6 +158,8 @@ def build(traversal_path: str | Path, out_dir: str | Path, options: BuildOptions
 
     manifest = make_manifest(traversal, camera, options, fingerprint, report, alignment, seconds,
                              registered_names)
+    manifest["landmarks"] = landmark_summary.to_dict()
+    manifest["map_file"] = {"path": "map.lmap", **{k: v for k, v in map_summary.to_dict().items() if k != "path"}}
     manifest["detection"] = {k: v for k, v in detection.to_dict().items() if k != "options"}
     manifest["detection"].update({k: Path(v).name for k, v in manifest["detection"].items()
                                   if k in ("detections", "tracks", "contact_sheet") and v})
@@ -204,7 +223,9 @@ def make_manifest(traversal: Traversal, camera: CameraModel, options: BuildOptio
                    "longest_unregistered_run": report.longest_gap(traversal.names()),
                    "points": report.num_points, "fragments": len(report.fragments)},
         "seconds": {k: round(v, 3) for k, v in seconds.items()},
-        "outputs": {"model": "sparse/", "keyframes": "keyframes.txt", "points": "points.ply",
+        "outputs": {"map": "map.lmap", "map_glb": "map.glb", "model": "sparse/", "keyframes": "keyframes.txt",
+                    "points": "points.ply", "landmark_gallery": "landmarks_gallery.png",
+                    "landmark_topdown": "landmarks_topdown.png",
                     "database": "database.db", "detections": "detections.jsonl", "tracks": "tracks.npz",
                     "logs": "logs/"},
     }
@@ -243,6 +264,10 @@ def print_summary(out_dir: Path, manifest: dict) -> None:
                      f"verified pairs {frame['verified_pairs']}, best inliers {frame['best_inliers']})")
     if len(sfm_report["unregistered"]) > 10:
         lines.append(f"  ... and {len(sfm_report['unregistered']) - 10} more unregistered (see manifest.json)")
+    landmarks = manifest.get("landmarks")
+    if landmarks:
+        lines.append(f"  landmarks           {landmarks['landmarks']} ({landmarks['planar']} planar), "
+                     f"{landmarks['landmark_points']} points, in map.lmap ({manifest['map_file']['bytes'] / 1e6:.2f} MB)")
     detection = manifest.get("detection")
     if detection:
         lines.append(f"  landmark boxes      {detection['mean_boxes_per_frame']:.2f} per frame, detector "
