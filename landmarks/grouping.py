@@ -125,7 +125,7 @@ def walk_down(world_from_cam: np.ndarray) -> np.ndarray:
         centred = centres - centres.mean(0)
         values, vectors = np.linalg.eigh(centred.T @ centred)  # ascending
         spread = np.sqrt(np.maximum(values, 0))
-        if spread[1] > 3 * spread[0]:  # the path spans a plane: its normal is vertical
+        if spread[1] > 3 * spread[0] and spread[1] > 0.05 * spread[2]:  # the path spans a plane: its normal is vertical
             normal = vectors[:, 0]
             down = normal if normal @ down >= 0 else -normal
     return down
