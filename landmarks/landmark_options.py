@@ -27,7 +27,7 @@ class LandmarkOptions:
     isolation_radius: float = 3.0  # isolated-point removal: radius in spacings ...; 0 = off
     isolation_min_neighbors: int = 3  # ... a point with fewer neighbours inside that radius is dropped
     remove_ground: bool = True  # drop the floor's points (largest near-horizontal plane below the walk); False = keep
-    ground_threshold: float = 1.0  # floor band: points this many spacings from the floor plane are floor
+    ground_threshold: float = 1.5  # floor band: points this many spacings from the floor plane are floor (SfM floors bend a little)
     ground_max_tilt_deg: float = 15.0  # the floor's normal is within this of the walk's vertical (from the camera path)
     ground_min_share: float = 0.1  # no floor unless the plane holds this share of the points below the cameras
 
