@@ -293,7 +293,8 @@ def summarize(landmark_map: LandmarkMap, point_map: PointMap, point_filter: Poin
         route_edges=sum(e.kind == EDGE_ROUTE for e in landmark_map.edges), seconds=seconds,
         filter_counts={"reprojection": point_filter.dropped_reprojection,
                        "short_track": point_filter.dropped_short_track,
-                       "outliers": point_filter.dropped_outliers, "isolated": point_filter.dropped_isolated})
+                       "outliers": point_filter.dropped_outliers, "isolated": point_filter.dropped_isolated,
+                       "ground": point_filter.dropped_ground})
 
 
 # ----------------------------------------------------------------------------------------- figures
