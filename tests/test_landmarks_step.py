@@ -135,3 +135,13 @@ def test_topdown_plane_is_seen_from_above(built):
     poses[:, 2, 3] += np.sin(np.linspace(0, np.pi, len(poses)))  # a walk that spans the floor plane
     axes = ground_axes(poses)
     np.testing.assert_allclose(np.cross(axes[:, 0], axes[:, 1]), [0, 1, 0], atol=1e-9)  # up = world +y
+
+
+def test_no_boxes_gives_an_empty_map_not_an_error(built, tmp_path):
+    scene, traversal, _, _, _ = built
+    empty = [dict(record, boxes=[]) for record in scene.detections()]
+    landmark_map, summary = build_landmarks(scene.point_map, traversal, empty, out_dir=tmp_path, units="metres",
+                                            progress=False)
+    assert landmark_map.landmarks == [] and landmark_map.points == [] and landmark_map.edges == []
+    assert summary.landmarks == 0 and summary.median_views == 0 and summary.baseline_share is None
+    assert cv2.imread(str(tmp_path / GALLERY_FILE)) is not None and cv2.imread(str(tmp_path / TOPDOWN_FILE)) is not None
