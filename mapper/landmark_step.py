@@ -89,7 +89,8 @@ class LandmarkSummary:
         return self.landmark_points / self.sfm_points if self.sfm_points else 0.0
 
     def to_dict(self) -> dict:
-        out = {k: (str(v) if isinstance(v, Path) else v) for k, v in self.__dict__.items()}
+        """Plain figures; written files by name (they sit in the output folder, which a build renames)."""
+        out = {k: (v.name if isinstance(v, Path) else v) for k, v in self.__dict__.items()}
         out["points_kept_share"] = self.points_kept_share
         return out
 

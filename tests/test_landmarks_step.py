@@ -103,6 +103,7 @@ def test_files_written(built):
         assert image is not None and image.shape[0] > 100 and image.shape[1] > 100
     record = json.loads((out / SUMMARY_FILE).read_text())
     assert record["landmarks"] == 4 and record["landmark_points"] == len(landmark_map.points)
+    assert record["gallery_path"] == GALLERY_FILE  # by name: a build renames its output folder
     assert summary.gallery_path == out / GALLERY_FILE
     assert summary.baseline_share is not None and 0 <= summary.baseline_share <= 1
     assert "landmarks: 4 (1 planar, 3 compact)" in summary.format_summary()
