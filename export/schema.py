@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 FORMAT_NAME = "landmark-map"
 SCHEMA_MAJOR = 1
-SCHEMA_MINOR = 0
+SCHEMA_MINOR = 1
 SCHEMA_VERSION = f"{SCHEMA_MAJOR}.{SCHEMA_MINOR}"
 MAP_SUFFIX = ".lmap"
 
@@ -87,6 +87,8 @@ BLOBS: tuple[BlobLayout, ...] = (
     BlobLayout("landmarks", "hsv_histogram", "<f4", HSV_HISTOGRAM_SHAPE,
                "mean HSV histogram of the landmark's views, sums to 1"),
     BlobLayout("landmark_points", "descriptor", "u1", (128,), "SIFT descriptor, COLMAP's uint8 scaling"),
+    BlobLayout("point_descriptors", "descriptor", "u1", (128,),
+               "another SIFT descriptor of the point's track (another viewpoint), COLMAP's uint8 scaling"),
     BlobLayout("patches", "png", "u1", (None,), "a PNG image file (8-bit, 3 channels as written)"),
     BlobLayout("patches", "hsv_histogram", "<f4", HSV_HISTOGRAM_SHAPE, "HSV histogram of the patch, sums to 1"),
 )
@@ -118,8 +120,16 @@ COLMAP_MODEL_NUM_PARAMS: dict[str, int] = {
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 # Tables in dependency order (a table only references tables before it).
-TABLES = ("meta", "cameras", "keyframes", "landmarks", "landmark_points", "landmark_views", "patches",
-          "landmark_edges")
+TABLES = ("meta", "cameras", "keyframes", "landmarks", "landmark_points", "point_descriptors", "landmark_views",
+          "patches", "landmark_edges")
+
+# The minor version that added a table; a file of an older minor does not have it (and is still valid).
+TABLE_SINCE_MINOR: dict[str, int] = {"point_descriptors": 1}
+
+
+def tables_of_version(minor: int) -> tuple[str, ...]:
+    """The tables a file of ``SCHEMA_MAJOR.minor`` has (a newer minor's extra tables are not looked at)."""
+    return tuple(t for t in TABLES if TABLE_SINCE_MINOR.get(t, 0) <= minor)
 
 SCHEMA_SQL = """
 CREATE TABLE meta (
@@ -177,6 +187,13 @@ CREATE TABLE landmark_points (
     num_observations INTEGER NOT NULL CHECK (num_observations >= 0)
 );
 CREATE INDEX landmark_points_by_landmark ON landmark_points (landmark_id);
+
+CREATE TABLE point_descriptors (
+    descriptor_id INTEGER PRIMARY KEY,
+    point_id      INTEGER NOT NULL REFERENCES landmark_points (point_id),
+    descriptor    BLOB NOT NULL
+);
+CREATE INDEX point_descriptors_by_point ON point_descriptors (point_id);
 
 CREATE TABLE landmark_views (
     view_id     INTEGER PRIMARY KEY,
@@ -237,6 +254,7 @@ PRIMARY_KEYS: dict[str, str] = {
     "keyframes": "keyframe_id",
     "landmarks": "landmark_id",
     "landmark_points": "point_id",
+    "point_descriptors": "descriptor_id",
     "landmark_views": "view_id",
     "patches": "patch_id",
     "landmark_edges": "edge_id",
@@ -257,6 +275,7 @@ class Reference:
 REFERENCES: tuple[Reference, ...] = (
     Reference("keyframes", "camera_id", "cameras", "camera_id"),
     Reference("landmark_points", "landmark_id", "landmarks", "landmark_id"),
+    Reference("point_descriptors", "point_id", "landmark_points", "point_id"),
     Reference("landmark_views", "landmark_id", "landmarks", "landmark_id"),
     Reference("landmark_views", "keyframe_id", "keyframes", "keyframe_id"),
     Reference("patches", "landmark_id", "landmarks", "landmark_id"),

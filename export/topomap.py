@@ -250,6 +250,10 @@ def _table_rows(landmark_map: LandmarkMap, meta: dict[str, str]) -> Iterator[tup
                                *(int(v) for v in np.asarray(p.rgb).reshape(3)),
                                _encode(p.descriptor, descriptor, f"point {p.point_id}"), int(p.num_observations))
                               for p in landmark_map.points)
+    extra = schema.blob_layout("point_descriptors", "descriptor")
+    yield "point_descriptors", ((None, p.point_id, _encode(d, extra, f"point {p.point_id} extra descriptor"))
+                                for p in landmark_map.points
+                                for d in np.asarray(p.extra_descriptors, dtype=np.uint8).reshape(-1, 128))
     yield "landmark_views", ((view_id, v.landmark_id, v.keyframe_id,
                               *_vector(v.box, 4, f"view {view_id} box"), int(v.num_points),
                               *_vector(v.bearing_cam, 3, f"view {view_id} bearing"),
@@ -439,6 +443,8 @@ class MapReader:
         except BaseException:
             self._db.close()
             raise
+        # A file of an older minor lacks the tables added since; a newer minor's extra tables are ignored.
+        self.tables = schema.tables_of_version(min(self.schema_version[1], schema.SCHEMA_MINOR))
 
     # -- context manager
     def close(self) -> None:
@@ -493,6 +499,8 @@ class MapReader:
     def count(self, table: str) -> int:
         if table not in schema.TABLES:
             raise ValueError(f"unknown table {table}")
+        if table not in self.tables:
+            return 0  # a table this file's (older) minor version does not have
         return self._rows(f"SELECT COUNT(*) FROM {table}")[0][0]
 
     def summary(self) -> MapSummary:
@@ -562,12 +570,27 @@ class MapReader:
     def points(self, landmark_id: int | None = None) -> list[LandmarkPoint]:
         layout = schema.blob_layout("landmark_points", "descriptor")
         where, params = ("WHERE landmark_id = ?", (landmark_id,)) if landmark_id is not None else ("", ())
+        extras = self._extra_descriptors(landmark_id)
         return [LandmarkPoint(point_id=pid, landmark_id=lid, xyz=np.array([x, y, z], dtype=np.float64),
                               rgb=np.array([r, g, b], dtype=np.uint8),
-                              descriptor=_decode(descriptor, layout, f"point {pid}"), num_observations=nobs)
+                              descriptor=_decode(descriptor, layout, f"point {pid}"), num_observations=nobs,
+                              extra_descriptors=extras.get(pid, np.zeros((0, 128), np.uint8)))
                 for pid, lid, x, y, z, r, g, b, descriptor, nobs in self._rows(
                     "SELECT point_id, landmark_id, x, y, z, red, green, blue, descriptor, num_observations "
                     f"FROM landmark_points {where} ORDER BY point_id", params)]
+
+    def _extra_descriptors(self, landmark_id: int | None = None) -> dict[int, np.ndarray]:
+        """point id -> (k, 128) uint8 of its extra descriptors (schema 1.1+; none in a 1.0 file)."""
+        if "point_descriptors" not in self.tables:
+            return {}
+        layout = schema.blob_layout("point_descriptors", "descriptor")
+        where, params = ("JOIN landmark_points p USING (point_id) WHERE p.landmark_id = ?", (landmark_id,)) \
+            if landmark_id is not None else ("", ())
+        grouped: dict[int, list[np.ndarray]] = defaultdict(list)
+        for pid, blob in self._rows(f"SELECT point_id, d.descriptor FROM point_descriptors d {where} "
+                                    "ORDER BY d.descriptor_id", params):
+            grouped[pid].append(_decode(blob, layout, f"point {pid} extra descriptor"))
+        return {pid: np.stack(rows) for pid, rows in grouped.items()}
 
     def point_arrays(self) -> PointArrays:
         rows = self._rows("SELECT point_id, landmark_id, x, y, z, red, green, blue, num_observations, descriptor "
@@ -630,6 +653,8 @@ class MapReader:
     def _check_tables(self) -> None:
         present = {name for (name,) in self._rows("SELECT name FROM sqlite_master WHERE type = 'table'")}
         for table, columns in _expected_columns().items():
+            if table not in self.tables:
+                continue
             if table not in present:
                 raise MapFormatError(f"{self.path}: table {table} is missing")
             have = {row[1] for row in self._rows(f"PRAGMA table_info({table})")}
@@ -653,6 +678,8 @@ class MapReader:
         and no REAL is infinite."""
         allowed_types = {"INTEGER": ("integer",), "REAL": ("real", "integer"), "TEXT": ("text",), "BLOB": ("blob",)}
         for table, columns in _schema_columns().items():
+            if table not in self.tables:
+                continue
             key = schema.PRIMARY_KEYS[table]
             for column, declared, nullable in columns:
                 allowed = allowed_types[declared] + (("null",) if nullable else ())
@@ -669,6 +696,8 @@ class MapReader:
 
     def _check_blobs(self) -> None:
         for layout in schema.BLOBS:
+            if layout.table not in self.tables:
+                continue
             key = schema.PRIMARY_KEYS[layout.table]
             if layout.nbytes is not None:
                 bad = self._rows(f"SELECT {key}, length({layout.column}) FROM {layout.table} "
@@ -702,6 +731,8 @@ class MapReader:
 
     def _check_references(self) -> None:
         for ref in schema.REFERENCES:
+            if ref.table not in self.tables:
+                continue
             key = schema.PRIMARY_KEYS[ref.table]
             bad = self._rows(f"SELECT c.{key}, c.{ref.column} FROM {ref.table} c LEFT JOIN {ref.parent} p "
                              f"ON c.{ref.column} = p.{ref.parent_column} WHERE p.{ref.parent_column} IS NULL LIMIT 1")

@@ -65,6 +65,9 @@ class LandmarkPoint:
     rgb: np.ndarray  # (3,) uint8
     descriptor: np.ndarray  # (128,) uint8 SIFT descriptor (one representative observation's)
     num_observations: int  # frames that observe it in the SfM model
+    # (k, 128) uint8: more of its track's descriptors, from other viewpoints (what a query from another angle
+    # matches); empty when only the representative is kept.
+    extra_descriptors: np.ndarray = field(default_factory=lambda: np.zeros((0, 128), np.uint8))
 
 
 @dataclass
@@ -158,6 +161,9 @@ class PointMap:
     obs_xy: np.ndarray  # (M, 2) float32 pixels, OpenCV convention
     keyframes: list[Keyframe]  # registered frames in recording order
     camera: MapCamera
+    # More track descriptors (other viewpoints), spread along each track: (E, 128) uint8 and (E,) point index.
+    extra_descriptors: np.ndarray = field(default_factory=lambda: np.zeros((0, 128), np.uint8))
+    extra_descriptor_point: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
 
     def observations_of_frame(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
         """(point indices, pixel positions) observed in keyframe ``frame``."""

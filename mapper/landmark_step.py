@@ -203,6 +203,9 @@ def describe_groups(point_map: PointMap, grouping: Grouping, crops: dict[int, Vi
     """The landmark map: landmarks with points, views, patches, and the edges between them."""
     keyframes = point_map.keyframes
     track_length = np.bincount(point_map.obs_point, minlength=len(point_map.xyz))
+    extras_of: dict[int, list[int]] = {}  # point index -> rows of point_map.extra_descriptors
+    for row, point in enumerate(point_map.extra_descriptor_point.tolist()):
+        extras_of.setdefault(point, []).append(row)
     landmarks, points, views, patches = [], [], [], []
     frames_seen: dict[int, list[int]] = {}
     for landmark_id, group in enumerate(grouping.groups):
@@ -231,7 +234,8 @@ def describe_groups(point_map: PointMap, grouping: Grouping, crops: dict[int, Vi
             points.append(LandmarkPoint(point_id=int(point_map.point_ids[i]), landmark_id=landmark_id,
                                         xyz=point_map.xyz[i].copy(), rgb=point_map.rgb[i].copy(),
                                         descriptor=point_map.descriptors[i].copy(),
-                                        num_observations=int(track_length[i])))
+                                        num_observations=int(track_length[i]),
+                                        extra_descriptors=point_map.extra_descriptors[extras_of.get(int(i), [])]))
         in_landmark = set(group.points.tolist())
         for view in group.views:
             num_points = sum(int(p) in in_landmark for p in view.points)

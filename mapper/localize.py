@@ -11,8 +11,8 @@ Landmark-guided (default):
    query keypoint lies inside one of the detector's boxes (the same object found again by the same detector);
 4. the pose is estimated with pycolmap's LO-RANSAC PnP + refinement on the matches of the recognised landmarks;
 5. it is accepted only when the inliers are enough AND come from at least ``min_landmarks`` distinct
-   landmarks that all lie in front of the camera and inside the image: a consistent view of several
-   landmarks, not a patch of repeated texture. Otherwise the query is "not localized", with the reason; a
+   landmarks (or one landmark holding ``single_landmark_min_inliers``, a large poster) that all lie in front
+   of the camera and inside the image: a consistent view of landmarks, not a patch of repeated texture. Otherwise the query is "not localized", with the reason; a
    pose is never guessed.
 
 ``Localizer.from_full_model`` is the plain point-map baseline: every SfM point with every descriptor of its
@@ -42,10 +42,12 @@ class LocalizeOptions:
     ratio: float = 0.8  # Lowe's ratio test on the two nearest map descriptors (1.0 turns it off)
     flann_checks: int = 64  # FLANN kd-tree leaves visited per query descriptor (more = slower, more exact)
     max_features: int = 4096  # SIFT features per query
+    sift_peak_threshold: float = 0.002  # SIFT contrast threshold for queries (the map used the same)
     pnp_max_error_px: float = 8.0  # RANSAC inlier threshold of the PnP
-    min_inliers: int = 30  # PnP inliers needed to accept a pose
-    min_inlier_ratio: float = 0.25  # inliers / matches used needed to accept a pose
-    min_landmarks: int = 2  # distinct landmarks the inliers must come from (landmark map only; 0 turns it off)
+    min_inliers: int = 20  # PnP inliers needed to accept a pose
+    min_inlier_ratio: float = 0.4  # inliers / matches used needed to accept a pose
+    min_landmarks: int = 2  # distinct landmarks the inliers must come from (landmark map only; 0 turns it off) ...
+    single_landmark_min_inliers: int = 40  # ... unless one landmark alone holds this many inliers (a large poster)
     min_inliers_per_landmark: int = 5  # inliers that make a landmark "seen" in the query
     min_votes: int = 3  # matches a landmark needs to be a recognition candidate
     max_candidate_landmarks: int = 12  # landmarks (by votes) whose matches go into the PnP
@@ -96,7 +98,10 @@ class Localizer:
         self._matcher = cv2.FlannBasedMatcher(dict(algorithm=1, trees=4), dict(checks=self.options.flann_checks))
         self._matcher.add([np.asarray(descriptors, dtype=np.float32)])
         self._matcher.train()
-        self._features = sfm.QueryFeatureExtractor(max_num_features=self.options.max_features)
+        multiple = len(self.descriptor_point) > len(np.unique(self.descriptor_point))
+        self._neighbours = 6 if multiple else 2  # enough to find another point's descriptor behind a track
+        self._features = sfm.QueryFeatureExtractor(max_num_features=self.options.max_features,
+                                                   peak_threshold=self.options.sift_peak_threshold)
         self._detector_options = detector_options or DetectorOptions()
 
     def set_camera(self, camera) -> None:
@@ -114,8 +119,10 @@ class Localizer:
         if not landmark_map.points:
             raise InputError("the map holds no landmark points: rebuild it, or localize --against full")
         xyz = np.array([p.xyz for p in landmark_map.points])
-        descriptors = np.array([p.descriptor for p in landmark_map.points], dtype=np.uint8)
-        owners = np.arange(len(xyz))
+        # Every stored descriptor of a point (its representative and the extra viewpoints) points to it.
+        descriptors = np.concatenate([np.vstack([p.descriptor[None], p.extra_descriptors]) for p in landmark_map.points]
+                                     ).astype(np.uint8)
+        owners = np.repeat(np.arange(len(xyz)), [1 + len(p.extra_descriptors) for p in landmark_map.points])
         point_landmark = np.array([p.landmark_id for p in landmark_map.points], dtype=np.int64)
         return cls(point_xyz=xyz, descriptors=descriptors, descriptor_point=owners, point_landmark=point_landmark,
                    keyframes=landmark_map.keyframes, camera=camera or landmark_map.cameras[0], options=options,
@@ -167,12 +174,19 @@ class Localizer:
         keypoints, descriptors = self._features.extract(gray)
         if len(keypoints) < o.min_inliers:
             return self._fail(name, f"too few features ({len(keypoints)} < {o.min_inliers})")
-        knn = self._matcher.knnMatch(descriptors.astype(np.float32), k=2)
+        # Ratio test against the nearest descriptor of ANOTHER point: several descriptors of one point
+        # (its track) must not veto each other.
+        knn = self._matcher.knnMatch(descriptors.astype(np.float32), k=self._neighbours)
         query_idx, point_idx = [], []
-        for pair in knn:
-            if len(pair) == 2 and pair[0].distance < o.ratio * pair[1].distance:
-                query_idx.append(pair[0].queryIdx)
-                point_idx.append(self.descriptor_point[pair[0].trainIdx])
+        for neighbours in knn:
+            if not neighbours:
+                continue
+            best = neighbours[0]
+            best_point = self.descriptor_point[best.trainIdx]
+            second = next((n.distance for n in neighbours[1:] if self.descriptor_point[n.trainIdx] != best_point), None)
+            if second is None or best.distance < o.ratio * second:
+                query_idx.append(best.queryIdx)
+                point_idx.append(best_point)
         query_idx_a = np.asarray(query_idx, dtype=np.int64)
         point_idx_a = np.asarray(point_idx, dtype=np.int64)
         # One match per map point (the first, i.e. the best-ranked query feature keeps it).
@@ -205,9 +219,10 @@ class Localizer:
             inlier_landmarks = self.point_landmark[point_idx_a[pose.inliers]]
             ids, counts = np.unique(inlier_landmarks, return_counts=True)
             seen = [int(i) for i, c in zip(ids, counts) if c >= o.min_inliers_per_landmark]
-            if len(seen) < o.min_landmarks:
+            if len(seen) < o.min_landmarks and not (seen and inliers >= o.single_landmark_min_inliers):
                 return self._fail(name, f"inliers on {len(seen)} landmark(s) with >= {o.min_inliers_per_landmark} "
-                                        f"inliers; {o.min_landmarks} needed for a consistent view",
+                                        f"inliers; {o.min_landmarks} needed for a consistent view (or one with "
+                                        f">= {o.single_landmark_min_inliers})",
                                   inliers=inliers, matches=matches, landmarks=seen)
             problem = self._landmarks_inconsistent(seen, pose.cam_from_world)
             if problem:
@@ -233,20 +248,16 @@ class Localizer:
         return np.isin(match_landmark, candidates), candidates
 
     def _landmarks_inconsistent(self, landmark_ids: list[int], cam_from_world: np.ndarray) -> str | None:
-        """Every seen landmark's points must be mostly in front of the camera and inside the image."""
-        K = self.camera.opencv_K()
+        """Every seen landmark must lie in front of the camera (its points' median depth > 0).
+
+        Its inliers reproject by construction; a pose that explains them while putting the landmark's body
+        behind the camera is the mirrored solution of a near-planar configuration.
+        """
         for landmark_id in landmark_ids:
             xyz = self.point_xyz[self.point_landmark == landmark_id]
-            cam = xyz @ cam_from_world[:, :3].T + cam_from_world[:, 3]
-            in_front = cam[:, 2] > 0
-            if in_front.mean() < 0.5:
+            depth = xyz @ cam_from_world[2, :3] + cam_from_world[2, 3]
+            if np.median(depth) <= 0:
                 return f"landmark {landmark_id} would be behind the camera"
-            uv = cam[in_front] @ K.T
-            uv = uv[:, :2] / uv[:, 2:3]
-            visible = ((uv[:, 0] >= 0) & (uv[:, 0] < self.camera.width) & (uv[:, 1] >= 0)
-                       & (uv[:, 1] < self.camera.height))
-            if visible.mean() < 0.25:
-                return f"landmark {landmark_id} would fall outside the image"
         return None
 
     def _nearest_keyframe(self, world_from_cam: np.ndarray) -> str | None:

@@ -658,12 +658,13 @@ def points_xyz_rgb(reconstruction: pycolmap.Reconstruction) -> tuple[np.ndarray,
 
 
 def point_map(reconstruction: pycolmap.Reconstruction, database_path: Path, names: list[str],
-              timestamps: dict[str, float | None] | None = None) -> PointMap:
-    """The model as plain arrays for the landmark steps: points, tracks, one descriptor per point.
+              timestamps: dict[str, float | None] | None = None, extra_descriptors_per_point: int = 3) -> PointMap:
+    """The model as plain arrays for the landmark steps: points, tracks, descriptors.
 
     ``names`` gives the recording order; keyframes are the registered frames in that order. Each point's
-    descriptor is the medoid of its track's SIFT descriptors (the observation closest to all others),
-    what localization later matches query features against.
+    descriptor is the medoid of its track's SIFT descriptors (the observation closest to all others); up to
+    ``extra_descriptors_per_point`` more are taken evenly along the track (other viewpoints): what
+    localization later matches query features against.
     """
     order = {name: i for i, name in enumerate(names)}
     images = sorted((im for im in reconstruction.images.values() if im.has_pose), key=lambda im: order[im.name])
@@ -694,19 +695,28 @@ def point_map(reconstruction: pycolmap.Reconstruction, database_path: Path, name
     track_descriptors: list[list[np.ndarray]] = [[] for _ in point_ids]
     for k, p, kp in zip(obs_frame, obs_point, obs_keypoint):
         track_descriptors[p].append(per_frame[k][kp])
+    extra, extra_point = [], []
     for p, track in enumerate(track_descriptors):
         stack = np.asarray(track, dtype=np.float32)
-        if len(stack) <= 2:
-            descriptors[p] = stack[0]
-            continue
-        distances = np.linalg.norm(stack[:, None, :] - stack[None, :, :], axis=2).sum(1)
-        descriptors[p] = stack[int(np.argmin(distances))]
+        medoid = 0
+        if len(stack) > 2:
+            medoid = int(np.argmin(np.linalg.norm(stack[:, None, :] - stack[None, :, :], axis=2).sum(1)))
+        descriptors[p] = stack[medoid]
+        others = [i for i in range(len(stack)) if i != medoid]
+        if others and extra_descriptors_per_point > 0:
+            count = min(extra_descriptors_per_point, len(others))
+            for i in np.linspace(0, len(others) - 1, count).round().astype(int):  # spread along the track
+                extra.append(stack[others[i]])
+                extra_point.append(p)
     points = [reconstruction.points3D[int(pid)] for pid in point_ids]
     return PointMap(point_ids=point_ids,
                     xyz=np.array([pt.xyz for pt in points], dtype=np.float64).reshape(-1, 3),
                     rgb=np.array([pt.color for pt in points], dtype=np.uint8).reshape(-1, 3),
                     reprojection_error=np.array([pt.error for pt in points], dtype=np.float64),
-                    descriptors=descriptors, obs_frame=obs_frame_a, obs_point=obs_point_a,
+                    descriptors=descriptors,
+                    extra_descriptors=np.asarray(extra, dtype=np.uint8).reshape(-1, 128),
+                    extra_descriptor_point=np.asarray(extra_point, dtype=np.int32),
+                    obs_frame=obs_frame_a, obs_point=obs_point_a,
                     obs_xy=np.asarray(obs_xy, dtype=np.float32).reshape(-1, 2), keyframes=keyframes,
                     camera=map_camera)
 

@@ -51,6 +51,7 @@ def random_patch_image(rng: np.random.Generator, width: int, height: int) -> np.
 def make_landmark_map(*, n_keyframes: int = 8, n_landmarks: int = 5, points_per_landmark: int = 12,
                       patches_per_landmark: int = 2, seed: int = 0, units: str = "metres") -> LandmarkMap:
     rng = np.random.default_rng(seed)
+    extra_rng = np.random.default_rng(seed + 1000)  # own stream: the other values do not depend on it
     camera = MapCamera(camera_id=1, model="PINHOLE", width=540, height=360,
                        params=np.array([495.57, 495.48, 270.5, 170.19]))
     keyframes = []
@@ -79,7 +80,9 @@ def make_landmark_map(*, n_keyframes: int = 8, n_landmarks: int = 5, points_per_
                 xyz=center + axes @ ((rng.random(3) - 0.5) * extent),
                 rgb=rng.integers(0, 256, size=3).astype(np.uint8),
                 descriptor=rng.integers(0, 256, size=128).astype(np.uint8),
-                num_observations=int(rng.integers(2, 30))))
+                num_observations=int(rng.integers(2, 30)),
+                extra_descriptors=extra_rng.integers(0, 256, size=(int(extra_rng.integers(0, 4)), 128))
+                .astype(np.uint8)))
             own_points.append(point_id)
             point_id += 1
         for k in seen_by:

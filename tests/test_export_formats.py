@@ -13,6 +13,7 @@ import pytest
 import trimesh
 from click.testing import CliRunner
 
+from export import schema
 from export.glb import KIND_COLOURS, export_glb
 from export.json_export import export_json, map_to_json
 from export.ply import export_ply, landmark_colour
@@ -137,7 +138,7 @@ def test_info_text_and_json(map_path, landmark_map):
     figures = json.loads(result.output)
     for key in ("schema_version", "units", "n_landmarks", "n_keyframes", "n_views", "n_points", "n_edges", "bytes"):
         assert key in figures, key
-    assert figures["schema_version"] == "1.0" and figures["units"] == "metres"
+    assert figures["schema_version"] == schema.SCHEMA_VERSION and figures["units"] == "metres"
     assert (figures["n_landmarks"], figures["n_keyframes"], figures["n_views"], figures["n_points"],
             figures["n_patches"], figures["n_edges"]) == (len(landmark_map.landmarks), len(landmark_map.keyframes),
                                                          len(landmark_map.views), len(landmark_map.points),
@@ -145,13 +146,13 @@ def test_info_text_and_json(map_path, landmark_map):
     assert figures["bytes"] == map_path.stat().st_size
     assert sum(figures["edges_by_kind"].values()) == figures["n_edges"]
     text = run("info", map_path)
-    assert text.exit_code == 0 and "landmark-map 1.0" in text.output
+    assert text.exit_code == 0 and f"landmark-map {schema.SCHEMA_VERSION}" in text.output
     assert f"landmarks  {len(landmark_map.landmarks)} " in text.output
 
 
 def test_validate_an_intact_map(map_path):
     result = run("validate", map_path)
-    assert result.exit_code == 0 and result.output.startswith(f"ok {map_path}: landmark-map 1.0, 6 landmarks")
+    assert result.exit_code == 0 and result.output.startswith(f"ok {map_path}: landmark-map {schema.SCHEMA_VERSION}, 6 landmarks")
 
 
 @pytest.mark.parametrize("export_format, extra", [("json", ["--with-patches"]), ("json", []), ("glb", []),
