@@ -450,3 +450,26 @@ def orient_towards(normal: np.ndarray, center: np.ndarray, camera_centres: np.nd
     """``normal`` or its opposite, whichever points towards most of the cameras that saw the landmark."""
     votes = np.sign((camera_centres - center) @ normal)
     return normal if votes.sum() >= 0 else -normal
+
+
+def surrounding_points(xyz: np.ndarray, keep: np.ndarray, groups: list[Group], radius: float) -> list[np.ndarray]:
+    """Per group, the kept points outside every group within ``radius`` of one of its points (sorted indices).
+
+    Each such point goes to the group of its nearest group point, so no point is given twice.
+    """
+    from scipy.spatial import cKDTree
+
+    result = [np.zeros(0, dtype=np.int64) for _ in groups]
+    if radius <= 0 or not groups:
+        return result
+    members = np.concatenate([g.points for g in groups])
+    owner = np.concatenate([np.full(len(g.points), k) for k, g in enumerate(groups)])
+    candidates = np.nonzero(keep)[0]
+    candidates = candidates[~np.isin(candidates, members)]
+    if not len(candidates) or not len(members):
+        return result
+    distance, nearest = cKDTree(xyz[members]).query(xyz[candidates], distance_upper_bound=radius)
+    near = np.isfinite(distance)
+    for k in range(len(groups)):
+        result[k] = np.sort(candidates[near][owner[nearest[near]] == k])
+    return result

@@ -72,6 +72,14 @@ class LandmarkOptions:
     max_patches: int = 6  # representative patches kept per landmark (largest groups first); 0 = keep one per group
     patch_max_side: int = 128  # stored patch PNGs are downscaled so their longer side is at most this; 0 = full size
 
+    # --- what localization matches ------------------------------------------------------------------------
+    # Filtered (non-floor) points this many spacings from a landmark's points join its stored points (nearest
+    # landmark wins). Boxes shrunk by 40 % label only an object's core; its surface around is what a robot's
+    # query sees too. They are matched, not described: centre, extent and planarity use the labelled points
+    # alone. hololens-000, map of the frames not multiples of 5: 0 -> 4 spacings raised localization from 52
+    # to 59 of 60 queries. 0 = the labelled points only.
+    match_point_radius: float = 4.0
+
     # --- description and topology -----------------------------------------------------------------------
     extent_percentile: float = 2.0  # oriented extent spans percentiles [p, 100 - p] along each axis; 0 = min-max
     covisibility_min_keyframes: int = 1  # co-visibility edge when two landmarks share at least this many keyframes
@@ -89,7 +97,8 @@ class LandmarkOptions:
             if not value > 0:
                 raise ValueError(f"LandmarkOptions.{name} = {value}: must be > 0")
         non_negative = {"outlier_neighbors": self.outlier_neighbors, "isolation_radius": self.isolation_radius,
-                        "box_grow": self.box_grow, "join_gap": self.join_gap, "max_patches": self.max_patches,
+                        "box_grow": self.box_grow, "join_gap": self.join_gap,
+                        "match_point_radius": self.match_point_radius, "max_patches": self.max_patches,
                         "max_landmark_size": self.max_landmark_size, "patch_max_side": self.patch_max_side,
                         "route_max_gap": self.route_max_gap, "covisibility_min_keyframes": self.covisibility_min_keyframes}
         for name, value in non_negative.items():

@@ -31,7 +31,7 @@ from export.files import write_bytes_atomic, write_text_atomic
 from landmarks.describe import (camera_centre, colour_name, covisibility_edges, landmark_view, max_baseline,
                                 oriented_box, route_edges)
 from landmarks.grouping import (Group, Grouping, PointFilter, cluster_labelled_points, filter_point_map, fit_plane,
-                                group_views, orient_towards, walk_down)
+                                group_views, orient_towards, surrounding_points, walk_down)
 from landmarks.labeling import Labelling, View, boxes_by_frame, label_views
 from landmarks.landmark_options import LandmarkOptions
 from landmarks.patches import (combine_patches, crop, hsv_histogram, ncc_vector, png_bytes,
@@ -149,7 +149,9 @@ def build_landmarks(point_map: PointMap, traversal: Traversal, detections: list[
     grouping = group_views(labelling.views, point_cluster, point_map.xyz, point_filter.spacing, options)
 
     crops = cut_patches(traversal, point_map, grouping.groups, options.patch_ncc_size, progress)
-    landmark_map = describe_groups(point_map, grouping, crops, point_filter.spacing, options, units)
+    surroundings = surrounding_points(point_map.xyz, point_filter.keep, grouping.groups,
+                                      options.match_point_radius * spacing)
+    landmark_map = describe_groups(point_map, grouping, crops, point_filter.spacing, options, units, surroundings)
     summary = summarize(landmark_map, point_map, point_filter, labelling, grouping, options, units,
                         patches_in=len(crops), seconds=time.perf_counter() - started)
     if out_dir is not None:
@@ -199,8 +201,12 @@ def cut_patches(traversal: Traversal, point_map: PointMap, groups: list[Group], 
 # ----------------------------------------------------------------------------------------- description
 
 def describe_groups(point_map: PointMap, grouping: Grouping, crops: dict[int, ViewPatch], spacing: float,
-                    options: LandmarkOptions, units: str) -> LandmarkMap:
-    """The landmark map: landmarks with points, views, patches, and the edges between them."""
+                    options: LandmarkOptions, units: str,
+                    surroundings: list[np.ndarray] | None = None) -> LandmarkMap:
+    """The landmark map: landmarks with points, views, patches, and the edges between them.
+
+    ``surroundings[k]``: more point indices stored with landmark k for matching (not used for its geometry).
+    """
     keyframes = point_map.keyframes
     track_length = np.bincount(point_map.obs_point, minlength=len(point_map.xyz))
     extras_of: dict[int, list[int]] = {}  # point index -> rows of point_map.extra_descriptors
@@ -229,8 +235,10 @@ def describe_groups(point_map: PointMap, grouping: Grouping, crops: dict[int, Vi
             extent=extent, normal=normal, colour_name=colour_name(mean_histogram), hsv_histogram=mean_histogram,
             size=float(extent.max()), num_views=len(group.views),
             keyframe_ids=[keyframes[k].keyframe_id for k in kf_ids],
-            point_ids=[int(point_map.point_ids[i]) for i in group.points]))
-        for i in group.points:
+            point_ids=[]))
+        stored = np.union1d(group.points, surroundings[landmark_id]) if surroundings else group.points
+        landmarks[-1].point_ids = [int(point_map.point_ids[i]) for i in stored]
+        for i in stored:
             points.append(LandmarkPoint(point_id=int(point_map.point_ids[i]), landmark_id=landmark_id,
                                         xyz=point_map.xyz[i].copy(), rgb=point_map.rgb[i].copy(),
                                         descriptor=point_map.descriptors[i].copy(),

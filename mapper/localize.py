@@ -47,10 +47,10 @@ class LocalizeOptions:
     min_inliers: int = 20  # PnP inliers needed to accept a pose
     min_inlier_ratio: float = 0.4  # inliers / matches used needed to accept a pose
     min_landmarks: int = 2  # distinct landmarks the inliers must come from (landmark map only; 0 turns it off) ...
-    single_landmark_min_inliers: int = 40  # ... unless one landmark alone holds this many inliers (a large poster)
+    single_landmark_min_inliers: int = 30  # ... unless one landmark alone holds this many inliers (a large poster)
     min_inliers_per_landmark: int = 5  # inliers that make a landmark "seen" in the query
-    min_votes: int = 3  # matches a landmark needs to be a recognition candidate
-    max_candidate_landmarks: int = 12  # landmarks (by votes) whose matches go into the PnP
+    min_votes: int = 2  # matches a landmark needs to be a recognition candidate (stray single matches are dropped)
+    max_candidate_landmarks: int = 30  # landmarks (by votes) whose matches go into the PnP
     box_vote_weight: float = 2.0  # a match inside a detector box counts this much (1.0 turns boxes off)
     min_image_std: float = 2.0  # grey-level standard deviation under which an image is "blank" (black, white)
     seed: int = 0  # RANSAC seed

@@ -241,3 +241,20 @@ def test_spacing_and_statistical_outliers():
     with_outlier = np.vstack([grid, [[5.0, 5.0, 5.0]]])
     inliers = statistical_inliers(with_outlier, 8, 2.0)
     assert not inliers[-1] and inliers[:-1].all()
+
+
+def test_surrounding_points_go_to_the_nearest_landmark_within_the_radius():
+    from landmarks.grouping import Group, surrounding_points
+
+    xyz = np.array([[0, 0, 0], [0.1, 0, 0],  # group 0
+                    [5, 0, 0], [5.1, 0, 0],  # group 1
+                    [0.5, 0, 0],  # 0.4 from group 0: joins it
+                    [4.3, 0, 0],  # 0.7 from group 1: joins it
+                    [2.5, 0, 0],  # 2.4 from both: too far
+                    [0.3, 0, 0]], dtype=float)  # near group 0 but filtered out (floor, outlier)
+    keep = np.array([True] * 7 + [False])
+    groups = [Group(clusters=[0], points=np.array([0, 1]), views=[]),
+              Group(clusters=[1], points=np.array([2, 3]), views=[])]
+    near = surrounding_points(xyz, keep, groups, radius=1.0)
+    assert near[0].tolist() == [4] and near[1].tolist() == [5]
+    assert [n.tolist() for n in surrounding_points(xyz, keep, groups, radius=0.0)] == [[], []]
