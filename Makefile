@@ -34,6 +34,7 @@ test-all: setup
 bench: setup
 	$(BIN)/python benchmarks/bench_detect.py
 	$(BIN)/python benchmarks/bench_mapper.py --data $(DATA)
+	$(BIN)/python benchmarks/bench_localize.py --data $(DATA)
 
 clean:
 	rm -rf out .pytest_cache
