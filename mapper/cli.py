@@ -120,6 +120,25 @@ def build(traversal, out_dir, calibration, camera, frame_range, every, max_frame
 
 @main.command(context_settings=CONTEXT, epilog="""\b
 Examples:
+  lmap report out/demo
+  lmap report out/site && chromium out/site/report.html
+\b
+Writes OUT/report.html: one self-contained page (figures embedded, no network, no script) with the
+trajectory and landmarks from above, the landmark gallery, seconds per stage, detector statistics,
+SfM diagnostics (registered frames, gaps and why, reprojection error) and the map file's figures.
+""")
+@click.argument("out_dir", metavar="OUT", type=click.Path(exists=True, file_okay=False))
+@user_errors
+def report(out_dir):
+    """(Re)write the HTML report of a build folder from its files."""
+    from export.report import write_report
+
+    written = write_report(Path(out_dir))
+    click.echo(f"wrote {written} ({written.stat().st_size} bytes)")
+
+
+@main.command(context_settings=CONTEXT, epilog="""\b
+Examples:
   lmap detect samples/hololens-000/images -o out/detect --overlays
   lmap detect walk.mp4 --every 2 --max-frames 300 -o out/walk-detect
 \b
