@@ -76,7 +76,7 @@ class BuildFolder:
     def registered(self) -> set[str]:
         if self.has_keyframes:
             return set(self.world_from_cam)
-        unregistered = {u["name"] for u in self.manifest.get("sfm", {}).get("unregistered", [])}
+        unregistered = {u.get("name") for u in (self.manifest.get("sfm") or {}).get("unregistered", [])}
         return set(self.frame_names) - unregistered
 
 
@@ -138,25 +138,35 @@ def read_ply_xyz(path: Path) -> np.ndarray:
     end = data.find(b"end_header")
     if not data.startswith(b"ply") or end < 0:
         raise NotABuildError(f"{path}: not a PLY file")
-    header = data[:end].decode("ascii", "replace").splitlines()
-    body = data[data.index(b"\n", end) + 1:]
-    fmt = next((line.split()[1] for line in header if line.startswith("format ")), "")
-    count, properties, in_vertex = 0, [], False
-    for line in header:
-        words = line.split()
-        if words[:1] == ["element"]:
-            in_vertex = words[1] == "vertex"
-            count = int(words[2]) if in_vertex else count
-        elif words[:1] == ["property"] and in_vertex and len(words) == 3 and words[1] in PLY_TYPES:
-            properties.append((words[2], PLY_TYPES[words[1]]))
-    names = [name for name, _ in properties]
-    if not {"x", "y", "z"} <= set(names) or fmt not in ("binary_little_endian", "ascii"):
-        raise NotABuildError(f"{path}: expected a PLY with x y z vertices, binary little-endian or ASCII")
-    if fmt == "ascii":
-        table = np.loadtxt(io.BytesIO(body), max_rows=count, ndmin=2)
-        return table[:, [names.index("x"), names.index("y"), names.index("z")]].astype(np.float64)
-    vertices = np.frombuffer(body, dtype=np.dtype(properties), count=count)
+    try:
+        fmt, count, properties = ply_vertex_layout(data[:end].decode("ascii", "replace").splitlines())
+        names = [name for name, _ in properties]
+        body = data[data.index(b"\n", end) + 1:]
+        if fmt == "ascii":
+            table = np.loadtxt(io.BytesIO(body), max_rows=count, ndmin=2)
+            return table[:, [names.index(axis) for axis in "xyz"]].astype(np.float64)
+        vertices = np.frombuffer(body, dtype=np.dtype(properties), count=count)
+    except (ValueError, IndexError) as error:  # a truncated file, a bad count, an unknown property type
+        raise NotABuildError(f"{path}: damaged PLY ({error})") from None
     return np.stack([vertices["x"], vertices["y"], vertices["z"]], axis=1).astype(np.float64)
+
+
+def ply_vertex_layout(header: list[str]) -> tuple[str, int, list[tuple[str, str]]]:
+    """(format, vertex count, [(property, numpy type)]) of a PLY header whose first element is the vertices."""
+    fmt, count, properties, element = "", 0, [], None
+    for words in (line.split() for line in header):
+        if words[:1] == ["format"]:
+            fmt = words[1]
+        elif words[:1] == ["element"]:
+            element = words[1]
+            count = int(words[2]) if element == "vertex" else count
+        elif words[:1] == ["property"] and element == "vertex":
+            if len(words) != 3 or words[1] not in PLY_TYPES:
+                raise ValueError(f"vertex property {' '.join(words[1:])!r} is not a plain number")
+            properties.append((words[2], PLY_TYPES[words[1]]))
+    if fmt not in ("binary_little_endian", "ascii") or not {"x", "y", "z"} <= {name for name, _ in properties}:
+        raise ValueError("expected x y z vertices, binary little-endian or ASCII")
+    return fmt, count, properties
 
 
 def load_build(folder: Path, manifest: dict | None = None) -> BuildFolder:
@@ -181,7 +191,7 @@ def load_build(folder: Path, manifest: dict | None = None) -> BuildFolder:
     points_path = folder / "points.ply"
     points_xyz = read_ply_xyz(points_path) if points_path.is_file() else np.zeros((0, 3))
 
-    frame_names = list(manifest.get("input", {}).get("frame_names") or [])
+    frame_names = list((manifest.get("input") or {}).get("frame_names") or [])
     if not frame_names:
         frame_names = [d.get("frame", str(i)) for i, d in enumerate(detections)] if detections else list(world_from_cam)
     return BuildFolder(folder=folder, manifest=manifest, frame_names=frame_names, world_from_cam=world_from_cam,
@@ -255,7 +265,7 @@ def topdown_png(build: BuildFolder) -> bytes:
     def to_plane(xyz: np.ndarray) -> np.ndarray:
         return (np.asarray(xyz, dtype=np.float64).reshape(-1, 3) - origin) @ plane
 
-    figure = new_figure(9, 7.5)
+    figure = new_figure(9, 9)  # resized below to the scene's aspect ratio
     axis = figure.add_subplot(1, 1, 1)
     extents = [to_plane(poses[:, :3, 3])]
     if len(build.points_xyz):
@@ -272,6 +282,8 @@ def topdown_png(build: BuildFolder) -> bytes:
     axis.set_xlim(low[0] - margin, high[0] + margin)
     axis.set_ylim(low[1] - margin, high[1] + margin)
     axis.set_aspect("equal")
+    width, height = high - low + 2 * margin
+    figure.set_size_inches(9, float(np.clip(8 * height / width + 1, 3.5, 11)))  # the scene's shape, little white
     unit = "m" if build.manifest.get("units") == "metres" else "SfM units"
     axis.set_xlabel(f"along the walk's main direction ({unit})")
     axis.set_ylabel(f"across ({unit})")
@@ -356,7 +368,7 @@ def registration_png(build: BuildFolder) -> bytes:
     names = build.frame_names
     position_of = {name: i for i, name in enumerate(names)}
     registered = build.registered
-    fragments = [f for f in build.manifest.get("sfm", {}).get("fragments", [])
+    fragments = [f for f in (build.manifest.get("sfm") or {}).get("fragments", [])
                  if f.get("first") in position_of and f.get("last") in position_of]
     figure = new_figure(10, 1.9 if fragments else 1.3)
     axis = figure.add_subplot(1, 1, 1)
@@ -420,7 +432,7 @@ details pre { background: #f6f6f6; padding: 8px; overflow-x: auto; font-size: 0.
 """
 
 
-NUMBER = re.compile(r"^[-+]?[\d.,]+( ?(%|px|m|s|kB|MB|B))?( (of|/) [\d.,]+)?$")  # right-aligned in tables
+NUMBER = re.compile(r"^[-+]?[\d.,]+(-[\d.,]+)?( ?(%|px|m|s|kB|MB|B))?( (of|/) [\d.,]+)?$")  # right-aligned in tables
 
 
 def esc(value: object) -> str:
@@ -478,10 +490,10 @@ def short_source(source: object) -> str:
 
 def header_html(build: BuildFolder) -> str:
     m = build.manifest
-    source = m.get("input", {}).get("source", "unknown source")
+    source = (m.get("input") or {}).get("source", "unknown source")
     created = m.get("created_unix")
     when = time.strftime("%Y-%m-%d %H:%M", time.localtime(created)) if isinstance(created, (int, float)) else "?"
-    camera = m.get("camera", {})
+    camera = m.get("camera") or {}
     camera_text = (f'{camera.get("model", "?")} {camera.get("width", "?")}x{camera.get("height", "?")} '
                    f'({camera.get("source", "?")})') if camera else "not recorded"
     return (f"<h1>lmap build report: {esc(short_source(source))}</h1>"
@@ -491,7 +503,7 @@ def header_html(build: BuildFolder) -> str:
 
 def glance_html(build: BuildFolder) -> str:
     m = build.manifest
-    sfm = m.get("sfm", {})
+    sfm = m.get("sfm") or {}
     items = [("registered frames", f"{len(build.registered & set(build.frame_names))}/{len(build.frame_names)}")]
     if build.landmark_map is not None:
         planar = sum(lm.kind == KIND_PLANAR for lm in build.landmark_map.landmarks)
@@ -502,7 +514,7 @@ def glance_html(build: BuildFolder) -> str:
         items.append(("reprojection error", f"{sfm['mean_reprojection_error_px']:.2f} px"))
     if m.get("alignment"):
         items.append(("alignment RMSE", f"{m['alignment']['residual_rmse']:.3f} m"))
-    if isinstance(m.get("seconds", {}).get("total"), (int, float)):
+    if isinstance((m.get("seconds") or {}).get("total"), (int, float)):
         items.append(("build time", f"{m['seconds']['total']:.0f} s"))
     cells = "".join(f"<div><b>{esc(value)}</b>{esc(label)}</div>" for label, value in items)
     notes = "".join(note_html(n) for n in build.notes)
@@ -563,7 +575,7 @@ def landmark_row_html(lm, patches: list[Patch], keyframe_names: dict[int, str], 
 
 
 def timing_section(build: BuildFolder) -> str:
-    seconds = {k: v for k, v in build.manifest.get("seconds", {}).items() if isinstance(v, (int, float))}
+    seconds = {k: v for k, v in (build.manifest.get("seconds") or {}).items() if isinstance(v, (int, float))}
     stages = {k: float(v) for k, v in seconds.items() if k != "total"}
     if not stages:
         return section_html("time", "Time per stage", note_html("The manifest records no stage times."))
@@ -571,7 +583,7 @@ def timing_section(build: BuildFolder) -> str:
     rows = [[k.replace("_", " "), f"{v:.2f}", f"{100 * v / total:.1f} %" if total > 0 else "-"]
             for k, v in stages.items()]
     rows.append(["total (wall clock)", f"{total:.2f}", "100 %"])
-    mapping = build.manifest.get("sfm", {}).get("seconds", {})
+    mapping = (build.manifest.get("sfm") or {}).get("seconds") or {}
     detail = "".join(f"<li>{esc(k.replace('_', ' '))}: {v:.1f} s (inside mapping)</li>" for k, v in mapping.items()
                      if isinstance(v, (int, float)))
     body = (figure_html(seconds_png(stages), "seconds per stage", "Seconds per stage, in pipeline order.")
@@ -589,9 +601,9 @@ def detector_section(build: BuildFolder) -> str:
         if isinstance(stats.get(key), (int, float)):
             rows.append([label, fmt.format(stats[key])])
     if isinstance(stats.get("repeatability"), (int, float)):
-        rows.append(["repeatability", f"{100 * stats['repeatability']:.1f} % ({stats.get('repeated_boxes', '?')} "
-                     f"of {stats.get('compared_boxes', '?')} boxes found again at IoU >= "
-                     f"{stats.get('repeatability_iou', '?')} on the next detection frame)"])
+        rows.append(["repeatability", f"{100 * stats['repeatability']:.1f} %"])
+        rows.append([f"boxes found again on the next detection frame (IoU >= {stats.get('repeatability_iou', '?')})",
+                     f"{stats.get('repeated_boxes', '?')} of {stats.get('compared_boxes', '?')}"])
     body = table_html(["figure", "value"], rows) if rows else note_html("The manifest records no detector figures.")
     if build.detections:
         body += figure_html(detections_png(build.detections), "boxes per frame",
@@ -604,9 +616,9 @@ def detector_section(build: BuildFolder) -> str:
 
 def sfm_section(build: BuildFolder) -> str:
     m = build.manifest
-    sfm = m.get("sfm", {})
+    sfm = m.get("sfm") or {}
     registered = build.registered & set(build.frame_names)
-    counts = m.get("counts", {})
+    counts = m.get("counts") or {}
     figures = [["registered frames", f"{len(registered)} of {len(build.frame_names)}"],
                ["longest unregistered run", counts.get("longest_unregistered_run", "?")],
                ["3-D points", sfm.get("num_points", "?")],
@@ -614,7 +626,7 @@ def sfm_section(build: BuildFolder) -> str:
                 if isinstance(sfm.get("mean_track_length"), (int, float)) else "?"],
                ["mean reprojection error", f"{sfm['mean_reprojection_error_px']:.3f} px"
                 if isinstance(sfm.get("mean_reprojection_error_px"), (int, float)) else "?"]]
-    figures += [[k.replace("_", " "), v] for k, v in sfm.get("counts", {}).items()]
+    figures += [[k.replace("_", " "), v] for k, v in (sfm.get("counts") or {}).items()]
     body = table_html(["figure", "value"], figures)
     if build.frame_names:
         body += figure_html(registration_png(build), "registered frames along the recording",
@@ -642,7 +654,7 @@ def fragments_html(sfm: dict) -> str:
 
 def unregistered_html(build: BuildFolder) -> str:
     """Unregistered frames as runs along the recording, each with its reason and the numbers behind it."""
-    details = {u["name"]: u for u in build.manifest.get("sfm", {}).get("unregistered", []) if "name" in u}
+    details = {u["name"]: u for u in (build.manifest.get("sfm") or {}).get("unregistered", []) if "name" in u}
     missing = [i for i, n in enumerate(build.frame_names) if n not in build.registered]
     if not missing:
         return "<h3>Unregistered frames</h3>" + ok_html("Every frame registered: no gaps in the map.")
@@ -720,9 +732,9 @@ def mapfile_section(build: BuildFolder) -> str:
 
 
 def footer_html(build: BuildFolder) -> str:
-    versions = build.manifest.get("versions", {})
+    versions = build.manifest.get("versions") or {}
     listed = ", ".join(f"{k} {v}" for k, v in versions.items()) or "not recorded"
-    options = json.dumps(build.manifest.get("options", {}), indent=2)
+    options = json.dumps(build.manifest.get("options") or {}, indent=2)
     return (f'<section id="versions"><h2>Versions and options</h2><p>{esc(listed)}</p>'
             f"<details><summary>build options</summary><pre>{esc(options)}</pre></details>"
             f'<p class="sub">Report written {esc(time.strftime("%Y-%m-%d %H:%M"))} by export.report; '
@@ -733,7 +745,7 @@ def render_report(build: BuildFolder) -> str:
     sections = [header_html(build), glance_html(build), topdown_section(build), gallery_section(build),
                 timing_section(build), detector_section(build), sfm_section(build), mapfile_section(build),
                 footer_html(build)]
-    title = f"lmap build report: {short_source(build.manifest.get('input', {}).get('source', ''))}"
+    title = f"lmap build report: {short_source((build.manifest.get('input') or {}).get('source', ''))}"
     return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
             "<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">"
             f"<title>{esc(title)}</title><style>{CSS}</style></head><body><main>\n"
