@@ -64,7 +64,7 @@ def small_build(tmp_path_factory, sample_dir) -> Path:
 def chromium() -> str:
     path = shutil.which("chromium") or shutil.which("chromium-browser")
     if path is None:
-        pytest.skip("headless Chromium not installed (Debian package `chromium`; .ci/system-deps installs it)")
+        pytest.skip("headless Chromium not installed (Debian package `chromium`: apt-get install chromium)")
     return path
 
 
