@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from export.glb import export_glb
+from export.report import write_report
 from export.topomap import write_map
 from landmarks.landmark_options import LandmarkOptions
 from landmarks.options import DetectorOptions
@@ -29,7 +30,7 @@ from mapper.detect import read_detections, run_detection
 from mapper.landmark_step import build_landmarks
 from mapper.errors import InputError
 from export.files import write_text_atomic
-from mapper.poses import format_pose_lines, read_pose_file, robust_umeyama
+from mapper.poses import by_frame_name, format_pose_lines, read_pose_file, robust_umeyama
 from mapper.traversal import Traversal, TraversalOptions, open_traversal
 
 MANIFEST = "manifest.json"
@@ -117,9 +118,9 @@ def build(traversal_path: str | Path, out_dir: str | Path, options: BuildOptions
                                          options.progress)
     seconds["matching"] = stage.seconds
     t0 = time.perf_counter()
-    reconstruction, report = sfm.reconstruct_walk(database, traversal, camera, staging, options.sfm, log,
-                                                  options.progress)
-    report.counts.update(match_counts)
+    reconstruction, sfm_report = sfm.reconstruct_walk(database, traversal, camera, staging, options.sfm, log,
+                                                      options.progress)
+    sfm_report.counts.update(match_counts)
     seconds["mapping"] = time.perf_counter() - t0
 
     detection = run_detection(traversal, staging, options.detector, progress=options.progress)
@@ -156,13 +157,17 @@ def build(traversal_path: str | Path, out_dir: str | Path, options: BuildOptions
     seconds["write_outputs"] = time.perf_counter() - t0
     seconds["total"] = time.perf_counter() - started
 
-    manifest = make_manifest(traversal, camera, options, fingerprint, report, alignment, seconds,
+    manifest = make_manifest(traversal, camera, options, fingerprint, sfm_report, alignment, seconds,
                              registered_names)
     manifest["landmarks"] = landmark_summary.to_dict()
     manifest["map_file"] = {"path": "map.lmap", **{k: v for k, v in map_summary.to_dict().items() if k != "path"}}
     manifest["detection"] = {k: v for k, v in detection.to_dict().items() if k != "options"}
     manifest["detection"].update({k: Path(v).name for k, v in manifest["detection"].items()
                                   if k in ("detections", "tracks", "contact_sheet") and v})
+    manifest["outputs"]["report"] = "report.html"
+    t0 = time.perf_counter()
+    write_report(staging, manifest)
+    manifest["seconds"]["report"] = round(time.perf_counter() - t0, 3)
     write_text_atomic(staging / MANIFEST, json.dumps(manifest, indent=2) + "\n")
     publish(staging, out_dir)
     print_summary(out_dir, manifest)
@@ -172,6 +177,7 @@ def build(traversal_path: str | Path, out_dir: str | Path, options: BuildOptions
 def align_to_priors(reconstruction, priors: dict[str, np.ndarray], source: str) -> Alignment:
     """Sim3-align the model's camera centres onto the priors' (robust to a few bad priors)."""
     world_from_cam = sfm.world_from_cam_poses(reconstruction)
+    priors = by_frame_name(priors, world_from_cam)
     common = sorted(set(world_from_cam) & set(priors))
     if len(common) < 3:
         raise InputError(f"--align-to {source}: only {len(common)} of the {len(world_from_cam)} mapped frames "

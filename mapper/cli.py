@@ -70,14 +70,17 @@ def make_traversal_options(frame_range, every, max_frames):
 Examples:
   lmap build samples/hololens-000/images --calibration samples/hololens-000/K.txt -o out/demo
   lmap evaluate-map out/demo --gt samples/hololens-000/poses.txt
+  lmap info out/demo/map.lmap
+  lmap localize out/demo/map.lmap queries/ -o results.jsonl
   lmap COMMAND --help     (every command has its own examples)
 """)
 @click.version_option(__version__, prog_name="lmap")
 def main():
     """landmark-mapper: build a landmark map from one recorded walk, offline.
 
-    A walk (image folder, video or TUM-style list) is reconstructed with pycolmap into ONE point map;
-    the frames' poses, the points and a manifest of what happened are written to the output folder.
+    A walk (image folder, video or TUM-style list) is reconstructed with pycolmap into ONE point map,
+    the paper's live detector runs on every frame, its views are grouped into physical landmarks, and a
+    portable map file (map.lmap, SQLite) is written; robots localize against it with `lmap localize`.
     """
 
 
@@ -87,8 +90,9 @@ Examples:
   lmap build walk.mp4 --every 3 --camera "PINHOLE 640 480 535.4,539.2,320.6,248.1" -o out/walk
   lmap build frames/ --calibration cam.yaml --align-to odometry.txt --frames 0:500 -o out/site
 \b
-Writes OUT/sparse/ (COLMAP binary model), OUT/keyframes.txt (NAME + 16 numbers, row-major
-world_from_cam), OUT/points.ply, OUT/database.db, OUT/manifest.json and OUT/logs/.
+Writes OUT/map.lmap (the landmark map), OUT/report.html, OUT/map.glb, OUT/sparse/ (COLMAP
+binary model), OUT/keyframes.txt (NAME + 16 numbers, row-major world_from_cam), OUT/points.ply,
+OUT/database.db, OUT/detections.jsonl, landmark PNGs, OUT/manifest.json and OUT/logs/.
 Work happens in OUT.partial; OUT is replaced only when the build has finished.
 """)
 @click.argument("traversal", type=click.Path(exists=True))

@@ -11,7 +11,7 @@ Landmark-guided (default):
    query keypoint lies inside one of the detector's boxes (the same object found again by the same detector);
 4. the pose is estimated with pycolmap's LO-RANSAC PnP + refinement on the matches of the recognised landmarks;
 5. it is accepted only when the inliers are enough AND come from at least ``min_landmarks`` distinct
-   landmarks (or one compact landmark holding ``single_landmark_min_inliers``) that all lie in front
+   landmarks (or one holding ``single_landmark_min_inliers``, seen from where the map saw it) that all lie in front
    of the camera and inside the image: a consistent view of landmarks, not a patch of repeated texture. Otherwise the query is "not localized", with the reason; a
    pose is never guessed.
 
@@ -30,7 +30,7 @@ import numpy as np
 
 from landmarks.detector import LandmarkDetector
 from landmarks.options import DetectorOptions
-from landmarks.types import KIND_PLANAR, Keyframe, LandmarkMap, MapCamera
+from landmarks.types import Keyframe, LandmarkMap, MapCamera
 from mapper import sfm
 from mapper.errors import InputError
 
@@ -47,9 +47,11 @@ class LocalizeOptions:
     min_inliers: int = 20  # PnP inliers needed to accept a pose
     min_inlier_ratio: float = 0.4  # inliers / matches used needed to accept a pose
     min_landmarks: int = 2  # distinct landmarks the inliers must come from (landmark map only; 0 turns it off) ...
-    single_landmark_min_inliers: int = 30  # ... unless one COMPACT landmark alone holds this many inliers: a lone
-    # planar one is refused, since PnP on one plane seen from afar has a mirrored solution (hololens-000: the
-    # one gross error of the "return" protocol, 1.6 m off with 36 inliers on the poster)
+    single_landmark_min_inliers: int = 30  # ... unless one landmark alone holds this many inliers AND the query
+    # sees it from no farther than lone_landmark_max_range x the farthest keyframe that saw it: PnP on one
+    # landmark seen from afar can take a mirrored solution (hololens-000 "return": 1.6 m off, 36 inliers on
+    # the poster from 3.5 m where the map saw it from at most 2.4 m)
+    lone_landmark_max_range: float = 1.25
     min_inliers_per_landmark: int = 5  # inliers that make a landmark "seen" in the query
     min_votes: int = 2  # matches a landmark needs to be a recognition candidate (stray single matches are dropped)
     max_candidate_landmarks: int = 30  # landmarks (by votes) whose matches go into the PnP
@@ -85,14 +87,15 @@ class Localizer:
     def __init__(self, *, point_xyz: np.ndarray, descriptors: np.ndarray, descriptor_point: np.ndarray,
                  point_landmark: np.ndarray | None, keyframes: list[Keyframe], camera: MapCamera,
                  options: LocalizeOptions | None = None, detector_options: DetectorOptions | None = None,
-                 kind: str = "landmarks", landmark_kind: dict[int, str] | None = None) -> None:
+                 kind: str = "landmarks", landmark_range: dict[int, tuple[np.ndarray, float]] | None = None
+                 ) -> None:
         self.options = options or LocalizeOptions()
         self.kind = kind
         self.camera = camera
         self.point_xyz = np.asarray(point_xyz, dtype=np.float64)
         self.descriptor_point = np.asarray(descriptor_point, dtype=np.int64)
         self.point_landmark = point_landmark  # (N,) landmark id per point, or None (full baseline)
-        self.landmark_kind = landmark_kind or {}  # landmark id -> KIND_PLANAR / KIND_COMPACT
+        self.landmark_range = landmark_range or {}  # landmark id -> (centre, farthest distance the map saw it from)
         self.keyframes = keyframes
         self._keyframe_centres = np.array([k.world_from_cam[:3, 3] for k in keyframes]).reshape(-1, 3)
         self._keyframe_axes = np.array([k.world_from_cam[:3, 2] for k in keyframes]).reshape(-1, 3)
@@ -129,7 +132,7 @@ class Localizer:
         point_landmark = np.array([p.landmark_id for p in landmark_map.points], dtype=np.int64)
         return cls(point_xyz=xyz, descriptors=descriptors, descriptor_point=owners, point_landmark=point_landmark,
                    keyframes=landmark_map.keyframes, camera=camera or landmark_map.cameras[0], options=options,
-                   kind="landmarks", landmark_kind={lm.landmark_id: lm.kind for lm in landmark_map.landmarks})
+                   kind="landmarks", landmark_range=landmark_ranges(landmark_map))
 
     @classmethod
     def from_map(cls, map_path: str | Path, options: LocalizeOptions | None = None,
@@ -222,12 +225,12 @@ class Localizer:
             inlier_landmarks = self.point_landmark[point_idx_a[pose.inliers]]
             ids, counts = np.unique(inlier_landmarks, return_counts=True)
             seen = [int(i) for i, c in zip(ids, counts) if c >= o.min_inliers_per_landmark]
-            lone_compact = (len(seen) == 1 and self.landmark_kind.get(seen[0]) != KIND_PLANAR
-                            and inliers >= o.single_landmark_min_inliers)
-            if len(seen) < o.min_landmarks and not lone_compact:
+            lone_trusted = (len(seen) == 1 and inliers >= o.single_landmark_min_inliers
+                            and self._within_seen_range(seen[0], world_from_cam))
+            if len(seen) < o.min_landmarks and not lone_trusted:
                 return self._fail(name, f"inliers on {len(seen)} landmark(s) with >= {o.min_inliers_per_landmark} "
-                                        f"inliers; {o.min_landmarks} needed for a consistent view (or one compact "
-                                        f"landmark with >= {o.single_landmark_min_inliers})",
+                                        f"inliers; {o.min_landmarks} needed for a consistent view (or one with "
+                                        f">= {o.single_landmark_min_inliers} seen from where the map saw it)",
                                   inliers=inliers, matches=matches, landmarks=seen)
             problem = self._landmarks_inconsistent(seen, pose.cam_from_world)
             if problem:
@@ -252,6 +255,14 @@ class Localizer:
         candidates = [ids[i] for i in order[:o.max_candidate_landmarks] if counts[i] >= o.min_votes]
         return np.isin(match_landmark, candidates), candidates
 
+    def _within_seen_range(self, landmark_id: int, world_from_cam: np.ndarray) -> bool:
+        """The query is no farther from the landmark than lone_landmark_max_range x the map's farthest view."""
+        seen_from = self.landmark_range.get(landmark_id)
+        if seen_from is None:
+            return False
+        centre, farthest = seen_from
+        return float(np.linalg.norm(world_from_cam[:3, 3] - centre)) <= self.options.lone_landmark_max_range * farthest
+
     def _landmarks_inconsistent(self, landmark_ids: list[int], cam_from_world: np.ndarray) -> str | None:
         """Every seen landmark must lie in front of the camera (its points' median depth > 0).
 
@@ -275,6 +286,15 @@ class Localizer:
         distances = np.linalg.norm(self._keyframe_centres - world_from_cam[:3, 3], axis=1)
         distances[~facing] = np.inf
         return self.keyframes[int(np.argmin(distances))].name
+
+
+def landmark_ranges(landmark_map: LandmarkMap) -> dict[int, tuple[np.ndarray, float]]:
+    """landmark id -> (its centre, the farthest distance a keyframe saw it from), from the map's views."""
+    centres = {lm.landmark_id: lm.center for lm in landmark_map.landmarks}
+    farthest: dict[int, float] = {}
+    for view in landmark_map.views:
+        farthest[view.landmark_id] = max(farthest.get(view.landmark_id, 0.0), float(view.distance))
+    return {lid: (centres[lid], d) for lid, d in farthest.items() if lid in centres}
 
 
 # -------------------------------------------------------------------------------------------- many queries

@@ -51,6 +51,22 @@ def format_pose_lines(poses: dict[str, np.ndarray], names: list[str] | None = No
     return "".join(name + " " + " ".join(f"{v:.9g}" for v in poses[name].reshape(-1)) + "\n" for name in names)
 
 
+def by_frame_name(poses: dict[str, np.ndarray], names) -> dict[str, np.ndarray]:
+    """``poses`` re-keyed by ``names``: exact names first, else by file name alone (a TUM-style list names
+    frames ``rgb/0001.png`` while a pose file may say ``0001.png``), when that is unambiguous."""
+    names = list(names)
+    exact = {n: poses[n] for n in names if n in poses}
+    if len(exact) == len(names):
+        return exact
+    by_base = {}
+    for key, pose in poses.items():
+        by_base.setdefault(Path(key).name, []).append(pose)
+    for name in names:
+        if name not in exact and len(by_base.get(Path(name).name, [])) == 1:
+            exact[name] = by_base[Path(name).name][0]
+    return exact
+
+
 @dataclass
 class Similarity:
     """``target = scale * rotation @ source + translation``."""
@@ -129,6 +145,7 @@ class TrajectoryError:
 
 
 def trajectory_error(estimated: dict[str, np.ndarray], reference: dict[str, np.ndarray]) -> TrajectoryError:
+    reference = by_frame_name(reference, estimated)
     names = sorted(set(estimated) & set(reference))
     if len(names) < 3:
         raise InputError(f"only {len(names)} frames are in both the map and the ground truth; "

@@ -1,0 +1,115 @@
+"""Localization against a map built from the sample, with the frames it must find held out; bad inputs."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sqlite3
+
+import cv2
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from mapper.cli import main
+from mapper.localize import Localizer
+from mapper.poses import read_pose_file
+
+HELD_OUT = [f"{n:05d}.jpg" for n in range(5, 43, 5)]  # every 5th frame of the sample's first 40
+
+
+def run(*args):
+    return CliRunner().invoke(main, [str(a) for a in args])
+
+
+@pytest.fixture(scope="module")
+def sample_map(tmp_path_factory, sample_dir):
+    """A map of frames 3-42 of the sample without the multiples of 5 (a TUM-style list selects them)."""
+    root = tmp_path_factory.mktemp("localize")
+    names = [f"{n:05d}.jpg" for n in range(3, 43) if n % 5]
+    (root / "map_frames.txt").write_text("".join(f"{i} images/{name}\n" for i, name in enumerate(names)))
+    shutil.copytree(sample_dir / "images", root / "images")
+    result = run("build", root / "map_frames.txt", "--calibration", sample_dir / "K.txt", "--align-to",
+                 sample_dir / "poses.txt", "-o", root / "out", "--quiet")
+    assert result.exit_code == 0, result.output
+    return root
+
+
+def test_held_out_frames_are_localized_accurately(sample_map, sample_dir):
+    queries = [sample_dir / "images" / name for name in HELD_OUT]
+    results_path = sample_map / "results.jsonl"
+    result = run("localize", sample_map / "out" / "map.lmap", *queries, "-o", results_path, "--quiet")
+    assert result.exit_code == 0, result.output
+    records = [json.loads(line) for line in results_path.read_text().splitlines()]
+    assert [r["image"] for r in records] == HELD_OUT
+    truth = read_pose_file(sample_dir / "poses.txt")
+    localized = [r for r in records if r["localized"]]
+    assert len(localized) >= 6, [r["reason"] for r in records]
+    for r in localized:
+        world_from_cam = np.array(r["world_from_cam"]).reshape(4, 4)
+        assert np.linalg.norm(world_from_cam[:3, 3] - truth[r["image"]][:3, 3]) < 0.25, r
+        assert r["landmarks"] and r["nearest_keyframe"] and r["inliers"] >= 20 and r["reason"] is None
+    for r in records:
+        if not r["localized"]:
+            assert r["world_from_cam"] is None and r["reason"]  # a failure says why, never a guessed pose
+    evaluation = run("evaluate", results_path, "--gt", sample_dir / "poses.txt", "--json")
+    assert evaluation.exit_code == 0, evaluation.output
+    figures = json.loads(evaluation.output)
+    assert figures["queries"] == len(HELD_OUT) and figures["gross_errors"] == 0
+    assert set(figures["recall"]) == {"0.05m/5deg", "0.1m/5deg", "0.25m/5deg", "0.5m/10deg"}
+    assert figures["recall"]["0.25m/5deg"] == pytest.approx(len(localized) / len(HELD_OUT))
+
+
+def test_full_point_map_baseline_has_the_same_output(sample_map, sample_dir):
+    results_path = sample_map / "results-full.jsonl"
+    result = run("localize", sample_map / "out" / "map.lmap", sample_dir / "images" / HELD_OUT[2],
+                 "-o", results_path, "--against", "full", "--quiet")
+    assert result.exit_code == 0, result.output
+    record = json.loads(results_path.read_text())
+    assert record["localized"] and record["landmarks"] == [] and len(record["world_from_cam"]) == 16
+
+
+def test_bad_queries_fail_alone_with_their_reason(sample_map, sample_dir, tmp_path):
+    good = sample_dir / "images" / HELD_OUT[1]
+    image = cv2.imread(str(good))
+    cv2.imwrite(str(tmp_path / "small.png"), cv2.resize(image, (270, 180)))
+    cv2.imwrite(str(tmp_path / "black.png"), np.zeros_like(image))
+    (tmp_path / "broken.jpg").write_bytes(b"not an image")
+    results_path = tmp_path / "results.jsonl"
+    result = run("localize", sample_map / "out" / "map.lmap", tmp_path / "small.png", tmp_path / "black.png",
+                 tmp_path / "broken.jpg", good, "-o", results_path, "--quiet")
+    assert result.exit_code == 0, result.output
+    records = {r["image"]: r for r in map(json.loads, results_path.read_text().splitlines())}
+    assert "270x180 but the camera is 540x360" in records["small.png"]["reason"]
+    assert "blank image" in records["black.png"]["reason"]
+    assert "cannot read" in records["broken.jpg"]["reason"]
+    assert not any(records[n]["localized"] for n in ("small.png", "black.png", "broken.jpg"))
+    assert records[good.name]["localized"]  # the other queries are still processed
+
+
+def test_missing_or_wrong_version_map(sample_map, sample_dir, tmp_path):
+    query = sample_dir / "images" / HELD_OUT[0]
+    missing = run("localize", tmp_path / "nope.lmap", query, "-o", tmp_path / "r.jsonl")
+    assert missing.exit_code == 2  # click: the path does not exist
+    future = tmp_path / "future.lmap"
+    shutil.copy(sample_map / "out" / "map.lmap", future)
+    with sqlite3.connect(future) as db:
+        db.execute("UPDATE meta SET value = '2.0' WHERE key = 'schema_version'")
+        db.execute("PRAGMA user_version = 2000")
+    result = run("localize", future, query, "-o", tmp_path / "r.jsonl")
+    assert result.exit_code == 1 and result.output.startswith("error: ") and "2.0" in result.output
+    assert "Traceback" not in result.output and not (tmp_path / "r.jsonl").exists()
+    truncated = tmp_path / "truncated.lmap"
+    truncated.write_bytes((sample_map / "out" / "map.lmap").read_bytes()[:5000])
+    result = run("localize", truncated, query, "-o", tmp_path / "r.jsonl")
+    assert result.exit_code == 1 and result.output.startswith("error: ")
+
+
+def test_python_api(sample_map, sample_dir):
+    localizer = Localizer.from_map(sample_map / "out" / "map.lmap")
+    image = cv2.imread(str(sample_dir / "images" / HELD_OUT[3]), cv2.IMREAD_GRAYSCALE)
+    result = localizer.localize(image, name=HELD_OUT[3])
+    assert result.localized and result.world_from_cam.shape == (4, 4) and result.time_ms > 0
+    noise = np.random.default_rng(0).integers(0, 256, image.shape, dtype=np.uint8)  # textured, but no place
+    lost = localizer.localize(noise, name="noise")
+    assert not lost.localized and lost.world_from_cam is None and lost.reason
