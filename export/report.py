@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from export.errors import MapFileError
+from export.figures import figure_png, new_figure
 from export.files import write_text_atomic
 from export.topomap import MapSummary, open_map
 from landmarks.grouping import walk_down
@@ -200,21 +201,6 @@ def load_build(folder: Path, manifest: dict | None = None) -> BuildFolder:
 
 
 # ----------------------------------------------------------------------------------------------- figures
-
-def new_figure(width_in: float, height_in: float):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg  # Agg only: no display, no global backend
-    from matplotlib.figure import Figure
-
-    figure = Figure(figsize=(width_in, height_in), dpi=100)
-    FigureCanvasAgg(figure)
-    return figure
-
-
-def figure_png(figure) -> bytes:
-    buffer = io.BytesIO()
-    figure.savefig(buffer, format="png")
-    return buffer.getvalue()
-
 
 def ground_plane(world_from_cam: np.ndarray) -> np.ndarray:
     """(3, 2) axes of the floor plane seen from above: the walk's main direction, then "up x main" so that

@@ -30,7 +30,7 @@ from mapper.detect import read_detections, run_detection
 from mapper.landmark_step import build_landmarks
 from mapper.errors import InputError
 from export.files import write_text_atomic
-from mapper.poses import by_frame_name, format_pose_lines, read_pose_file, robust_umeyama
+from mapper.poses import common_centres, format_pose_lines, read_pose_file, robust_umeyama
 from mapper.traversal import Traversal, TraversalOptions, open_traversal
 
 MANIFEST = "manifest.json"
@@ -177,13 +177,10 @@ def build(traversal_path: str | Path, out_dir: str | Path, options: BuildOptions
 def align_to_priors(reconstruction, priors: dict[str, np.ndarray], source: str) -> Alignment:
     """Sim3-align the model's camera centres onto the priors' (robust to a few bad priors)."""
     world_from_cam = sfm.world_from_cam_poses(reconstruction)
-    priors = by_frame_name(priors, world_from_cam)
-    common = sorted(set(world_from_cam) & set(priors))
+    common, src, tgt = common_centres(world_from_cam, priors)
     if len(common) < 3:
         raise InputError(f"--align-to {source}: only {len(common)} of the {len(world_from_cam)} mapped frames "
                          "have a pose there; the pose file must name the frames (e.g. 00003.jpg)")
-    src = np.array([world_from_cam[n][:3, 3] for n in common])
-    tgt = np.array([priors[n][:3, 3] for n in common])
     if np.linalg.matrix_rank(tgt - tgt.mean(0), tol=1e-6) < 2:
         raise InputError(f"--align-to {source}: the prior camera centres lie on a line or a point; "
                          "a similarity needs a trajectory that spans at least a plane")

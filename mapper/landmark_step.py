@@ -27,6 +27,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from export.figures import figure_png, new_figure
 from export.files import write_bytes_atomic, write_text_atomic
 from landmarks.describe import (camera_centre, colour_name, covisibility_edges, landmark_view, max_baseline,
                                 oriented_box, route_edges)
@@ -312,21 +313,6 @@ def summarize(landmark_map: LandmarkMap, point_map: PointMap, point_filter: Poin
 
 # ----------------------------------------------------------------------------------------- figures
 
-def _figure(width_in: float, height_in: float):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg  # Agg only: no display, no global backend
-    from matplotlib.figure import Figure
-    figure = Figure(figsize=(width_in, height_in), dpi=100)
-    FigureCanvasAgg(figure)
-    return figure
-
-
-def _figure_png(figure) -> bytes:
-    import io
-    buffer = io.BytesIO()
-    figure.savefig(buffer, format="png")
-    return buffer.getvalue()
-
-
 def gallery_png(landmark_map: LandmarkMap) -> bytes:
     """One row per landmark: its representative patches left to right (largest group first), like Fig. 7."""
     patches_of: dict[int, list[Patch]] = {}
@@ -344,12 +330,12 @@ def gallery_png(landmark_map: LandmarkMap) -> bytes:
         rows.append(np.hstack(tiles) if tiles else np.full((GALLERY_PATCH_HEIGHT, 4, 3), 255, np.uint8))
         labels.append(f"#{lm.landmark_id} {lm.kind}, {lm.colour_name}, {lm.size:.2f} {unit}, {lm.num_views} views")
     if not rows:
-        figure = _figure(6, 1)
+        figure = new_figure(6, 1)
         figure.text(0.5, 0.5, "no landmarks", ha="center", va="center")
-        return _figure_png(figure)
+        return figure_png(figure)
     width = max(r.shape[1] for r in rows)
     row_height_in = (GALLERY_PATCH_HEIGHT + 18) / 100
-    figure = _figure(max(6.0, width / 100 + 0.2), row_height_in * len(rows) + 0.4)
+    figure = new_figure(max(6.0, width / 100 + 0.2), row_height_in * len(rows) + 0.4)
     for i, (row, label) in enumerate(zip(rows, labels)):
         bottom = 1 - (i + 1) * row_height_in / (row_height_in * len(rows) + 0.4)
         axis = figure.add_axes((0.01, bottom, row.shape[1] / 100 / figure.get_figwidth(),
@@ -358,7 +344,7 @@ def gallery_png(landmark_map: LandmarkMap) -> bytes:
         axis.set_axis_off()
         figure.text(0.01, bottom + GALLERY_PATCH_HEIGHT / 100 / figure.get_figheight() + 0.002, label, fontsize=8,
                     va="bottom")
-    return _figure_png(figure)
+    return figure_png(figure)
 
 
 def ground_axes(world_from_cam: np.ndarray) -> np.ndarray:
@@ -384,7 +370,7 @@ def topdown_png(landmark_map: LandmarkMap, point_map: PointMap, keep: np.ndarray
     def flat(xyz: np.ndarray) -> np.ndarray:
         return (np.asarray(xyz).reshape(-1, 3) - origin) @ plane
 
-    figure = _figure(10, 10)
+    figure = new_figure(10, 10)
     axis = figure.add_subplot(1, 1, 1)
     background = flat(point_map.xyz[keep])
     axis.scatter(background[:, 0], background[:, 1], s=0.2, c="0.82", linewidths=0, rasterized=True)
@@ -415,7 +401,7 @@ def topdown_png(landmark_map: LandmarkMap, point_map: PointMap, keep: np.ndarray
     axis.set_ylabel(f"second principal axis of the walk ({unit})")
     axis.set_title(f"{len(landmark_map.landmarks)} landmarks over the walk, seen from above")
     figure.tight_layout()
-    return _figure_png(figure)
+    return figure_png(figure)
 
 
 def _hull_order(xy: np.ndarray) -> np.ndarray:

@@ -144,14 +144,20 @@ class TrajectoryError:
     per_frame: dict[str, float]
 
 
-def trajectory_error(estimated: dict[str, np.ndarray], reference: dict[str, np.ndarray]) -> TrajectoryError:
+def common_centres(estimated: dict[str, np.ndarray], reference: dict[str, np.ndarray]
+                   ) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """The frames in both (by name, else by file name) and their camera centres in each, (n, 3) arrays."""
     reference = by_frame_name(reference, estimated)
     names = sorted(set(estimated) & set(reference))
+    return (names, np.array([estimated[n][:3, 3] for n in names]).reshape(-1, 3),
+            np.array([reference[n][:3, 3] for n in names]).reshape(-1, 3))
+
+
+def trajectory_error(estimated: dict[str, np.ndarray], reference: dict[str, np.ndarray]) -> TrajectoryError:
+    names, source, target = common_centres(estimated, reference)
     if len(names) < 3:
         raise InputError(f"only {len(names)} frames are in both the map and the ground truth; "
                          "check that the pose file names the same frames (e.g. 00003.jpg)")
-    source = np.array([estimated[n][:3, 3] for n in names])
-    target = np.array([reference[n][:3, 3] for n in names])
     sim = umeyama(source, target)
     errors = np.linalg.norm(sim.apply(source) - target, axis=1)
     return TrajectoryError(rmse=float(np.sqrt(np.mean(errors ** 2))), median=float(np.median(errors)),
