@@ -32,7 +32,8 @@ def sample_build(tmp_path_factory, sample_dir):
     return out
 
 
-@pytest.mark.parametrize("command", [[], ["build"], ["detect"], ["evaluate-map"]])
+@pytest.mark.parametrize("command", [[], ["build"], ["detect"], ["evaluate-map"], ["info"], ["validate"], ["export"],
+                                     ["localize"], ["evaluate"], ["report"]])
 def test_every_help_shows_an_example(command):
     result = run(*command, "--help")
     assert result.exit_code == 0 and "Examples:" in result.output and "lmap " in result.output
