@@ -123,8 +123,9 @@ def build(traversal_path: str | Path, out_dir: str | Path, options: BuildOptions
     sfm_report.counts.update(match_counts)
     seconds["mapping"] = time.perf_counter() - t0
 
+    t0 = time.perf_counter()
     detection = run_detection(traversal, staging, options.detector, progress=options.progress)
-    seconds["detect_landmarks"] = detection.detector_seconds
+    seconds["detect_landmarks"] = time.perf_counter() - t0  # wall time with decoding; detector alone: manifest "detection"
 
     alignment = None
     if priors is not None:
