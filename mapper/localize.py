@@ -149,13 +149,10 @@ class Localizer:
         if not (build_dir / "sparse").is_dir() or not (build_dir / "database.db").is_file():
             raise InputError(f"--against full needs the build folder's sparse/ and database.db beside the map; "
                              f"{build_dir} has not both")
-        xyz, descriptors, owners = sfm.full_point_index(build_dir / "sparse", build_dir / "database.db")
-        model = sfm.read_model(build_dir / "sparse")
-        names = [im.name for im in model.images.values()]
-        point_map = sfm.point_map(model, build_dir / "database.db", sorted(names))
-        options = options or LocalizeOptions()
-        return cls(point_xyz=xyz, descriptors=descriptors, descriptor_point=owners, point_landmark=None,
-                   keyframes=point_map.keyframes, camera=camera or point_map.camera, options=options, kind="full")
+        index = sfm.full_point_index(build_dir / "sparse", build_dir / "database.db")
+        return cls(point_xyz=index.xyz, descriptors=index.descriptors, descriptor_point=index.descriptor_point,
+                   point_landmark=None, keyframes=index.keyframes, camera=camera or index.camera, options=options,
+                   kind="full")
 
     # ---------------------------------------------------------------------------------------- localize
 

@@ -650,11 +650,19 @@ def world_from_cam_poses(reconstruction: pycolmap.Reconstruction) -> dict[str, n
     return poses
 
 
-def points_xyz_rgb(reconstruction: pycolmap.Reconstruction) -> tuple[np.ndarray, np.ndarray]:
-    ids = sorted(reconstruction.point3D_ids())
-    xyz = np.array([reconstruction.points3D[i].xyz for i in ids]).reshape(-1, 3)
-    rgb = np.array([reconstruction.points3D[i].color for i in ids], dtype=np.uint8).reshape(-1, 3)
-    return xyz, rgb
+def _registered_keyframes(reconstruction: pycolmap.Reconstruction, names: list[str],
+                          timestamps: dict[str, float | None] | None = None
+                          ) -> tuple[list, list[Keyframe], MapCamera]:
+    """The registered images in recording order (``names``), as Keyframes, and the model's camera."""
+    order = {name: i for i, name in enumerate(names)}
+    images = sorted((im for im in reconstruction.images.values() if im.has_pose), key=lambda im: order[im.name])
+    camera = next(iter(reconstruction.cameras.values()))
+    map_camera = MapCamera(camera_id=int(camera.camera_id), model=camera.model.name, width=int(camera.width),
+                           height=int(camera.height), params=np.asarray(camera.params, dtype=np.float64))
+    keyframes = [Keyframe(keyframe_id=k, name=im.name, index=order[im.name], camera_id=int(im.camera_id),
+                          world_from_cam=np.vstack([im.cam_from_world().inverse().matrix(), [0, 0, 0, 1]]),
+                          timestamp=(timestamps or {}).get(im.name)) for k, im in enumerate(images)]
+    return images, keyframes, map_camera
 
 
 def point_map(reconstruction: pycolmap.Reconstruction, database_path: Path, names: list[str],
@@ -666,14 +674,7 @@ def point_map(reconstruction: pycolmap.Reconstruction, database_path: Path, name
     ``extra_descriptors_per_point`` more are taken evenly along the track (other viewpoints): what
     localization later matches query features against.
     """
-    order = {name: i for i, name in enumerate(names)}
-    images = sorted((im for im in reconstruction.images.values() if im.has_pose), key=lambda im: order[im.name])
-    camera = next(iter(reconstruction.cameras.values()))
-    map_camera = MapCamera(camera_id=int(camera.camera_id), model=camera.model.name, width=int(camera.width),
-                           height=int(camera.height), params=np.asarray(camera.params, dtype=np.float64))
-    keyframes = [Keyframe(keyframe_id=k, name=im.name, index=order[im.name], camera_id=int(im.camera_id),
-                          world_from_cam=np.vstack([im.cam_from_world().inverse().matrix(), [0, 0, 0, 1]]),
-                          timestamp=(timestamps or {}).get(im.name)) for k, im in enumerate(images)]
+    images, keyframes, map_camera = _registered_keyframes(reconstruction, names, timestamps)
     point_ids = np.array(sorted(reconstruction.point3D_ids()), dtype=np.int64)
     index_of = {int(pid): i for i, pid in enumerate(point_ids)}
     obs_frame, obs_point, obs_xy, obs_keypoint = [], [], [], []
@@ -778,11 +779,19 @@ def estimate_absolute_pose(points2D: np.ndarray, points3D: np.ndarray, camera: M
                         inliers=np.asarray(result["inlier_mask"], dtype=bool))
 
 
-def full_point_index(sparse_dir: Path, database_path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Every point of a model with EVERY descriptor of its track: the plain point-map baseline.
+@dataclass
+class FullPointIndex:
+    """Every point of a model with EVERY descriptor of its track: the plain point-map baseline."""
 
-    Returns (xyz (N, 3) per point, descriptors (M, 128) uint8, descriptor_point (M,) index into xyz).
-    """
+    xyz: np.ndarray  # (N, 3) per point
+    descriptors: np.ndarray  # (M, 128) uint8
+    descriptor_point: np.ndarray  # (M,) index into xyz
+    keyframes: list[Keyframe]  # registered frames, in name order
+    camera: MapCamera
+
+
+def full_point_index(sparse_dir: Path, database_path: Path) -> FullPointIndex:
+    """The baseline's index, read from a build's ``sparse/`` and ``database.db`` (the model is read once)."""
     reconstruction = read_model(sparse_dir)
     point_ids = sorted(reconstruction.point3D_ids())
     index_of = {pid: i for i, pid in enumerate(point_ids)}
@@ -800,7 +809,10 @@ def full_point_index(sparse_dir: Path, database_path: Path) -> tuple[np.ndarray,
                     owners.append(index_of[point2D.point3D_id])
     finally:
         db.close()
-    return xyz, np.asarray(descriptors, dtype=np.uint8).reshape(-1, 128), np.asarray(owners, dtype=np.int64)
+    names = sorted(image.name for image in reconstruction.images.values())
+    _, keyframes, camera = _registered_keyframes(reconstruction, names)
+    return FullPointIndex(xyz=xyz, descriptors=np.asarray(descriptors, dtype=np.uint8).reshape(-1, 128),
+                          descriptor_point=np.asarray(owners, dtype=np.int64), keyframes=keyframes, camera=camera)
 
 
 def apply_sim3(reconstruction: pycolmap.Reconstruction, new_from_old: np.ndarray) -> None:
