@@ -82,7 +82,7 @@ def pass_figures(landmark_map: LandmarkMap, point_map: PointMap) -> dict:
     index_of = {int(pid): i for i, pid in enumerate(point_map.point_ids)}
     obs_number = np.array([frame_number(kf.name) for kf in point_map.keyframes])[point_map.obs_frame]
     both_views, both_observed, only_out, only_back = [], [], [], []
-    for lm in landmark_map.landmarks:
+    for lm in landmark_map.objects:
         numbers = [number_of[k] for k in lm.keyframe_ids]
         out = any(in_range(n, PASS_OUT) for n in numbers)
         back = any(in_range(n, PASS_BACK) for n in numbers)

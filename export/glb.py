@@ -30,7 +30,7 @@ FRUSTUM_DEPTH_FRACTION = 0.03  # frustum depth as a fraction of the scene's diag
 
 def _scene_diagonal(landmark_map: LandmarkMap) -> float:
     centres = [k.world_from_cam[:3, 3] for k in landmark_map.keyframes]
-    centres += [np.asarray(lm.center) for lm in landmark_map.landmarks]
+    centres += [np.asarray(lm.center) for lm in landmark_map.objects]
     if len(centres) < 2:
         return 1.0
     centres = np.asarray(centres, dtype=np.float64)
@@ -71,7 +71,7 @@ def _frustum_segments(landmark_map: LandmarkMap, depth: float) -> np.ndarray:
 
 def map_scene(landmark_map: LandmarkMap) -> trimesh.Scene:
     scene = trimesh.Scene()
-    for landmark in landmark_map.landmarks:
+    for landmark in landmark_map.objects:  # the ground's box would be the whole floor: its points show it
         name = f"landmark_{landmark.landmark_id}"
         colour = KIND_COLOURS.get(landmark.kind, OTHER_KIND_COLOUR)
         scene.add_geometry(landmark_box(landmark, colour), node_name=name, geom_name=name)

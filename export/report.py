@@ -294,13 +294,18 @@ def draw_trajectory(axis, positions: list[int], path: np.ndarray) -> None:
 
 
 def draw_landmarks(axis, landmark_map: LandmarkMap, to_plane) -> list[np.ndarray]:
-    """Draws every landmark; returns their outlines (for the axis limits)."""
+    """Draws every landmark and the ground's points; returns the landmarks' outlines (for the axis limits)."""
     xyz_of = {p.point_id: p.xyz for p in landmark_map.points}
     outlines = []
     for kind in (KIND_PLANAR, KIND_COMPACT):
-        count = sum(lm.kind == kind for lm in landmark_map.landmarks)
+        count = sum(lm.kind == kind for lm in landmark_map.objects)
         axis.plot([], [], "s", color=KIND_COLOURS[kind], label=f"{kind} landmark ({count})")
-    for lm in landmark_map.landmarks:
+    ground = landmark_map.ground
+    if ground is not None:  # its points only: its box is the whole floor
+        floor = to_plane(np.array([xyz_of[i] for i in ground.point_ids if i in xyz_of]))
+        axis.scatter(floor[:, 0], floor[:, 1], s=1, color="tan", linewidths=0, alpha=0.6,
+                     label=f"ground points kept for localization ({len(floor)})")
+    for lm in landmark_map.objects:
         colour = KIND_COLOURS.get(lm.kind, "tab:grey")
         points = to_plane(np.array([xyz_of[i] for i in lm.point_ids if i in xyz_of]))
         axis.scatter(points[:, 0], points[:, 1], s=2, color=colour, linewidths=0, alpha=0.5)
@@ -492,8 +497,8 @@ def glance_html(build: BuildFolder) -> str:
     sfm = m.get("sfm") or {}
     items = [("registered frames", f"{len(build.registered & set(build.frame_names))}/{len(build.frame_names)}")]
     if build.landmark_map is not None:
-        planar = sum(lm.kind == KIND_PLANAR for lm in build.landmark_map.landmarks)
-        items.append(("landmarks", f"{len(build.landmark_map.landmarks)} ({planar} planar)"))
+        planar = sum(lm.kind == KIND_PLANAR for lm in build.landmark_map.objects)
+        items.append(("landmarks", f"{len(build.landmark_map.objects)} ({planar} planar)"))
     if build.map_summary is not None:
         items.append(("map file", format_bytes(build.map_summary.bytes)))
     if isinstance(sfm.get("mean_reprojection_error_px"), (int, float)):
@@ -514,11 +519,11 @@ def topdown_section(build: BuildFolder) -> str:
     gaps = len(recording_runs([i for i, n in enumerate(build.frame_names) if n in build.world_from_cam])) - 1
     caption = (f"{len(build.world_from_cam)} registered frames"
                + (f", {gaps} unregistered gap(s) dashed" if gaps else ", no gaps")
-               + (f", {len(build.landmark_map.landmarks)} landmarks (red planar with its normal, blue compact)"
+               + (f", {len(build.landmark_map.objects)} landmarks (red planar with its normal, blue compact)"
                   if build.landmark_map is not None else ", no landmark map in this build")
                + "; grey: SfM points. Seen from above the walk's floor plane.")
     body = figure_html(topdown_png(build), "trajectory and landmarks from above", caption)
-    if build.landmark_map is not None and not build.landmark_map.landmarks:
+    if build.landmark_map is not None and not build.landmark_map.objects:
         body += note_html("The landmark map holds no landmarks: see the landmark figures below for why.")
     return section_html("map", "The map from above", body)
 
@@ -531,9 +536,9 @@ def gallery_section(build: BuildFolder) -> str:
     summary = build.manifest.get("landmarks") or {}
     counts = table_html(["boxes", "views labelled", "views kept", "landmarks", "points kept", "patches kept"],
                         [[summary.get("boxes", "?"), summary.get("views", "?"), summary.get("landmark_views", "?"),
-                          len(landmark_map.landmarks), len(landmark_map.points),
+                          len(landmark_map.objects), len(landmark_map.points),
                           f"{len(landmark_map.patches)} of {summary.get('patches_in', '?')}"]])
-    if not landmark_map.landmarks:
+    if not landmark_map.objects:
         return section_html("gallery", title, counts + note_html(
             "No landmarks: no detector box had enough labelled SfM points in one spatial cluster."))
     names = {kf.keyframe_id: kf.name for kf in landmark_map.keyframes}
@@ -542,7 +547,7 @@ def gallery_section(build: BuildFolder) -> str:
         patches_of.setdefault(patch.landmark_id, []).append(patch)
     unit = "m" if landmark_map.units == "metres" else "units"
     rows = [landmark_row_html(lm, sorted(patches_of.get(lm.landmark_id, []), key=lambda p: -p.num_merged), names,
-                              unit) for lm in landmark_map.landmarks]
+                              unit) for lm in landmark_map.objects]
     intro = ("<p>One row per landmark: its representative patches (paper §3.2: views merged by HSV histogram and "
              "NCC; each patch stands for the views it merged), largest group first.</p>")
     return section_html("gallery", title, counts + intro + "".join(rows))

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 FORMAT_NAME = "landmark-map"
 SCHEMA_MAJOR = 1
-SCHEMA_MINOR = 1
+SCHEMA_MINOR = 2
 SCHEMA_VERSION = f"{SCHEMA_MAJOR}.{SCHEMA_MINOR}"
 MAP_SUFFIX = ".lmap"
 

@@ -79,6 +79,17 @@ class LandmarkOptions:
     # alone. hololens-000, map of the frames not multiples of 5: 0 -> 4 spacings raised localization from 52
     # to 59 of 60 queries. 0 = the labelled points only.
     match_point_radius: float = 4.0
+    # More SIFT descriptors per stored point, taken evenly along its track (other viewpoints), at 159 bytes each.
+    # hololens-000 once the ground is stored: 0 -> 3 changed nothing beyond run-to-run noise (mod5 58 -> 58 of 60,
+    # return 14 -> 15 of 47) and tripled the map, so none by default.
+    extra_descriptors: int = 0
+    # The floor's points (removed from the clustering above) are stored as one landmark of kind "ground": seen
+    # from every direction, the floor is what a robot walking the route back still shares with the map.
+    # hololens-000 "return" (map 3-150, queries 160-206): 5 -> 14 of 47 localized. False = no ground landmark.
+    store_ground: bool = True
+    # ... only floor points seen by at least this many keyframes: the floor holds ~40 % of a walk's points, and
+    # long tracks are the ones seen again (return: 3 -> 13, 6 -> 14 of 47 localized, at 4.5 and 3.5 MB).
+    ground_min_track: int = 6
 
     # --- description and topology -----------------------------------------------------------------------
     extent_percentile: float = 2.0  # oriented extent spans percentiles [p, 100 - p] along each axis; 0 = min-max
@@ -92,13 +103,14 @@ class LandmarkOptions:
                     "cluster_min_samples": self.cluster_min_samples, "min_view_points": self.min_view_points,
                     "plane_threshold": self.plane_threshold, "plane_iterations": self.plane_iterations,
                     "patch_ncc_size": self.patch_ncc_size, "min_landmark_views": self.min_landmark_views,
-                    "min_landmark_keyframes": self.min_landmark_keyframes}
+                    "min_landmark_keyframes": self.min_landmark_keyframes, "ground_min_track": self.ground_min_track}
         for name, value in positive.items():
             if not value > 0:
                 raise ValueError(f"LandmarkOptions.{name} = {value}: must be > 0")
         non_negative = {"outlier_neighbors": self.outlier_neighbors, "isolation_radius": self.isolation_radius,
                         "box_grow": self.box_grow, "join_gap": self.join_gap,
                         "match_point_radius": self.match_point_radius, "max_patches": self.max_patches,
+                        "extra_descriptors": self.extra_descriptors,
                         "max_landmark_size": self.max_landmark_size, "patch_max_side": self.patch_max_side,
                         "route_max_gap": self.route_max_gap, "covisibility_min_keyframes": self.covisibility_min_keyframes}
         for name, value in non_negative.items():

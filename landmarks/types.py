@@ -19,6 +19,9 @@ import numpy as np
 
 KIND_PLANAR = "planar"  # a poster, sign, facade element: points on one plane, with a normal
 KIND_COMPACT = "compact"  # a 3-D object: furniture, a plant, a crate
+# The floor of the walk: no detector view, its points kept for localization (seen from every direction, it is what
+# a robot facing the other way still shares with the map). At most one per map; its normal points up.
+KIND_GROUND = "ground"
 
 EDGE_COVISIBILITY = "covisibility"  # two landmarks seen from the same keyframes; weight = shared keyframes
 EDGE_ROUTE = "route"  # consecutive landmarks along the recorded walk; weight = 1 / frames between them
@@ -103,7 +106,7 @@ class Landmark:
     """A physical landmark: one spatial cluster of labelled map points and all its views."""
 
     landmark_id: int
-    kind: str  # KIND_PLANAR or KIND_COMPACT
+    kind: str  # KIND_PLANAR, KIND_COMPACT or KIND_GROUND
     center: np.ndarray  # (3,) map frame
     axes: np.ndarray  # (3, 3) columns = the oriented box's axes (unit, right-handed), map frame
     extent: np.ndarray  # (3,) full side lengths along ``axes``, map units
@@ -141,6 +144,15 @@ class LandmarkMap:
     patches: list[Patch]
     edges: list[Edge]
     meta: dict[str, str] = field(default_factory=dict)  # tool version, source, build options, ...
+
+    @property
+    def objects(self) -> list[Landmark]:
+        """The landmarks the detector found (planar and compact): every landmark but the ground."""
+        return [lm for lm in self.landmarks if lm.kind != KIND_GROUND]
+
+    @property
+    def ground(self) -> Landmark | None:
+        return next((lm for lm in self.landmarks if lm.kind == KIND_GROUND), None)
 
 
 @dataclass

@@ -9,7 +9,9 @@
    straddling views split;
 4. ``landmarks.grouping.fit_plane`` -- planar or compact, normal towards the cameras;
 5. ``landmarks.patches`` -- every view's patch cut from its frame, combined (HSV + NCC), representatives kept;
-6. ``landmarks.describe`` -- the descriptor of each landmark, its views and the landmark-landmark edges,
+6. ``landmarks.describe`` -- the descriptor of each landmark, its views and the landmark-landmark edges;
+7. the floor found by step 1 becomes one more landmark, of kind "ground" (no views, no patches, no edges): its
+   long-track points are what localization matches when the robot faces the other way,
 
 and writes ``OUT/landmarks_gallery.png`` (one row of representative patches per landmark, like the paper's
 Fig. 7), ``OUT/landmarks_topdown.png`` (landmarks over the trajectory, from above, like Fig. 2 and 4) and
@@ -31,14 +33,14 @@ from export.figures import figure_png, new_figure
 from export.files import write_bytes_atomic, write_text_atomic
 from landmarks.describe import (camera_centre, colour_name, covisibility_edges, landmark_view, max_baseline,
                                 oriented_box, route_edges)
-from landmarks.grouping import (Group, Grouping, PointFilter, cluster_labelled_points, filter_point_map, fit_plane,
-                                group_views, orient_towards, surrounding_points, walk_down)
+from landmarks.grouping import (Group, GroundPlane, Grouping, PointFilter, cluster_labelled_points, filter_point_map,
+                                fit_plane, group_views, orient_towards, surrounding_points, walk_down)
 from landmarks.labeling import Labelling, View, boxes_by_frame, label_views
 from landmarks.landmark_options import LandmarkOptions
 from landmarks.patches import (combine_patches, crop, hsv_histogram, ncc_vector, png_bytes,
                                select_representatives)
-from landmarks.types import (EDGE_COVISIBILITY, EDGE_ROUTE, KIND_COMPACT, KIND_PLANAR, Landmark, LandmarkMap,
-                             LandmarkPoint, Patch, PointMap)
+from landmarks.types import (EDGE_COVISIBILITY, EDGE_ROUTE, KIND_COMPACT, KIND_GROUND, KIND_PLANAR, Landmark,
+                             LandmarkMap, LandmarkPoint, Patch, PointMap)
 from mapper.console import Stage
 from mapper.errors import InputError
 from mapper.traversal import Traversal
@@ -66,10 +68,11 @@ class LandmarkSummary:
     views: int  # views labelled (boxes with enough observed points)
     views_split: int  # views over several distant objects, split
     views_rejected: int  # views of DBSCAN noise or straddling views rejected
-    landmarks: int
+    landmarks: int  # the detector's landmarks (planar + compact; the ground is counted apart)
     planar: int
     compact: int
-    landmark_points: int  # 3-D points kept in landmarks (what the map file stores)
+    ground_points: int  # points of the ground landmark (0: none stored)
+    landmark_points: int  # 3-D points kept in landmarks, the ground's included (what the map file stores)
     landmark_views: int  # views kept in landmarks
     patches: int  # representative patches kept
     patches_in: int  # patches cut (one per kept view) before combination
@@ -102,7 +105,7 @@ class LandmarkSummary:
         lines = [
             f"landmarks: {self.landmarks} ({self.planar} planar, {self.compact} compact) from {self.views} views of "
             f"{self.boxes} boxes; median {self.median_views:g} views and {self.median_keyframes:g} keyframes per "
-            f"landmark; {baseline}",
+            f"landmark; {baseline}; ground: {self.ground_points} points",
             f"points: {self.landmark_points} landmark points of {self.sfm_points} SfM points "
             f"({100 * self.points_kept_share:.1f} %); spacing {self.point_spacing:.3f} {unit}, "
             f"DBSCAN eps {self.cluster_eps:.3f} {unit}",
@@ -153,6 +156,8 @@ def build_landmarks(point_map: PointMap, traversal: Traversal, detections: list[
     surroundings = surrounding_points(point_map.xyz, point_filter.keep, grouping.groups,
                                       options.match_point_radius * spacing)
     landmark_map = describe_groups(point_map, grouping, crops, point_filter.spacing, options, units, surroundings)
+    if options.store_ground and point_filter.ground is not None:
+        add_ground(landmark_map, point_map, point_filter.ground, options)
     summary = summarize(landmark_map, point_map, point_filter, labelling, grouping, options, units,
                         patches_in=len(crops), seconds=time.perf_counter() - started)
     if out_dir is not None:
@@ -212,7 +217,9 @@ def describe_groups(point_map: PointMap, grouping: Grouping, crops: dict[int, Vi
     track_length = np.bincount(point_map.obs_point, minlength=len(point_map.xyz))
     extras_of: dict[int, list[int]] = {}  # point index -> rows of point_map.extra_descriptors
     for row, point in enumerate(point_map.extra_descriptor_point.tolist()):
-        extras_of.setdefault(point, []).append(row)
+        rows = extras_of.setdefault(point, [])
+        if len(rows) < options.extra_descriptors:
+            rows.append(row)
     landmarks, points, views, patches = [], [], [], []
     frames_seen: dict[int, list[int]] = {}
     for landmark_id, group in enumerate(grouping.groups):
@@ -259,6 +266,34 @@ def describe_groups(point_map: PointMap, grouping: Grouping, crops: dict[int, Vi
                        points=points, views=views, patches=patches, edges=edges, meta=meta)
 
 
+def add_ground(landmark_map: LandmarkMap, point_map: PointMap, ground: GroundPlane, options: LandmarkOptions) -> None:
+    """Append the floor as one landmark of kind "ground": its points seen by >= ``ground_min_track`` keyframes.
+
+    It has no views (the detector does not box a floor as an object, and the map file derives a landmark's
+    keyframes from its views), no patches and no edges; its normal is the floor plane's (RANSAC), pointing up.
+    Its colour is that of its points.
+    """
+    track_length = np.bincount(point_map.obs_point, minlength=len(point_map.xyz))
+    members = np.flatnonzero(ground.inliers & (track_length >= options.ground_min_track))
+    if len(members) < 3:
+        return
+    xyz = point_map.xyz[members]
+    normal = np.asarray(ground.normal, dtype=np.float64)
+    centre, axes, extent = oriented_box(xyz, options.extent_percentile, normal)
+    colours_bgr = np.ascontiguousarray(point_map.rgb[members][None, :, ::-1])
+    histogram = hsv_histogram(colours_bgr).astype(np.float32)
+    landmark_id = max((lm.landmark_id for lm in landmark_map.landmarks), default=-1) + 1
+    landmark_map.landmarks.append(Landmark(
+        landmark_id=landmark_id, kind=KIND_GROUND, center=centre, axes=axes, extent=extent, normal=normal,
+        colour_name=colour_name(histogram), hsv_histogram=histogram, size=float(extent.max()), num_views=0,
+        keyframe_ids=[], point_ids=[int(point_map.point_ids[i]) for i in members]))
+    for i in members:
+        landmark_map.points.append(LandmarkPoint(point_id=int(point_map.point_ids[i]), landmark_id=landmark_id,
+                                                 xyz=point_map.xyz[i].copy(), rgb=point_map.rgb[i].copy(),
+                                                 descriptor=point_map.descriptors[i].copy(),
+                                                 num_observations=int(track_length[i])))
+
+
 def combine_landmark_patches(landmark_id: int, group: Group, crops: dict[int, ViewPatch], keyframes: list,
                              options: LandmarkOptions, first_patch_id: int) -> list[Patch]:
     """Paper 3.2 on one landmark's view patches; one Patch per kept group (its medoid, the group's histogram)."""
@@ -284,7 +319,8 @@ def summarize(landmark_map: LandmarkMap, point_map: PointMap, point_filter: Poin
               grouping: Grouping, options: LandmarkOptions, units: str, patches_in: int,
               seconds: float) -> LandmarkSummary:
     keyframe_by_id = {kf.keyframe_id: kf for kf in landmark_map.keyframes}
-    landmarks = landmark_map.landmarks
+    landmarks = landmark_map.objects
+    ground = landmark_map.ground
     # A metric threshold means nothing on an unscaled map: the share is then not computed (None).
     metric = units == "metres"
     baselines = [max_baseline(np.array([camera_centre(keyframe_by_id[k]) for k in lm.keyframe_ids]))
@@ -296,7 +332,8 @@ def summarize(landmark_map: LandmarkMap, point_map: PointMap, point_filter: Poin
         views=len(labelling.views), views_split=grouping.views_split,
         views_rejected=grouping.views_rejected_noise + grouping.views_rejected_straddling,
         landmarks=len(landmarks), planar=sum(lm.kind == KIND_PLANAR for lm in landmarks),
-        compact=sum(lm.kind == KIND_COMPACT for lm in landmarks), landmark_points=len(landmark_map.points),
+        compact=sum(lm.kind == KIND_COMPACT for lm in landmarks),
+        ground_points=len(ground.point_ids) if ground else 0, landmark_points=len(landmark_map.points),
         landmark_views=len(landmark_map.views), patches=len(landmark_map.patches), patches_in=patches_in,
         median_views=float(np.median([lm.num_views for lm in landmarks])) if landmarks else 0.0,
         median_keyframes=float(np.median([len(lm.keyframe_ids) for lm in landmarks])) if landmarks else 0.0,
@@ -320,7 +357,7 @@ def gallery_png(landmark_map: LandmarkMap) -> bytes:
         patches_of.setdefault(patch.landmark_id, []).append(patch)
     unit = "m" if landmark_map.units == "metres" else "u"
     rows, labels = [], []
-    for lm in landmark_map.landmarks:
+    for lm in landmark_map.objects:
         tiles = []
         for patch in patches_of.get(lm.landmark_id, []):
             image = cv2.imdecode(np.frombuffer(patch.png, np.uint8), cv2.IMREAD_COLOR)
@@ -379,7 +416,11 @@ def topdown_png(landmark_map: LandmarkMap, point_map: PointMap, keep: np.ndarray
     if len(path):
         axis.plot(*path[0], "o", color="black", ms=5)
     xyz_of = {p.point_id: p.xyz for p in landmark_map.points}
-    for lm in landmark_map.landmarks:
+    if landmark_map.ground is not None:  # the stored floor points, under everything else
+        floor = flat(np.array([xyz_of[i] for i in landmark_map.ground.point_ids]))
+        axis.scatter(floor[:, 0], floor[:, 1], s=0.6, c="tan", linewidths=0, rasterized=True,
+                     label="ground points (stored)")
+    for lm in landmark_map.objects:
         colour = KIND_COLOURS.get(lm.kind, "tab:grey")
         pts = flat(np.array([xyz_of[i] for i in lm.point_ids]))
         axis.scatter(pts[:, 0], pts[:, 1], s=1.5, color=colour, linewidths=0, alpha=0.5)
@@ -399,7 +440,7 @@ def topdown_png(landmark_map: LandmarkMap, point_map: PointMap, keep: np.ndarray
     unit = "m" if landmark_map.units == "metres" else "map units"
     axis.set_xlabel(f"first principal axis of the walk ({unit})")
     axis.set_ylabel(f"second principal axis of the walk ({unit})")
-    axis.set_title(f"{len(landmark_map.landmarks)} landmarks over the walk, seen from above")
+    axis.set_title(f"{len(landmark_map.objects)} landmarks over the walk, seen from above")
     figure.tight_layout()
     return figure_png(figure)
 

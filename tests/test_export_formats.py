@@ -80,9 +80,11 @@ def test_glb_loads_back_with_boxes_path_frusta_and_points(landmark_map, tmp_path
     export_glb(landmark_map, tmp_path / "map.glb")
     scene = trimesh.load(tmp_path / "map.glb")
     names = set(scene.geometry)
-    assert {f"landmark_{lm.landmark_id}" for lm in landmark_map.landmarks} <= names
+    assert {f"landmark_{lm.landmark_id}" for lm in landmark_map.objects} <= names
+    assert not any(name == f"landmark_{lm.landmark_id}" for lm in landmark_map.landmarks if lm not in
+                   landmark_map.objects for name in names)  # the ground is shown by its points, not a floor-wide box
     assert {"camera_path", "camera_frusta", "points"} <= names
-    for landmark in landmark_map.landmarks:
+    for landmark in landmark_map.objects:
         box = scene.geometry[f"landmark_{landmark.landmark_id}"]
         world = trimesh.transform_points(box.vertices, scene.graph.get(f"landmark_{landmark.landmark_id}")[0])
         np.testing.assert_allclose(world.mean(axis=0), landmark.center, atol=1e-5)
@@ -168,7 +170,7 @@ def test_export_end_to_end(map_path, landmark_map, tmp_path, export_format, extr
         patches = [p for entry in document["landmarks"] for p in entry["patches"]]
         assert all(("png_base64" in p) == bool(extra) for p in patches)
     elif export_format == "glb":
-        assert len(trimesh.load(out).geometry) == len(landmark_map.landmarks) + 3
+        assert len(trimesh.load(out).geometry) == len(landmark_map.objects) + 3
     else:
         assert len(o3d.io.read_point_cloud(str(out)).points) == len(landmark_map.points)
 

@@ -11,7 +11,7 @@ import pytest
 
 from export.topomap import read_map, write_map
 from landmarks.landmark_options import LandmarkOptions
-from landmarks.types import EDGE_COVISIBILITY, EDGE_ROUTE, KIND_COMPACT, KIND_PLANAR
+from landmarks.types import EDGE_COVISIBILITY, EDGE_ROUTE, KIND_COMPACT, KIND_GROUND, KIND_PLANAR
 from mapper.errors import InputError
 from mapper.landmark_step import GALLERY_FILE, SUMMARY_FILE, TOPDOWN_FILE, build_landmarks, ground_axes
 from mapper.traversal import open_traversal
@@ -38,9 +38,9 @@ def owner_of(scene, landmark) -> int:
 
 def test_each_object_is_one_landmark_with_its_kind(built):
     scene, _, landmark_map, summary, _ = built
-    owners = [owner_of(scene, lm) for lm in landmark_map.landmarks]
+    owners = [owner_of(scene, lm) for lm in landmark_map.objects]
     assert sorted(owners) == [0, 1, 2, 3]
-    for lm, owner in zip(landmark_map.landmarks, owners):
+    for lm, owner in zip(landmark_map.objects, owners):
         obj = scene.objects[owner]
         assert lm.kind == (KIND_PLANAR if obj.kind == "plane" else KIND_COMPACT)
         assert np.linalg.norm(lm.center - obj.centre) < 0.05
@@ -69,7 +69,7 @@ def test_map_is_consistent_and_round_trips_through_the_map_file(built, tmp_path)
         np.testing.assert_array_equal(point.descriptor, point_map.descriptors[i])  # what localization matches
         np.testing.assert_array_equal(point.xyz, point_map.xyz[i])
         assert point.num_observations == int((point_map.obs_point == i).sum())
-    for lm in landmark_map.landmarks:
+    for lm in landmark_map.objects:
         views = [v for v in landmark_map.views if v.landmark_id == lm.landmark_id]
         assert lm.num_views == len(views)
         assert lm.keyframe_ids == sorted({v.keyframe_id for v in views})
@@ -143,6 +143,31 @@ def test_no_boxes_gives_an_empty_map_not_an_error(built, tmp_path):
     empty = [dict(record, boxes=[]) for record in scene.detections()]
     landmark_map, summary = build_landmarks(scene.point_map, traversal, empty, out_dir=tmp_path, units="metres",
                                             progress=False)
-    assert landmark_map.landmarks == [] and landmark_map.points == [] and landmark_map.edges == []
+    assert landmark_map.objects == [] and landmark_map.edges == []
+    assert [p.landmark_id for p in landmark_map.points] == [landmark_map.ground.landmark_id] * summary.ground_points
     assert summary.landmarks == 0 and summary.median_views == 0 and summary.baseline_share is None
     assert cv2.imread(str(tmp_path / GALLERY_FILE)) is not None and cv2.imread(str(tmp_path / TOPDOWN_FILE)) is not None
+
+
+def test_the_floor_is_stored_as_one_ground_landmark(built):
+    scene, traversal, landmark_map, summary, _ = built
+    ground = landmark_map.ground
+    assert ground is not None and ground.kind == KIND_GROUND
+    assert [lm.landmark_id for lm in landmark_map.landmarks if lm.kind == KIND_GROUND] == [ground.landmark_id]
+    assert np.degrees(np.arccos(ground.normal @ [0.0, 1.0, 0.0])) < 2  # the floor y = 0, normal up
+    index = np.searchsorted(scene.point_map.point_ids, ground.point_ids)
+    assert np.mean(scene.object_of_point[index] == -1) > 0.9  # floor points (a wall's foot lies in the band)
+    assert summary.ground_points == len(ground.point_ids) > 100
+    track_length = np.bincount(scene.point_map.obs_point, minlength=len(scene.point_map.xyz))
+    assert track_length[index].min() >= LandmarkOptions().ground_min_track
+    # Not an object: no views, patches or edges, and not counted with the detector's landmarks.
+    assert ground.num_views == 0 and ground.keyframe_ids == []
+    assert not any(p.landmark_id == ground.landmark_id for p in landmark_map.patches)
+    assert not any(ground.landmark_id in (e.landmark_a, e.landmark_b) for e in landmark_map.edges)
+    assert summary.landmarks == len(landmark_map.objects) == len(landmark_map.landmarks) - 1
+
+    without, summary_without = build_landmarks(scene.point_map, traversal, scene.detections(),
+                                               LandmarkOptions(store_ground=False), None, units="metres",
+                                               progress=False)
+    assert without.ground is None and summary_without.ground_points == 0
+    assert len(without.points) == len(landmark_map.points) - len(ground.point_ids)

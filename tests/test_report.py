@@ -113,7 +113,7 @@ def test_report_is_self_contained_and_shows_the_build(small_build):
     for anchor in ("map", "gallery", "time", "detector", "sfm", "mapfile", "versions"):
         assert f'<section id="{anchor}">' in page
     assert "25/25</b>registered frames" in page and "Every frame registered" in page
-    assert page.count('<div class="landmark">') == len(landmark_map.landmarks)
+    assert page.count('<div class="landmark">') == len(landmark_map.objects)
     for stage, seconds in manifest["seconds"].items():
         if stage != "total":
             assert f"<td>{stage.replace('_', ' ')}</td><td class=num>{seconds:.2f}</td>" in page
