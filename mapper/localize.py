@@ -12,8 +12,10 @@ Landmark-guided (default):
 4. the pose is estimated with pycolmap's LO-RANSAC PnP + refinement on the matches of the recognised landmarks;
 5. it is accepted only when the inliers are enough AND come from at least ``min_landmarks`` distinct
    landmarks (or one holding ``single_landmark_min_inliers``, seen from where the map saw it) that all lie in front
-   of the camera and inside the image: a consistent view of landmarks, not a patch of repeated texture. Otherwise the query is "not localized", with the reason; a
-   pose is never guessed.
+   of the camera: a consistent view of landmarks, not a patch of repeated texture;
+6. and, when the map holds the ground, only when the camera sits at the height above it that the map's keyframes
+   had (the robot's camera does not fly nor sink into the floor). Otherwise the query is "not localized", with
+   the reason; a pose is never guessed.
 
 ``Localizer.from_full_model`` is the plain point-map baseline: every SfM point with every descriptor of its
 track, the same matcher and PnP, accepted on inliers alone (no landmarks).
@@ -52,6 +54,10 @@ class LocalizeOptions:
     # landmark seen from afar can take a mirrored solution (hololens-000 "return": 1.6 m off, 36 inliers on
     # the poster from 3.5 m where the map saw it from at most 2.4 m)
     lone_landmark_max_range: float = 1.25
+    # Maps with a ground landmark: the camera's height above the floor must lie within the keyframes' heights
+    # widened by this share of their median height on each side (hololens-000: 1.55-1.70 m widened by 0.24 m).
+    # It is what catches the mirrored lone-landmark solution above (0.82 m above the floor). 0 turns it off.
+    height_tolerance: float = 0.15
     min_inliers_per_landmark: int = 5  # inliers that make a landmark "seen" in the query
     min_votes: int = 2  # matches a landmark needs to be a recognition candidate (stray single matches are dropped)
     max_candidate_landmarks: int = 30  # landmarks (by votes) whose matches go into the PnP
@@ -81,14 +87,47 @@ class LocalizationResult:
                 "reason": self.reason}
 
 
+@dataclass
+class GroundReference:
+    """The map's floor plane and the heights above it that the map's keyframes had."""
+
+    landmark_id: int
+    point: np.ndarray  # (3,) on the floor
+    normal: np.ndarray  # (3,) unit, up
+    keyframe_heights: np.ndarray  # (K,) map units
+
+    @classmethod
+    def from_landmark_map(cls, landmark_map: LandmarkMap) -> "GroundReference | None":
+        ground = landmark_map.ground
+        if ground is None or ground.normal is None or not landmark_map.keyframes:
+            return None
+        normal = np.asarray(ground.normal, dtype=np.float64)
+        centres = np.array([k.world_from_cam[:3, 3] for k in landmark_map.keyframes])
+        return cls(landmark_id=ground.landmark_id, point=np.asarray(ground.center, dtype=np.float64), normal=normal,
+                   keyframe_heights=(centres - ground.center) @ normal)
+
+    def height(self, world_from_cam: np.ndarray) -> float:
+        return float((world_from_cam[:3, 3] - self.point) @ self.normal)
+
+    def implausible(self, world_from_cam: np.ndarray, tolerance: float) -> str | None:
+        """Why the camera's height is not one the map's keyframes had (None when it is)."""
+        low, high = float(self.keyframe_heights.min()), float(self.keyframe_heights.max())
+        margin = tolerance * abs(float(np.median(self.keyframe_heights)))
+        height = self.height(world_from_cam)
+        if low - margin <= height <= high + margin:
+            return None
+        return (f"camera would be {height:.2f} above the ground; the map's keyframes were {low:.2f}-{high:.2f} "
+                f"(+-{margin:.2f} allowed)")
+
+
 class Localizer:
     """Localize single images against one map (landmark points, or every SfM point for the baseline)."""
 
     def __init__(self, *, point_xyz: np.ndarray, descriptors: np.ndarray, descriptor_point: np.ndarray,
                  point_landmark: np.ndarray | None, keyframes: list[Keyframe], camera: MapCamera,
                  options: LocalizeOptions | None = None, detector_options: DetectorOptions | None = None,
-                 kind: str = "landmarks", landmark_range: dict[int, tuple[np.ndarray, float]] | None = None
-                 ) -> None:
+                 kind: str = "landmarks", landmark_range: dict[int, tuple[np.ndarray, float]] | None = None,
+                 ground: GroundReference | None = None) -> None:
         self.options = options or LocalizeOptions()
         self.kind = kind
         self.camera = camera
@@ -96,6 +135,7 @@ class Localizer:
         self.descriptor_point = np.asarray(descriptor_point, dtype=np.int64)
         self.point_landmark = point_landmark  # (N,) landmark id per point, or None (full baseline)
         self.landmark_range = landmark_range or {}  # landmark id -> (centre, farthest distance the map saw it from)
+        self.ground = ground  # the floor and the keyframes' heights above it (None: the map has no ground)
         self.keyframes = keyframes
         self._keyframe_centres = np.array([k.world_from_cam[:3, 3] for k in keyframes]).reshape(-1, 3)
         self._keyframe_axes = np.array([k.world_from_cam[:3, 2] for k in keyframes]).reshape(-1, 3)
@@ -132,7 +172,8 @@ class Localizer:
         point_landmark = np.array([p.landmark_id for p in landmark_map.points], dtype=np.int64)
         return cls(point_xyz=xyz, descriptors=descriptors, descriptor_point=owners, point_landmark=point_landmark,
                    keyframes=landmark_map.keyframes, camera=camera or landmark_map.cameras[0], options=options,
-                   kind="landmarks", landmark_range=landmark_ranges(landmark_map))
+                   kind="landmarks", landmark_range=landmark_ranges(landmark_map),
+                   ground=GroundReference.from_landmark_map(landmark_map))
 
     @classmethod
     def from_map(cls, map_path: str | Path, options: LocalizeOptions | None = None,
@@ -217,13 +258,18 @@ class Localizer:
             return self._fail(name, f"inlier ratio {inliers / matches:.2f} < {o.min_inlier_ratio}",
                               inliers=inliers, matches=matches)
         world_from_cam = pose.world_from_cam()
+        if self.ground is not None and o.height_tolerance > 0:
+            problem = self.ground.implausible(world_from_cam, o.height_tolerance)
+            if problem:
+                return self._fail(name, problem, inliers=inliers, matches=matches)
         seen: list[int] = []
         if self.point_landmark is not None:
             inlier_landmarks = self.point_landmark[point_idx_a[pose.inliers]]
             ids, counts = np.unique(inlier_landmarks, return_counts=True)
             seen = [int(i) for i, c in zip(ids, counts) if c >= o.min_inliers_per_landmark]
+            # The ground has no "seen from" range: the height check above is its plausibility test.
             lone_trusted = (len(seen) == 1 and inliers >= o.single_landmark_min_inliers
-                            and self._within_seen_range(seen[0], world_from_cam))
+                            and (self._is_ground(seen[0]) or self._within_seen_range(seen[0], world_from_cam)))
             if len(seen) < o.min_landmarks and not lone_trusted:
                 return self._fail(name, f"inliers on {len(seen)} landmark(s) with >= {o.min_inliers_per_landmark} "
                                         f"inliers; {o.min_landmarks} needed for a consistent view (or one with "
@@ -251,6 +297,9 @@ class Localizer:
         order = np.argsort(-votes, kind="stable")
         candidates = [ids[i] for i in order[:o.max_candidate_landmarks] if counts[i] >= o.min_votes]
         return np.isin(match_landmark, candidates), candidates
+
+    def _is_ground(self, landmark_id: int) -> bool:
+        return self.ground is not None and landmark_id == self.ground.landmark_id
 
     def _within_seen_range(self, landmark_id: int, world_from_cam: np.ndarray) -> bool:
         """The query is no farther from the landmark than lone_landmark_max_range x the map's farthest view."""

@@ -113,3 +113,22 @@ def test_python_api(sample_map, sample_dir):
     noise = np.random.default_rng(0).integers(0, 256, image.shape, dtype=np.uint8)  # textured, but no place
     lost = localizer.localize(noise, name="noise")
     assert not lost.localized and lost.world_from_cam is None and lost.reason
+
+
+def test_a_pose_at_a_height_the_walk_never_had_is_refused(sample_map, sample_dir):
+    localizer = Localizer.from_map(sample_map / "out" / "map.lmap")
+    ground = localizer.ground
+    assert ground is not None, "the sample's map holds the floor as its ground landmark"
+    heights = ground.keyframe_heights
+    assert 1.2 < np.median(heights) < 2.0  # a head-mounted camera, metres above the floor
+    image = cv2.imread(str(sample_dir / "images" / HELD_OUT[3]), cv2.IMREAD_GRAYSCALE)
+    result = localizer.localize(image, name=HELD_OUT[3])
+    assert result.localized
+    assert ground.implausible(result.world_from_cam, localizer.options.height_tolerance) is None
+    lowered = result.world_from_cam.copy()
+    lowered[:3, 3] -= 0.8 * ground.normal  # the mirrored solution seen on hololens-000 "return"
+    assert "above the ground" in ground.implausible(lowered, localizer.options.height_tolerance)
+    # The same query against a map whose walk was a metre higher: the right pose is now an implausible one.
+    ground.keyframe_heights = heights + 1.0
+    refused = localizer.localize(image, name=HELD_OUT[3])
+    assert not refused.localized and refused.world_from_cam is None and "above the ground" in refused.reason
