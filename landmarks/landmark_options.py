@@ -79,17 +79,22 @@ class LandmarkOptions:
     # alone. hololens-000, map of the frames not multiples of 5: 0 -> 4 spacings raised localization from 52
     # to 59 of 60 queries. 0 = the labelled points only.
     match_point_radius: float = 4.0
-    # More SIFT descriptors per stored point, taken evenly along its track (other viewpoints), at 159 bytes each.
-    # hololens-000 once the ground is stored: 0 -> 3 changed nothing beyond run-to-run noise (mod5 58 -> 58 of 60,
-    # return 14 -> 15 of 47) and tripled the map, so none by default.
-    extra_descriptors: int = 0
+    # More SIFT descriptors per stored point (159 bytes each): its track's descriptors farther than
+    # extra_descriptor_min_distance from the medoid and from each other (farthest first; SIFT as COLMAP stores it,
+    # uint8 with L2 norm 512: same-point matches lie ~150-250 apart), at most extra_descriptors of them. hololens-000
+    # "return": 3 spread evenly along the track changed nothing (tripling the map); 200 apart gave 16 -> 18 of 47
+    # for +1.2 MB (0.43 extra per point). 0 = the medoid alone.
+    extra_descriptors: int = 16
+    extra_descriptor_min_distance: float = 200.0
     # The floor's points (removed from the clustering above) are stored as one landmark of kind "ground": seen
     # from every direction, the floor is what a robot walking the route back still shares with the map.
-    # hololens-000 "return" (map 3-150, queries 160-206): 5 -> 14 of 47 localized. False = no ground landmark.
+    # hololens-000 "return" (map 3-150, queries 160-206): 5 -> 13 of 47 localized (the ground alone, no extra
+    # descriptors). False = no ground landmark.
     store_ground: bool = True
-    # ... only floor points seen by at least this many keyframes: the floor holds ~40 % of a walk's points, and
-    # long tracks are the ones seen again (return: 3 -> 13, 6 -> 14 of 47 localized, at 4.5 and 3.5 MB).
-    ground_min_track: int = 6
+    # ... only floor points seen by at least this many keyframes (3 = every floor point the filter kept). The
+    # floor holds ~40 % of a walk's points; raise this to shrink the map. hololens-000 with the extra
+    # descriptors below: return 3 -> 18, 6 -> 14 of 47 localized, at 8.7 % and 7.1 % of the full map's size.
+    ground_min_track: int = 3
 
     # --- description and topology -----------------------------------------------------------------------
     extent_percentile: float = 2.0  # oriented extent spans percentiles [p, 100 - p] along each axis; 0 = min-max
@@ -111,6 +116,7 @@ class LandmarkOptions:
                         "box_grow": self.box_grow, "join_gap": self.join_gap,
                         "match_point_radius": self.match_point_radius, "max_patches": self.max_patches,
                         "extra_descriptors": self.extra_descriptors,
+                        "extra_descriptor_min_distance": self.extra_descriptor_min_distance,
                         "max_landmark_size": self.max_landmark_size, "patch_max_side": self.patch_max_side,
                         "route_max_gap": self.route_max_gap, "covisibility_min_keyframes": self.covisibility_min_keyframes}
         for name, value in non_negative.items():

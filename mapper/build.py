@@ -137,7 +137,8 @@ def build(traversal_path: str | Path, out_dir: str | Path, options: BuildOptions
     units = "metres" if alignment else "unscaled"
     point_map = sfm.point_map(reconstruction, database, traversal.names(),
                               {f.name: f.timestamp for f in traversal.frames},
-                              extra_descriptors_per_point=options.landmarks.extra_descriptors)
+                              extra_descriptors_per_point=options.landmarks.extra_descriptors,
+                              extra_min_distance=options.landmarks.extra_descriptor_min_distance)
     landmark_map, landmark_summary = build_landmarks(point_map, traversal, read_detections(staging),
                                                      options.landmarks, staging, units, options.progress)
     landmark_map.meta.update({"tool_version": __version__, "source": str(traversal.source),

@@ -215,11 +215,7 @@ def describe_groups(point_map: PointMap, grouping: Grouping, crops: dict[int, Vi
     """
     keyframes = point_map.keyframes
     track_length = np.bincount(point_map.obs_point, minlength=len(point_map.xyz))
-    extras_of: dict[int, list[int]] = {}  # point index -> rows of point_map.extra_descriptors
-    for row, point in enumerate(point_map.extra_descriptor_point.tolist()):
-        rows = extras_of.setdefault(point, [])
-        if len(rows) < options.extra_descriptors:
-            rows.append(row)
+    extras_of = extra_rows(point_map, options.extra_descriptors)
     landmarks, points, views, patches = [], [], [], []
     frames_seen: dict[int, list[int]] = {}
     for landmark_id, group in enumerate(grouping.groups):
@@ -266,6 +262,16 @@ def describe_groups(point_map: PointMap, grouping: Grouping, crops: dict[int, Vi
                        points=points, views=views, patches=patches, edges=edges, meta=meta)
 
 
+def extra_rows(point_map: PointMap, limit: int) -> dict[int, list[int]]:
+    """point index -> its rows of ``point_map.extra_descriptors``, at most ``limit`` each."""
+    extras_of: dict[int, list[int]] = {}
+    for row, point in enumerate(point_map.extra_descriptor_point.tolist()):
+        rows = extras_of.setdefault(point, [])
+        if len(rows) < limit:
+            rows.append(row)
+    return extras_of
+
+
 def add_ground(landmark_map: LandmarkMap, point_map: PointMap, ground: GroundPlane, options: LandmarkOptions) -> None:
     """Append the floor as one landmark of kind "ground": its points seen by >= ``ground_min_track`` keyframes.
 
@@ -283,6 +289,7 @@ def add_ground(landmark_map: LandmarkMap, point_map: PointMap, ground: GroundPla
     colours_bgr = np.ascontiguousarray(point_map.rgb[members][None, :, ::-1])
     histogram = hsv_histogram(colours_bgr).astype(np.float32)
     landmark_id = max((lm.landmark_id for lm in landmark_map.landmarks), default=-1) + 1
+    extras_of = extra_rows(point_map, options.extra_descriptors)
     landmark_map.landmarks.append(Landmark(
         landmark_id=landmark_id, kind=KIND_GROUND, center=centre, axes=axes, extent=extent, normal=normal,
         colour_name=colour_name(histogram), hsv_histogram=histogram, size=float(extent.max()), num_views=0,
@@ -291,7 +298,8 @@ def add_ground(landmark_map: LandmarkMap, point_map: PointMap, ground: GroundPla
         landmark_map.points.append(LandmarkPoint(point_id=int(point_map.point_ids[i]), landmark_id=landmark_id,
                                                  xyz=point_map.xyz[i].copy(), rgb=point_map.rgb[i].copy(),
                                                  descriptor=point_map.descriptors[i].copy(),
-                                                 num_observations=int(track_length[i])))
+                                                 num_observations=int(track_length[i]),
+                                                 extra_descriptors=point_map.extra_descriptors[extras_of.get(int(i), [])]))
 
 
 def combine_landmark_patches(landmark_id: int, group: Group, crops: dict[int, ViewPatch], keyframes: list,

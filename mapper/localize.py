@@ -49,10 +49,11 @@ class LocalizeOptions:
     min_inliers: int = 20  # PnP inliers needed to accept a pose
     min_inlier_ratio: float = 0.4  # inliers / matches used needed to accept a pose
     min_landmarks: int = 2  # distinct landmarks the inliers must come from (landmark map only; 0 turns it off) ...
-    single_landmark_min_inliers: int = 30  # ... unless one landmark alone holds this many inliers AND the query
+    single_landmark_min_inliers: int = 20  # ... unless one landmark alone holds this many inliers AND the query
     # sees it from no farther than lone_landmark_max_range x the farthest keyframe that saw it: PnP on one
     # landmark seen from afar can take a mirrored solution (hololens-000 "return": 1.6 m off, 36 inliers on
-    # the poster from 3.5 m where the map saw it from at most 2.4 m)
+    # the poster from 3.5 m where the map saw it from at most 2.4 m). It was 30 before the height check below
+    # existed; with it, 20 localized return 13 -> 16 of 47 and mod5 58 -> 59 of 60, with no gross error.
     lone_landmark_max_range: float = 1.25
     # Maps with a ground landmark: the camera's height above the floor must lie within the keyframes' heights
     # widened by this share of their median height on each side (hololens-000: 1.55-1.70 m widened by 0.24 m).

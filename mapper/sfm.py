@@ -666,13 +666,15 @@ def _registered_keyframes(reconstruction: pycolmap.Reconstruction, names: list[s
 
 
 def point_map(reconstruction: pycolmap.Reconstruction, database_path: Path, names: list[str],
-              timestamps: dict[str, float | None] | None = None, extra_descriptors_per_point: int = 3) -> PointMap:
+              timestamps: dict[str, float | None] | None = None, extra_descriptors_per_point: int = 0,
+              extra_min_distance: float = 0.0) -> PointMap:
     """The model as plain arrays for the landmark steps: points, tracks, descriptors.
 
     ``names`` gives the recording order; keyframes are the registered frames in that order. Each point's
     descriptor is the medoid of its track's SIFT descriptors (the observation closest to all others); up to
-    ``extra_descriptors_per_point`` more are taken evenly along the track (other viewpoints): what
-    localization later matches query features against.
+    ``extra_descriptors_per_point`` more are the track's appearances the stored ones do not cover
+    (:func:`distinct_descriptors`, farther than ``extra_min_distance``): what localization later matches query
+    features against.
     """
     images, keyframes, map_camera = _registered_keyframes(reconstruction, names, timestamps)
     point_ids = np.array(sorted(reconstruction.point3D_ids()), dtype=np.int64)
@@ -703,12 +705,9 @@ def point_map(reconstruction: pycolmap.Reconstruction, database_path: Path, name
         if len(stack) > 2:
             medoid = int(np.argmin(np.linalg.norm(stack[:, None, :] - stack[None, :, :], axis=2).sum(1)))
         descriptors[p] = stack[medoid]
-        others = [i for i in range(len(stack)) if i != medoid]
-        if others and extra_descriptors_per_point > 0:
-            count = min(extra_descriptors_per_point, len(others))
-            for i in np.linspace(0, len(others) - 1, count).round().astype(int):  # spread along the track
-                extra.append(stack[others[i]])
-                extra_point.append(p)
+        for i in distinct_descriptors(stack, medoid, extra_descriptors_per_point, extra_min_distance):
+            extra.append(stack[i])
+            extra_point.append(p)
     points = [reconstruction.points3D[int(pid)] for pid in point_ids]
     return PointMap(point_ids=point_ids,
                     xyz=np.array([pt.xyz for pt in points], dtype=np.float64).reshape(-1, 3),
@@ -720,6 +719,29 @@ def point_map(reconstruction: pycolmap.Reconstruction, database_path: Path, name
                     obs_frame=obs_frame_a, obs_point=obs_point_a,
                     obs_xy=np.asarray(obs_xy, dtype=np.float32).reshape(-1, 2), keyframes=keyframes,
                     camera=map_camera)
+
+
+def distinct_descriptors(stack: np.ndarray, first: int, count: int, min_distance: float) -> list[int]:
+    """Up to ``count`` rows of ``stack`` besides ``first``: each the farthest from those already chosen, while
+    that distance exceeds ``min_distance`` (L2, in the descriptors' own units).
+
+    Farthest-first in descriptor space keeps the appearances a point's medoid does not cover (a floor patch seen
+    walking out and walking back) and skips the near-copies that neighbouring frames give.
+    """
+    chosen: list[int] = []
+    if count <= 0 or len(stack) < 2:
+        return chosen
+    stack = np.asarray(stack, dtype=np.float32)
+    nearest = np.linalg.norm(stack - stack[first], axis=1)
+    nearest[first] = -1.0
+    while len(chosen) < count:
+        i = int(np.argmax(nearest))
+        if nearest[i] <= min_distance or nearest[i] <= 0:
+            break
+        chosen.append(i)
+        nearest = np.minimum(nearest, np.linalg.norm(stack - stack[i], axis=1))
+        nearest[chosen + [first]] = -1.0
+    return chosen
 
 
 class QueryFeatureExtractor:

@@ -144,3 +144,18 @@ def test_no_model_is_an_error_with_numbers(tmp_path):
     with pytest.raises(sfm.ReconstructionError, match=r"5 frames, median 0 SIFT features"):
         sfm.reconstruct_walk(tmp_path / "db.db", traversal, camera, tmp_path, options, tmp_path / "log.txt",
                              progress=False)
+
+
+def test_distinct_descriptors_keep_other_appearances_and_skip_near_copies():
+    rng = np.random.default_rng(0)
+    out_walk, back_walk = rng.uniform(0, 60, (2, 128))  # one floor patch seen walking out and walking back
+    track = np.vstack([out_walk + rng.normal(0, 2, (6, 128)), back_walk + rng.normal(0, 2, (3, 128))])
+    medoid = 0
+    apart = float(np.linalg.norm(out_walk - back_walk))
+    chosen = sfm.distinct_descriptors(track, medoid, count=16, min_distance=apart / 2)
+    assert len(chosen) == 1 and chosen[0] >= 6  # one of the way back; none of the medoid's near copies
+    assert sfm.distinct_descriptors(track, medoid, count=16, min_distance=2 * apart) == []
+    farthest_first = sfm.distinct_descriptors(track, medoid, count=3, min_distance=0.0)
+    assert len(farthest_first) == 3 and farthest_first[0] >= 6 and medoid not in farthest_first
+    assert sfm.distinct_descriptors(track, medoid, count=0, min_distance=0.0) == []
+    assert sfm.distinct_descriptors(track[:1], 0, count=3, min_distance=0.0) == []
