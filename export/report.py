@@ -521,6 +521,8 @@ def topdown_section(build: BuildFolder) -> str:
                + (f", {gaps} unregistered gap(s) dashed" if gaps else ", no gaps")
                + (f", {len(build.landmark_map.objects)} landmarks (red planar with its normal, blue compact)"
                   if build.landmark_map is not None else ", no landmark map in this build")
+               + ("; tan: the ground's points, kept for localization"
+                  if build.landmark_map is not None and build.landmark_map.ground is not None else "")
                + "; grey: SfM points. Seen from above the walk's floor plane.")
     body = figure_html(topdown_png(build), "trajectory and landmarks from above", caption)
     if build.landmark_map is not None and not build.landmark_map.objects:

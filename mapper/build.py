@@ -272,8 +272,11 @@ def print_summary(out_dir: Path, manifest: dict) -> None:
         lines.append(f"  ... and {len(sfm_report['unregistered']) - 10} more unregistered (see manifest.json)")
     landmarks = manifest.get("landmarks")
     if landmarks:
-        lines.append(f"  landmarks           {landmarks['landmarks']} ({landmarks['planar']} planar), "
-                     f"{landmarks['landmark_points']} points, in map.lmap ({manifest['map_file']['bytes'] / 1e6:.2f} MB)")
+        ground = landmarks.get("ground_points", 0)  # manifests before the ground landmark have none
+        lines.append(f"  landmarks           {landmarks['landmarks']} ({landmarks['planar']} planar)"
+                     + (" + the ground" if ground else "") + f", {landmarks['landmark_points']} points"
+                     + (f" ({ground} on the ground)" if ground else "")
+                     + f", in map.lmap ({manifest['map_file']['bytes'] / 1e6:.2f} MB)")
     detection = manifest.get("detection")
     if detection:
         lines.append(f"  landmark boxes      {detection['mean_boxes_per_frame']:.2f} per frame, detector "
