@@ -93,7 +93,7 @@ class LandmarkOptions:
     store_ground: bool = True
     # ... only floor points seen by at least this many keyframes (3 = every floor point the filter kept). The
     # floor holds ~40 % of a walk's points; raise this to shrink the map. hololens-000 with the extra
-    # descriptors below: return 3 -> 18, 6 -> 14 of 47 localized, at 8.7 % and 7.1 % of the full map's size.
+    # descriptors above: return 3 -> 18, 6 -> 14 of 47 localized, at 8.7 % and 7.1 % of the full map's size.
     ground_min_track: int = 3
 
     # --- description and topology -----------------------------------------------------------------------
