@@ -78,4 +78,5 @@ def test_the_poster_is_one_planar_landmark_with_the_walls_normal(landmarks_of_bu
     frames_seen = {frame_of[v.keyframe_id] for v in landmark_map.views if v.landmark_id == poster.landmark_id}
     assert len(frames_seen & set(POSTER_FRAMES)) >= 15  # seen again and again, not once
     assert 0.4 < poster.size < 1.5  # metres: a poster, not the wall
-    assert summary.landmark_points < 0.5 * summary.sfm_points  # the landmark map is the compact one
+    # The objects' points are the compact part; the floor's (the ground landmark, for localization) come on top.
+    assert summary.landmark_points - summary.ground_points < 0.5 * summary.sfm_points
