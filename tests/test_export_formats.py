@@ -18,7 +18,7 @@ from export.glb import KIND_COLOURS, export_glb
 from export.json_export import export_json, map_to_json
 from export.ply import export_ply, landmark_colour
 from export.topomap import write_map
-from landmarks.types import KIND_COMPACT, KIND_PLANAR
+from landmarks.types import KIND_COMPACT, KIND_GROUND, KIND_PLANAR
 from mapper.cli import main
 from tests.mapdata import make_landmark_map
 
@@ -76,13 +76,21 @@ def test_json_with_patches_carries_the_png_bytes(landmark_map):
         assert image.shape[:2] == (patch["height"], patch["width"])
 
 
+def test_glb_draws_no_box_for_the_ground(tmp_path):
+    with_ground = make_landmark_map(seed=7, n_landmarks=6, n_keyframes=10)
+    ground = with_ground.landmarks[-1]
+    ground.kind = KIND_GROUND  # the floor: shown by its points, not by a floor-wide box
+    export_glb(with_ground, tmp_path / "map.glb")
+    names = set(trimesh.load(tmp_path / "map.glb").geometry)
+    assert f"landmark_{ground.landmark_id}" not in names
+    assert {f"landmark_{lm.landmark_id}" for lm in with_ground.objects} <= names and len(with_ground.objects) == 5
+
+
 def test_glb_loads_back_with_boxes_path_frusta_and_points(landmark_map, tmp_path):
     export_glb(landmark_map, tmp_path / "map.glb")
     scene = trimesh.load(tmp_path / "map.glb")
     names = set(scene.geometry)
     assert {f"landmark_{lm.landmark_id}" for lm in landmark_map.objects} <= names
-    assert not any(name == f"landmark_{lm.landmark_id}" for lm in landmark_map.landmarks if lm not in
-                   landmark_map.objects for name in names)  # the ground is shown by its points, not a floor-wide box
     assert {"camera_path", "camera_frusta", "points"} <= names
     for landmark in landmark_map.objects:
         box = scene.geometry[f"landmark_{landmark.landmark_id}"]
