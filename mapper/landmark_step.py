@@ -155,9 +155,11 @@ def build_landmarks(point_map: PointMap, traversal: Traversal, detections: list[
     crops = cut_patches(traversal, point_map, grouping.groups, options.patch_ncc_size, progress)
     surroundings = surrounding_points(point_map.xyz, point_filter.keep, grouping.groups,
                                       options.match_point_radius * spacing)
-    landmark_map = describe_groups(point_map, grouping, crops, point_filter.spacing, options, units, surroundings)
+    records = PointRecords(point_map, options.extra_descriptors)
+    landmark_map = describe_groups(point_map, grouping, crops, point_filter.spacing, options, units, records,
+                                   surroundings)
     if options.store_ground and point_filter.ground is not None:
-        add_ground(landmark_map, point_map, point_filter.ground, options)
+        add_ground(landmark_map, records, point_filter.ground, options)
     summary = summarize(landmark_map, point_map, point_filter, labelling, grouping, options, units,
                         patches_in=len(crops), seconds=time.perf_counter() - started)
     if out_dir is not None:
@@ -207,15 +209,13 @@ def cut_patches(traversal: Traversal, point_map: PointMap, groups: list[Group], 
 # ----------------------------------------------------------------------------------------- description
 
 def describe_groups(point_map: PointMap, grouping: Grouping, crops: dict[int, ViewPatch], spacing: float,
-                    options: LandmarkOptions, units: str,
+                    options: LandmarkOptions, units: str, records: "PointRecords",
                     surroundings: list[np.ndarray] | None = None) -> LandmarkMap:
     """The landmark map: landmarks with points, views, patches, and the edges between them.
 
     ``surroundings[k]``: more point indices stored with landmark k for matching (not used for its geometry).
     """
     keyframes = point_map.keyframes
-    track_length = np.bincount(point_map.obs_point, minlength=len(point_map.xyz))
-    extras_of = extra_rows(point_map, options.extra_descriptors)
     landmarks, points, views, patches = [], [], [], []
     frames_seen: dict[int, list[int]] = {}
     for landmark_id, group in enumerate(grouping.groups):
@@ -242,12 +242,7 @@ def describe_groups(point_map: PointMap, grouping: Grouping, crops: dict[int, Vi
             point_ids=[]))
         stored = np.union1d(group.points, surroundings[landmark_id]) if surroundings else group.points
         landmarks[-1].point_ids = [int(point_map.point_ids[i]) for i in stored]
-        for i in stored:
-            points.append(LandmarkPoint(point_id=int(point_map.point_ids[i]), landmark_id=landmark_id,
-                                        xyz=point_map.xyz[i].copy(), rgb=point_map.rgb[i].copy(),
-                                        descriptor=point_map.descriptors[i].copy(),
-                                        num_observations=int(track_length[i]),
-                                        extra_descriptors=point_map.extra_descriptors[extras_of.get(int(i), [])]))
+        points.extend(records.point(i, landmark_id) for i in stored)
         in_landmark = set(group.points.tolist())
         for view in group.views:
             num_points = sum(int(p) in in_landmark for p in view.points)
@@ -262,25 +257,36 @@ def describe_groups(point_map: PointMap, grouping: Grouping, crops: dict[int, Vi
                        points=points, views=views, patches=patches, edges=edges, meta=meta)
 
 
-def extra_rows(point_map: PointMap, limit: int) -> dict[int, list[int]]:
-    """point index -> its rows of ``point_map.extra_descriptors``, at most ``limit`` each."""
-    extras_of: dict[int, list[int]] = {}
-    for row, point in enumerate(point_map.extra_descriptor_point.tolist()):
-        rows = extras_of.setdefault(point, [])
-        if len(rows) < limit:
-            rows.append(row)
-    return extras_of
+class PointRecords:
+    """The map file's point rows (:class:`LandmarkPoint`) from point-map indices; track lengths and each point's
+    extra descriptor rows (at most ``extra_limit``) are worked out once for every landmark and the ground."""
+
+    def __init__(self, point_map: PointMap, extra_limit: int) -> None:
+        self.point_map = point_map
+        self.track_length = np.bincount(point_map.obs_point, minlength=len(point_map.xyz))
+        self.extras_of: dict[int, list[int]] = {}  # point index -> rows of point_map.extra_descriptors
+        for row, point in enumerate(point_map.extra_descriptor_point.tolist()):
+            rows = self.extras_of.setdefault(point, [])
+            if len(rows) < extra_limit:
+                rows.append(row)
+
+    def point(self, i: int, landmark_id: int) -> LandmarkPoint:
+        pm = self.point_map
+        return LandmarkPoint(point_id=int(pm.point_ids[i]), landmark_id=landmark_id, xyz=pm.xyz[i].copy(),
+                             rgb=pm.rgb[i].copy(), descriptor=pm.descriptors[i].copy(),
+                             num_observations=int(self.track_length[i]),
+                             extra_descriptors=pm.extra_descriptors[self.extras_of.get(int(i), [])])
 
 
-def add_ground(landmark_map: LandmarkMap, point_map: PointMap, ground: GroundPlane, options: LandmarkOptions) -> None:
+def add_ground(landmark_map: LandmarkMap, records: PointRecords, ground: GroundPlane, options: LandmarkOptions) -> None:
     """Append the floor as one landmark of kind "ground": its points seen by >= ``ground_min_track`` keyframes.
 
     It has no views (the detector does not box a floor as an object, and the map file derives a landmark's
     keyframes from its views), no patches and no edges; its normal is the floor plane's (RANSAC), pointing up.
     Its colour is that of its points.
     """
-    track_length = np.bincount(point_map.obs_point, minlength=len(point_map.xyz))
-    members = np.flatnonzero(ground.inliers & (track_length >= options.ground_min_track))
+    point_map = records.point_map
+    members = np.flatnonzero(ground.inliers & (records.track_length >= options.ground_min_track))
     if len(members) < 3:
         return
     xyz = point_map.xyz[members]
@@ -289,17 +295,11 @@ def add_ground(landmark_map: LandmarkMap, point_map: PointMap, ground: GroundPla
     colours_bgr = np.ascontiguousarray(point_map.rgb[members][None, :, ::-1])
     histogram = hsv_histogram(colours_bgr).astype(np.float32)
     landmark_id = max((lm.landmark_id for lm in landmark_map.landmarks), default=-1) + 1
-    extras_of = extra_rows(point_map, options.extra_descriptors)
     landmark_map.landmarks.append(Landmark(
         landmark_id=landmark_id, kind=KIND_GROUND, center=centre, axes=axes, extent=extent, normal=normal,
         colour_name=colour_name(histogram), hsv_histogram=histogram, size=float(extent.max()), num_views=0,
         keyframe_ids=[], point_ids=[int(point_map.point_ids[i]) for i in members]))
-    for i in members:
-        landmark_map.points.append(LandmarkPoint(point_id=int(point_map.point_ids[i]), landmark_id=landmark_id,
-                                                 xyz=point_map.xyz[i].copy(), rgb=point_map.rgb[i].copy(),
-                                                 descriptor=point_map.descriptors[i].copy(),
-                                                 num_observations=int(track_length[i]),
-                                                 extra_descriptors=point_map.extra_descriptors[extras_of.get(int(i), [])]))
+    landmark_map.points.extend(records.point(i, landmark_id) for i in members)
 
 
 def combine_landmark_patches(landmark_id: int, group: Group, crops: dict[int, ViewPatch], keyframes: list,
