@@ -7,8 +7,9 @@ Protocols on hololens-000 (the issue's):
           queries = the frames whose number is
   return  map from frames 3-150, queries 160-206 (the way back along the corridor, facing the other way)
 
-For each protocol and method (landmarks | full): recall at (0.05 m, 5 deg), (0.10, 5), (0.25, 5), (0.5, 10),
-median errors, gross errors, failures, median ms per query (one core), and the two maps' sizes
+For each protocol and method (landmarks | full, the plain baseline | full+guided, the baseline with guided
+matching): recall at (0.05 m, 5 deg), (0.10, 5), (0.25, 5), (0.5, 10), median errors, gross errors,
+failures, median ms per query (one core), and the two maps' sizes
 (map.lmap against sparse/ + database.db). Prints figures; asserts nothing. Builds take minutes each; with
 --reuse an existing build in --work is used again.
 """
@@ -23,6 +24,11 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 LMAP = [sys.executable, "-m", "mapper.cli"]
+
+
+# (row name, --against, extra flags): the product, the issue's plain point-map baseline, and that baseline with
+# the guided matching the landmark map uses (to show what guided matching alone does to a point map).
+METHODS = [("landmarks", "landmarks", []), ("full", "full", []), ("full+guided", "full", ["--guided"])]
 
 
 def frame_number(name: str) -> int:
@@ -86,14 +92,15 @@ def main() -> None:
         print(f"  map sizes: landmark map {map_bytes / 1e6:.2f} MB, full point map (sparse + database) "
               f"{full_bytes / 1e6:.2f} MB, ratio {100 * map_bytes / full_bytes:.1f} %")
         rows = {}
-        for method in ("landmarks", "full"):
+        for method, against, extra in METHODS:
             results = work / f"results-{method}.jsonl"
-            lmap("localize", out / "map.lmap", work / "queries", "-o", results, "--against", method, "--quiet")
+            lmap("localize", out / "map.lmap", work / "queries", "-o", results, "--against", against, *extra,
+                 "--quiet")
             rows[method] = json.loads(lmap("evaluate", results, "--gt", root / "poses.txt", "--json"))
-        print(f"  {'method':<10} {'localized':>9} {'fail':>5} {'gross':>5} {'med m':>7} {'med deg':>7} "
+        print(f"  {'method':<12} {'localized':>9} {'fail':>5} {'gross':>5} {'med m':>7} {'med deg':>7} "
               + " ".join(f"{k:>12}" for k in rows["full"]["recall"]) + f" {'ms':>6}")
         for method, r in rows.items():
-            print(f"  {method:<10} {r['localized']:>9} {r['failures']:>5} {r['gross_errors']:>5} "
+            print(f"  {method:<12} {r['localized']:>9} {r['failures']:>5} {r['gross_errors']:>5} "
                   f"{r['median_translation_m']:>7.3f} {r['median_rotation_deg']:>7.2f} "
                   + " ".join(f"{100 * v:>11.1f}%" for v in r["recall"].values()) + f" {r['median_ms']:>6.0f}")
         key = "0.25m/5deg"

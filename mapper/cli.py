@@ -278,6 +278,7 @@ Examples:
   lmap localize out/site/map.lmap queries/ -o results.jsonl
   lmap localize out/site/map.lmap q1.jpg q2.jpg --calibration robot_cam.yaml -o results.jsonl
   lmap localize out/site/map.lmap walk.mp4 -o results-full.jsonl --against full
+  lmap localize out/site/map.lmap queries/ -o results-full-guided.jsonl --against full --guided
 \b
 One JSON line per query: image, localized, world_from_cam (16 numbers, row-major, map frame) or
 null, landmarks (ids recognised), nearest_keyframe, inliers, time_ms, reason (when not localized).
@@ -291,9 +292,13 @@ A query that cannot be localized says why; it never gets a guessed pose.
 @click.option("--against", type=click.Choice(["landmarks", "full"]), default="landmarks", show_default=True,
               help="landmarks: the map file's landmark points, checked by landmark consistency; full: every "
                    "point of the SfM model beside the map with all its descriptors (the plain baseline).")
+@click.option("--guided/--no-guided", default=None,
+              help="When the first pass cannot localize a query, project the map's points with its first pose "
+                   "and match them to nearby query features, then judge the pose again with the same checks. "
+                   "[default: on for the landmark map; off for --against full, the plain baseline]")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @user_errors
-def localize(map_path, queries, results_path, calibration, camera, against, quiet):
+def localize(map_path, queries, results_path, calibration, camera, against, guided, quiet):
     """Localize query images against a prebuilt map.
 
     QUERIES are image files, image folders or videos. The camera defaults to the map's; give
@@ -302,13 +307,16 @@ def localize(map_path, queries, results_path, calibration, camera, against, quie
     import tempfile
 
     from export.files import write_text_atomic
-    from mapper.localize import Localizer, format_results_summary, localize_queries, query_images
+    from mapper.localize import Localizer, LocalizeOptions, format_results_summary, localize_queries, query_images
 
     map_file = Path(map_path)
+    if guided is None:
+        guided = against == "landmarks"
+    options = LocalizeOptions() if guided else LocalizeOptions(guided_radius_px=0.0)
     if against == "full":
-        localizer = Localizer.from_full_model(map_file.parent)
+        localizer = Localizer.from_full_model(map_file.parent, options)
     else:
-        localizer = Localizer.from_map(map_file)
+        localizer = Localizer.from_map(map_file, options)
     if calibration or camera:
         from mapper.camera import query_camera
 

@@ -16,9 +16,13 @@ Landmark-guided (default):
 6. and, when the map holds the ground, only when the camera sits at the height above it that the map's keyframes
    had (the robot's camera does not fly nor sink into the floor). Otherwise the query is "not localized", with
    the reason; a pose is never guessed.
+7. A query refused by 4-6 whose PnP still found ``guided_seed_inliers`` gets a second chance: every map point is
+   projected with that first pose and matched to the query features near it (guided matching), and 4-6 judge
+   the new matches with the same checks.
 
 ``Localizer.from_full_model`` is the plain point-map baseline: every SfM point with every descriptor of its
-track, the same matcher and PnP, accepted on inliers alone (no landmarks).
+track, the same matcher and PnP, accepted on inliers alone (no landmarks), without guided matching unless
+its options ask for it.
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 from landmarks.detector import LandmarkDetector
 from landmarks.options import DetectorOptions
@@ -59,6 +64,16 @@ class LocalizeOptions:
     # widened by this share of their median height on each side (hololens-000: 1.55-1.70 m widened by 0.24 m).
     # It is what catches the mirrored lone-landmark solution above (0.82 m above the floor). 0 turns it off.
     height_tolerance: float = 0.15
+    # Guided matching: the first pose projects every map point into the query, and each is matched to the query
+    # features within guided_radius_px (descriptor distance under guided_max_distance, ratio test among those
+    # features only); PnP then runs again on all matches and the checks above judge the result. Matches the
+    # global ratio test dropped (a far-side look-alike among 100k map descriptors) come back where the geometry
+    # says they must be. Tried when the first pose has guided_seed_inliers; 0 px turns it off.
+    guided_radius_px: float = 8.0
+    guided_seed_inliers: int = 12
+    guided_neighbours: int = 6  # query features looked at around each projected point
+    guided_ratio: float = 0.8
+    guided_max_distance: float = 250.0  # L2 between uint8 SIFT descriptors (they have norm 512)
     min_inliers_per_landmark: int = 5  # inliers that make a landmark "seen" in the query
     min_votes: int = 2  # matches a landmark needs to be a recognition candidate (stray single matches are dropped)
     max_candidate_landmarks: int = 30  # landmarks (by votes) whose matches go into the PnP
@@ -142,8 +157,13 @@ class Localizer:
         self._keyframe_axes = np.array([k.world_from_cam[:3, 2] for k in keyframes]).reshape(-1, 3)
         if len(descriptors) < 2:
             raise InputError(f"the map holds {len(descriptors)} descriptors: nothing to localize against")
+        self._descriptors = np.asarray(descriptors, dtype=np.float32)
+        # Each point's descriptor rows, for guided matching: rows _point_rows[start:start + count].
+        self._point_rows = np.argsort(self.descriptor_point, kind="stable")
+        self._point_row_count = np.bincount(self.descriptor_point, minlength=len(self.point_xyz))
+        self._point_row_start = np.cumsum(self._point_row_count) - self._point_row_count
         self._matcher = cv2.FlannBasedMatcher(dict(algorithm=1, trees=4), dict(checks=self.options.flann_checks))
-        self._matcher.add([np.asarray(descriptors, dtype=np.float32)])
+        self._matcher.add([self._descriptors])
         self._matcher.train()
         multiple = len(self.descriptor_point) > len(np.unique(self.descriptor_point))
         self._neighbours = 6 if multiple else 2  # enough to find another point's descriptor behind a track
@@ -186,15 +206,18 @@ class Localizer:
     @classmethod
     def from_full_model(cls, build_dir: str | Path, options: LocalizeOptions | None = None,
                         camera: MapCamera | None = None) -> "Localizer":
-        """The plain baseline: OUT/sparse + OUT/database.db of a build, every point and descriptor."""
+        """The plain baseline: OUT/sparse + OUT/database.db of a build, every point and descriptor.
+
+        Without ``options`` guided matching is off: the plain point-map localization the landmark map is
+        compared with (pass options to run the baseline with it)."""
         build_dir = Path(build_dir)
         if not (build_dir / "sparse").is_dir() or not (build_dir / "database.db").is_file():
             raise InputError(f"--against full needs the build folder's sparse/ and database.db beside the map; "
                              f"{build_dir} has not both")
         index = sfm.full_point_index(build_dir / "sparse", build_dir / "database.db")
         return cls(point_xyz=index.xyz, descriptors=index.descriptors, descriptor_point=index.descriptor_point,
-                   point_landmark=None, keyframes=index.keyframes, camera=camera or index.camera, options=options,
-                   kind="full")
+                   point_landmark=None, keyframes=index.keyframes, camera=camera or index.camera,
+                   options=options or LocalizeOptions(guided_radius_px=0.0), kind="full")
 
     # ---------------------------------------------------------------------------------------- localize
 
@@ -237,51 +260,107 @@ class Localizer:
         # One match per map point (the first, i.e. the best-ranked query feature keeps it).
         _, unique = np.unique(point_idx_a, return_index=True)
         query_idx_a, point_idx_a = query_idx_a[np.sort(unique)], point_idx_a[np.sort(unique)]
-        if len(query_idx_a) < o.min_inliers:
-            return self._fail(name, f"too few matches with the map ({len(query_idx_a)} < {o.min_inliers})",
+        guided = o.guided_radius_px > 0
+        needed = min(o.min_inliers, o.guided_seed_inliers) if guided else o.min_inliers  # for a first pose
+        if len(query_idx_a) < needed:
+            return self._fail(name, f"too few matches with the map ({len(query_idx_a)} < {needed})",
                               matches=len(query_idx_a))
         if self.point_landmark is not None:
             keep, candidates = self._recognise(gray, keypoints[query_idx_a], self.point_landmark[point_idx_a])
             query_idx_a, point_idx_a = query_idx_a[keep], point_idx_a[keep]
-            if len(query_idx_a) < o.min_inliers:
+            if len(query_idx_a) < needed:
                 return self._fail(name, f"too few matches on recognised landmarks ({len(query_idx_a)} on "
                                         f"{len(candidates)} candidates)", matches=len(query_idx_a))
-        pose = sfm.estimate_absolute_pose(keypoints[query_idx_a], self.point_xyz[point_idx_a], self.camera,
+        result, pose = self._judge(name, keypoints, query_idx_a, point_idx_a)
+        # A second chance for a query the first pass could not localize: guided matching around its first pose.
+        if not result.localized and guided and pose is not None and pose.num_inliers >= o.guided_seed_inliers:
+            query_idx_a, point_idx_a = self._add_guided_matches(keypoints, descriptors, pose.cam_from_world,
+                                                                query_idx_a, point_idx_a)
+            result, _ = self._judge(name, keypoints, query_idx_a, point_idx_a)
+            if not result.localized:
+                result.reason = f"after guided matching: {result.reason}"
+        return result
+
+    def _judge(self, name: str, keypoints: np.ndarray, query_idx: np.ndarray, point_idx: np.ndarray
+               ) -> tuple[LocalizationResult, "sfm.AbsolutePose | None"]:
+        """PnP on the matches and the acceptance checks: the result, and the PnP pose even when refused."""
+        o = self.options
+        pose = sfm.estimate_absolute_pose(keypoints[query_idx], self.point_xyz[point_idx], self.camera,
                                           o.pnp_max_error_px, o.seed)
-        matches = len(query_idx_a)
+        matches = len(query_idx)
         if pose is None:
-            return self._fail(name, "no pose: PnP RANSAC found no consistent solution", matches=matches)
+            return self._fail(name, "no pose: PnP RANSAC found no consistent solution", matches=matches), None
         inliers = pose.num_inliers
+
+        def refuse(reason: str, landmarks: list[int] | None = None):
+            return self._fail(name, reason, inliers=inliers, matches=matches, landmarks=landmarks or []), pose
+
         if inliers < o.min_inliers:
-            return self._fail(name, f"too few PnP inliers ({inliers} < {o.min_inliers})", inliers=inliers,
-                              matches=matches)
+            return refuse(f"too few PnP inliers ({inliers} < {o.min_inliers})")
         if inliers < o.min_inlier_ratio * matches:
-            return self._fail(name, f"inlier ratio {inliers / matches:.2f} < {o.min_inlier_ratio}",
-                              inliers=inliers, matches=matches)
+            return refuse(f"inlier ratio {inliers / matches:.2f} < {o.min_inlier_ratio}")
         world_from_cam = pose.world_from_cam()
         if self.ground is not None and o.height_tolerance > 0:
             problem = self.ground.implausible(world_from_cam, o.height_tolerance)
             if problem:
-                return self._fail(name, problem, inliers=inliers, matches=matches)
+                return refuse(problem)
         seen: list[int] = []
         if self.point_landmark is not None:
-            inlier_landmarks = self.point_landmark[point_idx_a[pose.inliers]]
+            inlier_landmarks = self.point_landmark[point_idx[pose.inliers]]
             ids, counts = np.unique(inlier_landmarks, return_counts=True)
             seen = [int(i) for i, c in zip(ids, counts) if c >= o.min_inliers_per_landmark]
             # The ground has no "seen from" range: the height check above is its plausibility test.
             lone_trusted = (len(seen) == 1 and inliers >= o.single_landmark_min_inliers
                             and (self._is_ground(seen[0]) or self._within_seen_range(seen[0], world_from_cam)))
             if len(seen) < o.min_landmarks and not lone_trusted:
-                return self._fail(name, f"inliers on {len(seen)} landmark(s) with >= {o.min_inliers_per_landmark} "
-                                        f"inliers; {o.min_landmarks} needed for a consistent view (or one with "
-                                        f">= {o.single_landmark_min_inliers} seen from where the map saw it)",
-                                  inliers=inliers, matches=matches, landmarks=seen)
+                return refuse(f"inliers on {len(seen)} landmark(s) with >= {o.min_inliers_per_landmark} "
+                              f"inliers; {o.min_landmarks} needed for a consistent view (or one with "
+                              f">= {o.single_landmark_min_inliers} seen from where the map saw it)", seen)
             problem = self._landmarks_inconsistent(seen, pose.cam_from_world)
             if problem:
-                return self._fail(name, problem, inliers=inliers, matches=matches, landmarks=seen)
+                return refuse(problem, seen)
         return LocalizationResult(image=name, localized=True, world_from_cam=world_from_cam, landmarks=seen,
                                   nearest_keyframe=self._nearest_keyframe(world_from_cam), inliers=inliers,
-                                  matches=matches)
+                                  matches=matches), pose
+
+    def _add_guided_matches(self, keypoints: np.ndarray, descriptors: np.ndarray, cam_from_world: np.ndarray,
+                            query_idx: np.ndarray, point_idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The matches plus those found by projecting every map point with ``cam_from_world`` (one per feature
+        and per point; a guided match replaces a first-pass match of the same feature or point)."""
+        o = self.options
+        points_cam = self.point_xyz @ cam_from_world[:, :3].T + cam_from_world[:, 3]
+        front = np.flatnonzero(points_cam[:, 2] > 1e-6)
+        xy = sfm.project_to_image(points_cam[front], self.camera)
+        inside = ((xy[:, 0] >= 0) & (xy[:, 0] < self.camera.width) & (xy[:, 1] >= 0) & (xy[:, 1] < self.camera.height))
+        visible, xy = front[inside], xy[inside]
+        if not len(visible):
+            return query_idx, point_idx
+        k = min(o.guided_neighbours, len(keypoints))
+        _, near = cKDTree(keypoints).query(xy, k=k, distance_upper_bound=o.guided_radius_px)
+        near = near.reshape(len(visible), k)
+        valid = (near < len(keypoints)) & (self._point_row_count[visible] > 0)[:, None]
+        # Descriptor distance of each (point, nearby feature): the smallest over the point's stored descriptors.
+        pair_point, pair_feature = np.repeat(visible, k)[valid.ravel()], near[valid]
+        rows_per_pair = self._point_row_count[pair_point]
+        rows = self._point_rows[np.repeat(self._point_row_start[pair_point], rows_per_pair)
+                                + _ranges(rows_per_pair)]
+        row_distance = np.linalg.norm(self._descriptors[rows] - descriptors[np.repeat(pair_feature, rows_per_pair)],
+                                      axis=1)
+        distance = np.full(near.shape, np.inf)
+        distance[valid] = np.minimum.reduceat(row_distance, np.cumsum(rows_per_pair) - rows_per_pair)
+        order = np.argsort(distance, axis=1)
+        best = np.take_along_axis(distance, order[:, :1], axis=1)[:, 0]
+        second = np.take_along_axis(distance, order[:, 1:2], axis=1)[:, 0] if k > 1 else np.full(len(best), np.inf)
+        good = (best < o.guided_max_distance) & (best < o.guided_ratio * second)
+        new_point = visible[good]
+        new_feature = np.take_along_axis(near, order[:, :1], axis=1)[good, 0]
+        by_distance = np.argsort(best[good], kind="stable")
+        new_point, new_feature = new_point[by_distance], new_feature[by_distance]
+        _, first = np.unique(new_feature, return_index=True)  # one point per feature: the closest descriptor
+        new_point, new_feature = new_point[first], new_feature[first]
+        old = ~np.isin(query_idx, new_feature) & ~np.isin(point_idx, new_point)
+        return (np.concatenate([new_feature, query_idx[old]]).astype(np.int64),
+                np.concatenate([new_point, point_idx[old]]).astype(np.int64))
 
     def _recognise(self, gray: np.ndarray, query_xy: np.ndarray, match_landmark: np.ndarray):
         """Votes per landmark (box-weighted); keep the matches of the best ``max_candidate_landmarks``."""
@@ -333,6 +412,12 @@ class Localizer:
         distances = np.linalg.norm(self._keyframe_centres - world_from_cam[:3, 3], axis=1)
         distances[~facing] = np.inf
         return self.keyframes[int(np.argmin(distances))].name
+
+
+def _ranges(counts: np.ndarray) -> np.ndarray:
+    """0..c-1 for each count c, concatenated: [2, 3] -> [0, 1, 0, 1, 2]."""
+    starts = np.cumsum(counts) - counts
+    return np.arange(int(counts.sum())) - np.repeat(starts, counts)
 
 
 def landmark_ranges(landmark_map: LandmarkMap) -> dict[int, tuple[np.ndarray, float]]:

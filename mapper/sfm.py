@@ -768,6 +768,15 @@ class QueryFeatureExtractor:
         return xy, np.asarray(descriptors.data, dtype=np.uint8).reshape(-1, 128)
 
 
+def project_to_image(points_cam: np.ndarray, camera: MapCamera) -> np.ndarray:
+    """(n, 2) OpenCV pixels of camera-frame points (in front of the camera), with the camera's distortion."""
+    colmap_camera = pycolmap.Camera(model=camera.model, width=camera.width, height=camera.height,
+                                    params=list(camera.params))
+    if not len(points_cam):
+        return np.zeros((0, 2))
+    return np.asarray(colmap_camera.img_from_cam(np.asarray(points_cam, dtype=np.float64))) - 0.5
+
+
 @dataclass
 class AbsolutePose:
     cam_from_world: np.ndarray  # (3, 4)

@@ -132,3 +132,60 @@ def test_a_pose_at_a_height_the_walk_never_had_is_refused(sample_map, sample_dir
     ground.keyframe_heights = heights + 1.0
     refused = localizer.localize(image, name=HELD_OUT[3])
     assert not refused.localized and refused.world_from_cam is None and "above the ground" in refused.reason
+
+
+def look_alike_scene(seed: int = 0):
+    """A localizer over 200 points seen by a known camera, 185 of which have a look-alike point behind it
+    (the same descriptor, as a repeated texture elsewhere in the site gives), and that camera's query features.
+
+    Query feature extraction is replaced by the points' true projections and descriptors: this checks the
+    matching logic, not SIFT."""
+    from landmarks.types import MapCamera
+    from mapper import sfm
+
+    rng = np.random.default_rng(seed)
+    camera = MapCamera(camera_id=1, model="PINHOLE", width=540, height=360,
+                       params=np.array([400.0, 400.0, 270.0, 180.0]))
+    points_cam = np.column_stack([rng.uniform(-2, 2, 200), rng.uniform(-1.2, 1.2, 200), rng.uniform(3, 8, 200)])
+    cam_from_world = np.hstack([np.eye(3), [[0.3], [-0.1], [0.5]]])
+    world_from_cam = np.linalg.inv(np.vstack([cam_from_world, [0, 0, 0, 1]]))
+    points = points_cam @ world_from_cam[:3, :3].T + world_from_cam[:3, 3]
+    descriptors = rng.integers(0, 60, (200, 128)).astype(np.uint8)
+    behind = points_cam[:185] * [1, 1, -1] @ world_from_cam[:3, :3].T + world_from_cam[:3, 3]
+    copies = np.clip(descriptors[:185].astype(int) + rng.integers(-1, 2, (185, 128)), 0, 255).astype(np.uint8)
+    xyz = np.vstack([points, behind])
+    localizer = Localizer(point_xyz=xyz, descriptors=np.vstack([descriptors, copies]),
+                          descriptor_point=np.arange(len(xyz)), point_landmark=None, keyframes=[], camera=camera)
+    query_xy = sfm.project_to_image(points_cam, camera) + rng.normal(0, 0.3, (200, 2))
+    query_descriptors = np.clip(descriptors.astype(int) + rng.integers(-3, 4, (200, 128)), 0, 255).astype(np.uint8)
+    localizer._features.extract = lambda gray: (query_xy, query_descriptors)
+    image = rng.integers(0, 256, (360, 540), dtype=np.uint8)
+    return localizer, image, world_from_cam
+
+
+def test_guided_matching_recovers_the_matches_a_look_alike_vetoed():
+    localizer, image, world_from_cam = look_alike_scene()
+    localizer.options.guided_radius_px = 0.0
+    plain = localizer.localize(image, "q")
+    # Only the 15 points without a look-alike pass the global ratio test: too few for a pose.
+    assert not plain.localized and plain.matches == 15 and "too few matches" in plain.reason
+    localizer.options.guided_radius_px = 8.0
+    guided = localizer.localize(image, "q")
+    assert guided.localized, guided.reason
+    assert guided.inliers >= 190  # the first pose's projections found the vetoed points' features
+    assert np.linalg.norm(guided.world_from_cam[:3, 3] - world_from_cam[:3, 3]) < 0.05
+    # Not one look-alike behind the camera was matched: they are not in the image under the first pose.
+    assert guided.matches <= 200
+
+
+def test_guided_matching_cannot_rescue_a_pose_the_checks_refuse():
+    from mapper.localize import GroundReference
+
+    localizer, image, world_from_cam = look_alike_scene()
+    # A floor under keyframes that were all 5 m higher than this camera: its right pose is implausible there.
+    floor = world_from_cam[:3, 3] - [0.0, 1.5, 0.0]
+    localizer.ground = GroundReference(landmark_id=0, point=floor, normal=np.array([0.0, 1.0, 0.0]),
+                                       keyframe_heights=np.array([6.4, 6.5, 6.6]))
+    result = localizer.localize(image, "q")
+    assert not result.localized and result.world_from_cam is None and result.inliers >= 190
+    assert result.reason.startswith("after guided matching: camera would be 1.50 above the ground")
