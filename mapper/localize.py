@@ -8,7 +8,8 @@ Landmark-guided (default):
 1. the robot's live detector runs on the query (its landmark boxes, paper 3.1);
 2. query SIFT features are matched (FLANN, ratio test) to the points of the map's landmarks;
 3. landmarks are recognised by their votes: matches that land on a landmark's points, counted twice when the
-   query keypoint lies inside one of the detector's boxes (the same object found again by the same detector);
+   query keypoint lies inside one of the detector's boxes whose patch resembles the landmark's stored patches
+   (HSV-histogram intersection + NCC, paper 3.2: the same object found again by the same detector);
 4. the pose is estimated with pycolmap's LO-RANSAC PnP + refinement on the matches of the recognised landmarks;
 5. it is accepted only when the inliers are enough AND come from at least ``min_landmarks`` distinct
    landmarks (or one holding ``single_landmark_min_inliers``, seen from where the map saw it) that all lie in front
@@ -37,6 +38,7 @@ from scipy.spatial import cKDTree
 
 from landmarks.detector import LandmarkDetector
 from landmarks.options import DetectorOptions
+from landmarks.patches import crop, hsv_histogram, ncc_vector
 from landmarks.types import Keyframe, LandmarkMap, MapCamera
 from mapper import sfm
 from mapper.errors import InputError
@@ -77,7 +79,13 @@ class LocalizeOptions:
     min_inliers_per_landmark: int = 5  # inliers that make a landmark "seen" in the query
     min_votes: int = 2  # matches a landmark needs to be a recognition candidate (stray single matches are dropped)
     max_candidate_landmarks: int = 30  # landmarks (by votes) whose matches go into the PnP
-    box_vote_weight: float = 2.0  # a match inside a detector box counts this much (1.0 turns boxes off)
+    box_vote_weight: float = 2.0  # a match inside a detector box whose patch resembles its landmark counts this much
+    # A query box resembles a landmark when it passes the paper's patch test (section 3.2, as the build combines
+    # views) with one of the landmark's stored patches: HSV-histogram intersection >= patch_histogram_min and
+    # NCC (grey, patch_ncc_size square) >= patch_ncc_min. Grey queries have no colour: any box then counts.
+    patch_histogram_min: float = 0.3
+    patch_ncc_min: float = 0.4
+    patch_ncc_size: int = 32
     min_image_std: float = 2.0  # grey-level standard deviation under which an image is "blank" (black, white)
     seed: int = 0  # RANSAC seed
 
@@ -143,7 +151,8 @@ class Localizer:
                  point_landmark: np.ndarray | None, keyframes: list[Keyframe], camera: MapCamera,
                  options: LocalizeOptions | None = None, detector_options: DetectorOptions | None = None,
                  kind: str = "landmarks", landmark_range: dict[int, tuple[np.ndarray, float]] | None = None,
-                 ground: GroundReference | None = None) -> None:
+                 ground: GroundReference | None = None,
+                 landmark_patches: dict[int, tuple[np.ndarray, np.ndarray]] | None = None) -> None:
         self.options = options or LocalizeOptions()
         self.kind = kind
         self.camera = camera
@@ -152,6 +161,8 @@ class Localizer:
         self.point_landmark = point_landmark  # (N,) landmark id per point, or None (full baseline)
         self.landmark_range = landmark_range or {}  # landmark id -> (centre, farthest distance the map saw it from)
         self.ground = ground  # the floor and the keyframes' heights above it (None: the map has no ground)
+        # landmark id -> (HSV histograms (P, B), NCC vectors (P, size^2)) of its stored patches
+        self.landmark_patches = landmark_patches or {}
         self.keyframes = keyframes
         self._keyframe_centres = np.array([k.world_from_cam[:3, 3] for k in keyframes]).reshape(-1, 3)
         self._keyframe_axes = np.array([k.world_from_cam[:3, 2] for k in keyframes]).reshape(-1, 3)
@@ -194,7 +205,8 @@ class Localizer:
         return cls(point_xyz=xyz, descriptors=descriptors, descriptor_point=owners, point_landmark=point_landmark,
                    keyframes=landmark_map.keyframes, camera=camera or landmark_map.cameras[0], options=options,
                    kind="landmarks", landmark_range=landmark_ranges(landmark_map),
-                   ground=GroundReference.from_landmark_map(landmark_map))
+                   ground=GroundReference.from_landmark_map(landmark_map),
+                   landmark_patches=landmark_patch_vectors(landmark_map, (options or LocalizeOptions()).patch_ncc_size))
 
     @classmethod
     def from_map(cls, map_path: str | Path, options: LocalizeOptions | None = None,
@@ -233,6 +245,7 @@ class Localizer:
     def _localize(self, image: np.ndarray, name: str) -> LocalizationResult:
         o = self.options
         gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        colour = image if image.ndim == 3 else None
         height, width = gray.shape
         if (width, height) != (self.camera.width, self.camera.height):
             return self._fail(name, f"image is {width}x{height} but the camera is {self.camera.width}x"
@@ -266,7 +279,7 @@ class Localizer:
             return self._fail(name, f"too few matches with the map ({len(query_idx_a)} < {needed})",
                               matches=len(query_idx_a))
         if self.point_landmark is not None:
-            keep, candidates = self._recognise(gray, keypoints[query_idx_a], self.point_landmark[point_idx_a])
+            keep, candidates = self._recognise(gray, colour, keypoints[query_idx_a], self.point_landmark[point_idx_a])
             query_idx_a, point_idx_a = query_idx_a[keep], point_idx_a[keep]
             if len(query_idx_a) < needed:
                 return self._fail(name, f"too few matches on recognised landmarks ({len(query_idx_a)} on "
@@ -362,21 +375,35 @@ class Localizer:
         return (np.concatenate([new_feature, query_idx[old]]).astype(np.int64),
                 np.concatenate([new_point, point_idx[old]]).astype(np.int64))
 
-    def _recognise(self, gray: np.ndarray, query_xy: np.ndarray, match_landmark: np.ndarray):
-        """Votes per landmark (box-weighted); keep the matches of the best ``max_candidate_landmarks``."""
+    def _recognise(self, gray: np.ndarray, colour: np.ndarray | None, query_xy: np.ndarray,
+                   match_landmark: np.ndarray):
+        """Votes per landmark (box-weighted); keep the matches of the best ``max_candidate_landmarks``.
+
+        A match counts ``box_vote_weight`` when its keypoint lies in a detector box whose patch resembles the
+        landmark it votes for (the same object found again by the same detector, and it looks the same)."""
         o = self.options
         detector = LandmarkDetector(self._detector_options)
-        boxes = detector.process(gray).boxes
-        inside = np.zeros(len(query_xy), dtype=bool)
-        for x0, y0, x1, y1 in boxes:
-            inside |= ((query_xy[:, 0] >= x0) & (query_xy[:, 0] < x1) & (query_xy[:, 1] >= y0) & (query_xy[:, 1] < y1))
-        weights = np.where(inside, o.box_vote_weight, 1.0)
+        weights = np.ones(len(query_xy))
+        for box in detector.process(gray).boxes:
+            x0, y0, x1, y1 = box
+            inside = (query_xy[:, 0] >= x0) & (query_xy[:, 0] < x1) & (query_xy[:, 1] >= y0) & (query_xy[:, 1] < y1)
+            if colour is not None and inside.any():
+                inside &= np.isin(match_landmark, self._landmarks_resembling(crop(colour, box)))
+            weights[inside] = o.box_vote_weight
         ids, inverse = np.unique(match_landmark, return_inverse=True)
         votes = np.bincount(inverse, weights=weights)
         counts = np.bincount(inverse)
         order = np.argsort(-votes, kind="stable")
         candidates = [ids[i] for i in order[:o.max_candidate_landmarks] if counts[i] >= o.min_votes]
         return np.isin(match_landmark, candidates), candidates
+
+    def _landmarks_resembling(self, patch: np.ndarray) -> list[int]:
+        """Landmarks with a stored patch that passes the paper's patch test against this query patch."""
+        o = self.options
+        histogram, vector = hsv_histogram(patch), ncc_vector(patch, o.patch_ncc_size)
+        return [landmark_id for landmark_id, (histograms, vectors) in self.landmark_patches.items()
+                if np.any((np.minimum(histograms, histogram).sum(axis=1) >= o.patch_histogram_min)
+                          & (vectors @ vector >= o.patch_ncc_min))]
 
     def _is_ground(self, landmark_id: int) -> bool:
         return self.ground is not None and landmark_id == self.ground.landmark_id
@@ -418,6 +445,17 @@ def _ranges(counts: np.ndarray) -> np.ndarray:
     """0..c-1 for each count c, concatenated: [2, 3] -> [0, 1, 0, 1, 2]."""
     starts = np.cumsum(counts) - counts
     return np.arange(int(counts.sum())) - np.repeat(starts, counts)
+
+
+def landmark_patch_vectors(landmark_map: LandmarkMap, ncc_size: int) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """landmark id -> (HSV histograms, NCC vectors) of its stored patches (decoded once, when the map is read)."""
+    by_landmark: dict[int, list] = {}
+    for patch in landmark_map.patches:
+        image = cv2.imdecode(np.frombuffer(patch.png, dtype=np.uint8), cv2.IMREAD_COLOR)
+        if image is not None:
+            by_landmark.setdefault(patch.landmark_id, []).append((patch.hsv_histogram, ncc_vector(image, ncc_size)))
+    return {lid: (np.array([h for h, _ in rows], dtype=np.float32), np.array([v for _, v in rows]))
+            for lid, rows in by_landmark.items()}
 
 
 def landmark_ranges(landmark_map: LandmarkMap) -> dict[int, tuple[np.ndarray, float]]:
@@ -462,7 +500,7 @@ def localize_queries(localizer: Localizer, queries: list[tuple[str, Path]], prog
     results = []
     with Stage(f"localize ({localizer.kind})", len(queries), quiet=not progress) as stage:
         for name, path in queries:
-            image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+            image = cv2.imread(str(path), cv2.IMREAD_COLOR)  # colour for the patch test; grey for the rest
             if image is None:
                 results.append(LocalizationResult(image=name, localized=False, world_from_cam=None,
                                                   reason=f"cannot read {path} as an image"))

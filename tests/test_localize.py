@@ -189,3 +189,21 @@ def test_guided_matching_cannot_rescue_a_pose_the_checks_refuse():
     result = localizer.localize(image, "q")
     assert not result.localized and result.world_from_cam is None and result.inliers >= 190
     assert result.reason.startswith("after guided matching: camera would be 1.50 above the ground")
+
+
+def test_a_query_box_resembles_the_landmark_whose_patch_it_shows(sample_map, sample_dir):
+    """The paper's patch test (HSV-histogram intersection + NCC) recognises a landmark from a query's box."""
+    from landmarks.patches import crop
+    from export.topomap import read_map
+
+    landmark_map = read_map(sample_map / "out" / "map.lmap")
+    localizer = Localizer.from_landmark_map(landmark_map)
+    assert set(localizer.landmark_patches) == {p.landmark_id for p in landmark_map.patches}
+    keyframes = {k.keyframe_id: k for k in landmark_map.keyframes}
+    for patch in landmark_map.patches[:5]:
+        name = keyframes[patch.keyframe_id].name
+        image = cv2.imread(str(sample_map / name), cv2.IMREAD_COLOR)  # names as the frame list gave them
+        assert image is not None, name
+        assert patch.landmark_id in localizer._landmarks_resembling(crop(image, patch.box))
+    flat = np.full((40, 60, 3), 128, dtype=np.uint8)  # no texture: NCC 0 with every patch
+    assert localizer._landmarks_resembling(flat) == []
