@@ -67,6 +67,11 @@ def test_full_point_map_baseline_has_the_same_output(sample_map, sample_dir):
     assert result.exit_code == 0, result.output
     record = json.loads(results_path.read_text())
     assert record["localized"] and record["landmarks"] == [] and len(record["world_from_cam"]) == 16
+    guided = run("localize", sample_map / "out" / "map.lmap", sample_dir / "images" / HELD_OUT[2],
+                 "-o", results_path, "--against", "full", "--guided", "--quiet")
+    assert guided.exit_code == 0, guided.output
+    # A query the first pass localizes is not changed by guided matching (FLANN's random trees: within 1 cm).
+    assert np.allclose(json.loads(results_path.read_text())["world_from_cam"], record["world_from_cam"], atol=0.01)
 
 
 def test_bad_queries_fail_alone_with_their_reason(sample_map, sample_dir, tmp_path):
