@@ -168,13 +168,13 @@ class Localizer:
         self._keyframe_axes = np.array([k.world_from_cam[:3, 2] for k in keyframes]).reshape(-1, 3)
         if len(descriptors) < 2:
             raise InputError(f"the map holds {len(descriptors)} descriptors: nothing to localize against")
-        self._descriptors = np.asarray(descriptors, dtype=np.float32)
+        self._descriptors = np.asarray(descriptors, dtype=np.uint8)  # uint8: a quarter of the float copy FLANN holds
         # Each point's descriptor rows, for guided matching: rows _point_rows[start:start + count].
         self._point_rows = np.argsort(self.descriptor_point, kind="stable")
         self._point_row_count = np.bincount(self.descriptor_point, minlength=len(self.point_xyz))
         self._point_row_start = np.cumsum(self._point_row_count) - self._point_row_count
         self._matcher = cv2.FlannBasedMatcher(dict(algorithm=1, trees=4), dict(checks=self.options.flann_checks))
-        self._matcher.add([self._descriptors])
+        self._matcher.add([self._descriptors.astype(np.float32)])
         self._matcher.train()
         multiple = len(self.descriptor_point) > len(np.unique(self.descriptor_point))
         self._neighbours = 6 if multiple else 2  # enough to find another point's descriptor behind a track
@@ -357,8 +357,8 @@ class Localizer:
         rows_per_pair = self._point_row_count[pair_point]
         rows = self._point_rows[np.repeat(self._point_row_start[pair_point], rows_per_pair)
                                 + _ranges(rows_per_pair)]
-        row_distance = np.linalg.norm(self._descriptors[rows] - descriptors[np.repeat(pair_feature, rows_per_pair)],
-                                      axis=1)
+        row_distance = np.linalg.norm(self._descriptors[rows].astype(np.float32)
+                                      - descriptors[np.repeat(pair_feature, rows_per_pair)].astype(np.float32), axis=1)
         distance = np.full(near.shape, np.inf)
         distance[valid] = np.minimum.reduceat(row_distance, np.cumsum(rows_per_pair) - rows_per_pair)
         order = np.argsort(distance, axis=1)
