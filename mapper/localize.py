@@ -69,7 +69,7 @@ class LocalizeOptions:
     # Guided matching: the first pose projects every map point into the query, and each is matched to the query
     # features within guided_radius_px (descriptor distance under guided_max_distance, ratio test among those
     # features only); PnP then runs again on all matches and the checks above judge the result. Matches the
-    # global ratio test dropped (a far-side look-alike among 100k map descriptors) come back where the geometry
+    # global ratio test dropped (a look-alike elsewhere in the map was almost as close) come back where the geometry
     # says they must be. Tried when the first pose has guided_seed_inliers; 0 px turns it off.
     guided_radius_px: float = 8.0
     guided_seed_inliers: int = 12
