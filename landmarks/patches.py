@@ -168,3 +168,8 @@ def png_bytes(bgr: np.ndarray, max_side: int = 0) -> bytes:
     if not ok:
         raise ValueError(f"could not encode a {bgr.shape} patch as PNG")
     return encoded.tobytes()
+
+
+def decode_png(png: bytes) -> np.ndarray | None:
+    """A stored patch PNG as BGR (None when the bytes are not an image)."""
+    return cv2.imdecode(np.frombuffer(png, dtype=np.uint8), cv2.IMREAD_COLOR)

@@ -37,7 +37,7 @@ from landmarks.grouping import (Group, GroundPlane, Grouping, PointFilter, clust
                                 fit_plane, group_views, orient_towards, surrounding_points, walk_down)
 from landmarks.labeling import Labelling, View, boxes_by_frame, label_views
 from landmarks.landmark_options import LandmarkOptions
-from landmarks.patches import (combine_patches, crop, hsv_histogram, ncc_vector, png_bytes,
+from landmarks.patches import (combine_patches, crop, decode_png, hsv_histogram, ncc_vector, png_bytes,
                                select_representatives)
 from landmarks.types import (EDGE_COVISIBILITY, EDGE_ROUTE, KIND_COMPACT, KIND_GROUND, KIND_PLANAR, Landmark,
                              LandmarkMap, LandmarkPoint, Patch, PointMap)
@@ -368,7 +368,7 @@ def gallery_png(landmark_map: LandmarkMap) -> bytes:
     for lm in landmark_map.objects:
         tiles = []
         for patch in patches_of.get(lm.landmark_id, []):
-            image = cv2.imdecode(np.frombuffer(patch.png, np.uint8), cv2.IMREAD_COLOR)
+            image = decode_png(patch.png)
             scale = GALLERY_PATCH_HEIGHT / image.shape[0]
             tiles.append(cv2.resize(image, (max(1, round(image.shape[1] * scale)), GALLERY_PATCH_HEIGHT)))
             tiles.append(np.full((GALLERY_PATCH_HEIGHT, 4, 3), 255, np.uint8))

@@ -38,7 +38,9 @@ from scipy.spatial import cKDTree
 
 from landmarks.detector import LandmarkDetector
 from landmarks.options import DetectorOptions
-from landmarks.patches import crop, hsv_histogram, ncc_vector
+from landmarks.labeling import inside
+from landmarks.patches import (crop, decode_png, histogram_intersection, hsv_histogram, ncc_vector,
+                               patch_distance)
 from landmarks.types import Keyframe, LandmarkMap, MapCamera
 from mapper import sfm
 from mapper.errors import InputError
@@ -344,8 +346,8 @@ class Localizer:
         points_cam = self.point_xyz @ cam_from_world[:, :3].T + cam_from_world[:, 3]
         front = np.flatnonzero(points_cam[:, 2] > 1e-6)
         xy = sfm.project_to_image(points_cam[front], self.camera)
-        inside = ((xy[:, 0] >= 0) & (xy[:, 0] < self.camera.width) & (xy[:, 1] >= 0) & (xy[:, 1] < self.camera.height))
-        visible, xy = front[inside], xy[inside]
+        in_image = inside(xy, (0, 0, self.camera.width, self.camera.height))
+        visible, xy = front[in_image], xy[in_image]
         if not len(visible):
             return query_idx, point_idx
         k = min(o.guided_neighbours, len(keypoints))
@@ -385,11 +387,10 @@ class Localizer:
         detector = LandmarkDetector(self._detector_options)
         weights = np.ones(len(query_xy))
         for box in detector.process(gray).boxes:
-            x0, y0, x1, y1 = box
-            inside = (query_xy[:, 0] >= x0) & (query_xy[:, 0] < x1) & (query_xy[:, 1] >= y0) & (query_xy[:, 1] < y1)
-            if colour is not None and inside.any():
-                inside &= np.isin(match_landmark, self._landmarks_resembling(crop(colour, box)))
-            weights[inside] = o.box_vote_weight
+            in_box = inside(query_xy, box)
+            if colour is not None and in_box.any():
+                in_box &= np.isin(match_landmark, self._landmarks_resembling(crop(colour, box)))
+            weights[in_box] = o.box_vote_weight
         ids, inverse = np.unique(match_landmark, return_inverse=True)
         votes = np.bincount(inverse, weights=weights)
         counts = np.bincount(inverse)
@@ -401,9 +402,13 @@ class Localizer:
         """Landmarks with a stored patch that passes the paper's patch test against this query patch."""
         o = self.options
         histogram, vector = hsv_histogram(patch), ncc_vector(patch, o.patch_ncc_size)
+
+        def alike(stored_histogram: np.ndarray, stored_vector: np.ndarray) -> bool:
+            return np.isfinite(patch_distance(histogram_intersection(stored_histogram, histogram),
+                                              float(stored_vector @ vector), o.patch_histogram_min, o.patch_ncc_min))
+
         return [landmark_id for landmark_id, (histograms, vectors) in self.landmark_patches.items()
-                if np.any((np.minimum(histograms, histogram).sum(axis=1) >= o.patch_histogram_min)
-                          & (vectors @ vector >= o.patch_ncc_min))]
+                if any(alike(h, v) for h, v in zip(histograms, vectors))]
 
     def _is_ground(self, landmark_id: int) -> bool:
         return self.ground is not None and landmark_id == self.ground.landmark_id
@@ -451,7 +456,7 @@ def landmark_patch_vectors(landmark_map: LandmarkMap, ncc_size: int) -> dict[int
     """landmark id -> (HSV histograms, NCC vectors) of its stored patches (decoded once, when the map is read)."""
     by_landmark: dict[int, list] = {}
     for patch in landmark_map.patches:
-        image = cv2.imdecode(np.frombuffer(patch.png, dtype=np.uint8), cv2.IMREAD_COLOR)
+        image = decode_png(patch.png)
         if image is not None:
             by_landmark.setdefault(patch.landmark_id, []).append((patch.hsv_histogram, ncc_vector(image, ncc_size)))
     return {lid: (np.array([h for h, _ in rows], dtype=np.float32), np.array([v for _, v in rows]))
