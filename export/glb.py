@@ -15,13 +15,9 @@ import numpy as np
 import trimesh
 
 from export.files import write_bytes_atomic
-from landmarks.types import KIND_COMPACT, KIND_PLANAR, LandmarkMap
+from export.style import kind_rgb
+from landmarks.types import LandmarkMap
 
-KIND_COLOURS: dict[str, tuple[int, int, int, int]] = {
-    KIND_PLANAR: (235, 130, 30, 255),
-    KIND_COMPACT: (40, 120, 230, 255),
-}
-OTHER_KIND_COLOUR = (150, 150, 150, 255)
 CAMERA_PATH_COLOUR = (220, 30, 30, 255)
 FRUSTUM_COLOUR = (60, 60, 60, 255)
 MIN_THICKNESS_FRACTION = 0.02  # a flat landmark's box is drawn this fraction of its size thick
@@ -73,7 +69,7 @@ def map_scene(landmark_map: LandmarkMap) -> trimesh.Scene:
     scene = trimesh.Scene()
     for landmark in landmark_map.objects:  # the ground's box would be the whole floor: its points show it
         name = f"landmark_{landmark.landmark_id}"
-        colour = KIND_COLOURS.get(landmark.kind, OTHER_KIND_COLOUR)
+        colour = (*kind_rgb(landmark.kind), 255)
         scene.add_geometry(landmark_box(landmark, colour), node_name=name, geom_name=name)
     keyframes = sorted(landmark_map.keyframes, key=lambda k: k.index)
     if len(keyframes) >= 2:

@@ -32,16 +32,16 @@ from pathlib import Path
 
 import numpy as np
 
-from export.errors import MapFileError
+from export.buildfiles import DETECTIONS_FILE, NotABuildError, read_detections
 from export.figures import figure_png, new_figure
 from export.files import write_text_atomic
+from export.style import format_bytes, kind_hex
 from export.topomap import MapSummary, open_map
 from landmarks.grouping import walk_down
 from landmarks.types import KIND_COMPACT, KIND_PLANAR, LandmarkMap, Patch
 
 REPORT_FILE = "report.html"
 MANIFEST_FILE = "manifest.json"
-KIND_COLOURS = {KIND_PLANAR: "#d62728", KIND_COMPACT: "#1f77b4"}  # matplotlib's tab:red / tab:blue, as elsewhere
 REGISTERED_COLOUR = "#2ca02c"
 UNREGISTERED_COLOUR = "#d62728"
 MAX_BACKGROUND_POINTS = 40_000  # SfM points drawn under the top-down view: a random subset keeps the PNG small
@@ -49,11 +49,6 @@ PATCH_HEIGHT_PX = 72  # gallery patches are shown this tall (the PNGs keep their
 PLY_TYPES = {"char": "i1", "uchar": "u1", "short": "<i2", "ushort": "<u2", "int": "<i4", "uint": "<u4",
              "float": "<f4", "double": "<f8", "int8": "i1", "uint8": "u1", "int16": "<i2", "uint16": "<u2",
              "int32": "<i4", "uint32": "<u4", "float32": "<f4", "float64": "<f8"}
-
-
-class NotABuildError(MapFileError):
-    """The folder is not an lmap build, or one of its files is damaged. A MapFileError, so the ``lmap`` CLI
-    reports it as ``error: ...`` with exit code 1, like any bad map."""
 
 
 # ----------------------------------------------------------------------------------------------- reading
@@ -118,21 +113,6 @@ def read_keyframes(path: Path) -> dict[str, np.ndarray]:
     return poses
 
 
-def read_detections(path: Path) -> list[dict]:
-    records = []
-    for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
-        if not line.strip():
-            continue
-        try:
-            record = json.loads(line)
-        except json.JSONDecodeError as error:
-            raise NotABuildError(f"{path} line {number}: not JSON ({error})") from None
-        if not isinstance(record, dict) or not isinstance(record.get("boxes"), list):
-            raise NotABuildError(f"{path} line {number}: expected a record with \"boxes\"")
-        records.append(record)
-    return records
-
-
 def read_ply_xyz(path: Path) -> np.ndarray:
     """The vertices' x y z of a binary little-endian or ASCII PLY (what pycolmap's export_PLY writes)."""
     data = path.read_bytes()
@@ -178,7 +158,7 @@ def load_build(folder: Path, manifest: dict | None = None) -> BuildFolder:
     world_from_cam = read_keyframes(keyframes_path) if keyframes_path.is_file() else {}
     if not keyframes_path.is_file():
         notes.append("no keyframes.txt: no trajectory to draw; registration is taken from the manifest")
-    detections_path = folder / "detections.jsonl"
+    detections_path = folder / DETECTIONS_FILE
     detections = read_detections(detections_path) if detections_path.is_file() else None
     if detections is None:
         notes.append("no detections.jsonl: no per-frame detector figures")
@@ -299,14 +279,14 @@ def draw_landmarks(axis, landmark_map: LandmarkMap, to_plane) -> list[np.ndarray
     outlines = []
     for kind in (KIND_PLANAR, KIND_COMPACT):
         count = sum(lm.kind == kind for lm in landmark_map.objects)
-        axis.plot([], [], "s", color=KIND_COLOURS[kind], label=f"{kind} landmark ({count})")
+        axis.plot([], [], "s", color=kind_hex(kind), label=f"{kind} landmark ({count})")
     ground = landmark_map.ground
     if ground is not None:  # its points only: its box is the whole floor
         floor = to_plane(np.array([xyz_of[i] for i in ground.point_ids if i in xyz_of]))
         axis.scatter(floor[:, 0], floor[:, 1], s=1, color="tan", linewidths=0, alpha=0.6,
                      label=f"ground points kept for localization ({len(floor)})")
     for lm in landmark_map.objects:
-        colour = KIND_COLOURS.get(lm.kind, "tab:grey")
+        colour = kind_hex(lm.kind)
         points = to_plane(np.array([xyz_of[i] for i in lm.point_ids if i in xyz_of]))
         axis.scatter(points[:, 0], points[:, 1], s=2, color=colour, linewidths=0, alpha=0.5)
         outline = box_footprint(lm.center, lm.axes, lm.extent, to_plane)
@@ -461,10 +441,6 @@ def section_html(anchor: str, title: str, body: str) -> str:
     return f'<section id="{anchor}"><h2>{esc(title)}</h2>{body}</section>'
 
 
-def format_bytes(n: float) -> str:
-    return f"{n / 1e6:.2f} MB" if n >= 1e6 else f"{n / 1e3:.1f} kB"
-
-
 def folder_bytes(path: Path) -> int:
     if path.is_file():
         return path.stat().st_size
@@ -556,7 +532,7 @@ def gallery_section(build: BuildFolder) -> str:
 
 
 def landmark_row_html(lm, patches: list[Patch], keyframe_names: dict[int, str], unit: str) -> str:
-    colour = KIND_COLOURS.get(lm.kind, "#777")
+    colour = kind_hex(lm.kind)
     images = "".join(
         f'<img src="{data_uri(p.png)}" alt="patch {p.patch_id}" '
         f'title="patch {p.patch_id} from {esc(keyframe_names.get(p.keyframe_id, p.keyframe_id))}, '

@@ -27,6 +27,7 @@ import numpy as np
 from export import schema
 from export.errors import MapFileError, MapFormatError, MapVersionError
 from export.files import new_file_mode
+from export.style import format_bytes
 from landmarks.types import (
     Edge,
     Keyframe,
@@ -74,7 +75,7 @@ class MapSummary:
         edges = ", ".join(f"{n} {k}" for k, n in sorted(self.edges_by_kind.items())) or "none"
         lines = [
             f"{self.path}: {self.format} {self.schema_version} (written by landmark-mapper {self.tool_version}), "
-            f"{_format_bytes(self.bytes)}, units {self.units}",
+            f"{format_bytes(self.bytes)}, units {self.units}",
             f"  landmarks  {self.n_landmarks} ({kinds})",
             f"  keyframes  {self.n_keyframes} (cameras {self.n_cameras})",
             f"  views      {self.n_views} (landmark-keyframe observations)",
@@ -83,17 +84,9 @@ class MapSummary:
             f"  edges      {self.n_edges} ({edges})",
         ]
         if self.bytes_by_table:
-            parts = ", ".join(f"{t} {_format_bytes(n)}" for t, n in self.bytes_by_table.items())
+            parts = ", ".join(f"{t} {format_bytes(n)}" for t, n in self.bytes_by_table.items())
             lines.append(f"  bytes by table: {parts}")
         return "\n".join(lines)
-
-
-def _format_bytes(n: int) -> str:
-    if n < 10_000:
-        return f"{n} B"
-    if n < 10_000_000:
-        return f"{n / 1e3:.1f} kB"
-    return f"{n / 1e6:.1f} MB"
 
 
 # ----------------------------------------------------------------------------------------------- blobs

@@ -30,6 +30,7 @@ from mapper.detect import read_detections, run_detection
 from mapper.landmark_step import build_landmarks
 from mapper.errors import InputError
 from export.files import write_text_atomic
+from export.style import format_bytes
 from mapper.poses import common_centres, format_pose_lines, read_pose_file, robust_umeyama
 from mapper.traversal import Traversal, TraversalOptions, open_traversal
 
@@ -276,7 +277,7 @@ def print_summary(out_dir: Path, manifest: dict) -> None:
         lines.append(f"  landmarks           {landmarks['landmarks']} ({landmarks['planar']} planar)"
                      + (" + the ground" if ground else "") + f", {landmarks['landmark_points']} points"
                      + (f" ({ground} on the ground)" if ground else "")
-                     + f", in map.lmap ({manifest['map_file']['bytes'] / 1e6:.2f} MB)")
+                     + f", in map.lmap ({format_bytes(manifest['map_file']['bytes'])})")
     detection = manifest.get("detection")
     if detection:
         lines.append(f"  landmark boxes      {detection['mean_boxes_per_frame']:.2f} per frame, detector "

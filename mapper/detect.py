@@ -26,6 +26,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from export.buildfiles import DETECTIONS_FILE
+from export.buildfiles import read_detections as read_detection_records
 from export.files import write_bytes_atomic
 from landmarks.detector import FrameDetections, LandmarkDetector
 from landmarks.options import DetectorOptions
@@ -36,7 +38,7 @@ from mapper.console import Stage
 from mapper.errors import InputError
 from mapper.traversal import Traversal
 
-DETECTIONS_FILE = "detections.jsonl"
+
 TRACKS_FILE = "tracks.npz"
 CONTACT_SHEET_FILE = "detections_contact_sheet.png"
 OVERLAYS_DIR = "overlays"
@@ -185,8 +187,7 @@ def read_detections(out_dir: str | os.PathLike) -> list[dict]:
     path = Path(out_dir) / DETECTIONS_FILE
     if not path.is_file():
         raise InputError(f"{path} does not exist: run `lmap detect` (or `lmap build`) into {out_dir} first")
-    with open(path) as f:
-        return [json.loads(line) for line in f if line.strip()]
+    return read_detection_records(path)
 
 
 def read_tracks(out_dir: str | os.PathLike) -> dict[str, TrackedPoints]:

@@ -31,6 +31,7 @@ import numpy as np
 
 from export.figures import figure_png, new_figure
 from export.files import write_bytes_atomic, write_text_atomic
+from export.style import kind_hex
 from landmarks.describe import (camera_centre, colour_name, covisibility_edges, landmark_view, max_baseline,
                                 oriented_box, route_edges)
 from landmarks.grouping import (Group, GroundPlane, Grouping, PointFilter, cluster_labelled_points, filter_point_map,
@@ -49,7 +50,6 @@ GALLERY_FILE = "landmarks_gallery.png"
 TOPDOWN_FILE = "landmarks_topdown.png"
 SUMMARY_FILE = "landmarks_summary.json"
 UNITS = ("metres", "unscaled")
-KIND_COLOURS = {KIND_PLANAR: "tab:red", KIND_COMPACT: "tab:blue"}
 GALLERY_PATCH_HEIGHT = 72  # pixels of one patch in the gallery
 
 
@@ -429,7 +429,7 @@ def topdown_png(landmark_map: LandmarkMap, point_map: PointMap, keep: np.ndarray
         axis.scatter(floor[:, 0], floor[:, 1], s=0.6, c="tan", linewidths=0, rasterized=True,
                      label="ground points (stored)")
     for lm in landmark_map.objects:
-        colour = KIND_COLOURS.get(lm.kind, "tab:grey")
+        colour = kind_hex(lm.kind)
         pts = flat(np.array([xyz_of[i] for i in lm.point_ids]))
         axis.scatter(pts[:, 0], pts[:, 1], s=1.5, color=colour, linewidths=0, alpha=0.5)
         corners = np.array([[sx, sy, sz] for sx in (-0.5, 0.5) for sy in (-0.5, 0.5) for sz in (-0.5, 0.5)])
@@ -441,8 +441,8 @@ def topdown_png(landmark_map: LandmarkMap, point_map: PointMap, keep: np.ndarray
             arrow = flat(lm.center + lm.normal * 0.5 * max(lm.size, 1e-9))[0] - c
             axis.arrow(c[0], c[1], arrow[0], arrow[1], color=colour, width=0.0, head_width=0.04 * max(lm.size, 1e-9))
         axis.text(c[0], c[1], str(lm.landmark_id), fontsize=7, color="black")
-    axis.plot([], [], "s", color=KIND_COLOURS[KIND_PLANAR], label="planar (arrow = normal)")
-    axis.plot([], [], "s", color=KIND_COLOURS[KIND_COMPACT], label="compact")
+    axis.plot([], [], "s", color=kind_hex(KIND_PLANAR), label="planar (arrow = normal)")
+    axis.plot([], [], "s", color=kind_hex(KIND_COMPACT), label="compact")
     axis.legend(loc="upper right", fontsize=8)
     axis.set_aspect("equal")
     unit = "m" if landmark_map.units == "metres" else "map units"

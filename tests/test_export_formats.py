@@ -14,7 +14,8 @@ import trimesh
 from click.testing import CliRunner
 
 from export import schema
-from export.glb import KIND_COLOURS, export_glb
+from export.glb import export_glb
+from export.style import KIND_COLOURS
 from export.json_export import export_json, map_to_json
 from export.ply import export_ply, landmark_colour
 from export.topomap import write_map
@@ -104,7 +105,7 @@ def test_glb_loads_back_with_boxes_path_frusta_and_points(landmark_map, tmp_path
         if landmark.kind == KIND_PLANAR:
             assert 0 < spans[2] < 0.05 * landmark.size  # flat, but visible
         colour = box.visual.vertex_colors[0].tolist()
-        assert colour == list(KIND_COLOURS[landmark.kind]), (landmark.kind, colour)
+        assert colour == [*KIND_COLOURS[landmark.kind], 255], (landmark.kind, colour)
     assert KIND_COLOURS[KIND_PLANAR] != KIND_COLOURS[KIND_COMPACT]
     path = scene.geometry["camera_path"]
     centres = np.array([k.world_from_cam[:3, 3] for k in landmark_map.keyframes])
