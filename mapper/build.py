@@ -1,14 +1,14 @@
 """``lmap build``: one recorded walk in, one map folder out.
 
 The pipeline reads as a list of steps. Everything is written into a staging folder beside OUT
-(``OUT.partial``) and renamed to OUT only when every output exists, with ``manifest.json`` written last:
-an interrupted or failed run never leaves an OUT that looks complete (its logs stay in ``OUT.partial``).
+(``OUT.partial``, marked as lmap's) and swapped in as OUT only when every output exists, with
+``manifest.json`` written last: an interrupted or failed run never leaves an OUT that looks complete (its
+logs stay in ``OUT.partial``). Ownership, the lock and the publish are ``mapper.outdir``'s.
 """
 
 from __future__ import annotations
 
 import json
-import os
 import platform
 import shutil
 import time
@@ -23,7 +23,7 @@ from export.report import write_report
 from export.topomap import write_map
 from landmarks.landmark_options import LandmarkOptions
 from landmarks.options import DetectorOptions
-from mapper import __version__, sfm
+from mapper import __version__, outdir, sfm
 from mapper.camera import CameraModel, resolve_camera
 from mapper.console import info, warn
 from mapper.detect import read_detections, run_detection
@@ -74,26 +74,19 @@ class BuildResult:
     manifest: dict
 
 
-def staging_dir_for(out_dir: Path) -> Path:
-    return out_dir.with_name(out_dir.name + ".partial")
-
-
-def check_output_dir(out_dir: Path) -> None:
-    """OUT may be new, empty, or an earlier lmap build (replaced only when this one succeeds)."""
-    if out_dir.exists() and not out_dir.is_dir():
-        raise InputError(f"output {out_dir} exists and is not a folder")
-    if out_dir.is_dir() and any(out_dir.iterdir()) and not (out_dir / MANIFEST).is_file():
-        raise InputError(f"output folder {out_dir} is not empty and is not an lmap build (no {MANIFEST}); "
-                         "choose a new -o folder or empty this one")
-
-
 def build(traversal_path: str | Path, out_dir: str | Path, options: BuildOptions) -> BuildResult:
-    out_dir = Path(out_dir)
-    check_output_dir(out_dir)
-    staging = staging_dir_for(out_dir)
-    if staging.exists():
-        shutil.rmtree(staging)
-    (staging / "logs").mkdir(parents=True)
+    """Build into OUT's staging folder under OUT's lock and publish it (``mapper.outdir``: OUT is replaced
+    only when it is provably an earlier lmap build, and only once this one has finished)."""
+    with outdir.claim(out_dir, outdir.KIND_BUILD) as claim:
+        manifest = build_into(claim.staging, claim.build_id, traversal_path, options)
+        claim.publish()
+    print_summary(claim.out, manifest)
+    return BuildResult(claim.out, manifest)
+
+
+def build_into(staging: Path, build_id: str, traversal_path: str | Path, options: BuildOptions) -> dict:
+    """Every output of a build, written into ``staging`` (new, marked by lmap), the manifest last; returns it."""
+    (staging / "logs").mkdir()
     log = staging / "logs" / "pycolmap.log"
     seconds: dict[str, float] = {}
     started = time.perf_counter()
@@ -163,6 +156,7 @@ def build(traversal_path: str | Path, out_dir: str | Path, options: BuildOptions
 
     manifest = make_manifest(traversal, camera, options, fingerprint, sfm_report, alignment, seconds,
                              registered_names)
+    manifest["build_id"] = build_id  # the same id as the folder's marker: proof that lmap wrote both
     manifest["landmarks"] = landmark_summary.to_dict()
     manifest["map_file"] = {"path": "map.lmap", **{k: v for k, v in map_summary.to_dict().items() if k != "path"}}
     manifest["detection"] = {k: v for k, v in detection.to_dict().items() if k != "options"}
@@ -173,9 +167,7 @@ def build(traversal_path: str | Path, out_dir: str | Path, options: BuildOptions
     write_report(staging, manifest)
     manifest["seconds"]["report"] = round(time.perf_counter() - t0, 3)
     write_text_atomic(staging / MANIFEST, json.dumps(manifest, indent=2) + "\n")
-    publish(staging, out_dir)
-    print_summary(out_dir, manifest)
-    return BuildResult(out_dir, manifest)
+    return manifest
 
 
 def align_to_priors(reconstruction, priors: dict[str, np.ndarray], source: str) -> Alignment:
@@ -236,19 +228,6 @@ def make_manifest(traversal: Traversal, camera: CameraModel, options: BuildOptio
                     "database": "database.db", "detections": "detections.jsonl", "tracks": "tracks.npz",
                     "logs": "logs/"},
     }
-
-
-def publish(staging: Path, out_dir: Path) -> None:
-    """Swap the finished staging folder into place (renames only; the old build is removed last)."""
-    old = None
-    if out_dir.exists():
-        old = out_dir.with_name(out_dir.name + ".old")
-        if old.exists():
-            shutil.rmtree(old)
-        os.replace(out_dir, old)
-    os.replace(staging, out_dir)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
 
 
 def print_summary(out_dir: Path, manifest: dict) -> None:

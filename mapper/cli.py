@@ -93,11 +93,13 @@ Examples:
 Writes OUT/map.lmap (the landmark map), OUT/report.html, OUT/map.glb, OUT/sparse/ (COLMAP
 binary model), OUT/keyframes.txt (NAME + 16 numbers, row-major world_from_cam), OUT/points.ply,
 OUT/database.db, OUT/detections.jsonl, landmark PNGs, OUT/manifest.json and OUT/logs/.
-Work happens in OUT.partial; OUT is replaced only when the build has finished.
+Work happens in OUT.partial (kept with its logs when a build fails); OUT is swapped in only when
+the build has finished. OUT.lock refuses a second build into the same OUT while one runs.
 """)
 @click.argument("traversal", type=click.Path(exists=True))
 @click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False),
-              help="Output folder (new, empty, or an earlier lmap build, which is replaced).")
+              help="Output folder: new, empty, or an earlier lmap build holding only its own files (replaced "
+                   "once this build has finished). Anything else is refused, never deleted.")
 @camera_options
 @traversal_options
 @click.option("--align-to", type=click.Path(dir_okay=False, exists=True), default=None,
@@ -131,12 +133,14 @@ Writes OUT/report.html: one self-contained page (figures embedded, no network, n
 trajectory and landmarks from above, the landmark gallery, seconds per stage, detector statistics,
 SfM diagnostics (registered frames, gaps and why, reprojection error) and the map file's figures.
 """)
-@click.argument("out_dir", metavar="OUT", type=click.Path(exists=True, file_okay=False))
+@click.argument("out_dir", metavar="OUT", type=click.Path(file_okay=False))  # may be missing: a cut publish
 @user_errors
 def report(out_dir):
     """(Re)write the HTML report of a build folder from its files."""
     from export.report import write_report
+    from mapper.outdir import recover_if_needed
 
+    recover_if_needed(out_dir)
     written = write_report(Path(out_dir))
     click.echo(f"wrote {written} ({written.stat().st_size} bytes)")
 
@@ -151,7 +155,9 @@ pixels), OUT/tracks.npz (points with track ids), OUT/detections_contact_sheet.pn
 --overlays, OUT/overlays/ (every frame with its points and boxes drawn).
 """)
 @click.argument("traversal", type=click.Path(exists=True))
-@click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Output folder.")
+@click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False),
+              help="Output folder: new, empty, or an earlier `lmap detect` output holding only its own files "
+                   "(replaced once this run has finished; staged in OUT.partial, locked by OUT.lock).")
 @camera_options
 @traversal_options
 @click.option("--overlays", is_flag=True, help="Also draw every frame's points and boxes into OUT/overlays/.")
@@ -164,17 +170,19 @@ def detect(traversal, out_dir, calibration, camera, frame_range, every, max_fram
     between, saliency map, clustering and landmark boxes on every frame, exactly as a robot runs it
     live. The detector works in pixels: a calibration, when given, is only checked against the frames.
     """
+    from mapper import outdir
     from mapper.camera import resolve_camera
     from mapper.detect import run_detection
     from mapper.traversal import open_traversal
 
-    out = Path(out_dir)
-    source = open_traversal(traversal, make_traversal_options(frame_range, every, max_frames),
-                            frames_dir=out / "frames")
-    if calibration or camera:
-        resolve_camera(calibration, camera, source.width, source.height)
-    summary = run_detection(source, out, overlays=overlays, progress=not quiet)
-    click.echo(summary.format_summary())
+    with outdir.claim(out_dir, outdir.KIND_DETECT) as claim:  # staged and published like a build
+        source = open_traversal(traversal, make_traversal_options(frame_range, every, max_frames),
+                                frames_dir=claim.staging / "frames")
+        if calibration or camera:
+            resolve_camera(calibration, camera, source.width, source.height)
+        summary = run_detection(source, claim.staging, overlays=overlays, progress=not quiet)
+        claim.publish()
+    click.echo(summary.moved_to(claim.out).format_summary())
 
 
 @main.command(context_settings=CONTEXT, epilog="""\b
@@ -257,7 +265,7 @@ Examples:
   lmap evaluate-map out/demo --gt samples/hololens-000/poses.txt
   lmap evaluate-map out/demo --gt poses.txt --json > eval.json
 """)
-@click.argument("out_dir", type=click.Path(exists=True, file_okay=False))
+@click.argument("out_dir", type=click.Path(file_okay=False))  # may be missing: a publish cut between renames
 @click.option("--gt", "ground_truth", required=True, type=click.Path(exists=True, dir_okay=False),
               help="Ground-truth poses: NAME + 16 numbers (row-major world_from_cam) per line.")
 @click.option("--json", "as_json", is_flag=True, help="Print JSON instead of text.")
@@ -269,6 +277,9 @@ def evaluate_map(out_dir, ground_truth, as_json):
     """
     from mapper.evaluate import evaluate_map as run_evaluate
 
+    from mapper.outdir import recover_if_needed
+
+    recover_if_needed(out_dir)
     result = run_evaluate(Path(out_dir), Path(ground_truth))
     click.echo(json.dumps(result.to_dict(), indent=2) if as_json else result.format())
 

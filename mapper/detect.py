@@ -20,7 +20,7 @@ import io
 import json
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -106,6 +106,15 @@ class DetectionSummary:
             "overlays": str(self.overlays_dir) if self.overlays_dir else None,
             "options": self.options.to_dict(),
         }
+
+    def moved_to(self, out_dir: Path) -> "DetectionSummary":
+        """The same summary after its folder was renamed to ``out_dir`` (staging published as OUT)."""
+        def moved(path: Path | None) -> Path | None:
+            return None if path is None else out_dir / path.relative_to(self.out_dir)
+
+        return replace(self, out_dir=out_dir, detections_path=moved(self.detections_path),
+                       tracks_path=moved(self.tracks_path), contact_sheet_path=moved(self.contact_sheet_path),
+                       overlays_dir=moved(self.overlays_dir))
 
     def format_summary(self) -> str:
         lines = [
