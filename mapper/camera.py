@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from mapper.errors import InputError
+from mapper.inputs import read_text_input
 
 # COLMAP camera models and their parameter names, in COLMAP's order (src/colmap/sensor/models.h).
 CAMERA_MODELS: dict[str, tuple[str, ...]] = {
@@ -67,10 +68,11 @@ class CameraModel:
         if self.width <= 0 or self.height <= 0:
             raise InputError(f"camera size {self.width}x{self.height} must be positive")
         if not all(math.isfinite(p) for p in self.params):
-            raise InputError(f"camera parameters must be finite numbers, got {self.params}")
+            raise InputError(f"{self.source}: camera parameters must be finite numbers, got "
+                             f"{[float(p) for p in self.params]}")
         focal = self.params[:2] if expected[1] == "fy" else self.params[:1]
         if any(f <= 0 for f in focal):
-            raise InputError(f"camera focal length must be positive, got {focal}")
+            raise InputError(f"{self.source}: camera focal length must be positive, got {[float(f) for f in focal]}")
 
     @property
     def param_names(self) -> tuple[str, ...]:
@@ -194,9 +196,7 @@ def load_calibration(path: str | Path, width: int | None = None, height: int | N
     ``check_size`` is off: the file's own size then wins).
     """
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"calibration file {path} does not exist")
-    text = path.read_text(errors="replace")
+    text = read_text_input(path, "calibration file")
     kind = _calibration_kind(path, text)
     if kind == "k-matrix":
         K = _parse_k_text(path, text)
@@ -242,20 +242,32 @@ def _parse_opencv_storage(path: Path) -> tuple[np.ndarray, np.ndarray | None, tu
 
     try:
         storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error as error:
-        raise InputError(f"calibration {path}: OpenCV cannot parse it ({error.msg.strip()})") from None
+    except (cv2.error, SystemError) as error:  # a truncated XML surfaces as SystemError from the binding
+        cause = error.__cause__ if isinstance(error, SystemError) and error.__cause__ is not None else error
+        raise InputError(f"calibration {path}: OpenCV cannot parse it as FileStorage YAML/XML "
+                         f"({_opencv_detail(cause)})") from None
+
+    def matrix(key: str) -> np.ndarray | None:
+        try:
+            return storage.getNode(key).mat()
+        except (cv2.error, SystemError) as error:
+            raise InputError(f"calibration {path}: '{key}' is not a well-formed opencv-matrix (rows x cols must "
+                             f"match the data, numbers only): {_opencv_detail(error)}") from None
+
     try:
         if not storage.isOpened():
             raise InputError(f"calibration {path}: OpenCV cannot open it as FileStorage YAML/XML")
-        K = storage.getNode("camera_matrix").mat()
+        K = matrix("camera_matrix")
         if K is None:
             raise InputError(f"calibration {path}: no 'camera_matrix' entry (OpenCV calibration output has one)")
-        distortion = storage.getNode("distortion_coefficients").mat()
+        distortion = matrix("distortion_coefficients")
         width_node, height_node = storage.getNode("image_width"), storage.getNode("image_height")
         size = None
         if not width_node.empty() and not height_node.empty():
-            size = (int(width_node.real()), int(height_node.real()))
-        return K, distortion, size
+            size = (_size_field(path, "image_width", _node_value(width_node)),
+                    _size_field(path, "image_height", _node_value(height_node)))
+        return _finite(path, "camera_matrix", K), None if distortion is None else _finite(
+            path, "distortion_coefficients", distortion), size
     finally:
         storage.release()
 
@@ -289,9 +301,42 @@ def _parse_ros_yaml(path: Path, text: str) -> tuple[np.ndarray, np.ndarray | Non
     if model not in ("plumb_bob", "rational_polynomial", "equidistant", "fisheye", "none", ""):
         raise InputError(f"calibration {path}: distortion_model {model!r} is not supported "
                          "(plumb_bob, rational_polynomial, equidistant)")
-    width, height = data.get("image_width", data.get("width")), data.get("image_height", data.get("height"))
-    size = (int(width), int(height)) if width and height else None
-    return K.reshape(3, 3), distortion, size, model in ("equidistant", "fisheye")
+    width_key = "image_width" if "image_width" in data else "width"
+    height_key = "image_height" if "image_height" in data else "height"
+    width, height = data.get(width_key), data.get(height_key)
+    size = None
+    if width is not None and height is not None:
+        size = (_size_field(path, width_key, width), _size_field(path, height_key, height))
+    distortion = None if distortion is None else _finite(path, "distortion_coefficients", distortion)
+    return _finite(path, "camera_matrix", K).reshape(3, 3), distortion, size, model in ("equidistant", "fisheye")
+
+
+def _opencv_detail(error: Exception) -> str:
+    """OpenCV's error text on one line, without its source-file prefix ("OpenCV(5.1) /io/...cpp:763: error: (-212:...)")."""
+    text = " ".join(str(getattr(error, "msg", None) or error).split())
+    return re.sub(r"^.*?error: \(-?\d+:[^)]*\) ", "", text)
+
+
+def _node_value(node):
+    """An OpenCV FileNode's scalar: a number, or its text when it is a string (so the error can quote it)."""
+    return node.string() if node.isString() else node.real()
+
+
+def _size_field(path: Path, key: str, value) -> int:
+    """An image size entry of a calibration file: a positive whole number, or an InputError naming the field."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InputError(f"calibration {path}: {key} must be a whole number of pixels, got {value!r}")
+    if not math.isfinite(value) or value != int(value) or not 0 < value < 1_000_000:
+        raise InputError(f"calibration {path}: {key} must be a positive whole number of pixels, got {value!r}")
+    return int(value)
+
+
+def _finite(path: Path, key: str, values: np.ndarray) -> np.ndarray:
+    values = np.asarray(values, dtype=float)
+    if not np.all(np.isfinite(values)):
+        raise InputError(f"calibration {path}: {key} holds a value that is not a finite number "
+                         f"({values.ravel().tolist()})")
+    return values
 
 
 def estimated_camera(width: int, height: int) -> CameraModel:

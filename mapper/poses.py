@@ -2,7 +2,8 @@
 
 The pose-file format shared by ``../shared/data`` and our outputs: one line per frame,
 ``NAME m00 m01 m02 m03 m10 ... m33``, the row-major 4x4 **world_from_cam** (camera-to-world) matrix.
-Lines starting with ``#`` are comments.
+The name is everything before the last 16 fields, so it may hold spaces (``frame 1.png``); lines starting
+with ``#`` are comments.
 """
 
 from __future__ import annotations
@@ -13,42 +14,90 @@ from pathlib import Path
 import numpy as np
 
 from mapper.errors import InputError
+from mapper.inputs import read_text_input
+
+
+def split_pose_line(text: str) -> tuple[str, list[str]]:
+    """``(NAME, 16 fields)`` of a stripped ``NAME + 16 numbers`` line: the name is everything before the last
+    16 whitespace-separated fields (it may hold spaces). Fewer than 17 fields: ``(text, [])``."""
+    parts = text.rsplit(None, 16)
+    if len(parts) != 17:
+        return text, []
+    return parts[0], parts[1:]
 
 
 def read_pose_file(path: str | Path) -> dict[str, np.ndarray]:
     """``{name: 4x4 world_from_cam}``; a clear error for any malformed line."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"pose file {path} does not exist")
     poses: dict[str, np.ndarray] = {}
-    for line_no, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
+    for line_no, line in enumerate(read_text_input(path, "pose file").split("\n"), 1):
         text = line.strip()
         if not text or text.startswith("#"):
             continue
-        parts = text.split()
-        if len(parts) != 17:
+        name, fields = split_pose_line(text)
+        if not fields:
             raise InputError(f"{path}:{line_no}: expected NAME and 16 numbers (row-major 4x4 world_from_cam), "
-                             f"got {len(parts)} fields")
-        try:
-            matrix = np.array([float(v) for v in parts[1:]]).reshape(4, 4)
-        except ValueError:
-            raise InputError(f"{path}:{line_no}: the 16 matrix entries must be numbers") from None
-        if not np.all(np.isfinite(matrix)) or not np.allclose(matrix[3], [0, 0, 0, 1], atol=1e-6):
+                             f"got {len(text.split())} fields")
+        values = []
+        for k, field in enumerate(fields, 1):
+            try:
+                values.append(float(field))
+            except ValueError:
+                raise InputError(f"{path}:{line_no}: matrix entry {k} of 16 ({field!r}) is not a number") from None
+            if not np.isfinite(values[-1]):
+                raise InputError(f"{path}:{line_no}: matrix entry {k} of 16 ({field!r}) is not a finite number")
+        matrix = np.array(values).reshape(4, 4)
+        if not np.allclose(matrix[3], [0, 0, 0, 1], atol=1e-6):
             raise InputError(f"{path}:{line_no}: the last row of a pose must be 0 0 0 1")
         rotation = matrix[:3, :3]
         if not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-3) or np.linalg.det(rotation) < 0:
             raise InputError(f"{path}:{line_no}: the upper-left 3x3 block is not a rotation")
-        if parts[0] in poses:
-            raise InputError(f"{path}:{line_no}: frame {parts[0]} appears twice")
-        poses[parts[0]] = matrix
+        if name in poses:
+            raise InputError(f"{path}:{line_no}: frame {name} appears twice")
+        poses[name] = matrix
     if not poses:
         raise InputError(f"pose file {path} holds no poses")
     return poses
 
 
 def format_pose_lines(poses: dict[str, np.ndarray], names: list[str] | None = None) -> str:
+    """``NAME + 16 numbers`` lines that :func:`read_pose_file` reads back (names may hold inner spaces)."""
     names = names if names is not None else sorted(poses)
+    for name in names:
+        if not pose_name_ok(name):
+            raise InputError(f"frame name {name!r} cannot be written in a NAME + 16 numbers line: it is empty, "
+                             "starts or ends with a space, starts with '#' or holds a line break")
     return "".join(name + " " + " ".join(f"{v:.9g}" for v in poses[name].reshape(-1)) + "\n" for name in names)
+
+
+def pose_name_ok(name: str) -> bool:
+    """Whether ``name`` survives a ``NAME + 16 numbers`` line unchanged."""
+    return bool(name) and name == name.strip() and not name.startswith("#") and not any(
+        c in name for c in "\n\r\x0b\x0c\x1c\x1d\x1e\x85\u2028\u2029")
+
+
+def match_priors(priors: dict[str, np.ndarray], names: list[str], source: str) -> dict[str, np.ndarray]:
+    """The priors of ``names`` (exact names, else the file name alone, as :func:`by_frame_name`), checked before
+    any work: at least 3 frames must have one and their centres must span a plane. Refuses with the counts and
+    the first unmatched names; warns when only some frames have a prior."""
+    matched = by_frame_name(priors, names)
+    unmatched = [n for n in names if n not in matched]
+    if len(matched) < 3:
+        example = ", ".join(list(priors)[:3])
+        raise InputError(f"--align-to {source}: only {len(matched)} of the {len(names)} frames have a pose there "
+                         f"(it names {len(priors)} frames, e.g. {example}); first frames without one: "
+                         f"{', '.join(unmatched[:3])}. The pose file must name the frames as the traversal does "
+                         "(e.g. 00003.jpg)")
+    centres = np.array([pose[:3, 3] for pose in matched.values()])
+    if np.linalg.matrix_rank(centres - centres.mean(0), tol=1e-6) < 2:
+        raise InputError(f"--align-to {source}: the prior camera centres of the frames lie on a line or a point; "
+                         "a similarity needs a trajectory that spans at least a plane")
+    if unmatched:
+        from mapper.console import warn
+
+        warn(f"--align-to {source}: {len(unmatched)} of the {len(names)} frames have no pose there (first: "
+             f"{', '.join(unmatched[:3])}); the alignment uses the other {len(matched)}")
+    return matched
 
 
 def by_frame_name(poses: dict[str, np.ndarray], names) -> dict[str, np.ndarray]:

@@ -1,8 +1,13 @@
 """Traversal input: the frames of one recorded walk, in recording order.
 
-A traversal is an image folder (frames sorted by name), a video file (decoded with OpenCV), or a
-TUM-style list file (``timestamp path`` per line, ``#`` comments). Selection options are applied in this
-order: ``frames`` (a range of recording positions), then ``every``, then ``max_frames``.
+A traversal is an image folder (frames in natural name order: ``2.png`` before ``10.png``), a video file
+(decoded with OpenCV), or a TUM-style list file (``timestamp path`` per line, ``#`` comments). Selection
+options are applied in this order: ``frames`` (a range of recording positions), then ``every``, then
+``max_frames``.
+
+Every frame's header is read before any frame is decoded (:func:`mapper.inputs.read_image_header`): in a
+folder, a file that is not a regular file (a FIFO, a folder named like an image), not an image, cut short or
+above the pixel limit is skipped with a warning; a frame a list file names is refused with its line.
 
 pycolmap reads frames from files, so a video is decoded once into ``frames_dir`` (PNG, lossless);
 image folders and lists are used in place.
@@ -11,7 +16,9 @@ image folders and lists are used in place.
 from __future__ import annotations
 
 import hashlib
+import math
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -19,6 +26,8 @@ import cv2
 import numpy as np
 
 from mapper.errors import InputError
+from mapper.inputs import (MAX_IMAGE_PIXELS, ImageFileError, natural_key, read_image_header,
+                           read_text_input, require_regular_file)
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg")
@@ -60,6 +69,7 @@ class TraversalOptions:
     frames: FrameRange = field(default_factory=FrameRange)  # positions to keep; default: all
     every: int = 1  # keep every N-th frame of the selected range (1 = all)
     max_frames: int | None = None  # stop after this many frames (None = no limit)
+    max_pixels: int | None = MAX_IMAGE_PIXELS  # frames above width x height (read from the header) are refused; None = no limit
 
 
 @dataclass(frozen=True)
@@ -131,6 +141,10 @@ def open_traversal(source: str | os.PathLike, options: TraversalOptions | None =
         raise InputError(f"traversal {source} does not exist: give an image folder, a video file or a list file")
     if source.is_dir():
         return _open_image_folder(source, options)
+    try:
+        require_regular_file(source, "traversal")  # a FIFO or a device would block or never end
+    except InputError as error:
+        raise InputError(f"{error} (an image folder, a video file or a list file)") from None
     suffix = source.suffix.lower()
     if suffix in LIST_EXTENSIONS:
         return _open_list(source, options)
@@ -151,8 +165,48 @@ def _select(positions: list[int], options: TraversalOptions) -> list[int]:
     return chosen
 
 
+def list_image_folder(folder: Path, max_pixels: int | None = MAX_IMAGE_PIXELS) -> tuple[list[str], list[str]]:
+    """The usable image files of a folder in natural name order (``2.png`` before ``10.png``), and why each
+    other file with an image extension was skipped.
+
+    The one listing that ``build``, ``detect`` and ``localize`` use. A file with an image extension that is not a
+    regular file, whose name is not valid Unicode, or whose header is bad (not an image, cut short, above
+    ``max_pixels``) is skipped with a warning; nothing is decoded here.
+    """
+    from mapper.console import warn
+
+    try:
+        entries = sorted(folder.iterdir(), key=lambda p: natural_key(p.name))
+    except OSError as error:
+        raise InputError(f"image folder {folder}: cannot list it ({error.strerror})") from None
+    names: list[str] = []
+    skipped: list[str] = []
+    for entry in entries:
+        if entry.suffix.lower() not in IMAGE_EXTENSIONS:
+            continue
+        try:
+            entry.name.encode("utf-8")
+        except UnicodeEncodeError:
+            skipped.append(f"{entry.name.encode('utf-8', 'replace').decode()}: its name is not valid UTF-8")
+            continue
+        try:
+            read_image_header(entry, max_pixels)
+        except ImageFileError as error:
+            skipped.append(str(error))
+            continue
+        names.append(entry.name)
+    for reason in skipped[:5]:
+        warn(f"skipped {reason}")
+    if len(skipped) > 5:
+        warn(f"skipped {len(skipped) - 5} more files of {folder} that are not usable images")
+    return names, skipped
+
+
 def _open_image_folder(folder: Path, options: TraversalOptions) -> Traversal:
-    names = sorted(p.name for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS)
+    names, skipped = list_image_folder(folder, options.max_pixels)
+    if not names and skipped:
+        raise InputError(f"image folder {folder} holds no usable images: {len(skipped)} skipped, the first "
+                         f"because {skipped[0]}")
     if not names:
         raise InputError(f"image folder {folder} holds no images ({', '.join(IMAGE_EXTENSIONS)})")
     kept = _select(list(range(len(names))), options)
@@ -160,24 +214,39 @@ def _open_image_folder(folder: Path, options: TraversalOptions) -> Traversal:
         raise InputError(f"the selection (--frames {options.frames}, --every {options.every}) keeps none of "
                          f"the {len(names)} frames in {folder}")
     frames = [Frame(index=i, name=names[p], source_index=p, timestamp=None) for i, p in enumerate(kept)]
-    return _checked(Traversal(source=folder, kind="images", image_dir=folder, frames=frames, width=0, height=0))
+    return _checked(Traversal(source=folder, kind="images", image_dir=folder, frames=frames, width=0, height=0),
+                    options.max_pixels)
 
 
 def _open_list(list_file: Path, options: TraversalOptions) -> Traversal:
-    """TUM RGB-D style: ``timestamp relative/path.png`` per line; paths relative to the list's folder."""
+    """TUM RGB-D style: ``timestamp relative/path.png`` per line; paths relative to the list's folder.
+
+    The path is the rest of the line after the timestamp (it may hold spaces); when that names no file but its
+    first field does (TUM's ``associate.py`` output: ``ts rgb/x.png ts depth/x.png``), the first field.
+    """
     entries: list[tuple[float, str]] = []
-    for line_no, line in enumerate(list_file.read_text().splitlines(), 1):
+    for line_no, line in enumerate(read_text_input(list_file, "list file").splitlines(), 1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
-        parts = line.replace(",", " ").split()
+        parts = re.split(r"[\s,]+", line, maxsplit=1)
         if len(parts) < 2:
             raise InputError(f"{list_file}:{line_no}: expected 'TIMESTAMP PATH', got {line!r}")
         try:
             timestamp = float(parts[0])
         except ValueError:
             raise InputError(f"{list_file}:{line_no}: timestamp {parts[0]!r} is not a number") from None
-        entries.append((timestamp, parts[1]))
+        if not math.isfinite(timestamp):
+            raise InputError(f"{list_file}:{line_no}: timestamp {parts[0]!r} is not a finite number")
+        path = parts[1].strip()
+        if not (list_file.parent / path).exists():
+            first = re.split(r"[\s,]+", path, maxsplit=1)[0]
+            path = first if (list_file.parent / first).exists() else path
+        try:
+            read_image_header(list_file.parent / path, options.max_pixels)
+        except ImageFileError as error:
+            raise InputError(f"{list_file}:{line_no}: {error}") from None
+        entries.append((timestamp, path))
     if not entries:
         raise InputError(f"list file {list_file} names no frames")
     names = [path for _, path in entries]
@@ -188,7 +257,7 @@ def _open_list(list_file: Path, options: TraversalOptions) -> Traversal:
         raise InputError(f"the selection keeps none of the {len(entries)} frames in {list_file}")
     frames = [Frame(index=i, name=entries[p][1], source_index=p, timestamp=entries[p][0]) for i, p in enumerate(kept)]
     return _checked(Traversal(source=list_file, kind="list", image_dir=list_file.parent, frames=frames,
-                              width=0, height=0))
+                              width=0, height=0), options.max_pixels)
 
 
 def _looks_like_video(path: Path) -> bool:
@@ -204,6 +273,11 @@ def _open_video(video: Path, options: TraversalOptions, frames_dir: Path) -> Tra
     if not capture.isOpened():
         raise InputError(f"cannot open video {video} with OpenCV: is it a video file in a format FFmpeg reads?")
     fps = capture.get(cv2.CAP_PROP_FPS) or 0.0
+    pixels = capture.get(cv2.CAP_PROP_FRAME_WIDTH) * capture.get(cv2.CAP_PROP_FRAME_HEIGHT)
+    if options.max_pixels is not None and pixels > options.max_pixels:
+        capture.release()
+        raise InputError(f"video {video}: its frames are {pixels / 1e6:.1f} megapixels, over the limit of "
+                         f"{options.max_pixels / 1e6:g} megapixels")
     frames_dir.mkdir(parents=True, exist_ok=True)
     start = options.frames.start or 0
     end = options.frames.end
@@ -227,18 +301,27 @@ def _open_video(video: Path, options: TraversalOptions, frames_dir: Path) -> Tra
         capture.release()
     if not frames:
         raise InputError(f"video {video}: no frames decoded for the selection (read {position} frames)")
-    return _checked(Traversal(source=video, kind="video", image_dir=frames_dir, frames=frames, width=0, height=0))
+    return _checked(Traversal(source=video, kind="video", image_dir=frames_dir, frames=frames, width=0, height=0),
+                    options.max_pixels)
 
 
-def _checked(traversal: Traversal) -> Traversal:
-    """Read every frame's size once; all frames must exist, decode and share one size."""
+def _checked(traversal: Traversal, max_pixels: int | None = MAX_IMAGE_PIXELS) -> Traversal:
+    """Every frame's header (size, truncation, pixel limit) before its first decode; all frames must exist,
+    decode and share one size."""
     size: tuple[int, int] | None = None
     for frame in traversal.frames:
         path = traversal.path(frame)
+        try:
+            header = read_image_header(path, max_pixels)
+        except ImageFileError as error:
+            raise InputError(f"frame {frame.name}: {error}") from None
         image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         if image is None:
             raise InputError(f"frame {frame.name}: cannot read {path} as an image (missing, empty or corrupt)")
         frame_size = (image.shape[1], image.shape[0])
+        if frame_size != (header.width, header.height):
+            raise InputError(f"frame {frame.name}: {path} decodes as {frame_size[0]}x{frame_size[1]} but its header "
+                             f"says {header.width}x{header.height}: the file is damaged")
         if size is None:
             size = frame_size
         elif frame_size != size:

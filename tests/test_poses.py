@@ -33,7 +33,8 @@ def test_round_trip(tmp_path):
 
 @pytest.mark.parametrize("line, message", [
     ("a 1 2 3", "NAME and 16 numbers"),
-    ("a " + " ".join(["x"] * 16), "must be numbers"),
+    ("a " + " ".join(["x"] * 16), r"entry 1 of 16 \('x'\) is not a number"),
+    ("a 1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 nan", r"entry 16 of 16 \('nan'\) is not a finite number"),
     ("a 1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 2", "last row"),
     ("a 2 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1", "not a rotation"),
 ])

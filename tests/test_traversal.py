@@ -81,7 +81,7 @@ def test_errors(tmp_path):
         open_traversal(tmp_path / "mixed")
     (tmp_path / "broken").mkdir()
     (tmp_path / "broken" / "0001.jpg").write_bytes(b"not a jpeg")
-    with pytest.raises(InputError, match="cannot read"):
+    with pytest.raises(InputError, match="no usable images: 1 skipped, the first because .*0001.jpg: not an image"):
         open_traversal(tmp_path / "broken")
     write_frames(tmp_path / "few", 3)
     with pytest.raises(InputError, match="keeps none"):
