@@ -1,14 +1,18 @@
 """The ``lmap`` command line. It parses and calls; the work is in the step modules.
 
 Exit codes: 0 success, 1 a problem with the input or the data (a one-line ``error:`` message, no
-traceback), 2 a usage error (click's own message).
+traceback), 2 a usage error (click's own message). Every failure is one line: an OS error names the path and
+the cause; an unexpected exception (a bug) names the crash log that holds its traceback (``lmap --debug``
+prints it on the console too).
 """
 
 from __future__ import annotations
 
+import errno
 import functools
 import json
 import sys
+import traceback
 from pathlib import Path
 
 import click
@@ -16,24 +20,100 @@ import click
 from export.errors import MapFileError
 from mapper import __version__
 from mapper.errors import LmapError
+from mapper.inputs import MAX_IMAGE_PIXELS
 
 CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
 
 
+# What to do about an OS error, by errno (the path and the system's own words come first).
+OS_ERROR_HINTS = {
+    errno.ENOSPC: "the disk is full: free some space or write somewhere else",
+    errno.EDQUOT: "the disk quota is used up: free some space or write somewhere else",
+    errno.EACCES: "check the permissions, or choose another path",
+    errno.EPERM: "the system does not allow it there: choose another path",
+    errno.EROFS: "that file system is read-only: choose another path",
+    errno.ENOTDIR: "a part of the path is a file, not a folder",
+    errno.EISDIR: "that is a folder; give a file path",
+    errno.ENOENT: "a folder on the way does not exist (or the system does not let files be created there)",
+    errno.ENAMETOOLONG: "shorten the path",
+    errno.EBUSY: "it is in use (a mount point or the current folder?): choose another path",
+    errno.EINVAL: "the system refuses that path (-o . or a path ending in '..'?): choose a named folder",
+    errno.EXDEV: "the output and its staging folder must be on one file system",
+    errno.EMFILE: "too many open files: raise the limit (ulimit -n)",
+    errno.EIO: "the disk reported an I/O error: check the device",
+    errno.EEXIST: "something of that name is in the way (a file where a folder is needed?)",
+}
+
+
+def one_line(text: str) -> str:
+    """A message on one line (multi-line messages from libraries are joined)."""
+    return " ".join(str(text).split())
+
+
+def describe_os_error(error: OSError, context: str | None = None) -> str:
+    """``PATH: cause; what to do``; when the error carries no path, ``context`` says what was being written."""
+    cause = error.strerror or type(error).__name__
+    hint = OS_ERROR_HINTS.get(error.errno or -1)
+    if error.filename is not None:
+        where = str(error.filename) + (f" -> {error.filename2}" if error.filename2 is not None else "")
+    else:
+        where = f"while working on {context}" if context else "(no path given by the system)"
+        return one_line(f"{cause} {where}" + (f"; {hint}" if hint else ""))
+    return one_line(f"{where}: {cause}" + (f"; {hint}" if hint else ""))
+
+
+def _output_context(kwargs: dict) -> str | None:
+    """The command's output path, to name when an OS error carries none (a full disk during a write)."""
+    for key in ("out_dir", "results_path", "out_path"):
+        if kwargs.get(key):
+            return str(kwargs[key])
+    return None
+
+
+def _debug_requested() -> bool:
+    context = click.get_current_context(silent=True)
+    return bool(context and (context.find_root().params or {}).get("debug"))
+
+
+def report_unexpected(error: BaseException) -> str:
+    """The one line for an exception lmap did not expect; its traceback goes to a crash log (and the console
+    with --debug)."""
+    from mapper.console import write_crash_log
+
+    text = "".join(traceback.format_exception(type(error), error, error.__traceback__))
+    if _debug_requested():
+        click.echo(text.rstrip("\n"), err=True)
+    log = write_crash_log(f"lmap {__version__}\nargv: {sys.argv!r}\n\n{text}")
+    where = f"the traceback is in {log}" if log else "no crash log could be written; rerun with --debug to see it"
+    return one_line(f"unexpected {type(error).__name__}: {error} (a bug in lmap; {where}; "
+                    "please report it with that file)")
+
+
 def user_errors(command):
-    """Turn LmapError (and a bad map file's MapFileError) into ``error: ...`` + exit 1, and Ctrl-C into
-    exit 130, without tracebacks."""
+    """Every failure as one ``error: ...`` line: LmapError (and a bad map file's MapFileError) and OS errors
+    exit 1; anything else exits 1 with a crash log; Ctrl-C exits 130; never a traceback on the console
+    (unless ``lmap --debug``)."""
 
     @functools.wraps(command)
     def wrapper(*args, **kwargs):
         try:
             return command(*args, **kwargs)
         except (LmapError, MapFileError) as error:
-            click.echo(f"error: {error}", err=True)
+            click.echo(f"error: {one_line(error)}", err=True)
             sys.exit(1)
         except KeyboardInterrupt:
             click.echo("interrupted: nothing was published (partial work stays in OUT.partial)", err=True)
             sys.exit(130)
+        except (click.exceptions.Exit, click.exceptions.Abort, click.ClickException):
+            raise
+        except OSError as error:
+            if _debug_requested():
+                traceback.print_exc()
+            click.echo(f"error: {describe_os_error(error, _output_context(kwargs))}", err=True)
+            sys.exit(1)
+        except Exception as error:  # noqa: BLE001 - the last resort; specific errors are raised at their source
+            click.echo(f"error: {report_unexpected(error)}", err=True)
+            sys.exit(1)
 
     return wrapper
 
@@ -75,7 +155,9 @@ Examples:
   lmap COMMAND --help     (every command has its own examples)
 """)
 @click.version_option(__version__, prog_name="lmap")
-def main():
+@click.option("--debug", is_flag=True, help="Also print the traceback of an unexpected error on the console "
+                                            "(it always goes to a crash log under ~/.cache/lmap/).")
+def main(debug):
     """landmark-mapper: build a landmark map from one recorded walk, offline.
 
     A walk (image folder, video or TUM-style list) is reconstructed with pycolmap into ONE point map,
@@ -290,6 +372,7 @@ Examples:
   lmap localize out/site/map.lmap q1.jpg q2.jpg --calibration robot_cam.yaml -o results.jsonl
   lmap localize out/site/map.lmap walk.mp4 -o results-full.jsonl --against full
   lmap localize out/site/map.lmap queries/ -o results-full-guided.jsonl --against full --guided
+  lmap localize out/site/map.lmap robot/ --calibration robot_cam.yaml --height-offset -1.1 -o results.jsonl
 \b
 One JSON line per query: image, localized, world_from_cam (16 numbers, row-major, map frame) or
 null, landmarks (ids recognised), nearest_keyframe, inliers, time_ms, reason (when not localized).
@@ -307,9 +390,20 @@ A query that cannot be localized says why; it never gets a guessed pose.
               help="When the first pass cannot localize a query, project the map's points with its first pose "
                    "and match them to nearby query features, then judge the pose again with the same checks. "
                    "[default: on for the landmark map; off for --against full, the plain baseline]")
+@click.option("--height-offset", type=float, default=0.0, show_default=True, metavar="METRES",
+              help="The query camera's height minus the survey camera's (a robot's camera at 0.5 m on a map walked "
+                   "with the camera at 1.6 m: -1.1): the height check expects the map's heights moved by it. Metric "
+                   "maps only (built with --align-to).")
+@click.option("--no-height-check", "no_height_check", is_flag=True,
+              help="Accept a pose at any camera height above the map's ground (the check refuses heights the "
+                   "survey never had; it catches mirrored poses).")
+@click.option("--max-pixels", type=click.IntRange(min=1), default=MAX_IMAGE_PIXELS, show_default=True,
+              help="Refuse a query image whose header declares more pixels (width x height) than this, before "
+                   "decoding it (a small file can declare a huge image).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @user_errors
-def localize(map_path, queries, results_path, calibration, camera, against, guided, quiet):
+def localize(map_path, queries, results_path, calibration, camera, against, guided, height_offset, no_height_check,
+             max_pixels, quiet):
     """Localize query images against a prebuilt map.
 
     QUERIES are image files, image folders or videos. The camera defaults to the map's; give
@@ -323,7 +417,12 @@ def localize(map_path, queries, results_path, calibration, camera, against, guid
     map_file = Path(map_path)
     if guided is None:
         guided = against == "landmarks"
-    options = LocalizeOptions() if guided else LocalizeOptions(guided_radius_px=0.0)
+    if against == "full" and (height_offset or no_height_check):
+        raise click.UsageError("--height-offset and --no-height-check apply to the landmark map's height check; "
+                               "--against full has none (its point map holds no ground)")
+    options = LocalizeOptions(height_offset=height_offset, height_check=not no_height_check)
+    if not guided:
+        options.guided_radius_px = 0.0
     if against == "full":
         localizer = Localizer.from_full_model(map_file.parent, options)
     else:
@@ -333,7 +432,8 @@ def localize(map_path, queries, results_path, calibration, camera, against, guid
 
         localizer.set_camera(query_camera(calibration, camera, localizer.camera.width, localizer.camera.height))
     with tempfile.TemporaryDirectory(prefix="lmap-queries-") as frames_dir:
-        results = localize_queries(localizer, query_images(list(queries), Path(frames_dir)), progress=not quiet)
+        results = localize_queries(localizer, query_images(list(queries), Path(frames_dir), max_pixels),
+                                   progress=not quiet, max_pixels=max_pixels)
     write_text_atomic(Path(results_path), "".join(json.dumps(r.to_record()) + "\n" for r in results))
     click.echo(format_results_summary(results))
 

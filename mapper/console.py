@@ -91,3 +91,31 @@ def native_log_to(log_path: Path | None) -> Iterator[None]:
             sys.stderr.flush()
             os.dup2(saved, 2)
             os.close(saved)
+
+
+def crash_log_dir() -> Path:
+    """Where unexpected errors leave their traceback: ``$XDG_CACHE_HOME/lmap`` (default ``~/.cache/lmap``)."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "lmap"
+
+
+def write_crash_log(text: str) -> Path | None:
+    """Write ``text`` (a traceback and what was run) to a new ``crash-TIMESTAMP.log``; the path, or None when no
+    folder could take it. Tries the cache folder, then the system's temporary folder; never raises."""
+    import tempfile
+
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    for folder in (crash_log_dir(), Path(tempfile.gettempdir()) / "lmap"):
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            for attempt in range(100):
+                path = folder / f"crash-{stamp}-{os.getpid()}{f'-{attempt}' if attempt else ''}.log"
+                try:
+                    with open(path, "x", encoding="utf-8", errors="backslashreplace") as log:
+                        log.write(text)
+                    return path
+                except FileExistsError:
+                    continue
+        except Exception:  # noqa: BLE001 - a crash report must not crash: try the next folder
+            continue
+    return None

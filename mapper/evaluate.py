@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from mapper.errors import InputError
+from mapper.inputs import read_text_input
 from mapper.poses import read_pose_file, trajectory_error
 from mapper.traversal import longest_missing_run
 
@@ -45,21 +47,32 @@ def load_build(out_dir: Path) -> tuple[dict, dict]:
         hint = f" ({partial} holds an unfinished one)" if partial.exists() else ""
         raise InputError(f"{out_dir} is not a finished lmap build: no manifest.json{hint}")
     try:
-        manifest = json.loads(manifest_path.read_text())
+        manifest = json.loads(read_text_input(manifest_path, "manifest"))
     except json.JSONDecodeError as error:
         raise InputError(f"{manifest_path} is not valid JSON ({error})") from None
+    if not isinstance(manifest, dict):
+        raise InputError(f"{manifest_path}: not an lmap manifest (a JSON object); rebuild with `lmap build`")
     return manifest, read_pose_file(out_dir / "keyframes.txt")
+
+
+def manifest_frame_names(manifest: dict, where: Path) -> list[str]:
+    """``input.frame_names`` of a manifest, or an InputError naming the field."""
+    names = manifest["input"].get("frame_names") if isinstance(manifest.get("input"), dict) else None
+    if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+        raise InputError(f"{where}: field input.frame_names (the list of frame names) is missing or not a list "
+                         "of names; rebuild with `lmap build`")
+    return names
 
 
 def evaluate_map(out_dir: Path, ground_truth: Path) -> MapEvaluation:
     manifest, keyframes = load_build(out_dir)
     reference = read_pose_file(ground_truth)
-    names = manifest["input"]["frame_names"]
+    names = manifest_frame_names(manifest, Path(out_dir) / "manifest.json")
     ate = trajectory_error(keyframes, reference)
     return MapEvaluation(frames=len(names), registered=len(keyframes), frames_with_ground_truth=ate.num_frames,
                          longest_unregistered_run=longest_missing_run(names, set(names) - set(keyframes)),
                          ate_rmse_m=ate.rmse, ate_median_m=ate.median, ate_max_m=ate.max,
-                         sim3_scale=ate.alignment.scale, units=manifest.get("units", "unknown"))
+                         sim3_scale=ate.alignment.scale, units=str(manifest.get("units", "unknown")))
 
 
 RECALL_THRESHOLDS = ((0.05, 5.0), (0.10, 5.0), (0.25, 5.0), (0.5, 10.0))  # (metres, degrees)
@@ -93,23 +106,45 @@ class LocalizationEvaluation:
 
 
 def read_results(path: Path) -> list[dict]:
+    """The records of an ``lmap localize`` results file, each checked: ``image`` (a name), ``localized`` (true or
+    false), ``world_from_cam`` (16 finite numbers when localized), ``time_ms`` (a number or null)."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"results file {path} does not exist")
     records = []
-    for line_no, line in enumerate(path.read_text().splitlines(), 1):
+    for line_no, line in enumerate(read_text_input(path, "results file").split("\n"), 1):
         if not line.strip():
             continue
         try:
             record = json.loads(line)
         except json.JSONDecodeError as error:
             raise InputError(f"{path}:{line_no}: not a JSON line ({error.msg})") from None
-        if "image" not in record or "localized" not in record:
-            raise InputError(f"{path}:{line_no}: a result needs 'image' and 'localized'")
+        check_result_record(record, f"{path}:{line_no}")
         records.append(record)
     if not records:
         raise InputError(f"results file {path} holds no results")
     return records
+
+
+def _finite_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def check_result_record(record, where: str) -> None:
+    """An InputError naming ``where`` and the field when ``record`` is not a localize result."""
+    if not isinstance(record, dict):
+        raise InputError(f"{where}: a result is a JSON object with 'image' and 'localized', got {type(record).__name__}")
+    if "image" not in record or "localized" not in record:
+        raise InputError(f"{where}: a result needs 'image' and 'localized'")
+    if not isinstance(record["image"], str):
+        raise InputError(f"{where}: field 'image' must be the query's name (a string), got {record['image']!r:.60}")
+    if not isinstance(record["localized"], bool):
+        raise InputError(f"{where}: field 'localized' must be true or false, got {record['localized']!r:.60}")
+    if record["localized"]:
+        pose = record.get("world_from_cam")
+        if not isinstance(pose, list) or len(pose) != 16 or not all(_finite_number(v) for v in pose):
+            raise InputError(f"{where}: a localized result needs field 'world_from_cam': 16 finite numbers "
+                             f"(row-major 4x4), got {json.dumps(pose)[:60]}")
+    if record.get("time_ms") is not None and not _finite_number(record["time_ms"]):
+        raise InputError(f"{where}: field 'time_ms' must be a number or null, got {record['time_ms']!r:.60}")
 
 
 def rotation_error_deg(a, b) -> float:

@@ -30,6 +30,14 @@ MAX_IMAGE_PIXELS = 50_000_000
 class ImageFileError(InputError):
     """An image file that cannot be used: not a regular file, not an image, truncated, or too large."""
 
+    def __init__(self, message: str, detail: str | None = None) -> None:
+        super().__init__(message)
+        self.detail = detail or message  # what is wrong, without the file name
+
+
+class ImageTooLargeError(ImageFileError):
+    """An image whose header declares more pixels than the limit."""
+
 
 def file_kind(mode: int) -> str:
     """What a non-regular file is, in words."""
@@ -116,23 +124,27 @@ def read_image_header(path: str | os.PathLike, max_pixels: int | None = MAX_IMAG
     """
     path = Path(path)
     try:
-        require_regular_file(path, "image")
-    except InputError as error:
-        raise ImageFileError(str(error)) from None
+        mode = os.stat(path).st_mode
+    except OSError as error:
+        raise ImageFileError(f"image {path}: {error.strerror}", error.strerror) from None
+    if not stat.S_ISREG(mode):
+        detail = f"it is {file_kind(mode)}, not a regular file"
+        raise ImageFileError(f"image {path}: {detail}", detail)
     try:
         with open(path, "rb") as handle:
             size = os.fstat(handle.fileno()).st_size
             header = _parse_header(handle, size)
     except _Bad as error:
-        raise ImageFileError(f"image {path}: {error}") from None
+        raise ImageFileError(f"image {path}: {error}", str(error)) from None
     except OSError as error:
-        raise ImageFileError(f"image {path}: cannot read it ({error.strerror})") from None
+        raise ImageFileError(f"image {path}: cannot read it ({error.strerror})", error.strerror) from None
     if header.width <= 0 or header.height <= 0:
-        raise ImageFileError(f"image {path}: its header says {header.width}x{header.height} pixels")
+        detail = f"its header says {header.width}x{header.height} pixels"
+        raise ImageFileError(f"image {path}: {detail}", detail)
     if max_pixels is not None and header.width * header.height > max_pixels:
-        raise ImageFileError(f"image {path} is {header.width}x{header.height} = "
-                             f"{header.width * header.height / 1e6:.1f} megapixels, over the limit of "
-                             f"{max_pixels / 1e6:g} megapixels; resize it or raise the limit")
+        detail = (f"{header.width}x{header.height} = {header.width * header.height / 1e6:.1f} megapixels, over the "
+                  f"limit of {max_pixels / 1e6:g} megapixels; resize it or raise the limit")
+        raise ImageTooLargeError(f"image {path} is {detail}", detail)
     return header
 
 

@@ -28,6 +28,7 @@ its options ask for it.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,6 +45,7 @@ from landmarks.patches import (crop, decode_png, histogram_intersection, hsv_his
 from landmarks.types import Keyframe, LandmarkMap, MapCamera
 from mapper import sfm
 from mapper.errors import InputError
+from mapper.inputs import MAX_IMAGE_PIXELS
 
 
 @dataclass(kw_only=True)
@@ -68,6 +70,11 @@ class LocalizeOptions:
     # widened by this share of their median height on each side (hololens-000: 1.55-1.70 m widened by 0.24 m).
     # It is what catches the mirrored lone-landmark solution above (0.82 m above the floor). 0 turns it off.
     height_tolerance: float = 0.15
+    # The query camera's height minus the survey camera's, in metres (a robot's camera at 0.5 m on a map a person
+    # walked with the camera at 1.6 m: -1.1); the height check expects the keyframes' heights moved by it. Metric
+    # maps only (built with --align-to): on an unscaled map a non-zero offset is refused. 0: the survey's height.
+    height_offset: float = 0.0
+    height_check: bool = True  # False (--no-height-check) accepts a pose at any height above the ground
     # Guided matching: the first pose projects every map point into the query, and each is matched to the query
     # features within guided_radius_px (descriptor distance under guided_max_distance, ratio test among those
     # features only); PnP then runs again on all matches and the checks above judge the result. Matches the
@@ -135,15 +142,20 @@ class GroundReference:
     def height(self, world_from_cam: np.ndarray) -> float:
         return float((world_from_cam[:3, 3] - self.point) @ self.normal)
 
-    def implausible(self, world_from_cam: np.ndarray, tolerance: float) -> str | None:
-        """Why the camera's height is not one the map's keyframes had (None when it is)."""
+    def implausible(self, world_from_cam: np.ndarray, tolerance: float, offset: float = 0.0) -> str | None:
+        """Why the camera's height is not one the map's keyframes had, moved by ``offset`` (the query camera's
+        height minus the survey camera's, map units), widened by ``tolerance`` x their median height on each side
+        (None when it is)."""
         low, high = float(self.keyframe_heights.min()), float(self.keyframe_heights.max())
         margin = tolerance * abs(float(np.median(self.keyframe_heights)))
         height = self.height(world_from_cam)
-        if low - margin <= height <= high + margin:
+        if low + offset - margin <= height <= high + offset + margin:
             return None
+        if offset:
+            return (f"camera would be {height:.2f} above the ground; expected {low + offset:.2f}-{high + offset:.2f} "
+                    f"(+-{margin:.2f}): the map's keyframes were {low:.2f}-{high:.2f}, height offset {offset:+.2f}")
         return (f"camera would be {height:.2f} above the ground; the map's keyframes were {low:.2f}-{high:.2f} "
-                f"(+-{margin:.2f} allowed)")
+                f"(+-{margin:.2f} allowed; a camera at another height: --height-offset or --no-height-check)")
 
 
 class Localizer:
@@ -154,8 +166,10 @@ class Localizer:
                  options: LocalizeOptions | None = None, detector_options: DetectorOptions | None = None,
                  kind: str = "landmarks", landmark_range: dict[int, tuple[np.ndarray, float]] | None = None,
                  ground: GroundReference | None = None,
-                 landmark_patches: dict[int, tuple[np.ndarray, np.ndarray]] | None = None) -> None:
+                 landmark_patches: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
+                 units: str | None = None) -> None:
         self.options = options or LocalizeOptions()
+        check_height_options(self.options, units)  # units: the map's ("metres", "unscaled"); None = not known
         self.kind = kind
         self.camera = camera
         self.point_xyz = np.asarray(point_xyz, dtype=np.float64)
@@ -207,7 +221,7 @@ class Localizer:
         return cls(point_xyz=xyz, descriptors=descriptors, descriptor_point=owners, point_landmark=point_landmark,
                    keyframes=landmark_map.keyframes, camera=camera or landmark_map.cameras[0], options=options,
                    kind="landmarks", landmark_range=landmark_ranges(landmark_map),
-                   ground=GroundReference.from_landmark_map(landmark_map),
+                   ground=GroundReference.from_landmark_map(landmark_map), units=landmark_map.units,
                    landmark_patches=landmark_patch_vectors(landmark_map, (options or LocalizeOptions()).patch_ncc_size))
 
     @classmethod
@@ -315,8 +329,8 @@ class Localizer:
         if inliers < o.min_inlier_ratio * matches:
             return refuse(f"inlier ratio {inliers / matches:.2f} < {o.min_inlier_ratio}")
         world_from_cam = pose.world_from_cam()
-        if self.ground is not None and o.height_tolerance > 0:
-            problem = self.ground.implausible(world_from_cam, o.height_tolerance)
+        if self.ground is not None and o.height_check and o.height_tolerance > 0:
+            problem = self.ground.implausible(world_from_cam, o.height_tolerance, o.height_offset)
             if problem:
                 return refuse(problem)
         seen: list[int] = []
@@ -446,6 +460,18 @@ class Localizer:
         return self.keyframes[int(np.argmin(distances))].name
 
 
+def check_height_options(options: LocalizeOptions, units: str | None) -> None:
+    """Refuse a height offset that cannot mean anything: not a finite number, or given for a map whose ``units``
+    are not metres (an unscaled map's heights are in SfM units). ``units`` None (not known) skips the second test."""
+    offset = options.height_offset
+    if not math.isfinite(offset):
+        raise InputError(f"height offset {offset}: give the query camera's height minus the survey camera's in metres")
+    if offset and units is not None and units != "metres":
+        raise InputError(f"--height-offset {offset:g} needs a metric map (built with --align-to), but this map is in "
+                         f"{units} SfM units, where a height in metres means nothing; rebuild it with --align-to, or "
+                         "localize a camera at another height with --no-height-check")
+
+
 def _ranges(counts: np.ndarray) -> np.ndarray:
     """0..c-1 for each count c, concatenated: [2, 3] -> [0, 1, 0, 1, 2]."""
     starts = np.cumsum(counts) - counts
@@ -474,37 +500,53 @@ def landmark_ranges(landmark_map: LandmarkMap) -> dict[int, tuple[np.ndarray, fl
 
 # -------------------------------------------------------------------------------------------- many queries
 
-def query_images(sources: list[str], frames_dir: Path) -> list[tuple[str, Path]]:
-    """(name, path) of every query: image files, image folders (sorted) or videos (decoded)."""
-    from mapper.traversal import IMAGE_EXTENSIONS, open_traversal
+def query_images(sources: list[str], frames_dir: Path, max_pixels: int | None = MAX_IMAGE_PIXELS
+                 ) -> list[tuple[str, Path]]:
+    """(name, path) of every query: image files, image folders (natural name order, as ``build``) or videos
+    (decoded). A FIFO or other non-regular file named directly is refused without being opened; one in a
+    folder is skipped with a warning, as is a folder's image that is cut short or above ``max_pixels``."""
+    from mapper.inputs import require_regular_file
+    from mapper.traversal import IMAGE_EXTENSIONS, TraversalOptions, list_image_folder, open_traversal
 
     queries: list[tuple[str, Path]] = []
     for source in sources:
         path = Path(source)
         if not path.exists():
             raise InputError(f"query {path} does not exist")
-        if path.is_file() and path.suffix.lower() in IMAGE_EXTENSIONS:
-            queries.append((path.name, path))  # checked when read, so one bad file fails alone
-            continue
         if path.is_dir():
-            names = sorted(p.name for p in path.iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS)
+            names, skipped = list_image_folder(path, max_pixels)
             if not names:
-                raise InputError(f"query folder {path} holds no images")
+                raise InputError(f"query folder {path} holds no usable images"
+                                 + (f": {len(skipped)} skipped, the first because {skipped[0]}" if skipped else ""))
             queries.extend((name, path / name) for name in names)
             continue
-        traversal = open_traversal(path, frames_dir=frames_dir / path.stem)
+        require_regular_file(path, "query")
+        if path.suffix.lower() in IMAGE_EXTENSIONS:
+            queries.append((path.name, path))  # its header is checked before it is read, so a bad file fails alone
+            continue
+        traversal = open_traversal(path, TraversalOptions(max_pixels=max_pixels), frames_dir=frames_dir / path.stem)
         queries.extend((frame.name, traversal.path(frame)) for frame in traversal.frames)
     return queries
 
 
-def localize_queries(localizer: Localizer, queries: list[tuple[str, Path]], progress: bool = True
-                     ) -> list[LocalizationResult]:
-    """Localize every query in order; an unreadable or unusable query fails alone, with its reason."""
+def localize_queries(localizer: Localizer, queries: list[tuple[str, Path]], progress: bool = True,
+                     max_pixels: int | None = MAX_IMAGE_PIXELS) -> list[LocalizationResult]:
+    """Localize every query in order; an unreadable or unusable query fails alone, with its reason. Each
+    query's header is read first: one cut short or above ``max_pixels`` is never decoded."""
     from mapper.console import Stage
+    from mapper.inputs import ImageFileError, ImageTooLargeError, read_image_header
 
     results = []
     with Stage(f"localize ({localizer.kind})", len(queries), quiet=not progress) as stage:
         for name, path in queries:
+            try:
+                read_image_header(path, max_pixels)
+            except ImageFileError as error:
+                verb = "refused" if isinstance(error, ImageTooLargeError) else "cannot read"
+                results.append(LocalizationResult(image=name, localized=False, world_from_cam=None,
+                                                  reason=f"{verb} {path} as an image: {error.detail}"))
+                stage.advance()
+                continue
             image = cv2.imread(str(path), cv2.IMREAD_COLOR)  # colour for the patch test; grey for the rest
             if image is None:
                 results.append(LocalizationResult(image=name, localized=False, world_from_cam=None,
