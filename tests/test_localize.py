@@ -212,3 +212,85 @@ def test_a_query_box_resembles_the_landmark_whose_patch_it_shows(sample_map, sam
         assert patch.landmark_id in localizer._landmarks_resembling(crop(image, patch.box))
     flat = np.full((40, 60, 3), 128, dtype=np.uint8)  # no texture: NCC 0 with every patch
     assert localizer._landmarks_resembling(flat) == []
+
+
+# ------------------------------------------------------------------------ a camera at another height (issue 12)
+
+def test_the_height_check_moves_by_the_height_offset():
+    from mapper.localize import GroundReference
+
+    ground = GroundReference(landmark_id=0, point=np.zeros(3), normal=np.array([0.0, 1.0, 0.0]),
+                             keyframe_heights=np.array([1.55, 1.60, 1.70]))  # a person's head-mounted camera
+    robot = np.eye(4)
+    robot[1, 3] = 0.50  # a robot's camera, 0.5 m above the floor
+    assert "camera would be 0.50 above the ground" in ground.implausible(robot, 0.15)
+    assert ground.implausible(robot, 0.15, offset=-1.1) is None  # 0.45-0.60 expected, +-0.24
+    assert "height offset -0.30" in ground.implausible(robot, 0.15, offset=-0.3)  # 1.25-1.40 expected
+    person = np.eye(4)
+    person[1, 3] = 1.62
+    assert ground.implausible(person, 0.15) is None
+    assert "expected 0.45-0.60" in ground.implausible(person, 0.15, offset=-1.1)  # the offset is not a widening
+
+
+def lifted_map(source, target, lift: float):
+    """A copy of the map whose keyframes (the survey camera) sit ``lift`` higher above its ground: the sample's
+    own frames are then queries from a camera ``lift`` lower than the survey's, with unchanged true poses."""
+    shutil.copy(source, target)
+    normal = Localizer.from_map(source).ground.normal
+    with sqlite3.connect(target) as db:
+        for keyframe_id, blob in db.execute("SELECT keyframe_id, world_from_cam FROM keyframes").fetchall():
+            pose = np.frombuffer(blob, dtype="<f8").reshape(4, 4).copy()
+            pose[:3, 3] += lift * normal
+            db.execute("UPDATE keyframes SET world_from_cam = ? WHERE keyframe_id = ?",
+                       (pose.astype("<f8").tobytes(), keyframe_id))
+    return target
+
+
+def test_a_camera_lower_than_the_survey_is_localized_with_its_height_offset(sample_map, sample_dir, tmp_path):
+    lifted = lifted_map(sample_map / "out" / "map.lmap", tmp_path / "lifted.lmap", 1.0)
+    query = sample_dir / "images" / HELD_OUT[3]
+    truth = read_pose_file(sample_dir / "poses.txt")[query.name]
+
+    def localize(*flags):
+        results = tmp_path / "r.jsonl"
+        result = run("localize", lifted, query, "-o", results, "--quiet", *flags)
+        assert result.exit_code == 0, result.output
+        return json.loads(results.read_text())
+
+    refused = localize()  # by default the survey's height is expected: the right pose is refused
+    assert not refused["localized"] and refused["world_from_cam"] is None
+    assert "above the ground" in refused["reason"] and "--height-offset" in refused["reason"]
+    assert not localize("--height-offset", "1.0")["localized"]  # the wrong sign: 2 m lower than expected
+    for flags in (("--height-offset", "-1.0"), ("--no-height-check",)):
+        record = localize(*flags)
+        assert record["localized"], (flags, record["reason"])
+        world_from_cam = np.array(record["world_from_cam"]).reshape(4, 4)
+        assert np.linalg.norm(world_from_cam[:3, 3] - truth[:3, 3]) < 0.25, flags
+
+
+def test_a_height_offset_on_an_unscaled_map_is_refused(sample_map, sample_dir, tmp_path):
+    from mapper.errors import InputError
+    from mapper.localize import LocalizeOptions
+
+    unscaled = tmp_path / "unscaled.lmap"
+    shutil.copy(sample_map / "out" / "map.lmap", unscaled)
+    with sqlite3.connect(unscaled) as db:
+        db.execute("UPDATE meta SET value = 'unscaled' WHERE key = 'units'")
+    query = sample_dir / "images" / HELD_OUT[3]
+    result = run("localize", unscaled, query, "-o", tmp_path / "r.jsonl", "--height-offset", "-1.1", "--quiet")
+    assert result.exit_code == 1 and "Traceback" not in result.output, result.output
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: --height-offset -1.1 needs a metric map"), lines
+    assert "unscaled" in lines[0] and "--no-height-check" in lines[0]
+    assert not (tmp_path / "r.jsonl").exists()
+    with pytest.raises(InputError, match="needs a metric map"):
+        Localizer.from_map(unscaled, LocalizeOptions(height_offset=-1.1))
+    # No offset, or no height check at all, is fine on an unscaled map.
+    assert run("localize", unscaled, query, "-o", tmp_path / "r.jsonl", "--no-height-check",
+               "--quiet").exit_code == 0
+    # Not a number, and an offset for the point map (which has no height check): refused.
+    with pytest.raises(InputError, match="height offset nan"):
+        Localizer.from_map(sample_map / "out" / "map.lmap", LocalizeOptions(height_offset=float("nan")))
+    full = run("localize", sample_map / "out" / "map.lmap", query, "-o", tmp_path / "r.jsonl", "--against", "full",
+               "--height-offset", "-1.1")
+    assert full.exit_code == 2 and "--against full has none" in full.output
