@@ -97,18 +97,23 @@ def check_manifest(manifest: object, where: str) -> dict:
 
 
 def read_keyframes(path: Path) -> dict[str, np.ndarray]:
-    """NAME + 16 numbers (row-major world_from_cam) per line; '#' lines are comments. Order kept."""
+    """NAME + 16 numbers (row-major world_from_cam) per line; '#' lines are comments. Order kept. The name is
+    everything before the last 16 fields (it may hold spaces), as mapper.poses writes it."""
     poses: dict[str, np.ndarray] = {}
-    for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as error:
+        raise NotABuildError(f"{path}: not a readable keyframes file ({error}); rebuild with `lmap build`") from None
+    for number, line in enumerate(text.split("\n"), start=1):
         if not line.strip() or line.lstrip().startswith("#"):
             continue
-        fields = line.split()
+        fields = line.strip().rsplit(None, 16)
         try:
             values = np.array([float(v) for v in fields[1:]])
         except ValueError:
             values = np.zeros(0)
-        if len(values) != 16:
-            raise NotABuildError(f"{path} line {number}: expected NAME + 16 numbers, got {line[:60]!r}")
+        if len(values) != 16 or not np.all(np.isfinite(values)):
+            raise NotABuildError(f"{path} line {number}: expected NAME + 16 finite numbers, got {line[:60]!r}")
         poses[fields[0]] = values.reshape(4, 4)
     return poses
 

@@ -23,9 +23,10 @@ Steps (each a function taking options, inputs and an output location):
 
 from __future__ import annotations
 
+import contextlib
 import shutil
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -135,17 +136,18 @@ def match_walk(database_path: Path, names: list[str], options: SfmOptions, work_
     pycolmap.set_random_seed(options.seed)
     work_dir.mkdir(parents=True, exist_ok=True)
     pairs_file = work_dir / "pairs.txt"
-    with Stage("matching", len(pairs), quiet=not progress) as stage:
+    with Stage("matching", len(pairs), quiet=not progress) as stage, \
+            _pair_file_names(database_path, names) as listed:
         for start in range(0, len(pairs), options.match_block_size):
             block = pairs[start:start + options.match_block_size]
-            pairs_file.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in block))
+            pairs_file.write_text("".join(f"{listed[i]} {listed[j]}\n" for i, j in block), encoding="utf-8")
             pairing = pycolmap.ImportedPairingOptions()
             pairing.match_list_path = str(pairs_file)
             with native_log_to(log_path):
                 pycolmap.match_image_pairs(database_path, matching_options=matching, pairing_options=pairing,
                                            verification_options=verification, device=pycolmap.Device.cpu)
             stage.advance(len(block))
-    pairs_file.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in pairs))
+    pairs_file.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in pairs), encoding="utf-8")
     verified = read_pair_stats(database_path)
     position = {name: i for i, name in enumerate(names)}
     loop_set = {(i, j) for i, j, _ in loops}
@@ -155,6 +157,52 @@ def match_walk(database_path: Path, names: list[str], options: SfmOptions, work_
     counts = {"sequential_pairs": len(sequential), "loop_candidates": len(loops), "pairs_matched": len(pairs),
               "verified_pairs": len(verified), "verified_loop_pairs": verified_loops}
     return stage, counts
+
+
+def _needs_pair_alias(name: str) -> bool:
+    """COLMAP's pairs file splits each line at spaces and skips lines that start with '#'."""
+    return name.startswith("#") or any(c.isspace() for c in name)
+
+
+@contextlib.contextmanager
+def _pair_file_names(database_path: Path, names: list[str]) -> Iterator[list[str]]:
+    """The names to write in COLMAP's pairs file for ``names``, in their order.
+
+    COLMAP reads that file as ``NAME1 NAME2`` split at spaces (colmap/feature/pairing.cc), so a frame named
+    ``frame 1.png`` would match nothing and the build would end with "no verified pairs". While the block runs,
+    such a frame's image in the database is renamed to an alias without spaces (``lmap-pair-alias-ID``); its
+    real name is restored afterwards, also when matching fails. Names without spaces are used as they are.
+    """
+    if not any(_needs_pair_alias(n) for n in names):
+        yield names
+        return
+    db = pycolmap.Database.open(database_path)
+    try:
+        images = {image.name: image for image in db.read_all_images()}
+        taken = set(images)
+        aliases: dict[str, str] = {}
+        for name in names:
+            if _needs_pair_alias(name):
+                alias = f"lmap-pair-alias-{images[name].image_id}"
+                while alias in taken:
+                    alias += "_"
+                taken.add(alias)
+                aliases[name] = alias
+                images[name].name = alias
+                db.update_image(images[name])
+    finally:
+        db.close()
+    try:
+        yield [aliases.get(n, n) for n in names]
+    finally:
+        db = pycolmap.Database.open(database_path)
+        try:
+            for name, alias in aliases.items():
+                image = db.read_image_with_name(alias)
+                image.name = name
+                db.update_image(image)
+        finally:
+            db.close()
 
 
 def read_descriptors(database_path: Path, names: list[str]) -> list[np.ndarray]:
