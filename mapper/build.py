@@ -31,7 +31,7 @@ from mapper.landmark_step import build_landmarks
 from mapper.errors import InputError
 from export.files import write_text_atomic
 from export.style import format_bytes
-from mapper.poses import common_centres, format_pose_lines, read_pose_file, robust_umeyama
+from mapper.poses import common_centres, format_pose_lines, match_priors, read_pose_file, robust_umeyama
 from mapper.traversal import Traversal, TraversalOptions, open_traversal
 
 MANIFEST = "manifest.json"
@@ -95,6 +95,8 @@ def build_into(staging: Path, build_id: str, traversal_path: str | Path, options
     traversal = open_traversal(traversal_path, options.traversal, frames_dir=staging / "frames")
     camera = resolve_camera(options.calibration, options.camera, traversal.width, traversal.height)
     priors = read_pose_file(options.align_to) if options.align_to else None
+    if priors is not None:
+        match_priors(priors, traversal.names(), options.align_to)  # a naming mismatch stops here, before any work
     if not camera.calibrated:
         warn("no calibration given: the focal length is guessed from the image size and refined by SfM; "
              "give --calibration or --camera for a reliable map")
