@@ -5,7 +5,15 @@ from __future__ import annotations
 
 
 class MapFileError(Exception):
-    """A map file that cannot be read or used: missing, not a map, damaged, or of an unknown version."""
+    """A map file that cannot be read or used: missing, not a map, damaged, or of an unknown version.
+
+    ``rule``: the rule of docs/map-format.md ("Rules", ``export.schema.RULES``) that the file breaks; the message
+    ends with "(rule: NAME)" so that the one ``error:`` line names it.
+    """
+
+    def __init__(self, message: str, rule: str | None = None):
+        self.rule = rule
+        super().__init__(f"{message} (rule: {rule})" if rule else message)
 
 
 class MapFormatError(MapFileError):
@@ -14,3 +22,6 @@ class MapFormatError(MapFileError):
 
 class MapVersionError(MapFileError):
     """The map's major schema version is one this reader does not know."""
+
+    def __init__(self, message: str, rule: str | None = "version"):
+        super().__init__(message, rule)

@@ -9,7 +9,9 @@ Map frame and units as in the map file; glTF's +Y-up is not imposed (the map has
 
 from __future__ import annotations
 
+import json
 import os
+import struct
 
 import numpy as np
 import trimesh
@@ -90,7 +92,19 @@ def map_scene(landmark_map: LandmarkMap) -> trimesh.Scene:
 
 
 def glb_bytes(landmark_map: LandmarkMap) -> bytes:
-    return map_scene(landmark_map).export(file_type="glb")
+    scene = map_scene(landmark_map)
+    if scene.is_empty:  # an empty map (valid: docs/map-format.md) is an empty scene, which trimesh cannot export
+        return empty_glb()
+    return scene.export(file_type="glb")
+
+
+def empty_glb() -> bytes:
+    """A valid glTF 2.0 binary with one scene and no nodes (what an empty map looks like)."""
+    document = json.dumps({"asset": {"version": "2.0", "generator": "landmark-mapper"}, "scene": 0,
+                           "scenes": [{"name": "empty map", "nodes": []}]}, separators=(",", ":")).encode()
+    document += b" " * (-len(document) % 4)  # chunks are 4-byte aligned, JSON padded with spaces
+    chunk = struct.pack("<II", len(document), 0x4E4F534A) + document  # "JSON"
+    return struct.pack("<III", 0x46546C67, 2, 12 + len(chunk)) + chunk  # "glTF", version 2, total length
 
 
 def export_glb(landmark_map: LandmarkMap, path: str | os.PathLike) -> None:

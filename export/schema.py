@@ -119,6 +119,87 @@ COLMAP_MODEL_NUM_PARAMS: dict[str, int] = {
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
+# Indices in ``cameras.params`` of each model's focal lengths (f, or fx and fy), which must be > 0.
+COLMAP_FOCAL_PARAMS: dict[str, tuple[int, ...]] = {
+    "SIMPLE_PINHOLE": (0,), "PINHOLE": (0, 1), "SIMPLE_RADIAL": (0,), "RADIAL": (0,), "OPENCV": (0, 1),
+    "OPENCV_FISHEYE": (0, 1), "FULL_OPENCV": (0, 1), "FOV": (0, 1), "SIMPLE_RADIAL_FISHEYE": (0,),
+    "RADIAL_FISHEYE": (0,), "THIN_PRISM_FISHEYE": (0, 1), "RAD_TAN_THIN_PRISM_FISHEYE": (0, 1),
+}
+
+# ------------------------------------------------------------------------------------------ the rules
+# Limits of the rules below (docs/map-format.md, "Rules").
+INT_MAX = 2**31 - 1  # every INTEGER is 0..INT_MAX: what the C reader's int, numpy int32 and PLY's int hold
+MAGNITUDE_MAX = 1e9  # |REAL| and |float64 blob element| at most this: float32 (GLB) and squares stay finite
+PATCH_MAX_SIDE = 4096  # a patch PNG's width and height, read from its header before decoding (48 MB as BGR)
+PATCH_MAX_BYTES = 3 * PATCH_MAX_SIDE**2 + 2**20  # a patch PNG's bytes: its raw pixels (stored uncompressed) + 1 MB
+UNIT_TOLERANCE = 1e-6  # |length - 1| of a unit vector; per element |R^T R - I| of a rotation
+HISTOGRAM_SUM_TOLERANCE = 1e-3  # |sum - 1| of an HSV histogram (256 float32)
+GROUND_KIND = "ground"
+KINDS_WITH_NORMAL = ("planar", GROUND_KIND)  # landmark kinds that must have a normal
+ONE_WORD_TEXT = (("cameras", "model"), ("landmarks", "kind"), ("landmarks", "colour_name"), ("landmark_edges", "kind"))
+NON_EMPTY_TEXT = (("keyframes", "name"), *ONE_WORD_TEXT)
+NULLABLE = (("keyframes", "timestamp"), ("landmarks", "normal_x"), ("landmarks", "normal_y"), ("landmarks", "normal_z"))
+COLOUR_COLUMNS = (("landmark_points", "red"), ("landmark_points", "green"), ("landmark_points", "blue"))
+UNBOUNDED_REALS = (("keyframes", "timestamp"),)  # REALs that the magnitudes rule leaves alone (finite only)
+NON_NEGATIVE = (("landmarks", "extent_x"), ("landmarks", "extent_y"), ("landmarks", "extent_z"), ("landmarks", "size"),
+                ("landmark_views", "distance"), ("landmark_edges", "weight"), ("landmark_edges", "distance"))
+UNIT_VECTORS = (("landmarks", ("normal_x", "normal_y", "normal_z")),
+                ("landmark_views", ("bearing_x", "bearing_y", "bearing_z")))
+BOXES = ("landmark_views", "patches")  # tables with box_x0, box_y0, box_x1, box_y1
+UNIQUE = (("keyframes", ("name",)), ("landmark_edges", ("kind", "landmark_a", "landmark_b")))
+
+# Every rule a map file obeys, in the order ``lmap validate`` checks them; the first broken one is reported as
+# "... (rule: NAME)". docs/map-format.md lists the same rules with the same words (tests/test_mapfuzz.py checks).
+RULES: tuple[tuple[str, str], ...] = (
+    ("file", "the file exists, is a regular file and an SQLite 3 database, and is not truncated: its size is a whole "
+             "number of pages and at least the page count in its header"),
+    ("format", "it has the table `meta` and `meta.format` is `landmark-map`"),
+    ("version", "`meta.schema_version` is text `MAJOR.MINOR` of a major this reader knows (1), and `PRAGMA "
+                "user_version` is MAJOR * 1000 + MINOR"),
+    ("integrity", "SQLite's `PRAGMA quick_check` finds no damage, and every query the reader makes succeeds"),
+    ("tables", "every table and column of the file's minor version is there (a newer minor may add more), and each "
+               "table's id column is its primary key"),
+    ("meta", "the required keys are there (`format`, `schema_version`, `units`, `tool_version` and the "
+             "conventions), every key and value is text, `units` is `metres` or `unscaled`, and every convention "
+             "has its fixed value"),
+    ("types", "every value has its column's type (INTEGER: an integer; REAL: a real or an integer; TEXT: text; "
+              "BLOB: a blob), and NULL is only in `keyframes.timestamp` and `landmarks.normal_*` (SQLite stores NaN "
+              "as NULL, so a NaN elsewhere is refused here)"),
+    ("text", "all text is valid UTF-8; outside `meta` it has no control characters, `keyframes.name` is not empty, "
+             "and `cameras.model`, `landmarks.kind`, `landmarks.colour_name` and `landmark_edges.kind` are one "
+             "word (not empty, no spaces)"),
+    ("blobs", "every blob has its exact size (Blob layouts below; `cameras.params` 8 bytes per parameter of the "
+              "model)"),
+    ("finite", "no REAL value and no element of a float blob is NaN or infinite"),
+    ("colours", "`landmark_points.red`, `green` and `blue` are 0..255"),
+    ("integers", "every other INTEGER (ids, references, counts, `frame_index`, widths and heights) is "
+                 "0..2147483647 (2^31 - 1)"),
+    ("magnitudes", "every REAL but `keyframes.timestamp`, and every element of `cameras.params`, "
+                   "`keyframes.world_from_cam` and `landmarks.axes`, is at most 1e9 in absolute value"),
+    ("non-negative", "`landmarks.extent_x`, `extent_y`, `extent_z` and `size`, `landmark_views.distance`, "
+                     "`landmark_edges.weight` and `distance` are >= 0"),
+    ("camera", "`cameras.model` is one of the COLMAP models above, `width` and `height` are >= 1, and its focal "
+               "lengths (f, or fx and fy: the first one or two parameters) are > 0"),
+    ("poses", "`keyframes.world_from_cam` is rigid: bottom row 0 0 0 1, and a rotation block R with "
+              "|R^T R - I| <= 1e-6 per element and determinant +1"),
+    ("axes", "`landmarks.axes` is a rotation in the same sense (orthonormal columns, right-handed)"),
+    ("normals", "`landmarks.normal_x`, `normal_y`, `normal_z` are all NULL or all set, and a `planar` or "
+                "`ground` landmark has one"),
+    ("unit vectors", "every landmark normal and every `landmark_views` bearing has length 1 (within 1e-6)"),
+    ("histograms", "every HSV histogram bin is in 0..1 and the 256 bins sum to 1 (within 1e-3)"),
+    ("boxes", "`box_x0 <= box_x1` and `box_y0 <= box_y1` in `landmark_views` and `patches`"),
+    ("patches", "`patches.png` is at most 3 x 4096^2 + 2^20 bytes and a PNG whose header, read before any decoding, says 8-bit RGB (colour type 2), "
+                "not interlaced, width and height 1..4096 and equal to the row's `width` and `height`; its chunks "
+                "are whole with correct CRCs, its only critical chunks IHDR, PLTE, IDAT and IEND (last), and its "
+                "image data inflates to exactly height x (1 + 3 x width) bytes with valid row filters (inflated "
+                "in bounded steps, never past that size)"),
+    ("unique", "keyframe names are unique, and so is (`kind`, `landmark_a`, `landmark_b`) in `landmark_edges`"),
+    ("references", "every reference resolves (the arrows in the tables below) and no edge joins a landmark to "
+                   "itself"),
+    ("ground", "at most one landmark is of kind `ground`, and no view, patch or edge refers to it"),
+)
+RULE_NAMES = tuple(name for name, _ in RULES)
+
 # Tables in dependency order (a table only references tables before it).
 TABLES = ("meta", "cameras", "keyframes", "landmarks", "landmark_points", "point_descriptors", "landmark_views",
           "patches", "landmark_edges")

@@ -13,10 +13,12 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import sqlite3
 import tempfile
+import zlib
 from collections import Counter, defaultdict
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
 from functools import lru_cache
 from importlib import metadata
@@ -177,13 +179,20 @@ def write_map(landmark_map: LandmarkMap, path: str | os.PathLike, *, tool_versio
         _write_database(temporary, landmark_map, meta)
         with open(temporary, "rb") as f:
             os.fsync(f.fileno())
+        # The validator reads the finished file before it takes the name: what write_map publishes is a map that
+        # every reader accepts, and a rule the in-memory checks missed leaves the previous map in place.
+        try:
+            with open_map(temporary) as reader:
+                summary = reader.summary()
+        except MapFileError as error:
+            raise ValueError(f"the map breaks a rule of the file format: {error}") from error
         os.replace(temporary, path)
     except BaseException:
         temporary.unlink(missing_ok=True)
         raise
     _fsync_directory(path.parent)
-    with open_map(path) as reader:
-        return reader.summary()
+    summary.path = str(path)
+    return summary
 
 
 def _fsync_directory(directory: Path) -> None:
@@ -388,33 +397,171 @@ class PointArrays:
 
 
 def _check_file(path: Path) -> None:
-    """File-level problems, with their own messages, before SQLite sees the file."""
+    """File-level problems, with their own messages, before SQLite sees the file (rule ``file``)."""
     if not path.exists():
-        raise MapFileError(f"{path}: no such map file")
+        raise MapFileError(f"{path}: no such map file", "file")
     if not path.is_file():
-        raise MapFileError(f"{path}: not a file")
+        raise MapFileError(f"{path}: not a regular file", "file")
     size = path.stat().st_size
-    with open(path, "rb") as f:
-        header = f.read(100)
+    try:
+        with open(path, "rb") as f:
+            header = f.read(100)
+    except OSError as error:
+        raise MapFileError(f"{path}: cannot read it ({error.strerror or error})", "file") from error
     if size == 0:
-        raise MapFormatError(f"{path}: empty file, not a landmark map")
+        raise MapFormatError(f"{path}: empty file, not a landmark map", "file")
     if header[:16] != SQLITE_HEADER:
         if SQLITE_HEADER.startswith(header):
-            raise MapFormatError(f"{path}: truncated ({size} bytes, not even an SQLite header)")
-        raise MapFormatError(f"{path}: not a landmark map (not an SQLite file)")
+            raise MapFormatError(f"{path}: truncated ({size} bytes, not even an SQLite header)", "file")
+        raise MapFormatError(f"{path}: not a landmark map (not an SQLite file)", "file")
     if len(header) < 100:
-        raise MapFormatError(f"{path}: truncated ({size} bytes, the SQLite header alone is 100)")
+        raise MapFormatError(f"{path}: truncated ({size} bytes, the SQLite header alone is 100)", "file")
     page_size = int.from_bytes(header[16:18], "big")
     page_size = 65536 if page_size == 1 else page_size
+    if page_size < 512 or page_size & (page_size - 1):
+        raise MapFormatError(f"{path}: damaged SQLite header (page size {page_size} is not a power of two "
+                             "from 512 to 65536)", "file")
     page_count = int.from_bytes(header[28:32], "big")
     change_counter = int.from_bytes(header[24:28], "big")
     valid_for = int.from_bytes(header[92:96], "big")
     # The header's page count is trustworthy when it was written by the same change as the file (SQLite's rule).
     if page_count and change_counter == valid_for and size < page_count * page_size:
-        raise MapFormatError(f"{path}: truncated ({size} bytes, its header says {page_count * page_size})")
-    if page_size and size % page_size:
+        raise MapFormatError(f"{path}: truncated ({size} bytes, its header says {page_count * page_size})", "file")
+    if size % page_size:
         raise MapFormatError(f"{path}: truncated or damaged ({size} bytes is not a whole number of "
-                             f"{page_size}-byte pages)")
+                             f"{page_size}-byte pages)", "file")
+
+
+# ------------------------------------------------------------------------------------------------- PNG check
+
+_PNG_CRITICAL = (b"IHDR", b"PLTE", b"IDAT", b"IEND")
+_INFLATE_STEP = 1 << 20  # bytes inflated at a time: the check never holds more than this of the image
+
+
+def png_problem(png: bytes, width: int, height: int) -> str | None:
+    """What is wrong with a patch PNG (rule ``patches``), or None. The header is read first and its size checked
+    against ``schema.PATCH_MAX_SIDE`` and the row's ``width`` x ``height`` before a byte is inflated; the image data
+    is then inflated in bounded steps and never past the size the header allows, so a decompression bomb costs
+    nothing. Pure Python (zlib): the reader needs no image library."""
+    size = png_size(png)
+    if size is None:
+        return "is not a PNG file (no PNG signature and IHDR chunk)"
+    if len(png) < 33 or int.from_bytes(png[8:12], "big") != 13:
+        return "has a damaged IHDR chunk"
+    png_width, png_height = size
+    bit_depth, colour_type, compression, filtering, interlace = png[24:29]
+    limit = schema.PATCH_MAX_SIDE
+    if not (1 <= png_width <= limit and 1 <= png_height <= limit):
+        return f"is {png_width}x{png_height} by its header; a patch is 1..{limit} pixels on each side"
+    if size != (width, height):
+        return f"is {png_width}x{png_height}, the row says {width}x{height}"
+    if (bit_depth, colour_type) != (8, 2):
+        return f"has bit depth {bit_depth} and colour type {colour_type}; a patch is 8-bit RGB (8, 2)"
+    if compression or filtering or interlace:
+        return f"has compression {compression}, filter {filtering}, interlace {interlace}; a patch has 0, 0, 0"
+    stride = 1 + 3 * png_width
+    expected = stride * png_height
+    inflater = zlib.decompressobj()
+    produced = 0
+    position = 8
+    seen_iend = False
+    while position < len(png):
+        if seen_iend:
+            return f"has {len(png) - position} bytes after its IEND chunk"
+        if position + 12 > len(png):
+            return f"is cut short inside a chunk header at byte {position}"
+        length = int.from_bytes(png[position:position + 4], "big")
+        kind = png[position + 4:position + 8]
+        end = position + 12 + length
+        if length > 2**31 - 1 or end > len(png):
+            return f"is cut short: chunk {kind!r} at byte {position} says {length} bytes"
+        data = png[position + 8:position + 8 + length]
+        if zlib.crc32(kind + data) != int.from_bytes(png[end - 4:end], "big"):
+            return f"has a wrong CRC in chunk {kind!r} at byte {position}"
+        if not kind.isalpha():
+            return f"has a chunk with an invalid type {kind!r} at byte {position}"
+        if kind[0:1].isupper() and kind not in _PNG_CRITICAL:
+            return f"has an unknown critical chunk {kind!r}"
+        if kind == b"IHDR" and position != 8:
+            return "has a second IHDR chunk"
+        if kind == b"IDAT":
+            pending = data
+            while pending:
+                try:
+                    out = inflater.decompress(pending, _INFLATE_STEP)
+                except zlib.error as error:
+                    return f"has damaged image data ({error})"
+                problem = _row_filters(out, produced, stride, expected)
+                if problem:
+                    return problem
+                produced += len(out)
+                pending = inflater.unconsumed_tail
+        seen_iend = kind == b"IEND"
+        position = end
+    if not seen_iend:
+        return "has no IEND chunk (cut short)"
+    if not inflater.eof or produced != expected:
+        return f"has image data of {produced} bytes (incomplete); {png_width}x{png_height} RGB needs {expected}"
+    return None
+
+
+def _row_filters(out: bytes, offset: int, stride: int, expected: int) -> str | None:
+    """Check the filter byte of every row that starts in ``out`` (inflated bytes from ``offset``)."""
+    if offset + len(out) > expected:
+        return f"inflates to more than the {expected} bytes its header allows"
+    first = -offset % stride
+    for index in range(first, len(out), stride):
+        if out[index] > 4:
+            return f"has an invalid row filter {out[index]} in row {(offset + index) // stride}"
+    return None
+
+
+def _show(value) -> str:
+    """A value for a message: short, one line, ASCII (a damaged text can hold anything)."""
+    if value is None:
+        return "NULL"
+    if isinstance(value, bytes):
+        return f"a {len(value)}-byte blob"
+    if isinstance(value, float):
+        return repr(value)
+    text = ascii(value) if isinstance(value, str) else str(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _decode_text(raw: bytes) -> str:
+    """SQLite text as str; invalid UTF-8 keeps its bytes as surrogates, which the ``text`` rule refuses (the
+    reader never fails on a text value before the validator has named it)."""
+    return raw.decode("utf-8", errors="surrogateescape")
+
+
+def _bad_text(value: str, one_word: bool, non_empty: bool) -> str | None:
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError:
+        return "is not valid UTF-8"
+    if any(ord(ch) < 32 or ord(ch) == 127 for ch in value):
+        return "holds a control character"
+    if non_empty and not value.strip():
+        return "is empty"
+    if one_word and any(ch.isspace() for ch in value):
+        return "is not one word"
+    return None
+
+
+def _matrix_problem(matrices: np.ndarray, rigid: bool) -> tuple[int, str] | None:
+    """(index, problem) of the first (n, 3, 3) rotation that is not orthonormal with determinant +1."""
+    tolerance = schema.UNIT_TOLERANCE
+    gram = np.einsum("nji,njk->nik", matrices, matrices) - np.eye(3)
+    off = np.abs(gram).reshape(len(matrices), -1).max(axis=1) if len(matrices) else np.zeros(0)
+    determinant = np.linalg.det(matrices) if len(matrices) else np.zeros(0)
+    for index in range(len(matrices)):
+        if off[index] > tolerance:
+            part = "its rotation block" if rigid else "it"
+            return index, f"{part} is not orthonormal (|R^T R - I| = {off[index]:.3g} > {tolerance:g})"
+        if determinant[index] < 0:
+            return index, f"{'its rotation block' if rigid else 'it'} is a reflection (determinant " \
+                          f"{determinant[index]:.3g}, not +1)"
+    return None
 
 
 class MapReader:
@@ -428,16 +575,21 @@ class MapReader:
         self.path = Path(path)
         _check_file(self.path)
         try:
-            self._db = sqlite3.connect(self.path.resolve().as_uri() + "?mode=ro", uri=True)
+            self._db = sqlite3.connect(self.path.resolve().as_uri() + "?mode=ro", uri=True, isolation_level=None)
         except sqlite3.Error as error:
-            raise MapFormatError(f"{self.path}: cannot open as SQLite ({error})") from error
+            raise MapFormatError(f"{self.path}: cannot open as SQLite ({error})", "integrity") from error
+        # Text as it is stored: invalid UTF-8 keeps its bytes (as surrogates) until the text rule names it.
+        self._db.text_factory = _decode_text
         try:
+            # One read transaction: the rows checked are the rows read, even if another process writes meanwhile.
+            self._rows("BEGIN")
             self.meta, self.schema_version = self._check_version()
+            # A file of an older minor lacks the tables added since; a newer minor's extra tables are ignored.
+            self.tables = schema.tables_of_version(min(self.schema_version[1], schema.SCHEMA_MINOR))
+            self.check()
         except BaseException:
             self._db.close()
             raise
-        # A file of an older minor lacks the tables added since; a newer minor's extra tables are ignored.
-        self.tables = schema.tables_of_version(min(self.schema_version[1], schema.SCHEMA_MINOR))
 
     # -- context manager
     def close(self) -> None:
@@ -453,30 +605,30 @@ class MapReader:
         try:
             return self._db.execute(sql, params).fetchall()
         except sqlite3.DatabaseError as error:
-            raise MapFormatError(f"{self.path}: damaged or incomplete map file ({error})") from error
+            raise MapFormatError(f"{self.path}: damaged or incomplete map file ({error})", "integrity") from error
 
-    def _check_version(self) -> tuple[dict[str, str], tuple[int, int]]:
+    def _check_version(self) -> tuple[dict, tuple[int, int]]:
         user_version = self._rows("PRAGMA user_version")[0][0]
         tables = {name for (name,) in self._rows("SELECT name FROM sqlite_master WHERE type = 'table'")}
         # meta(key, value) and PRAGMA user_version are the two things that no major version may change.
         if "meta" not in tables:
-            raise MapFormatError(f"{self.path}: not a landmark map (an SQLite file without a meta table)")
+            raise MapFormatError(f"{self.path}: not a landmark map (an SQLite file without a meta table)", "format")
         meta = dict(self._rows("SELECT key, value FROM meta"))
         if meta.get("format") != schema.FORMAT_NAME:
-            raise MapFormatError(f"{self.path}: not a landmark map (meta format is {meta.get('format')!r}, "
-                                 f"expected {schema.FORMAT_NAME!r})")
+            raise MapFormatError(f"{self.path}: not a landmark map (meta format is {_show(meta.get('format'))}, "
+                                 f"expected {schema.FORMAT_NAME!r})", "format")
         text = meta.get("schema_version", "")
-        try:
-            major, minor = (int(part) for part in text.split("."))
-        except ValueError:
-            raise MapFormatError(f"{self.path}: meta schema_version {text!r} is not MAJOR.MINOR") from None
+        match = re.fullmatch(r"(\d{1,6})\.(\d{1,3})", text) if isinstance(text, str) else None
+        if match is None:
+            raise MapFormatError(f"{self.path}: meta schema_version {_show(text)} is not MAJOR.MINOR", "version")
+        major, minor = int(match.group(1)), int(match.group(2))
         if major != schema.SCHEMA_MAJOR:
             newer = "update landmark-mapper to read it" if major > schema.SCHEMA_MAJOR else "rebuild the map"
             raise MapVersionError(f"{self.path}: map schema version {major}.{minor} is not supported: this reader "
                                   f"reads major version {schema.SCHEMA_MAJOR} ({schema.SCHEMA_MAJOR}.x); {newer}")
         if schema.decode_user_version(user_version) != (major, minor):
             raise MapFormatError(f"{self.path}: meta schema_version {text} disagrees with PRAGMA user_version "
-                                 f"{user_version} (expected {schema.encode_user_version(major, minor)})")
+                                 f"{user_version} (expected {schema.encode_user_version(major, minor)})", "version")
         return meta, (major, minor)
 
     @property
@@ -633,15 +785,29 @@ class MapReader:
 
     # -- validation
     def check(self) -> None:
-        """Raise MapFormatError with the first problem of the file (the version was checked on opening)."""
+        """Raise MapFormatError naming the first rule of ``schema.RULES`` that the file breaks (``file``,
+        ``format`` and ``version`` were checked on opening). One scan per table evaluates every per-row
+        condition; blobs, text and PNGs are checked in Python, each at its rule's place in the order."""
         integrity = self._rows("PRAGMA quick_check")
         if integrity != [("ok",)]:
-            raise MapFormatError(f"{self.path}: damaged SQLite file ({integrity[0][0]})")
+            raise MapFormatError(f"{self.path}: damaged SQLite file ({integrity[0][0]})", "integrity")
         self._check_tables()
         self._check_meta()
-        self._check_value_types()
-        self._check_blobs()
-        self._check_references()
+        first_bad = self._scan()
+        by_rule: dict[str, list[int]] = defaultdict(list)
+        for index, check in enumerate(_scalar_checks()):
+            by_rule[check.rule].append(index)
+        checks = _scalar_checks()
+        for rule in schema.RULE_NAMES[schema.RULE_NAMES.index("types"):]:
+            for index in by_rule.get(rule, ()):
+                if first_bad.get(index) is not None:
+                    self._refuse_row(checks[index], first_bad[index])
+            extra = getattr(self, f"_rule_{rule.replace(' ', '_').replace('-', '_')}", None)
+            if extra is not None:
+                extra()
+
+    def _fail(self, message: str, rule: str) -> None:
+        raise MapFormatError(f"{self.path}: {message}", rule)
 
     def _check_tables(self) -> None:
         present = {name for (name,) in self._rows("SELECT name FROM sqlite_master WHERE type = 'table'")}
@@ -649,108 +815,333 @@ class MapReader:
             if table not in self.tables:
                 continue
             if table not in present:
-                raise MapFormatError(f"{self.path}: table {table} is missing")
-            have = {row[1] for row in self._rows(f"PRAGMA table_info({table})")}
-            missing = [c for c in columns if c not in have]
+                self._fail(f"table {table} is missing", "tables")
+            info = {row[1]: row for row in self._rows(f"PRAGMA table_info({table})")}
+            missing = [c for c in columns if c not in info]
             if missing:
-                raise MapFormatError(f"{self.path}: table {table} has no column {missing[0]}")
+                self._fail(f"table {table} has no column {missing[0]}", "tables")
+            key = schema.PRIMARY_KEYS[table]
+            keys = [name for name, row in info.items() if row[5]]
+            if keys != [key] or (table != "meta" and info[key][2].upper() != "INTEGER"):
+                self._fail(f"table {table}: {key} is not its {'' if table == 'meta' else 'INTEGER '}PRIMARY KEY "
+                           f"(primary key: {', '.join(keys) or 'none'})", "tables")
 
     def _check_meta(self) -> None:
+        for key_type, value_type, key, value in self._rows("SELECT typeof(key), typeof(value), key, value FROM meta"):
+            if key_type != "text" or value_type != "text":
+                self._fail(f"meta key {_show(key)} ({key_type}) = {_show(value)} ({value_type}): meta keys and "
+                           "values are text", "meta")
         for key in schema.REQUIRED_META_KEYS:
             if key not in self.meta:
-                raise MapFormatError(f"{self.path}: meta has no {key!r}")
+                self._fail(f"meta has no {key!r}", "meta")
         if self.units not in schema.UNITS:
-            raise MapFormatError(f"{self.path}: meta units {self.units!r} is not one of {schema.UNITS}")
+            self._fail(f"meta units {_show(self.units)} is not one of {schema.UNITS}", "meta")
         for key, value in schema.CONVENTIONS.items():
             if self.meta[key] != value:
-                raise MapFormatError(f"{self.path}: meta {key} is {self.meta[key]!r}; format "
-                                     f"{schema.SCHEMA_MAJOR}.x fixes it to {value!r}")
+                self._fail(f"meta {key} is {_show(self.meta[key])}; format {schema.SCHEMA_MAJOR}.x fixes it to "
+                           f"{value!r}", "meta")
 
-    def _check_value_types(self) -> None:
-        """Every column holds what its declared type says (SQLite itself would store text in a REAL column),
-        and no REAL is infinite."""
-        allowed_types = {"INTEGER": ("integer",), "REAL": ("real", "integer"), "TEXT": ("text",), "BLOB": ("blob",)}
-        for table, columns in _schema_columns().items():
-            if table not in self.tables:
+    def _scan(self) -> dict[int, int | None]:
+        """check index -> the first row id (primary key) that breaks it, one query per table."""
+        checks = _scalar_checks()
+        first_bad: dict[int, int | None] = {}
+        for table in self.tables:
+            indices = [i for i, c in enumerate(checks) if c.table == table]
+            if not indices:
                 continue
             key = schema.PRIMARY_KEYS[table]
-            for column, declared, nullable in columns:
-                allowed = allowed_types[declared] + (("null",) if nullable else ())
-                placeholders = ", ".join("?" * len(allowed))
-                bad = self._rows(f"SELECT {key}, typeof({column}) FROM {table} "
-                                 f"WHERE typeof({column}) NOT IN ({placeholders}) LIMIT 1", allowed)
-                if bad:
-                    raise MapFormatError(f"{self.path}: {table} row {key}={bad[0][0]}: {column} is {bad[0][1]}, "
-                                         f"expected {' or '.join(allowed)}")
-                if declared == "REAL":
-                    bad = self._rows(f"SELECT {key} FROM {table} WHERE {column} IN (9e999, -9e999) LIMIT 1")
-                    if bad:
-                        raise MapFormatError(f"{self.path}: {table} row {key}={bad[0][0]}: {column} is infinite")
+            columns = ", ".join(f"MIN(CASE WHEN {checks[i].bad} THEN {key} END)" for i in indices)
+            row = self._rows(f"SELECT {columns} FROM {table}")[0]
+            first_bad.update(zip(indices, row))
+        return first_bad
 
-    def _check_blobs(self) -> None:
-        for layout in schema.BLOBS:
-            if layout.table not in self.tables:
+    def _refuse_row(self, check: _Scalar, row_id: int) -> None:
+        key = schema.PRIMARY_KEYS[check.table]
+        values = self._rows(f"SELECT {', '.join(check.show)} FROM {check.table} WHERE {key} = ?", (row_id,))[0]
+        self._fail(f"{check.table} row {key}={row_id}: {check.message(*values)}", check.rule)
+
+    # Rules with checks beyond one condition per row, called by check() at the rule's place.
+    def _rule_text(self) -> None:
+        one_word, non_empty = set(schema.ONE_WORD_TEXT), set(schema.NON_EMPTY_TEXT)
+        for raw_key, raw_value in self._rows("SELECT CAST(key AS BLOB), CAST(value AS BLOB) FROM meta"):
+            for what, raw in (("key", raw_key), ("value", raw_value)):
+                text = _decode_text(raw or b"")
+                if _bad_text(text, False, False) == "is not valid UTF-8":
+                    self._fail(f"meta {what} {_show(text)} is not valid UTF-8", "text")
+        for table, columns in _schema_columns().items():
+            if table == "meta" or table not in self.tables:
                 continue
-            key = schema.PRIMARY_KEYS[layout.table]
-            if layout.nbytes is not None:
-                bad = self._rows(f"SELECT {key}, length({layout.column}) FROM {layout.table} "
-                                 f"WHERE length({layout.column}) != ? LIMIT 1", (layout.nbytes,))
-                if bad:
-                    raise MapFormatError(
-                        f"{self.path}: {layout.table} row {key}={bad[0][0]}: {layout.column} has {bad[0][1]} bytes, "
-                        f"expected {layout.nbytes} ({layout.dtype} {'x'.join(map(str, layout.shape))})")
-        for camera_id, model, length in self._rows("SELECT camera_id, model, length(params) FROM cameras"):
-            expected = schema.COLMAP_MODEL_NUM_PARAMS.get(model)
-            if expected is None:
-                raise MapFormatError(f"{self.path}: cameras row camera_id={camera_id}: unknown model {model!r}")
-            if length != 8 * expected:
-                raise MapFormatError(f"{self.path}: cameras row camera_id={camera_id}: params has {length} bytes, "
-                                     f"expected {8 * expected} ({expected} float64 for {model})")
-        for patch_id, head, width, height in self._rows("SELECT patch_id, substr(png, 1, 24), width, height "
-                                                        "FROM patches"):
+            key = schema.PRIMARY_KEYS[table]
+            for column in (c for c, declared, _ in columns if declared == "TEXT"):
+                for row_id, raw in self._rows(f"SELECT {key}, CAST({column} AS BLOB) FROM {table}"):
+                    text = _decode_text(raw or b"")
+                    problem = _bad_text(text, (table, column) in one_word, (table, column) in non_empty)
+                    if problem:
+                        self._fail(f"{table} row {key}={row_id}: {column} = {_show(text)} {problem}", "text")
+
+    def _float_blobs(self, table: str, column: str) -> tuple[list[int], np.ndarray]:
+        """(row ids, (n, k) values) of a fixed-size float blob column (sizes were checked by the blobs rule)."""
+        layout = schema.blob_layout(table, column)
+        key = schema.PRIMARY_KEYS[table]
+        rows = self._rows(f"SELECT {key}, {column} FROM {table} ORDER BY {key}")
+        width = math.prod(layout.shape)
+        values = np.frombuffer(b"".join(blob for _, blob in rows), dtype=layout.dtype).reshape(len(rows), width)
+        return [row_id for row_id, _ in rows], values.astype(np.float64)
+
+    def _camera_params(self) -> list[tuple[int, str, np.ndarray]]:
+        return [(camera_id, model, np.frombuffer(params, "<f8").astype(np.float64))
+                for camera_id, model, params in self._rows(
+                    "SELECT camera_id, model, params FROM cameras ORDER BY camera_id")
+                if model in schema.COLMAP_MODEL_NUM_PARAMS]
+
+    def _float_columns(self) -> list[tuple[str, str, list[int], np.ndarray]]:
+        """(table, column, row ids, values) of every fixed-size float blob column."""
+        out = []
+        for table, column in (("keyframes", "world_from_cam"), ("landmarks", "axes"), ("landmarks", "hsv_histogram"),
+                              ("patches", "hsv_histogram")):
+            ids, values = self._float_blobs(table, column)
+            out.append((table, column, ids, values))
+        return out
+
+    def _rule_finite(self) -> None:
+        for camera_id, _model, params in self._camera_params():
+            if not np.all(np.isfinite(params)):
+                self._fail(f"cameras row camera_id={camera_id}: params {params.tolist()} has non-finite values",
+                           "finite")
+        for table, column, ids, values in self._float_columns():
+            bad = np.flatnonzero(~np.all(np.isfinite(values), axis=1))
+            if len(bad):
+                key = schema.PRIMARY_KEYS[table]
+                element = int(np.flatnonzero(~np.isfinite(values[bad[0]]))[0])
+                self._fail(f"{table} row {key}={ids[bad[0]]}: {column} has non-finite values (element {element} is "
+                           f"{values[bad[0], element]!r})", "finite")
+
+    def _rule_magnitudes(self) -> None:
+        limit = schema.MAGNITUDE_MAX
+        for camera_id, _model, params in self._camera_params():
+            if np.any(np.abs(params) > limit):
+                self._fail(f"cameras row camera_id={camera_id}: params {params.tolist()} has a value beyond "
+                           f"+-{limit:g}", "magnitudes")
+        for table, column in (("keyframes", "world_from_cam"), ("landmarks", "axes")):
+            ids, values = self._float_blobs(table, column)
+            bad = np.flatnonzero(np.any(np.abs(values) > limit, axis=1))
+            if len(bad):
+                key = schema.PRIMARY_KEYS[table]
+                self._fail(f"{table} row {key}={ids[bad[0]]}: {column} has a value beyond +-{limit:g} "
+                           f"({np.abs(values[bad[0]]).max():.3g})", "magnitudes")
+
+    def _rule_camera(self) -> None:
+        for camera_id, model, params in self._camera_params():
+            for index in schema.COLMAP_FOCAL_PARAMS[model]:
+                if not params[index] > 0:
+                    name = ("f",) if len(schema.COLMAP_FOCAL_PARAMS[model]) == 1 else ("fx", "fy")
+                    self._fail(f"cameras row camera_id={camera_id}: {model} focal length "
+                               f"{name[schema.COLMAP_FOCAL_PARAMS[model].index(index)]} = {params[index]!r} is not "
+                               "> 0", "camera")
+
+    def _rule_poses(self) -> None:
+        ids, values = self._float_blobs("keyframes", "world_from_cam")
+        poses = values.reshape(-1, 4, 4)
+        bottom = np.abs(poses[:, 3, :] - [0.0, 0.0, 0.0, 1.0]).max(axis=1) if len(poses) else np.zeros(0)
+        bad = np.flatnonzero(bottom > schema.UNIT_TOLERANCE)
+        if len(bad):
+            self._fail(f"keyframes row keyframe_id={ids[bad[0]]}: world_from_cam's bottom row is "
+                       f"{poses[bad[0], 3].tolist()}, not [0, 0, 0, 1]", "poses")
+        problem = _matrix_problem(poses[:, :3, :3], rigid=True)
+        if problem:
+            self._fail(f"keyframes row keyframe_id={ids[problem[0]]}: world_from_cam is not rigid: {problem[1]}",
+                       "poses")
+
+    def _rule_axes(self) -> None:
+        ids, values = self._float_blobs("landmarks", "axes")
+        problem = _matrix_problem(values.reshape(-1, 3, 3), rigid=False)
+        if problem:
+            self._fail(f"landmarks row landmark_id={ids[problem[0]]}: axes {problem[1]}", "axes")
+
+    def _rule_histograms(self) -> None:
+        tolerance = schema.HISTOGRAM_SUM_TOLERANCE
+        for table in ("landmarks", "patches"):
+            ids, values = self._float_blobs(table, "hsv_histogram")
+            key = schema.PRIMARY_KEYS[table]
+            outside = np.flatnonzero(np.any((values < 0) | (values > 1), axis=1))
+            sums = values.sum(axis=1)
+            off = np.flatnonzero(np.abs(sums - 1) > tolerance)
+            if len(outside) and (not len(off) or outside[0] <= off[0]):
+                row = values[outside[0]]
+                self._fail(f"{table} row {key}={ids[outside[0]]}: hsv_histogram has a bin outside 0..1 "
+                           f"({row[(row < 0) | (row > 1)][0]!r})", "histograms")
+            if len(off):
+                self._fail(f"{table} row {key}={ids[off[0]]}: hsv_histogram sums to {sums[off[0]]:.6g}, not 1 "
+                           f"(+-{tolerance:g})", "histograms")
+
+    def _rule_patches(self) -> None:
+        # Sizes first, from the rows and the headers alone (no blob is read whole before its header passed).
+        for patch_id, length, head, width, height in self._rows(
+                "SELECT patch_id, length(png), substr(png, 1, 33), width, height FROM patches ORDER BY patch_id"):
+            if length > schema.PATCH_MAX_BYTES:
+                self._fail(f"patches row patch_id={patch_id}: png is {length} bytes; a patch PNG is at most "
+                           f"{schema.PATCH_MAX_BYTES}", "patches")
             size = png_size(bytes(head))
             if size is None:
-                raise MapFormatError(f"{self.path}: patches row patch_id={patch_id}: png is not a PNG file")
+                self._fail(f"patches row patch_id={patch_id}: png is not a PNG file", "patches")
+            limit = schema.PATCH_MAX_SIDE
+            if not (1 <= size[0] <= limit and 1 <= size[1] <= limit):
+                self._fail(f"patches row patch_id={patch_id}: png is {size[0]}x{size[1]} by its header; a patch is "
+                           f"1..{limit} pixels on each side", "patches")
             if size != (width, height):
-                raise MapFormatError(f"{self.path}: patches row patch_id={patch_id}: the PNG is {size[0]}x{size[1]}, "
-                                     f"the row says {width}x{height}")
-        for table, column in (("keyframes", "world_from_cam"), ("landmarks", "axes"),
-                              ("landmarks", "hsv_histogram"), ("patches", "hsv_histogram")):
-            layout = schema.blob_layout(table, column)
-            key = schema.PRIMARY_KEYS[table]
-            for row_id, blob in self._rows(f"SELECT {key}, {column} FROM {table}"):
-                if not np.all(np.isfinite(_decode(blob, layout, f"{table} row {key}={row_id}"))):
-                    raise MapFormatError(f"{self.path}: {table} row {key}={row_id}: {column} has non-finite values")
+                self._fail(f"patches row patch_id={patch_id}: the PNG is {size[0]}x{size[1]}, the row says "
+                           f"{width}x{height}", "patches")
+        for (patch_id,) in self._rows("SELECT patch_id FROM patches ORDER BY patch_id"):
+            png, width, height = self._rows("SELECT png, width, height FROM patches WHERE patch_id = ?",
+                                            (patch_id,))[0]
+            problem = png_problem(png, width, height)
+            if problem:
+                self._fail(f"patches row patch_id={patch_id}: png {problem}", "patches")
 
-    def _check_references(self) -> None:
+    def _rule_unique(self) -> None:
+        for table, columns in schema.UNIQUE:
+            key = schema.PRIMARY_KEYS[table]
+            listed = ", ".join(columns)
+            bad = self._rows(f"SELECT {listed}, MIN({key}), MAX({key}) FROM {table} GROUP BY {listed} "
+                             f"HAVING COUNT(*) > 1 ORDER BY MIN({key}) LIMIT 1")
+            if bad:
+                *values, first, second = bad[0]
+                shown = ", ".join(_show(v) for v in values)
+                self._fail(f"{table} rows {key}={first} and {key}={second} have the same {listed} ({shown})", "unique")
+
+    def _rule_references(self) -> None:
         for ref in schema.REFERENCES:
             if ref.table not in self.tables:
                 continue
             key = schema.PRIMARY_KEYS[ref.table]
             bad = self._rows(f"SELECT c.{key}, c.{ref.column} FROM {ref.table} c LEFT JOIN {ref.parent} p "
-                             f"ON c.{ref.column} = p.{ref.parent_column} WHERE p.{ref.parent_column} IS NULL LIMIT 1")
+                             f"ON c.{ref.column} = p.{ref.parent_column} WHERE p.{ref.parent_column} IS NULL "
+                             f"ORDER BY c.{key} LIMIT 1")
             if bad:
-                raise MapFormatError(f"{self.path}: {ref.table} row {key}={bad[0][0]}: {ref.column} {bad[0][1]} "
-                                     f"refers to no row of {ref.parent}")
-        bad = self._rows("SELECT edge_id, landmark_a FROM landmark_edges WHERE landmark_a = landmark_b LIMIT 1")
+                self._fail(f"{ref.table} row {key}={bad[0][0]}: {ref.column} {bad[0][1]} refers to no row of "
+                           f"{ref.parent}", "references")
+        bad = self._rows("SELECT edge_id, landmark_a FROM landmark_edges WHERE landmark_a = landmark_b "
+                         "ORDER BY edge_id LIMIT 1")
         if bad:
-            raise MapFormatError(f"{self.path}: landmark_edges row edge_id={bad[0][0]} joins landmark {bad[0][1]} "
-                                 "to itself")
+            self._fail(f"landmark_edges row edge_id={bad[0][0]} joins landmark {bad[0][1]} to itself", "references")
+
+    def _rule_ground(self) -> None:
+        grounds = [lid for (lid,) in self._rows("SELECT landmark_id FROM landmarks WHERE kind = ? "
+                                                "ORDER BY landmark_id", (schema.GROUND_KIND,))]
+        if len(grounds) > 1:
+            self._fail(f"landmarks rows landmark_id={grounds[0]} and landmark_id={grounds[1]} are both of kind "
+                       f"ground; a map has at most one ground landmark", "ground")
+        if not grounds:
+            return
+        for table, column in (("landmark_views", "landmark_id"), ("patches", "landmark_id"),
+                              ("landmark_edges", "landmark_a"), ("landmark_edges", "landmark_b")):
+            key = schema.PRIMARY_KEYS[table]
+            bad = self._rows(f"SELECT {key} FROM {table} WHERE {column} = ? ORDER BY {key} LIMIT 1", (grounds[0],))
+            if bad:
+                self._fail(f"{table} row {key}={bad[0][0]}: {column} {grounds[0]} is the ground landmark, which "
+                           "has no views, patches or edges", "ground")
+
+
+@dataclass(frozen=True)
+class _Scalar:
+    """One per-row condition of a rule: ``bad`` (SQL) is true for a row that breaks it; ``message`` says how,
+    from the values of the ``show`` expressions in that row."""
+
+    rule: str
+    table: str
+    bad: str
+    show: tuple[str, ...]
+    message: Callable[..., str]
+
+
+@lru_cache(maxsize=1)
+def _scalar_checks() -> tuple[_Scalar, ...]:
+    """Every per-row condition of the rules, built from the schema (one scan per table evaluates them all)."""
+    allowed_types = {"INTEGER": ("integer",), "REAL": ("real", "integer"), "TEXT": ("text",), "BLOB": ("blob",)}
+    nullable = set(schema.NULLABLE)
+    checks: list[_Scalar] = []
+    limit = schema.MAGNITUDE_MAX
+    for table, columns in _schema_columns().items():
+        if table == "meta":
+            continue
+        for column, declared, _ in columns:
+            allowed = allowed_types[declared] + (("null",) if (table, column) in nullable else ())
+            checks.append(_Scalar("types", table, f"typeof({column}) NOT IN ({', '.join(repr(a) for a in allowed)})",
+                                  (f"typeof({column})",),
+                                  lambda t, column=column, allowed=allowed: f"{column} is {t}, expected "
+                                                                            f"{' or '.join(allowed)}"))
+            shown = lambda v, column=column: f"{column} = {_show(v)}"  # noqa: E731
+            if declared == "REAL":
+                checks.append(_Scalar("finite", table, f"{column} IN (9e999, -9e999)", (column,),
+                                      lambda v, column=column: f"{column} is infinite"))
+                if (table, column) not in schema.UNBOUNDED_REALS:
+                    checks.append(_Scalar("magnitudes", table, f"({column} > {limit!r} OR {column} < -{limit!r})",
+                                          (column,), lambda v, s=shown: f"{s(v)} is beyond +-{limit:g}"))
+            if declared == "INTEGER":
+                if (table, column) in schema.COLOUR_COLUMNS:
+                    checks.append(_Scalar("colours", table, f"({column} < 0 OR {column} > 255)", (column,),
+                                          lambda v, s=shown: f"{s(v)} is outside 0..255"))
+                else:
+                    checks.append(_Scalar("integers", table, f"({column} < 0 OR {column} > {schema.INT_MAX})",
+                                          (column,), lambda v, s=shown: f"{s(v)} is outside 0..{schema.INT_MAX}"))
+            if (table, column) in schema.NON_NEGATIVE:
+                checks.append(_Scalar("non-negative", table, f"{column} < 0", (column,),
+                                      lambda v, s=shown: f"{s(v)} is negative"))
+    for layout in schema.BLOBS:
+        if layout.nbytes is not None:
+            checks.append(_Scalar(
+                "blobs", layout.table, f"length({layout.column}) != {layout.nbytes}", (f"length({layout.column})",),
+                lambda n, layout=layout: f"{layout.column} has {n} bytes, expected {layout.nbytes} ({layout.dtype} "
+                                         f"{'x'.join(map(str, layout.shape))})"))
+    models = ", ".join(repr(m) for m in schema.COLMAP_MODEL_NUM_PARAMS)
+    by_model = " ".join(f"WHEN {m!r} THEN {8 * n}" for m, n in schema.COLMAP_MODEL_NUM_PARAMS.items())
+    checks.append(_Scalar(
+        "blobs", "cameras", f"(model IN ({models}) AND length(params) != CASE model {by_model} END)",
+        ("length(params)", "model"),
+        lambda n, model: f"params has {n} bytes, expected {8 * schema.COLMAP_MODEL_NUM_PARAMS[model]} "
+                         f"({schema.COLMAP_MODEL_NUM_PARAMS[model]} float64 for {model})"))
+    checks.append(_Scalar("camera", "cameras", f"model NOT IN ({models})", ("model",),
+                          lambda m: f"model = {_show(m)} is not a COLMAP camera model"))
+    for column in ("width", "height"):
+        checks.append(_Scalar("camera", "cameras", f"{column} < 1", (column,),
+                              lambda v, column=column: f"{column} = {_show(v)} is not >= 1"))
+    normals = ("normal_x", "normal_y", "normal_z")
+    checks.append(_Scalar("normals", "landmarks", "((normal_x IS NULL) != (normal_y IS NULL) OR "
+                                                  "(normal_y IS NULL) != (normal_z IS NULL))", normals,
+                          lambda *v: f"normal = ({', '.join(map(_show, v))}): all three NULL or all three set"))
+    kinds = ", ".join(repr(k) for k in schema.KINDS_WITH_NORMAL)
+    checks.append(_Scalar("normals", "landmarks", f"(kind IN ({kinds}) AND normal_x IS NULL)", ("kind",),
+                          lambda kind: f"a {kind} landmark has no normal"))
+    tolerance = schema.UNIT_TOLERANCE
+    for table, (x, y, z) in schema.UNIT_VECTORS:
+        # |v| within 1 +- tolerance  <=>  |v|^2 within (1 +- tolerance)^2
+        low, high = (1 - tolerance) ** 2, (1 + tolerance) ** 2
+        squared = f"({x} * {x} + {y} * {y} + {z} * {z})"
+        checks.append(_Scalar(
+            "unit vectors", table, f"({x} IS NOT NULL AND ({squared} < {low!r} OR {squared} > {high!r}))",
+            (x, y, z, squared),
+            lambda a, b, c, n, names=(x, y, z): f"{', '.join(names)} = ({a!r}, {b!r}, {c!r}) has length "
+                                                f"{math.sqrt(n):.9g}, not 1"))
+    for table in schema.BOXES:
+        for low, high in (("box_x0", "box_x1"), ("box_y0", "box_y1")):
+            checks.append(_Scalar("boxes", table, f"{low} > {high}", (low, high),
+                                  lambda a, b, low=low, high=high: f"{low} = {a!r} > {high} = {b!r}"))
+    return tuple(checks)
 
 
 def open_map(path: str | os.PathLike) -> MapReader:
-    """Open a map for reading (checks the file, the format name and the version). Use as a context manager."""
+    """Open a map for reading: every rule of ``schema.RULES`` is checked first (MapFileError naming the first one
+    broken), so what the reader then returns is safe to use. Use as a context manager."""
     return MapReader(path)
 
 
 def read_map(path: str | os.PathLike) -> LandmarkMap:
-    """The whole map as a ``LandmarkMap``."""
+    """The whole map as a ``LandmarkMap`` (checked first, like ``open_map``)."""
     with open_map(path) as reader:
         return reader.read()
 
 
 def validate_map(path: str | os.PathLike) -> MapSummary:
-    """Check a map file; raise MapFileError with its first problem, or return its summary."""
+    """Check a map file; raise MapFileError with its first problem (and its rule), or return its summary."""
     with open_map(path) as reader:
-        reader.check()
         return reader.summary()

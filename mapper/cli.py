@@ -281,7 +281,7 @@ n_landmarks, n_views, n_points, n_patches, n_edges, landmarks_by_kind, edges_by_
 def info(map_path, as_json):
     """What a map file holds: format version, units, counts and bytes.
 
-    Opens only the header, meta and counts; `lmap validate` checks the whole file.
+    Checks the whole file first, like every command that opens a map (docs/map-format.md, "Rules").
     """
     from export.topomap import open_map
 
@@ -424,6 +424,9 @@ def localize(map_path, queries, results_path, calibration, camera, against, guid
     if not guided:
         options.guided_radius_px = 0.0
     if against == "full":
+        from export.topomap import validate_map
+
+        validate_map(map_file)  # the baseline reads the build's model beside the map, but only beside a valid map
         localizer = Localizer.from_full_model(map_file.parent, options)
     else:
         localizer = Localizer.from_map(map_file, options)
