@@ -397,6 +397,7 @@ figure { margin: 0.8em 0; }
 figure img { max-width: 100%; height: auto; border: 1px solid #eee; }
 figcaption { color: #555; font-size: 0.9em; }
 .note { background: #fff8e1; border-left: 4px solid #f0c040; padding: 6px 10px; margin: 0.6em 0; }
+.fail { background: #fdecea; border-left: 4px solid #d62728; padding: 6px 10px; margin: 0.6em 0; }
 .ok { background: #eef7ee; border-left: 4px solid #2ca02c; padding: 6px 10px; margin: 0.6em 0; }
 .glance { display: flex; flex-wrap: wrap; gap: 10px; margin: 0.8em 0; }
 .glance div { background: #f4f6fa; border-radius: 6px; padding: 8px 14px; min-width: 130px; }
@@ -468,7 +469,8 @@ def header_html(build: BuildFolder) -> str:
     camera = m.get("camera") or {}
     camera_text = (f'{camera.get("model", "?")} {camera.get("width", "?")}x{camera.get("height", "?")} '
                    f'({camera.get("source", "?")})') if camera else "not recorded"
-    return (f"<h1>lmap build report: {esc(short_source(source))}</h1>"
+    failed = " (failed)" if m.get("status") == "failed" else ""
+    return (f"<h1>lmap build report{failed}: {esc(short_source(source))}</h1>"
             f'<p class="sub">{esc(source)} · built {esc(when)} with landmark-mapper {esc(m.get("version", "?"))} · '
             f"camera {esc(camera_text)} · map units {esc(m.get('units', '?'))}</p>")
 
@@ -606,7 +608,7 @@ def sfm_section(build: BuildFolder) -> str:
         body += figure_html(registration_png(build), "registered frames along the recording",
                             "Registered (green) and unregistered (red) frames along the recording; below, the span "
                             "of each SfM fragment before merging.")
-    body += fragments_html(sfm) + unregistered_html(build) + alignment_html(m)
+    body += fallback_html(sfm) + fragments_html(sfm) + unregistered_html(build) + alignment_html(m)
     return section_html("sfm", "SfM diagnostics", body)
 
 
@@ -705,6 +707,81 @@ def mapfile_section(build: BuildFolder) -> str:
     return section_html("mapfile", title, body)
 
 
+# ----------------------------------------------------------------------------------------- a failed build
+
+def figures_text(figures: object) -> str:
+    """A stage's figures as "name value, ..." (what the failed build's manifest records per stage)."""
+    if not isinstance(figures, dict) or not figures:
+        return "-"
+    return ", ".join(f"{str(k).replace('_', ' ')} {v}" for k, v in figures.items())
+
+
+def failure_section(build: BuildFolder) -> str:
+    """Why a build stopped (a staging folder's ``manifest.json`` with ``"status": "failed"``)."""
+    failure = build.manifest.get("failure") if isinstance(build.manifest.get("failure"), dict) else {}
+    diagnosis = (build.manifest.get("sfm") or {}).get("initialisation") or {}
+    body = (f'<p class="fail"><b>This build did not finish: it stopped in stage '
+            f'"{esc(str(failure.get("stage", "?")).replace("_", " "))}"</b> ({esc(failure.get("error", "error"))}). '
+            f'{esc(failure.get("message", "No reason was recorded."))}</p>')
+    advice = diagnosis.get("advice") if isinstance(diagnosis.get("advice"), list) else []
+    if advice:
+        body += "<h3>To record it again</h3><ul>" + "".join(f"<li>{esc(a)}</li>" for a in advice) + "</ul>"
+    present = [[name, format_bytes(folder_bytes(build.folder / name))] for name in
+               ("database.db", "logs/pycolmap.log", "detections.jsonl", "frames") if (build.folder / name).exists()]
+    if present:
+        body += "<h3>What this folder holds</h3>" + table_html(["file", "size"], present)
+    body += note_html(f"{build.folder.name} is the build's staging folder: nothing was published. `lmap report "
+                      f"{build.folder.name}` writes this page again; the next `lmap build` into the same output "
+                      "replaces the folder.")
+    return section_html("failure", "Build failed", body)
+
+
+def stages_section(build: BuildFolder) -> str:
+    stages = [s for s in build.manifest.get("stages") or [] if isinstance(s, dict)]
+    ran = {s.get("stage") for s in stages}
+    rows = [[str(s.get("stage", "?")).replace("_", " "), "stopped here" if s.get("failed") else "done",
+             f"{s['seconds']:.2f}" if isinstance(s.get("seconds"), (int, float)) else "-",
+             figures_text(s.get("figures"))] for s in stages]
+    rows += [[str(name).replace("_", " "), "not run", "-", "-"] for name in build.manifest.get("planned_stages") or []
+             if name not in ran]
+    if not rows:
+        return section_html("stages", "Stages", note_html("The manifest records no stages."))
+    return section_html("stages", "Stages", table_html(["stage", "status", "seconds", "figures"], rows))
+
+
+def initialisation_section(build: BuildFolder) -> str:
+    """The initial-pair search that found nothing: the limits, the closest pairs, pycolmap's relaxed attempt."""
+    diagnosis = (build.manifest.get("sfm") or {}).get("initialisation")
+    if not isinstance(diagnosis, dict):
+        return ""
+    limits = diagnosis.get("limits") or {}
+    rows = [["frames", diagnosis.get("frames", "?")], ["median SIFT features per frame", diagnosis.get("median_features", "?")],
+            ["verified pairs", diagnosis.get("verified_pairs", "?")],
+            ["pairs of general geometry (neither planar nor a pure rotation)", diagnosis.get("general_pairs", "?")],
+            ["an initial pair needs", f"{limits.get('min_inliers', '?')} inliers, general geometry, a triangulation "
+                                      f"angle of {limits.get('min_angle_deg', '?')} deg"]]
+    body = table_html(["figure", "value"], rows)
+    candidates = [c for c in diagnosis.get("candidates") or [] if isinstance(c, dict)]
+    if candidates:
+        body += "<h3>The pairs closest to starting it</h3>" + table_html(
+            ["pair", "inliers", "geometry", "triangulation angle"],
+            [[" - ".join(map(str, c.get("pair") or [])), c.get("inliers", "?"), c.get("geometry", "?"),
+              f"{c['angle_deg']:.2f} deg" if isinstance(c.get("angle_deg"), (int, float))
+              else "not measured (lmap measures general pairs only)"]
+             for c in candidates])
+    if diagnosis.get("fallback"):
+        body += note_html(str(diagnosis["fallback"]))
+    return section_html("initialisation", "Why no reconstruction could start", body)
+
+
+def fallback_html(sfm: dict) -> str:
+    """A finished build whose map was started by pycolmap's relaxed initialisation: the warning it printed."""
+    fallback = sfm.get("fallback")
+    if not isinstance(fallback, dict):
+        return ""
+    return "<h3>Weak start</h3>" + f'<p class="fail">{esc(fallback.get("message", "started on weak geometry"))}</p>'
+
+
 def footer_html(build: BuildFolder) -> str:
     versions = build.manifest.get("versions") or {}
     listed = ", ".join(f"{k} {v}" for k, v in versions.items()) or "not recorded"
@@ -716,9 +793,13 @@ def footer_html(build: BuildFolder) -> str:
 
 
 def render_report(build: BuildFolder) -> str:
-    sections = [header_html(build), glance_html(build), topdown_section(build), gallery_section(build),
-                timing_section(build), detector_section(build), sfm_section(build), mapfile_section(build),
-                footer_html(build)]
+    if build.manifest.get("status") == "failed":
+        sections = [header_html(build), failure_section(build), stages_section(build), initialisation_section(build),
+                    timing_section(build), footer_html(build)]
+    else:
+        sections = [header_html(build), glance_html(build), topdown_section(build), gallery_section(build),
+                    timing_section(build), detector_section(build), sfm_section(build), mapfile_section(build),
+                    footer_html(build)]
     title = f"lmap build report: {short_source((build.manifest.get('input') or {}).get('source', ''))}"
     return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
             "<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">"

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from export.errors import MapFileError
 from export.glb import export_glb
 from export.report import write_report
 from export.topomap import write_map
@@ -28,7 +29,7 @@ from mapper.camera import CameraModel, resolve_camera
 from mapper.console import info, warn
 from mapper.detect import read_detections, run_detection
 from mapper.landmark_step import build_landmarks
-from mapper.errors import InputError
+from mapper.errors import InputError, LmapError
 from export.files import write_text_atomic
 from export.style import format_bytes
 from mapper.poses import common_centres, format_pose_lines, match_priors, read_pose_file, robust_umeyama
@@ -74,24 +75,53 @@ class BuildResult:
     manifest: dict
 
 
+@dataclass
+class BuildProgress:
+    """What a build has done so far, stage by stage: what a failed build's manifest and report show."""
+
+    stages: list[dict] = field(default_factory=list)  # {"stage", "seconds", "figures"}, in the order they ran
+    current: str | None = None  # the stage running now (the one a failure stopped)
+    context: dict = field(default_factory=dict)  # "input", "camera" once known
+    _started: float = 0.0
+
+    def start(self, stage: str) -> None:
+        self.current, self._started = stage, time.perf_counter()
+
+    def finish(self, stage: str, seconds: float, **figures) -> None:
+        self.stages.append({"stage": stage, "seconds": round(seconds, 3), "figures": figures})
+        self.current = None
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self._started if self.current else 0.0
+
+
 def build(traversal_path: str | Path, out_dir: str | Path, options: BuildOptions) -> BuildResult:
     """Build into OUT's staging folder under OUT's lock and publish it (``mapper.outdir``: OUT is replaced
     only when it is provably an earlier lmap build, and only once this one has finished)."""
     with outdir.claim(out_dir, outdir.KIND_BUILD) as claim:
-        manifest = build_into(claim.staging, claim.build_id, traversal_path, options)
+        progress = BuildProgress()
+        try:
+            manifest = build_into(claim.staging, claim.build_id, traversal_path, options, progress)
+        except LmapError as error:  # the staging folder explains the failure (its report), under the lock
+            report_failed_build(claim.staging, claim.build_id, traversal_path, options, progress, error)
+            raise
         claim.publish()
     print_summary(claim.out, manifest)
     return BuildResult(claim.out, manifest)
 
 
-def build_into(staging: Path, build_id: str, traversal_path: str | Path, options: BuildOptions) -> dict:
-    """Every output of a build, written into ``staging`` (new, marked by lmap), the manifest last; returns it."""
+def build_into(staging: Path, build_id: str, traversal_path: str | Path, options: BuildOptions,
+               progress: BuildProgress | None = None) -> dict:
+    """Every output of a build, written into ``staging`` (new, marked by lmap), the manifest last; returns it.
+    ``progress`` records each stage's seconds and figures as it finishes (for a failed build's report)."""
+    progress = progress if progress is not None else BuildProgress()
     (staging / "logs").mkdir()
     log = staging / "logs" / "pycolmap.log"
     seconds: dict[str, float] = {}
     started = time.perf_counter()
 
     t0 = time.perf_counter()
+    progress.start("read_input")
     traversal = open_traversal(traversal_path, options.traversal, frames_dir=staging / "frames")
     camera = resolve_camera(options.calibration, options.camera, traversal.width, traversal.height)
     priors = read_pose_file(options.align_to) if options.align_to else None
@@ -104,32 +134,54 @@ def build_into(staging: Path, build_id: str, traversal_path: str | Path, options
         raise InputError(f"a walk needs at least 3 frames, {traversal.source} gives {len(traversal.frames)}")
     fingerprint = traversal.fingerprint()
     seconds["read_input"] = time.perf_counter() - t0
+    progress.context.update(input={"source": str(traversal.source), "kind": traversal.kind,
+                                   "frames": len(traversal.frames), "width": traversal.width,
+                                   "height": traversal.height, "frame_names": traversal.names()},
+                            camera=camera.to_dict())
+    progress.finish("read_input", seconds["read_input"], frames=len(traversal.frames),
+                    size=f"{traversal.width}x{traversal.height}", camera=camera.describe())
     info(f"{len(traversal.frames)} frames {traversal.width}x{traversal.height} from {traversal.source}; "
          f"camera {camera.describe()} ({camera.source})")
 
     database = staging / "database.db"
+    progress.start("features")
     stage = sfm.extract_features(database, traversal, camera, options.sfm, log, options.progress)
     seconds["features"] = stage.seconds
+    features = sfm.feature_counts(database, traversal.names())
+    progress.finish("features", stage.seconds, frames=len(features), features=int(sum(features)),
+                    median_per_frame=int(np.median(features)) if features else 0)
+    progress.start("matching")
     stage, match_counts = sfm.match_walk(database, traversal.names(), options.sfm, staging / "work", log,
                                          options.progress)
     seconds["matching"] = stage.seconds
+    progress.finish("matching", stage.seconds, **match_counts)
     t0 = time.perf_counter()
+    progress.start("mapping")
     reconstruction, sfm_report = sfm.reconstruct_walk(database, traversal, camera, staging, options.sfm, log,
                                                       options.progress)
     sfm_report.counts.update(match_counts)
     seconds["mapping"] = time.perf_counter() - t0
+    progress.finish("mapping", seconds["mapping"], registered_frames=sfm_report.registered,
+                    fragments=len(sfm_report.fragments), points=sfm_report.num_points,
+                    **({"weak_start": "pycolmap's relaxed initialisation"} if sfm_report.fallback else {}))
 
     t0 = time.perf_counter()
+    progress.start("detect_landmarks")
     detection = run_detection(traversal, staging, options.detector, progress=options.progress)
     seconds["detect_landmarks"] = time.perf_counter() - t0  # wall time with decoding; detector alone: manifest "detection"
+    progress.finish("detect_landmarks", seconds["detect_landmarks"], frames=detection.frames, boxes=detection.boxes)
 
     alignment = None
     if priors is not None:
         t0 = time.perf_counter()
+        progress.start("alignment")
         alignment = align_to_priors(reconstruction, priors, options.align_to)
         seconds["alignment"] = time.perf_counter() - t0
+        progress.finish("alignment", seconds["alignment"], frames_used=alignment.frames_used,
+                        residual_rmse_m=round(alignment.residual_rmse, 4))
 
     t0 = time.perf_counter()
+    progress.start("landmarks_and_map")
     units = "metres" if alignment else "unscaled"
     point_map = sfm.point_map(reconstruction, database, traversal.names(),
                               {f.name: f.timestamp for f in traversal.frames},
@@ -142,8 +194,11 @@ def build_into(staging: Path, build_id: str, traversal_path: str | Path, options
     map_summary = write_map(landmark_map, staging / "map.lmap", tool_version=__version__)
     export_glb(landmark_map, staging / "map.glb")
     seconds["landmarks_and_map"] = time.perf_counter() - t0
+    progress.finish("landmarks_and_map", seconds["landmarks_and_map"], landmarks=landmark_summary.landmarks,
+                    map_bytes=map_summary.bytes)
 
     t0 = time.perf_counter()
+    progress.start("write_outputs")
     world_from_cam = sfm.world_from_cam_poses(reconstruction)
     registered_names = [n for n in traversal.names() if n in world_from_cam]
     sfm.write_model(reconstruction, staging / "sparse")
@@ -154,6 +209,7 @@ def build_into(staging: Path, build_id: str, traversal_path: str | Path, options
     sfm.export_ply(reconstruction, staging / "points.ply")
     shutil.rmtree(staging / "work", ignore_errors=True)
     seconds["write_outputs"] = time.perf_counter() - t0
+    progress.finish("write_outputs", seconds["write_outputs"], registered_frames=len(registered_names))
     seconds["total"] = time.perf_counter() - started
 
     manifest = make_manifest(traversal, camera, options, fingerprint, sfm_report, alignment, seconds,
@@ -190,6 +246,46 @@ def align_to_priors(reconstruction, priors: dict[str, np.ndarray], source: str) 
                      residual_max=float(residuals.max()))
 
 
+PIPELINE = ("read_input", "features", "matching", "mapping", "detect_landmarks", "alignment", "landmarks_and_map",
+            "write_outputs")  # the stages of build_into, in order ("alignment" only with --align-to)
+
+
+def report_failed_build(staging: Path, build_id: str, traversal_path: str | Path, options: BuildOptions,
+                        progress: BuildProgress, error: LmapError) -> None:
+    """A failed build's ``manifest.json`` (``"status": "failed"``) and ``report.html`` in its staging folder: the
+    stages that ran with their figures, the one that stopped and why. Never publishes; the error's message gains
+    the report's path. A failure to write them is a warning: the build's own error is what the user must see."""
+    failed = progress.current or "read_input"
+    stages = progress.stages + [{"stage": failed, "seconds": round(progress.elapsed(), 3), "figures": {},
+                                 "failed": True}]
+    diagnosis = getattr(error, "diagnosis", None)
+    manifest = {
+        "tool": "landmark-mapper", "version": __version__, "build_id": build_id, "status": "failed",
+        "created_unix": time.time(), "versions": dependency_versions(),
+        "input": progress.context.get("input") or {"source": str(traversal_path)},
+        "camera": progress.context.get("camera") or {}, "options": options_dict(options), "units": "none (failed)",
+        "failure": {"stage": failed, "error": type(error).__name__, "message": str(error),
+                    "log": "logs/pycolmap.log" if (staging / "logs" / "pycolmap.log").is_file() else None},
+        "stages": stages,
+        "planned_stages": [s for s in PIPELINE if s != "alignment" or options.align_to],
+        "seconds": {s["stage"]: s["seconds"] for s in stages} | {"total": round(sum(s["seconds"] for s in stages), 3)},
+        "sfm": {"initialisation": diagnosis} if diagnosis else {},
+    }
+    try:
+        write_text_atomic(staging / MANIFEST, json.dumps(manifest, indent=2) + "\n")
+        path = write_report(staging, manifest)
+    except (OSError, LmapError, MapFileError) as problem:
+        warn(f"could not write the failed build's report into {staging}: {problem}")
+        return
+    error.args = (f"{error} (what ran and why it stopped: {path})",)
+
+
+def options_dict(options: BuildOptions) -> dict:
+    data = asdict(options)
+    data["traversal"]["frames"] = str(options.traversal.frames)
+    return data
+
+
 def dependency_versions() -> dict[str, str]:
     versions = {"python": platform.python_version(), "landmark-mapper": __version__}
     for name in DEPENDENCIES:
@@ -204,8 +300,6 @@ def dependency_versions() -> dict[str, str]:
 def make_manifest(traversal: Traversal, camera: CameraModel, options: BuildOptions, fingerprint: str,
                   report: sfm.SfmReport, alignment: Alignment | None, seconds: dict[str, float],
                   registered_names: list[str]) -> dict:
-    options_dict = asdict(options)
-    options_dict["traversal"]["frames"] = str(options.traversal.frames)
     return {
         "tool": "landmark-mapper",
         "version": __version__,
@@ -214,7 +308,7 @@ def make_manifest(traversal: Traversal, camera: CameraModel, options: BuildOptio
         "input": {"source": str(traversal.source), "kind": traversal.kind, "frames": len(traversal.frames),
                   "width": traversal.width, "height": traversal.height, "sha256": fingerprint,
                   "frame_names": traversal.names()},
-        "options": options_dict,
+        "options": options_dict(options),
         "camera": camera.to_dict(),
         "units": "metres" if alignment else "unscaled SfM units",
         "alignment": alignment.to_dict() if alignment else None,

@@ -188,9 +188,18 @@ the build has finished. OUT.lock refuses a second build into the same OUT while 
               help="Pose priors (NAME + 16 numbers, row-major world_from_cam, metres): Sim3-align the map "
                    "to them so it is metric and in their frame.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed (same input + seed = same map).")
+@click.option("--init-min-inliers", type=click.IntRange(min=15), default=100, show_default=True,
+              help="Verified inlier matches a pair of frames needs to start the map.")
+@click.option("--init-min-angle", type=click.FloatRange(min=0.0, max=60.0), default=3.0, show_default=True,
+              metavar="DEG", help="Triangulation angle (degrees) under which a pair never starts the map.")
+@click.option("--init-fallback/--no-init-fallback", default=True, show_default=True,
+              help="When no pair passes these limits, let pycolmap choose one with its own limits, relaxed as "
+                   "plain pycolmap relaxes them (down to 25 inliers and 4 deg): the map is then built on weak "
+                   "geometry, with a warning. Off: stop with the figures of the closest pairs.")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @user_errors
-def build(traversal, out_dir, calibration, camera, frame_range, every, max_frames, align_to, seed, quiet):
+def build(traversal, out_dir, calibration, camera, frame_range, every, max_frames, align_to, seed, init_min_inliers,
+          init_min_angle, init_fallback, quiet):
     """Reconstruct one recorded walk into one map.
 
     TRAVERSAL is an image folder (frames in name order), a video file, or a TUM-style list file
@@ -200,7 +209,9 @@ def build(traversal, out_dir, calibration, camera, frame_range, every, max_frame
     from mapper.sfm import SfmOptions
 
     options = BuildOptions(traversal=make_traversal_options(frame_range, every, max_frames),
-                           sfm=SfmOptions(seed=seed), calibration=calibration, camera=camera,
+                           sfm=SfmOptions(seed=seed, init_min_inliers=init_min_inliers,
+                                          init_min_angle_deg=init_min_angle, init_fallback=init_fallback),
+                           calibration=calibration, camera=camera,
                            align_to=align_to, progress=not quiet)
     options.sfm.retrieval.seed = seed
     run_build(traversal, Path(out_dir), options)

@@ -27,7 +27,7 @@ import contextlib
 import shutil
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -61,9 +61,19 @@ class SfmOptions:
     match_block_size: int = 150  # pairs per matching call (granularity of the progress bar)
     # mapping
     refine_intrinsics: bool | None = None  # None: refine only an estimated (uncalibrated) camera
-    init_min_inliers: int = 100  # an initial pair needs at least this many verified inliers
+    # initialisation: which verified pair may start a fragment (lmap's own rule, see choose_initial_pair)
+    init_min_inliers: int = 100  # an initial pair needs at least this many verified inliers (COLMAP: 100)
     init_good_angle_deg: float = 16.0  # triangulation angle at which a pair scores fully (COLMAP's init_min_tri_angle)
     init_min_angle_deg: float = 3.0  # pairs under this angle are never used to start a fragment
+    init_max_forward_motion: float = 1.0  # COLMAP's test on the chosen pair: |t_z| / |t| under this (COLMAP: 0.95); 1.0 = off
+    # When lmap's rule starts no fragment at all, pycolmap chooses a pair with its own limits, relaxed as plain
+    # pycolmap relaxes them (inliers halved, then the angle halved, per round): a weak start, said with a warning
+    # and in the manifest. False: stop with the diagnosis instead.
+    init_fallback: bool = True
+    fallback_min_inliers: int = 100  # pycolmap's init_min_num_inliers before relaxing
+    fallback_min_angle_deg: float = 16.0  # pycolmap's init_min_tri_angle (degrees) before relaxing
+    fallback_max_forward_motion: float = 0.95  # pycolmap's init_max_forward_motion
+    fallback_relaxations: int = 2  # rounds; plain pycolmap's 2 end at 25 inliers and 4 degrees
     abs_pose_min_inliers: int = 25  # PnP inliers needed to register a frame (COLMAP: 30)
     min_fragment_frames: int = 4  # fragments smaller than this are not kept
     bridge_margin: int = 8  # already mapped frames offered to the next fragment at each boundary (overlap)
@@ -225,6 +235,11 @@ def read_keypoints(database_path: Path, names: list[str]) -> list[np.ndarray]:
         db.close()
 
 
+def feature_counts(database_path: Path, names: list[str]) -> list[int]:
+    """SIFT features of each frame, in the order of ``names``."""
+    return [len(k) for k in read_keypoints(database_path, names)]
+
+
 @dataclass
 class PairStat:
     """A geometrically verified pair from the database."""
@@ -235,7 +250,7 @@ class PairStat:
     name2: str
     inliers: np.ndarray  # (n, 2) keypoint indices
     config: int  # pycolmap.TwoViewGeometryConfiguration
-    tri_angle_deg: float  # median triangulation angle of the verified relative pose (-1: none)
+    tri_angle_deg: float | None  # median triangulation angle of the verified relative pose (None: not measured)
 
     @property
     def num_inliers(self) -> int:
@@ -256,7 +271,7 @@ def read_pair_stats(database_path: Path) -> dict[tuple[int, int], PairStat]:
         inliers = np.asarray(geometry.inlier_matches)
         if len(inliers) == 0:
             continue
-        stats[(id1, id2)] = PairStat(id1, id2, names[id1], names[id2], inliers, int(geometry.config), -1.0)
+        stats[(id1, id2)] = PairStat(id1, id2, names[id1], names[id2], inliers, int(geometry.config), None)
     return stats
 
 
@@ -270,7 +285,8 @@ def measure_triangulation_angles(stats: dict[tuple[int, int], PairStat], databas
     import cv2  # only this measurement needs OpenCV
 
     K = camera.opencv_K()
-    candidates = [p for p in stats.values() if p.config in (CALIBRATED, UNCALIBRATED) and p.num_inliers >= min_inliers]
+    candidates = [p for p in stats.values() if p.config in (CALIBRATED, UNCALIBRATED) and p.num_inliers >= min_inliers
+                  and p.tri_angle_deg is None]
     db = pycolmap.Database.open(database_path)
     try:
         keypoints: dict[int, np.ndarray] = {}
@@ -338,6 +354,9 @@ class SfmReport:
     mean_reprojection_error_px: float = float("nan")
     num_points: int = 0
     mean_track_length: float = 0.0
+    # Set when lmap's initial-pair rule started nothing and pycolmap's relaxed initialisation started the map:
+    # FallbackStart.to_dict() + "frames" (what the fragment from it registered) + "message" (the warning).
+    fallback: dict | None = None
 
     def to_dict(self) -> dict:
         data = asdict(self)
@@ -383,7 +402,7 @@ def choose_initial_pair(stats: dict[tuple[int, int], PairStat], names_allowed: s
             continue
         if pair.config not in (CALIBRATED, UNCALIBRATED) or pair.num_inliers < options.init_min_inliers:
             continue
-        if pair.tri_angle_deg < options.init_min_angle_deg:
+        if pair.tri_angle_deg is None or pair.tri_angle_deg < options.init_min_angle_deg:
             continue
         score = pair.num_inliers * min(pair.tri_angle_deg / options.init_good_angle_deg, 1.0)
         if score > best_score or (score == best_score and best is not None and key < (best.image_id1, best.image_id2)):
@@ -391,17 +410,36 @@ def choose_initial_pair(stats: dict[tuple[int, int], PairStat], names_allowed: s
     return best
 
 
+@dataclass
+class InitLimits:
+    """The limits COLMAP re-checks a fixed initial pair with before it maps from it."""
+
+    min_inliers: int
+    min_angle_deg: float
+    max_forward_motion: float
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
 def _map_fragment(database_path: Path, image_dir: Path, work_dir: Path, pair: PairStat, image_names: list[str],
                   options: SfmOptions, refine_intrinsics: bool, on_image: Callable[[], None],
-                  log_path: Path | None) -> pycolmap.Reconstruction | None:
+                  log_path: Path | None, limits: InitLimits | None = None) -> pycolmap.Reconstruction | None:
+    """Incremental mapping of ``image_names`` from ``pair``; ``limits`` None: the pair passed lmap's own rule."""
     pipeline = _pipeline_options(options, refine_intrinsics)
     pipeline.init_image_id1 = pair.image_id1
     pipeline.init_image_id2 = pair.image_id2
-    # The pair was screened here (general geometry, parallax), so COLMAP's own screening is relaxed: its
-    # forward-motion test rejects exactly the pairs a walk or a drive offers, and a refused pair must fail
-    # once, not be retried (with a fixed pair COLMAP otherwise loops init_num_trials x max_num_models times).
-    pipeline.mapper.init_min_tri_angle = min(options.init_good_angle_deg, 0.5 * pair.tri_angle_deg)
-    pipeline.mapper.init_max_forward_motion = 1.0
+    if limits is None:
+        # The pair was screened here (general geometry, parallax), so COLMAP's own screening is relaxed: its
+        # forward-motion test rejects exactly the pairs a walk or a drive offers.
+        limits = InitLimits(min_inliers=options.init_min_inliers,
+                            min_angle_deg=min(options.init_good_angle_deg, 0.5 * (pair.tri_angle_deg or 0.0)),
+                            max_forward_motion=options.init_max_forward_motion)
+    pipeline.mapper.init_min_num_inliers = limits.min_inliers
+    pipeline.mapper.init_min_tri_angle = limits.min_angle_deg
+    pipeline.mapper.init_max_forward_motion = limits.max_forward_motion
+    # A refused pair must fail once, not be retried (with a fixed pair COLMAP otherwise loops
+    # init_num_trials x max_num_models times).
     pipeline.init_num_trials = 1
     pipeline.max_num_models = 1
     pipeline.image_names = image_names
@@ -425,6 +463,127 @@ def _offered_names(names: list[str], registered: set[str], margin: int) -> list[
     return [n for n in names if n in keep]
 
 
+@dataclass
+class FallbackStart:
+    """The pair pycolmap's own initialisation chose once lmap's rule had found none, and how weak it is."""
+
+    pair: PairStat  # in pycolmap's order (its first image is the model's origin)
+    limits: InitLimits  # the (relaxed) limits it passed
+    relaxation: int  # how many halvings of pycolmap's limits it took (0: its defaults)
+    angle_deg: float | None  # median triangulation angle of its inliers under pycolmap's relative pose
+    forward_motion: float  # |t_z| / |t| of that pose (1: straight ahead)
+
+    def to_dict(self) -> dict:
+        return {"pair": [self.pair.name1, self.pair.name2], "inliers": self.pair.num_inliers,
+                "geometry": geometry_name(self.pair.config), "angle_deg": _rounded(self.angle_deg),
+                "lmap_angle_deg": _rounded(self.pair.tri_angle_deg), "forward_motion": round(self.forward_motion, 3),
+                "limits": self.limits.to_dict(), "relaxation": self.relaxation}
+
+
+def fallback_levels(options: SfmOptions) -> list[InitLimits]:
+    """pycolmap's initialisation limits and its relaxations: inliers halved, then the angle halved, per round."""
+    inliers, angle, forward = options.fallback_min_inliers, options.fallback_min_angle_deg, options.fallback_max_forward_motion
+    levels = [InitLimits(inliers, angle, forward)]
+    for _ in range(options.fallback_relaxations):
+        inliers //= 2
+        levels.append(InitLimits(inliers, angle, forward))
+        angle /= 2
+        levels.append(InitLimits(inliers, angle, forward))
+    return levels
+
+
+def find_fallback_pair(database_path: Path, allowed: set[str], stats: dict[tuple[int, int], PairStat],
+                       options: SfmOptions, log_path: Path | None = None) -> FallbackStart | None:
+    """The initial pair plain pycolmap would start from among ``allowed`` (its FindInitialImagePair, with its
+    limits relaxed level by level as its incremental pipeline relaxes them), or None."""
+    if len(allowed) < 2 or not any(p.name1 in allowed and p.name2 in allowed for p in stats.values()):
+        return None  # nothing to search (and pycolmap is given no empty cache)
+    by_ids = {(p.image_id1, p.image_id2): p for p in stats.values()}
+    with native_log_to(log_path):
+        db = pycolmap.Database.open(database_path)
+        try:
+            cache_options = pycolmap.DatabaseCacheOptions()
+            cache_options.min_num_matches = options.min_pair_inliers
+            cache_options.image_names = set(allowed)
+            cache = pycolmap.DatabaseCache.create(db, cache_options)
+            cameras = {camera.camera_id: camera for camera in db.read_all_cameras()}
+            camera_of = {image.image_id: image.camera_id for image in db.read_all_images()}
+            mapper = pycolmap.IncrementalMapper(cache)
+            mapper.begin_reconstruction(pycolmap.Reconstruction())
+            found, levels = None, fallback_levels(options)
+            for relaxation in range(len(levels)):
+                limits = levels[relaxation]
+                mapper_options = pycolmap.IncrementalMapperOptions()
+                mapper_options.init_min_num_inliers = limits.min_inliers
+                mapper_options.init_min_tri_angle = limits.min_angle_deg
+                mapper_options.init_max_forward_motion = limits.max_forward_motion
+                mapper_options.random_seed = options.seed
+                mapper.reset_initialization_stats()
+                found = mapper.find_initial_image_pair(mapper_options, -1, -1)
+                if found is not None:
+                    break
+            mapper.end_reconstruction(True)
+            if found is None:
+                return None
+            (id1, id2), cam2_from_cam1 = found
+            pair = by_ids.get((min(id1, id2), max(id1, id2)))
+            if pair is None:
+                return None
+            if pair.image_id1 != id1:  # pycolmap's order: its relative pose is cam2_from_cam1
+                pair = replace(pair, image_id1=pair.image_id2, image_id2=pair.image_id1, name1=pair.name2,
+                               name2=pair.name1, inliers=pair.inliers[:, ::-1])
+            points = [np.asarray(db.read_keypoints(i))[:, :2].astype(np.float64) for i in (id1, id2)]
+        finally:
+            db.close()
+    rays = [np.column_stack([cameras[camera_of[i]].cam_from_img(xy[idx]), np.ones(len(idx))])
+            for i, xy, idx in ((id1, points[0], pair.inliers[:, 0]), (id2, points[1], pair.inliers[:, 1]))]
+    rotation = np.asarray(cam2_from_cam1.rotation.matrix())
+    translation = np.asarray(cam2_from_cam1.translation, dtype=np.float64)
+    forward = abs(translation[2]) / max(float(np.linalg.norm(translation)), 1e-12)
+    return FallbackStart(pair=pair, limits=limits, relaxation=relaxation,
+                         angle_deg=median_triangulation_angle(rays[0], rays[1], rotation, translation),
+                         forward_motion=forward)
+
+
+def median_triangulation_angle(rays1: np.ndarray, rays2: np.ndarray, cam2_from_cam1_R: np.ndarray,
+                               cam2_from_cam1_t: np.ndarray) -> float | None:
+    """Median angle (degrees) between the two viewing rays of each correspondence that triangulates in front
+    of both cameras (midpoint method); None when none does."""
+    d1 = rays1 / np.linalg.norm(rays1, axis=1, keepdims=True)
+    d2 = rays2 @ cam2_from_cam1_R  # rays of camera 2 in camera 1's frame (R^T x, row-wise)
+    d2 /= np.linalg.norm(d2, axis=1, keepdims=True)
+    centre2 = -cam2_from_cam1_R.T @ cam2_from_cam1_t
+    # Depths s1, s2 minimising |s1 d1 - (centre2 + s2 d2)|.
+    b = (d1 * d2).sum(1)
+    e, f = d1 @ centre2, d2 @ centre2
+    denominator = 1.0 - b * b
+    valid = denominator > 1e-12
+    s1 = np.where(valid, (e - b * f) / np.where(valid, denominator, 1.0), -1.0)
+    s2 = np.where(valid, (b * e - f) / np.where(valid, denominator, 1.0), -1.0)
+    front = valid & (s1 > 0) & (s2 > 0)
+    if not front.any():
+        return None
+    return float(np.degrees(np.median(np.arccos(np.clip(b[front], -1.0, 1.0)))))
+
+
+def geometry_name(config: int) -> str:
+    """A verified pair's two-view configuration in words."""
+    if config in (CALIBRATED, UNCALIBRATED):
+        return "general"
+    names = {pycolmap.TwoViewGeometryConfiguration.PLANAR: "planar",
+             pycolmap.TwoViewGeometryConfiguration.PANORAMIC: "pure rotation",
+             pycolmap.TwoViewGeometryConfiguration.PLANAR_OR_PANORAMIC: "planar or pure rotation"}
+    try:
+        return names.get(pycolmap.TwoViewGeometryConfiguration(config),
+                         pycolmap.TwoViewGeometryConfiguration(config).name.lower().replace("_", " "))
+    except ValueError:
+        return f"configuration {config}"
+
+
+def _rounded(value: float | None, digits: int = 2) -> float | None:
+    return None if value is None else round(float(value), digits)
+
+
 def reconstruct_walk(database_path: Path, traversal: Traversal, camera: CameraModel, out_dir: Path,
                      options: SfmOptions, log_path: Path | None = None,
                      progress: bool = True) -> tuple[pycolmap.Reconstruction, SfmReport]:
@@ -442,13 +601,30 @@ def reconstruct_walk(database_path: Path, traversal: Traversal, camera: CameraMo
     tried: set[tuple[int, int]] = set()
     work = out_dir / "fragments"
     start = time.perf_counter()
+    fallback: FallbackStart | None = None
+    fallback_outcome = (None if options.init_fallback else
+                        "pycolmap's own relaxed initialisation was not tried (init_fallback off: --no-init-fallback)")
     with Stage("mapping", len(names), quiet=not progress) as stage:
         for attempt in range(options.max_fragments):
             allowed = {n for n in names if n not in registered}
             pair = choose_initial_pair(stats, allowed, options, tried)
+            limits = None
             if pair is None:
-                break
-            tried.add((pair.image_id1, pair.image_id2))
+                # lmap's rule starts nothing at all: plain pycolmap's own relaxed choice, once (a weak start).
+                if fragments or fallback_outcome is not None:
+                    break
+                fallback = find_fallback_pair(database_path, allowed, stats, options, log_path)
+                if fallback is None:
+                    lowest = fallback_levels(options)[-1]
+                    fallback_outcome = (f"pycolmap's own initialisation, relaxed down to {lowest.min_inliers} inliers "
+                                        f"and {lowest.min_angle_deg:g} deg, found no pair either")
+                    break
+                pair, limits = fallback.pair, fallback.limits
+                fallback_outcome = (f"pycolmap's own initialisation chose {pair.name1}-{pair.name2} "
+                                    f"({pair.num_inliers} inliers, triangulation angle {_angle_text(fallback.angle_deg)} "
+                                    "under its relative pose) but mapping from it registered fewer than "
+                                    f"{options.min_fragment_frames} frames")
+            tried.add((min(pair.image_id1, pair.image_id2), max(pair.image_id1, pair.image_id2)))
             offered = _offered_names(names, registered, options.bridge_margin)
             counter = {"n": 0, "before": len(registered)}
 
@@ -457,7 +633,7 @@ def reconstruct_walk(database_path: Path, traversal: Traversal, camera: CameraMo
                 stage.set(counter["before"] + counter["n"])
 
             model = _map_fragment(database_path, traversal.image_dir, work / f"{attempt:02d}", pair, offered,
-                                  options, refine, on_image, log_path)
+                                  options, refine, on_image, log_path, limits)
             if model is None or model.num_reg_images() < options.min_fragment_frames:
                 continue
             fragment_names = {image.name for image in model.images.values() if image.has_pose}
@@ -467,9 +643,18 @@ def reconstruct_walk(database_path: Path, traversal: Traversal, camera: CameraMo
             fragments.append(Fragment(model, (pair.name1, pair.name2), fragment_names))
             registered |= fragment_names
             stage.set(len(registered))
+            if limits is not None:
+                report.fallback = fallback.to_dict() | {"frames": len(fragment_names)}
+                fallback_outcome = (f"pycolmap's own initialisation, relaxed to {limits.min_inliers} inliers and "
+                                    f"{limits.min_angle_deg:g} deg, started the map from {pair.name1}-{pair.name2}")
     report.seconds["incremental_mapping"] = time.perf_counter() - start
-    if not fragments:
-        raise ReconstructionError(_no_model_message(database_path, names, stats, options))
+    if not fragments or report.fallback is not None:
+        diagnosis = initialisation_diagnosis(database_path, names, stats, camera, options, fallback_outcome)
+        if not fragments:
+            raise InitialisationError(diagnosis["message"], diagnosis)
+        report.fallback["message"] = fallback_warning(diagnosis, report.fallback, len(names))
+        report.fallback["diagnosis"] = diagnosis
+        warn(report.fallback["message"])
     for fragment in fragments:
         first, last = fragment.first_last
         report.fragments.append({"frames": len(fragment.names), "first": first, "last": last,
@@ -496,19 +681,120 @@ def reconstruct_walk(database_path: Path, traversal: Traversal, camera: CameraMo
     return merged, report
 
 
-def _no_model_message(database_path: Path, names: list[str], stats: dict, options: SfmOptions) -> str:
+class InitialisationError(ReconstructionError):
+    """No pair of frames could start a reconstruction. ``diagnosis`` (a dict for the manifest and the report)
+    holds every figure of the message, each with the pair it belongs to."""
+
+    def __init__(self, message: str, diagnosis: dict) -> None:
+        super().__init__(message)
+        self.diagnosis = diagnosis
+
+
+def _unique(pairs: list[PairStat]) -> list[PairStat]:
+    seen: set[tuple[int, int]] = set()
+    return [p for p in pairs if not ((p.image_id1, p.image_id2) in seen or seen.add((p.image_id1, p.image_id2)))]
+
+
+def _angle_text(angle: float | None) -> str:
+    return "not measured" if angle is None else f"{angle:.1f} deg"
+
+
+def _below(value: float, limit: float) -> str:
+    """``value`` with one decimal, rounded down when it lies under ``limit`` (2.98 under 3 reads 2.9, not 3.0)."""
+    return f"{np.floor(value * 10) / 10:.1f}" if value < limit else f"{value:.1f}"
+
+
+def _pair_record(pair: PairStat) -> dict:
+    return {"pair": [pair.name1, pair.name2], "inliers": pair.num_inliers, "geometry": geometry_name(pair.config),
+            "angle_deg": _rounded(pair.tri_angle_deg)}
+
+
+def initialisation_diagnosis(database_path: Path, names: list[str], stats: dict[tuple[int, int], PairStat],
+                             camera: CameraModel, options: SfmOptions, fallback_outcome: str | None) -> dict:
+    """Why lmap's initial-pair rule found no pair: the pair behind each limit, what to record differently.
+
+    Angles are measured here for every general pair (the rule itself measures only pairs with enough inliers),
+    so that no figure is a placeholder."""
     with native_log_to(None):
-        keypoints = read_keypoints(database_path, names)
-    features = [len(k) for k in keypoints]
-    inliers = [p.num_inliers for p in stats.values()]
-    general = [p for p in stats.values() if p.config in (CALIBRATED, UNCALIBRATED)]
-    return (f"no model: none of the {len(stats)} verified pairs can start a reconstruction. "
-            f"{len(names)} frames, median {int(np.median(features)) if features else 0} SIFT features per frame; "
-            f"{len(general)} pairs with general (non-planar, non-rotation) geometry; "
-            f"most inliers in a pair: {max(inliers) if inliers else 0} (needs {options.init_min_inliers}) and "
-            f"widest triangulation angle {max((p.tri_angle_deg for p in general), default=0):.1f} deg "
-            f"(needs {options.init_min_angle_deg}). Check the calibration, and that the camera moves "
-            "(not only turns) and sees textured surfaces.")
+        features = [len(k) for k in read_keypoints(database_path, names)]
+        measure_triangulation_angles(stats, database_path, camera, options.min_pair_inliers)
+    pairs = sorted(stats.values(), key=lambda p: (-p.num_inliers, p.image_id1, p.image_id2))
+    general = [p for p in pairs if p.config in (CALIBRATED, UNCALIBRATED)]
+    enough = [p for p in general if p.num_inliers >= options.init_min_inliers]
+    measured = [p for p in general if p.tri_angle_deg is not None]
+    median_features = int(np.median(features)) if features else 0
+    widest = max((p for p in enough if p.tri_angle_deg is not None), key=lambda p: p.tri_angle_deg, default=None)
+    widest_any = max(measured, key=lambda p: p.tri_angle_deg, default=None)
+    parts = [f"no model: no pair of frames can start a reconstruction. {len(names)} frames, median "
+             f"{median_features} SIFT features per frame; {len(stats)} verified pairs, {len(general)} of them with "
+             "general (non-planar, non-rotation) geometry."]
+    advice = []
+    if not pairs:
+        parts.append("No two frames share enough verified matches.")
+    elif widest is not None:
+        parts.append(f"Best pair {widest.name1}-{widest.name2}: {widest.num_inliers} inliers, triangulation angle "
+                     f"{_below(widest.tri_angle_deg, options.init_min_angle_deg)} deg (needs "
+                     f"{options.init_min_angle_deg:g} deg).")
+    elif general:
+        best = general[0]
+        parts.append(f"Best pair {best.name1}-{best.name2}: {best.num_inliers} inliers (needs "
+                     f"{options.init_min_inliers}), triangulation angle {_angle_text(best.tri_angle_deg)}.")
+    if widest_any is not None and widest_any is not widest and widest_any.tri_angle_deg >= options.init_min_angle_deg:
+        parts.append(f"Widest angle {widest_any.name1}-{widest_any.name2}: {widest_any.tri_angle_deg:.1f} deg, but "
+                     f"{widest_any.num_inliers} inliers (needs {options.init_min_inliers}).")
+    if pairs and pairs[0].config not in (CALIBRATED, UNCALIBRATED):
+        parts.append(f"Most inliers {pairs[0].name1}-{pairs[0].name2}: {pairs[0].num_inliers}, but "
+                     f"{geometry_name(pairs[0].config)} (lmap starts only from general geometry).")
+    if fallback_outcome:
+        parts.append(fallback_outcome + ".")  # it starts with "pycolmap", lower case
+    # What to record differently, from the limit that stopped it.
+    if median_features < 300 or not pairs:
+        advice.append("aim at textured surfaces (plain walls, floors and sky give few features) and avoid blur "
+                      "(move slower, more light)")
+    if not general and pairs:
+        advice.append("move through the scene rather than only turning or facing one flat surface, so that near and "
+                      "far things shift against each other")
+    if general and (widest is None or widest.tri_angle_deg < options.init_min_angle_deg) and \
+            (widest is not None or (widest_any is not None and widest_any.tri_angle_deg < options.init_min_angle_deg)):
+        advice.append("add sideways motion: a camera moving straight ahead (a corridor, a road) sees almost no "
+                      "parallax near the centre of its view; walk a gentle zig-zag or sidestep, or keep fewer frames "
+                      "(--every 2) so that the frames of a pair are farther apart")
+    if general and not enough:
+        advice.append("move slower or record more frames per second, so that neighbouring frames share more matches")
+    advice.append("or lower --init-min-angle / --init-min-inliers to accept a weaker start")
+    message = " ".join(parts) + " To record it again: " + "; ".join(advice) + "."
+    return {"message": message, "frames": len(names), "median_features": median_features,
+            "verified_pairs": len(stats), "general_pairs": len(general),
+            "limits": {"min_inliers": options.init_min_inliers, "min_angle_deg": options.init_min_angle_deg,
+                       "good_angle_deg": options.init_good_angle_deg},
+            "best_pair": _pair_record(widest) if widest is not None else (_pair_record(general[0]) if general else None),
+            "widest_angle": _pair_record(widest_any) if widest_any is not None else None,
+            "most_inliers": _pair_record(pairs[0]) if pairs else None,
+            # For the report's table: the pairs with most inliers, then the general pairs with the widest angles.
+            "candidates": [_pair_record(p) for p in _unique(pairs[:8] + sorted(
+                measured, key=lambda p: -p.tri_angle_deg)[:8])],
+            "fallback": fallback_outcome, "advice": advice}
+
+
+def fallback_warning(diagnosis: dict, fallback: dict, num_frames: int) -> str:
+    """The warning of a map started by pycolmap's relaxed initialisation: why lmap's rule refused, how weak
+    the start is, what to record differently."""
+    best = diagnosis.get("best_pair")
+    min_angle = diagnosis["limits"]["min_angle_deg"]
+    angle = "not measured" if best is None or best["angle_deg"] is None else f"{_below(best['angle_deg'], min_angle)} deg"
+    refused = (f"best pair {best['pair'][0]}-{best['pair'][1]}: {best['inliers']} inliers, triangulation angle "
+               f"{angle}, needs {min_angle:g} deg and "
+               f"{diagnosis['limits']['min_inliers']} inliers of general geometry") if best else "no pair of general geometry"
+    limits = fallback["limits"]
+    lmap_angle = fallback.get("lmap_angle_deg")
+    return (f"no pair passes lmap's initial-pair limits ({refused}); pycolmap's own initialisation "
+            f"(limits relaxed to {limits['min_inliers']} inliers and {limits['min_angle_deg']:g} deg) started the map "
+            f"from {fallback['pair'][0]}-{fallback['pair'][1]}: {fallback['inliers']} inliers, {fallback['geometry']} "
+            f"geometry, triangulation angle {_angle_text(fallback['angle_deg'])} under its relative pose"
+            + (f" ({lmap_angle:.1f} deg by lmap's essential-matrix measure)" if lmap_angle is not None else "")
+            + f". {fallback['frames']} of {num_frames} frames registered on WEAK GEOMETRY: check the map "
+            "(lmap evaluate-map) before relying on it. To record it again: " + "; ".join(diagnosis["advice"][:-1] or
+                                                                                      ["add sideways motion"]) + ".")
 
 
 # --------------------------------------------------------------------------------------------- merging

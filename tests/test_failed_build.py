@@ -1,0 +1,129 @@
+"""A failed build explains itself (issue 12, item 7): OUT.partial/report.html with the stages that ran, their
+figures and the reason; a no-model message that names the pair behind each figure and says what to record
+differently; and, on a forward-moving corridor that plain pycolmap maps, a build that registers at least as many
+frames (pycolmap's relaxed initialisation as a fallback, with a warning)."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+
+import cv2
+import numpy as np
+import pycolmap
+import pytest
+from click.testing import CliRunner
+
+from mapper.cli import main
+from tests.scenes import render, room_tiles
+
+FRAMES = 16
+STEP = 0.05  # metres straight ahead per frame: a corridor walked without any sideways motion
+
+
+def run(*args):
+    return CliRunner().invoke(main, [str(a) for a in args])
+
+
+@pytest.fixture(scope="module")
+def corridor(tmp_path_factory):
+    """16 frames (320x240) walking straight down a 2 m wide, textured corridor: COLMAP classifies most pairs as
+    planar-or-rotation and the general ones have under 3 degrees of parallax."""
+    root = tmp_path_factory.mktemp("corridor")
+    size, focal = (320, 240), 260.0
+    K = np.array([[focal, 0, (size[0] - 1) / 2], [0, focal, (size[1] - 1) / 2], [0, 0, 1]])
+    tiles = room_tiles(0, width=2.0, height=2.5, length=14.0)
+    (root / "images").mkdir()
+    poses = []
+    for i in range(FRAMES):
+        world_from_cam = np.eye(4)
+        world_from_cam[2, 3] = i * STEP
+        cv2.imwrite(str(root / "images" / f"{i:05d}.png"), render(tiles, K, np.linalg.inv(world_from_cam), size))
+        poses.append(f"{i:05d}.png " + " ".join(f"{v:.6f}" for v in world_from_cam.ravel()))
+    np.savetxt(root / "K.txt", K)
+    (root / "poses.txt").write_text("\n".join(poses) + "\n")
+    return root
+
+
+def test_a_build_that_cannot_start_explains_itself(corridor, tmp_path):
+    out = tmp_path / "out"
+    result = run("build", corridor / "images", "--calibration", corridor / "K.txt", "-o", out, "--quiet",
+                 "--no-init-fallback")
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    errors = [line for line in result.output.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1, result.output
+    message = errors[0]
+    # Each figure with the pair behind it, never the old placeholder angle.
+    best = re.search(r"Best pair (\d{5}\.png)-(\d{5}\.png): (\d+) inliers, triangulation angle (\d+\.\d) deg "
+                     r"\(needs 3 deg\)", message)
+    assert best, message
+    assert float(best.group(4)) < 3.0 and int(best.group(3)) >= 100
+    assert re.search(r"Most inliers \d{5}\.png-\d{5}\.png: \d+, but planar or pure rotation", message), message
+    assert "-1.0" not in message and "sideways motion" in message and "--no-init-fallback" in message
+    assert not out.exists()  # nothing published
+
+    partial = tmp_path / "out.partial"
+    assert str(partial / "report.html") in message  # the error line says where the explanation is
+    manifest = json.loads((partial / "manifest.json").read_text())
+    assert manifest["status"] == "failed" and manifest["failure"]["stage"] == "mapping"
+    assert [s["stage"] for s in manifest["stages"]] == ["read_input", "features", "matching", "mapping"]
+    features, matching = manifest["stages"][1]["figures"], manifest["stages"][2]["figures"]
+    assert features["frames"] == FRAMES and features["median_per_frame"] > 300
+    assert matching["verified_pairs"] > 0 and manifest["stages"][3]["failed"]
+    diagnosis = manifest["sfm"]["initialisation"]
+    assert diagnosis["best_pair"]["pair"] == [best.group(1), best.group(2)]
+    assert diagnosis["best_pair"]["inliers"] == int(best.group(3))
+
+    page = (partial / "report.html").read_text()
+    for text in ("Build failed", 'stopped in stage "mapping"', "stopped here", "not run",
+                 f"median per frame {features['median_per_frame']}", f"verified pairs {matching['verified_pairs']}",
+                 f"{best.group(1)} - {best.group(2)}", "Why no reconstruction could start", "To record it again"):
+        assert text in page, text
+    (partial / "report.html").unlink()
+    again = run("report", partial)
+    assert again.exit_code == 0, again.output
+    assert "stopped here" in (partial / "report.html").read_text()
+
+
+def test_an_input_error_after_staging_leaves_a_report(tmp_path, sample_dir):
+    images = tmp_path / "two"
+    images.mkdir()
+    for name in ("00003.jpg", "00004.jpg"):
+        shutil.copy(sample_dir / "images" / name, images / name)
+    result = run("build", images, "--calibration", sample_dir / "K.txt", "-o", tmp_path / "out", "--quiet")
+    assert result.exit_code == 1 and "at least 3 frames" in result.output
+    manifest = json.loads((tmp_path / "out.partial" / "manifest.json").read_text())
+    assert manifest["failure"]["stage"] == "read_input" and manifest["failure"]["error"] == "InputError"
+    page = (tmp_path / "out.partial" / "report.html").read_text()
+    assert 'stopped in stage "read input"' in page and "at least 3 frames" in page
+
+
+def plain_pycolmap_registered(database, images, work) -> int:
+    """Frames in the largest model of plain pycolmap's incremental mapper (its defaults, with its own relaxation
+    of the initialisation limits) on the same features and verified matches."""
+    work.mkdir()
+    shutil.copy(database, work / "database.db")
+    models = pycolmap.incremental_mapping(work / "database.db", images, work, pycolmap.IncrementalPipelineOptions())
+    return max((m.num_reg_images() for m in models.values()), default=0)
+
+
+def test_the_fallback_registers_what_plain_pycolmap_registers(corridor, tmp_path):
+    out = tmp_path / "out"
+    result = run("build", corridor / "images", "--calibration", corridor / "K.txt", "-o", out, "--quiet")
+    assert result.exit_code == 0, result.output
+    manifest = json.loads((out / "manifest.json").read_text())
+    fallback = manifest["sfm"]["fallback"]
+    assert fallback["frames"] >= 4 and len(fallback["pair"]) == 2
+    assert fallback["limits"]["min_inliers"] < 100 or fallback["limits"]["min_angle_deg"] < 16  # relaxed
+    assert "WEAK GEOMETRY" in fallback["message"] and f"{fallback['pair'][0]}-{fallback['pair'][1]}" in fallback["message"]
+    assert "Best pair" not in fallback["message"] and "best pair" in fallback["message"]  # why lmap's rule refused
+    assert "Weak start" in (out / "report.html").read_text()
+
+    plain = plain_pycolmap_registered(out / "database.db", corridor / "images", tmp_path / "plain")
+    assert plain > 0, "the corridor is meant to be mappable by plain pycolmap"
+    assert manifest["counts"]["registered_frames"] >= plain
+    # The weak start still gives the straight corridor walk (0.75 m): within 2 cm after Sim3.
+    evaluation = run("evaluate-map", out, "--gt", corridor / "poses.txt", "--json")
+    assert evaluation.exit_code == 0, evaluation.output
+    assert json.loads(evaluation.output)["ate_rmse_m"] < 0.02
