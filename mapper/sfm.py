@@ -38,6 +38,7 @@ from mapper.camera import CameraModel
 from mapper.console import Stage, native_log_to, warn
 from mapper.errors import ReconstructionError
 from mapper.retrieval import RetrievalOptions, loop_candidates
+from mapper.inputs import natural_key
 from mapper.traversal import Traversal, longest_missing_run
 
 CALIBRATED = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
@@ -325,7 +326,7 @@ class Fragment:
 
     @property
     def first_last(self) -> tuple[str, str]:
-        ordered = sorted(self.names)
+        ordered = sorted(self.names, key=natural_key)  # recording order, as the traversal lists frames
         return ordered[0], ordered[-1]
 
 
@@ -1174,7 +1175,7 @@ def full_point_index(sparse_dir: Path, database_path: Path) -> FullPointIndex:
                     owners.append(index_of[point2D.point3D_id])
     finally:
         db.close()
-    names = sorted(image.name for image in reconstruction.images.values())
+    names = sorted((image.name for image in reconstruction.images.values()), key=natural_key)
     _, keyframes, camera = _registered_keyframes(reconstruction, names)
     return FullPointIndex(xyz=xyz, descriptors=np.asarray(descriptors, dtype=np.uint8).reshape(-1, 128),
                           descriptor_point=np.asarray(owners, dtype=np.int64), keyframes=keyframes, camera=camera)
