@@ -13,6 +13,7 @@ class MapFileError(Exception):
 
     def __init__(self, message: str, rule: str | None = None):
         self.rule = rule
+        message = message.replace("\r", " ").replace("\n", " ")  # one line, whatever SQLite's own report held
         super().__init__(f"{message} (rule: {rule})" if rule else message)
 
 

@@ -790,7 +790,9 @@ class MapReader:
         condition; blobs, text and PNGs are checked in Python, each at its rule's place in the order."""
         integrity = self._rows("PRAGMA quick_check")
         if integrity != [("ok",)]:
-            raise MapFormatError(f"{self.path}: damaged SQLite file ({integrity[0][0]})", "integrity")
+            report = str(integrity[0][0])
+            report = report if len(report) <= 200 else report[:197] + "..."
+            raise MapFormatError(f"{self.path}: damaged SQLite file ({report})", "integrity")
         self._check_tables()
         self._check_meta()
         first_bad = self._scan()

@@ -4,6 +4,8 @@ compiler or no SQLite headers (Debian: gcc libc6-dev libsqlite3-dev)."""
 
 from __future__ import annotations
 
+import random
+import re
 import shutil
 import sqlite3
 import subprocess
@@ -15,6 +17,7 @@ import pytest
 from export.topomap import open_map, write_map
 from tests.make_golden import GOLDEN
 from tests.mapdata import make_landmark_map
+from tests.mapfuzz import file_variants, relax_schema
 
 SOURCE = Path(__file__).resolve().parents[1] / "export" / "c" / "lmap_read.c"
 PROBE = "#include <sqlite3.h>\nint main(void) { return sqlite3_libversion_number() > 0 ? 0 : 1; }\n"
@@ -72,7 +75,7 @@ def python_listing(path: Path) -> str:
 
 
 def run_reader(lmap_read: Path, path: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([str(lmap_read), str(path)], capture_output=True, text=True, timeout=30)
+    return subprocess.run([str(lmap_read), str(path)], capture_output=True, text=True, errors="replace", timeout=30)
 
 
 @pytest.mark.parametrize("seed", [0, 11])
@@ -116,3 +119,56 @@ def test_c_reader_rejects_files_that_are_not_maps(lmap_read, tmp_path):
     truncated = tmp_path / "truncated.lmap"
     truncated.write_bytes(GOLDEN.read_bytes()[: 3 * 4096])
     assert run_reader(lmap_read, truncated).returncode == 1
+
+
+def one_refusal(result: subprocess.CompletedProcess) -> str:
+    """Exit 1 and one ``lmap_read: ...`` line on stderr: a refusal, never a crash."""
+    assert result.returncode == 1, (result.returncode, result.stderr)
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("lmap_read: "), result.stderr
+    return lines[0]
+
+
+@pytest.mark.parametrize("table, column", [("keyframes", "name"), ("landmarks", "kind"), ("landmarks", "colour_name"),
+                                           ("landmark_edges", "kind")])
+def test_c_reader_refuses_a_null_text(lmap_read, tmp_path, table, column):
+    path = tmp_path / "map.lmap"
+    write_map(make_landmark_map(seed=2), path)
+    relax_schema(path)  # a hostile writer's schema, without NOT NULL
+    connection = sqlite3.connect(path)
+    connection.execute(f"UPDATE {table} SET {column} = NULL WHERE rowid = (SELECT MAX(rowid) FROM {table})")
+    connection.commit()
+    connection.close()
+    line = one_refusal(run_reader(lmap_read, path))
+    assert f"NULL text: {table}.{column}" in line
+
+
+def test_c_reader_refuses_a_partly_null_normal(lmap_read, tmp_path):
+    path = tmp_path / "map.lmap"
+    write_map(make_landmark_map(seed=2), path)
+    relax_schema(path)
+    connection = sqlite3.connect(path)
+    connection.execute("UPDATE landmarks SET normal_y = NULL WHERE kind = 'planar'")
+    connection.commit()
+    connection.close()
+    assert "partly NULL" in one_refusal(run_reader(lmap_read, path))
+
+
+def test_c_reader_refuses_truncated_files_and_survives_byte_flips(lmap_read, tmp_path):
+    """Truncations at many offsets: one clear line each; byte flips anywhere: never a crash."""
+    source = tmp_path / "source.lmap"
+    write_map(make_landmark_map(seed=5, n_landmarks=7), source)
+    variants = file_variants(source, random.Random(0))
+    assert sum(v.category == "truncate" for v in variants) >= 40
+    for variant in variants:
+        path = tmp_path / "variant.lmap"
+        shutil.copy(source, path)
+        variant.damage(path)
+        result = run_reader(lmap_read, path)
+        assert result.returncode >= 0, f"{variant.name}: killed by signal {-result.returncode}"
+        if variant.category == "truncate":
+            line = one_refusal(result)
+            assert re.search(r"truncated|not a landmark map|not an SQLite", line), (variant.name, line)
+        elif result.returncode != 0:
+            assert result.returncode in (1, 3), (variant.name, result.returncode, result.stderr)
+            assert len(result.stderr.strip().splitlines()) == 1, (variant.name, result.stderr)
