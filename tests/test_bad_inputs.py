@@ -316,18 +316,22 @@ def test_an_unexpected_exception_is_one_line_naming_its_crash_log(tmp_path, samp
 
 # ------------------------------------------------------------------------------------------ a walk named by people
 
+def frame_name(number: int) -> str:
+    return f"frame {number} café-写真.png"
+
+
 @pytest.fixture(scope="module")
 def spaced_walk(tmp_path_factory):
-    """A rendered walk whose frames are named like a phone or a person names them: ``frame 1.png`` ...
-    ``frame 12.png`` (spaces, no zero padding), and its true poses under those names."""
+    """A rendered walk whose frames are named as people name them: ``frame 1 café-写真.png`` ...
+    ``frame 12 café-写真.png`` (spaces, no zero padding, non-ASCII), and its true poses under those names."""
     root = tmp_path_factory.mktemp("spaced")
     K, truth = write_room_walk(root / "rendered", num_frames=12, size=(320, 240), focal=250.0)
     frames = root / "frames"
     frames.mkdir()
     poses = {}
     for i, (name, pose) in enumerate(truth.items()):
-        shutil.move(root / "rendered" / name, frames / f"frame {i + 1}.png")
-        poses[f"frame {i + 1}.png"] = pose
+        shutil.move(root / "rendered" / name, frames / frame_name(i + 1))
+        poses[frame_name(i + 1)] = pose
     np.savetxt(root / "K.txt", K)
     (root / "poses.txt").write_text(format_pose_lines(poses, list(poses)))
     return root, poses
@@ -347,7 +351,7 @@ def spaced_build(spaced_walk):
 def test_names_with_spaces_and_unpadded_numbers_build(spaced_walk, spaced_build):
     root, poses = spaced_walk
     out = spaced_build
-    natural = [f"frame {i}.png" for i in range(1, 13)]
+    natural = [frame_name(i) for i in range(1, 13)]
     assert open_traversal(root / "frames").names() == natural  # not frame 1, frame 10, frame 11, frame 2, ...
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["input"]["frame_names"] == natural
@@ -381,12 +385,13 @@ def test_the_pairs_file_alias_restores_names_with_spaces(spaced_walk, tmp_path):
 def test_misnamed_align_to_is_refused_before_any_feature_is_extracted(spaced_walk, tmp_path):
     root, poses = spaced_walk
     misnamed = tmp_path / "odometry.txt"
-    misnamed.write_text(format_pose_lines({name.replace(" ", "_"): pose for name, pose in poses.items()}))
+    renamed = {name.replace(" ", "_"): pose for name, pose in poses.items()}
+    misnamed.write_text(format_pose_lines(renamed, list(renamed)))
     out = tmp_path / "out"
     line = assert_one_error(run("build", root / "frames", "--calibration", root / "K.txt", "--align-to", misnamed,
                                 "-o", out, "--quiet"),
-                            "only 0 of the 12 frames have a pose there", "frame_1.png", "first frames without one: "
-                            "frame 1.png, frame 2.png, frame 3.png")
+                            "only 0 of the 12 frames have a pose there", "frame_1_café-写真.png",
+                            f"first frames without one: {frame_name(1)}, {frame_name(2)}, {frame_name(3)}")
     assert "12 frames" in line
     staging = out.with_name("out.partial")
     assert not (staging / "database.db").exists() and not (staging / "logs" / "pycolmap.log").exists()
@@ -414,7 +419,7 @@ def test_malformed_manifest_and_keyframes(spaced_walk, spaced_build, tmp_path):
 def test_queries_cut_short_or_too_large_fail_alone_without_decoding(spaced_walk, spaced_build, tmp_path):
     root, _ = spaced_walk
     out = spaced_build
-    good = root / "frames" / "frame 5.png"
+    good = root / "frames" / frame_name(5)
     cut = truncated_copy(good, tmp_path / "cut.png", 0.5)
     bomb = bomb_png(tmp_path / "bomb.png")
     results = tmp_path / "results.jsonl"
@@ -423,7 +428,7 @@ def test_queries_cut_short_or_too_large_fail_alone_without_decoding(spaced_walk,
     records = {r["image"]: r for r in map(json.loads, results.read_text().splitlines())}
     assert "cut short" in records["cut.png"]["reason"] and not records["cut.png"]["localized"]
     assert "over the limit of 50 megapixels" in records["bomb.png"]["reason"]
-    assert records["frame 5.png"]["localized"]
+    assert records[frame_name(5)]["localized"]
     small_limit = run("localize", out / "map.lmap", good, "-o", results, "--quiet", "--max-pixels", "1000")
     assert small_limit.exit_code == 0
     assert "over the limit of 0.001 megapixels" in json.loads(results.read_text())["reason"]
