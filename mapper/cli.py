@@ -202,7 +202,7 @@ def build(traversal, out_dir, calibration, camera, frame_range, every, max_frame
           init_min_angle, init_fallback, quiet):
     """Reconstruct one recorded walk into one map.
 
-    TRAVERSAL is an image folder (frames in name order), a video file, or a TUM-style list file
+    TRAVERSAL is an image folder (frames in natural name order: 2.png before 10.png), a video file, or a TUM-style list file
     ("timestamp path" per line).
     """
     from mapper.build import BuildOptions, build as run_build
