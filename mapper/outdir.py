@@ -5,9 +5,9 @@ every command that opens OUT calls :func:`recover_if_needed` first.
 Names beside ``OUT`` (all in OUT's parent folder):
 
 * ``OUT.partial/`` -- the staging folder. It holds lmap's marker file ``.lmap-out`` from the moment it is
-  created (JSON: ``tool``, ``kind`` build|detect, a random ``build_id``, pid, host, created time). A
-  failed or interrupted run leaves it, with its logs; the next run replaces it only when it carries the
-  marker and OUT's lock is free.
+  created (JSON: ``tool``, ``kind`` build|detect, the ``out`` it is for, a random ``build_id``, pid, host,
+  created time). A failed or interrupted run leaves it, with its logs; the next run replaces it only when
+  it carries the marker for this OUT's name and OUT's lock is free (an empty folder is replaced too).
 * ``OUT.lock`` -- an advisory ``flock`` held for the whole run (released by the kernel when the process
   dies); its content names the holder. Born with its content (written to a temporary file, then
   hard-linked into place), never deleted unless it is lmap's and held by the deleting process.
@@ -110,8 +110,8 @@ def resolve_out(out: str | os.PathLike) -> Path:
 # ---------------------------------------------------------------------------------------------- markers
 
 
-def new_marker(kind: str) -> dict:
-    return {"tool": TOOL, "kind": kind, "build_id": secrets.token_hex(8), "version": __version__,
+def new_marker(kind: str, out: Path) -> dict:
+    return {"tool": TOOL, "kind": kind, "out": str(out), "build_id": secrets.token_hex(8), "version": __version__,
             "pid": os.getpid(), "host": socket.gethostname(), "created_unix": round(time.time(), 3),
             "created": time.strftime("%Y-%m-%d %H:%M:%S %z"), "complete": False}
 
@@ -273,7 +273,12 @@ class OutLock:
         record = {"tool": TOOL, "command": command, "out": str(paths.out), "pid": os.getpid(),
                   "host": socket.gethostname(), "started_unix": round(time.time(), 3),
                   "started": time.strftime("%Y-%m-%d %H:%M:%S %z")}
-        paths.lock.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            paths.lock.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            raise InputError(f"cannot create the folder {paths.lock.parent} for {paths.out} ({error.strerror}"
+                             + ("; a file is in the way" if isinstance(error, (FileExistsError, NotADirectoryError))
+                                else "") + ")") from None
         for _ in range(20):
             fd = _open_or_create_lock(paths.lock, record)
             if fd is None:
@@ -502,6 +507,10 @@ class Claim:
             if staging.is_symlink() or not staging.is_dir():
                 raise OwnershipError(f"{staging} exists and is not a folder lmap made; move it away or choose "
                                      "another -o")
+            marker = read_marker(staging)
+            if marker is not None and Path(str(marker.get("out"))).name != self.paths.out.name:
+                raise OwnershipError(f"{staging} is lmap output made for {marker.get('out')}, not a staging folder "
+                                     f"of {self.paths.out}; move it away or choose another -o")
             if not remove_owned(staging, None):  # lmap's (we hold OUT's lock, so no run is using it) or empty
                 raise OwnershipError(
                     f"{staging} is not an lmap staging folder (no {MARKER_FILE} marker); lmap deletes only "
@@ -511,7 +520,7 @@ class Claim:
             staging.mkdir()
         except OSError as error:
             raise InputError(f"cannot create {staging} ({error.strerror})") from None
-        self.marker = new_marker(self.kind)
+        self.marker = new_marker(self.kind, self.paths.out)
         write_marker(staging, self.marker)
 
     def publish(self) -> None:
@@ -563,7 +572,7 @@ def adopt(folder: Path, kind: str) -> str | None:
         return marker["build_id"]
     if not any(folder.iterdir()):
         return None
-    marker = new_marker(kind) | {"complete": True, "adopted": True, "files": inventory(folder)}
+    marker = new_marker(kind, folder) | {"complete": True, "adopted": True, "files": inventory(folder)}
     write_marker(folder, marker)
     return marker["build_id"]
 

@@ -125,6 +125,15 @@ def test_user_partial_folder_survives(tmp_path, sample_dir):
     assert tree(partial) == before and not out.exists()
 
 
+def test_an_output_named_like_a_staging_folder_is_not_taken_for_one(tmp_path):
+    make_output(tmp_path / "out.partial")  # someone's `lmap build -o out.partial`
+    before = tree(tmp_path / "out.partial")
+    with pytest.raises(outdir.OwnershipError, match="out.partial is lmap output made for .*out.partial, not a "
+                                                    "staging folder of .*out; move it away"):
+        make_output(tmp_path / "out")
+    assert tree(tmp_path / "out.partial") == before
+
+
 def test_user_old_folder_survives_every_publish(tmp_path, monkeypatch):
     out, old = tmp_path / "out", tmp_path / "out.old"
     old.mkdir()
