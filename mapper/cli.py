@@ -41,6 +41,7 @@ OS_ERROR_HINTS = {
     errno.EXDEV: "the output and its staging folder must be on one file system",
     errno.EMFILE: "too many open files: raise the limit (ulimit -n)",
     errno.EIO: "the disk reported an I/O error: check the device",
+    errno.EFBIG: "the file grew past the size limit (ulimit -f) or the file system's largest file",
     errno.EEXIST: "something of that name is in the way (a file where a folder is needed?)",
 }
 
@@ -55,11 +56,21 @@ def describe_os_error(error: OSError, context: str | None = None) -> str:
     cause = error.strerror or type(error).__name__
     hint = OS_ERROR_HINTS.get(error.errno or -1)
     if error.filename is not None:
-        where = str(error.filename) + (f" -> {error.filename2}" if error.filename2 is not None else "")
+        where = _user_path(str(error.filename), context)
+        if error.filename2 is not None:
+            where += f" -> {_user_path(str(error.filename2), context)}"
     else:
         where = f"while working on {context}" if context else "(no path given by the system)"
         return one_line(f"{cause} {where}" + (f"; {hint}" if hint else ""))
     return one_line(f"{where}: {cause}" + (f"; {hint}" if hint else ""))
+
+
+def _user_path(path: str, output: str | None) -> str:
+    """The output's own name instead of the hidden temporary file written beside it (``.NAME.XXXX.tmp``)."""
+    name = Path(path).name
+    if output and name.startswith(f".{Path(output).name}.") and name.endswith(".tmp"):
+        return f"{output} (its temporary file {path})"
+    return path
 
 
 def _output_context(kwargs: dict) -> str | None:

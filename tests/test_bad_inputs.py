@@ -285,6 +285,30 @@ def test_os_errors_name_the_path_and_the_cause(tmp_path, sample_dir):
                                                 "free some space or write somewhere else")
     denied = PermissionError(errno.EACCES, "Permission denied", "/srv/maps")
     assert describe_os_error(denied).startswith("/srv/maps: Permission denied; check the permissions")
+    temporary = FileNotFoundError(errno.ENOENT, "No such file or directory", "/proc/.r.jsonl.x1y2.tmp")
+    assert describe_os_error(temporary, "/proc/r.jsonl").startswith("/proc/r.jsonl (its temporary file")
+
+
+def test_a_write_cut_short_by_the_file_size_limit_names_the_output(tmp_path, sample_dir):
+    """A disk that fills up mid-build, simulated with RLIMIT_FSIZE (writes past it fail with EFBIG)."""
+    script = """
+import resource, signal, sys
+from click.testing import CliRunner
+from mapper.cli import main
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+resource.setrlimit(resource.RLIMIT_FSIZE, (20000, 20000))
+result = CliRunner().invoke(main, sys.argv[1:])
+print(result.exit_code)
+print(result.stderr)
+"""
+    out = tmp_path / "out"
+    process = subprocess.run([sys.executable, "-c", script, "detect", str(sample_dir / "images"), "-o", str(out),
+                              "--max-frames", "12", "--quiet"], capture_output=True, text=True, timeout=120)
+    code, stderr = process.stdout.split("\n", 1)
+    assert code == "1" and "Traceback" not in stderr, process.stdout + process.stderr
+    lines = [line for line in stderr.splitlines() if line.startswith("error: ")]
+    assert lines == [f"error: File too large while working on {out}; the file grew past the size limit "
+                     "(ulimit -f) or the file system's largest file"], stderr
 
 
 # ------------------------------------------------------------------------------------------ the last resort
