@@ -7,7 +7,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from mapper.errors import InputError
-from mapper.poses import (format_pose_lines, read_pose_file, robust_umeyama, trajectory_error, umeyama)
+from mapper.poses import (format_pose_lines, match_priors, read_pose_file, robust_umeyama, trajectory_error,
+                          umeyama)
 
 
 def random_poses(n, seed=0):
@@ -81,3 +82,37 @@ def test_trajectory_error_is_zero_for_a_similar_copy():
     assert trajectory_error(moved, poses).max > 0.5
     with pytest.raises(InputError, match="only 0 frames"):
         trajectory_error({"x": np.eye(4)}, poses)
+
+
+def test_names_with_spaces_round_trip(tmp_path):
+    """The name is everything before the last 16 fields: 'frame 1.png', 'IMG 2 (copy).jpg', Unicode."""
+    poses = random_poses(3)
+    named = {"frame 1.png": poses["00000.jpg"], "IMG 2 (copy) 7.jpg": poses["00001.jpg"],
+             "café 写真 3.png": poses["00002.jpg"]}
+    path = tmp_path / "poses.txt"
+    path.write_text(format_pose_lines(named, list(named)), encoding="utf-8")
+    loaded = read_pose_file(path)
+    assert list(loaded) == list(named)
+    for name in named:
+        np.testing.assert_allclose(loaded[name], named[name], atol=1e-8)
+
+
+@pytest.mark.parametrize("name", [" leading.png", "trailing.png ", "#comment.png", "two\nlines.png", ""])
+def test_names_that_cannot_round_trip_are_refused_by_the_writer(name):
+    with pytest.raises(InputError, match="cannot be written in a NAME"):
+        format_pose_lines({name: np.eye(4)}, [name])
+
+
+def test_priors_are_matched_by_name_then_file_name():
+    poses = random_poses(5)
+    assert len(match_priors(poses, list(poses), "p.txt")) == 5
+    by_file_name = {f"rgb/{name}": pose for name, pose in poses.items()}
+    assert set(match_priors(by_file_name, list(poses), "p.txt")) == set(poses)
+    with pytest.raises(InputError, match=r"only 0 of the 5 frames have a pose there \(it names 5 frames, e.g. "
+                                         r"x00000.jpg.*first frames without one: 00000.jpg, 00001.jpg, 00002.jpg"):
+        match_priors({f"x{n}": p for n, p in poses.items()}, list(poses), "p.txt")
+    line = {f"{i}.jpg": np.eye(4) for i in range(4)}
+    for i, pose in enumerate(line.values()):
+        pose[0, 3] = i
+    with pytest.raises(InputError, match="lie on a line or a point"):
+        match_priors(line, list(line), "p.txt")

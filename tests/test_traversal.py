@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import os
+
 import cv2
 import numpy as np
 import pytest
 
 from mapper.errors import InputError
+from mapper.inputs import natural_key
 from mapper.traversal import FrameRange, TraversalOptions, longest_missing_run, open_traversal
 
 
@@ -92,3 +95,39 @@ def test_longest_missing_run():
     names = list("abcdefg")
     assert longest_missing_run(names, {"b", "c", "e", "f", "g"}) == 3
     assert longest_missing_run(names, set()) == 0
+
+
+def test_folder_in_natural_order(tmp_path):
+    """Unpadded numbers (a phone's IMG_2, IMG_10) in recording order, not text order (1, 10, 11, 2)."""
+    names = [f"frame_{i}.png" for i in range(1, 13)]
+    write_frames(tmp_path / "f", 0, names=list(reversed(names)))
+    assert open_traversal(tmp_path / "f").names() == names
+    assert sorted(["b10.png", "a2.png", "b9.png", "a10.png"], key=natural_key) == ["a2.png", "a10.png", "b9.png",
+                                                                                  "b10.png"]
+
+
+def test_list_paths_with_spaces_and_association_lists(tmp_path):
+    write_frames(tmp_path / "rgb", 0, names=["frame 1.png", "frame 2.png", "frame 10.png"])
+    (tmp_path / "rgb.txt").write_text("1.0 rgb/frame 1.png\n1.5 rgb/frame 2.png\n2.0 rgb/frame 10.png\n")
+    assert open_traversal(tmp_path / "rgb.txt").names() == ["rgb/frame 1.png", "rgb/frame 2.png", "rgb/frame 10.png"]
+    write_frames(tmp_path / "depth", 0, names=["0.png", "1.png"])
+    write_frames(tmp_path / "colour", 0, names=["0.png", "1.png"])
+    (tmp_path / "assoc.txt").write_text("1.0 colour/0.png 1.01 depth/0.png\n1.5 colour/1.png 1.51 depth/1.png\n")
+    assert open_traversal(tmp_path / "assoc.txt").names() == ["colour/0.png", "colour/1.png"]
+
+
+def test_fifo_and_cut_jpeg(tmp_path, sample_dir):
+    os.mkfifo(tmp_path / "walk.mp4")
+    with pytest.raises(InputError, match="is a FIFO"):
+        open_traversal(tmp_path / "walk.mp4", frames_dir=tmp_path / "frames")
+    folder = tmp_path / "f"
+    folder.mkdir()
+    for name in ("00003.jpg", "00004.jpg"):
+        (folder / name).write_bytes((sample_dir / "images" / name).read_bytes())
+    data = (sample_dir / "images" / "00005.jpg").read_bytes()
+    (folder / "00005.jpg").write_bytes(data[:len(data) * 4 // 10])
+    os.mkfifo(folder / "00006.jpg")
+    assert open_traversal(folder).names() == ["00003.jpg", "00004.jpg"]
+    (tmp_path / "list.txt").write_text("0 f/00003.jpg\n1 f/00005.jpg\n")
+    with pytest.raises(InputError, match=r"list.txt:2: .*00005.jpg: a JPEG without its end-of-image \(EOI\) marker"):
+        open_traversal(tmp_path / "list.txt")
