@@ -368,7 +368,8 @@ def _write_lock_record(fd: int, record: dict) -> None:
 
 def read_lock_record(fd: int) -> dict | None:
     try:
-        record = json.loads(os.pread(fd, 4 * LOCK_RECORD_BYTES, 0).decode("utf-8"))
+        # One JSON line; a longer earlier record may leave bytes after the newline.
+        record = json.loads(os.pread(fd, 16 * LOCK_RECORD_BYTES, 0).split(b"\n", 1)[0].decode("utf-8"))
     except (OSError, UnicodeDecodeError, ValueError):
         return None
     return record if isinstance(record, dict) and record.get("tool") == TOOL else None
