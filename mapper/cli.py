@@ -113,7 +113,8 @@ def user_errors(command):
             click.echo(f"error: {one_line(error)}", err=True)
             sys.exit(1)
         except KeyboardInterrupt:
-            click.echo("interrupted: nothing was published (partial work stays in OUT.partial)", err=True)
+            click.echo("interrupted: nothing was published (partial work stays in OUT.partial)"
+                       if kwargs.get("out_dir") else "interrupted", err=True)
             sys.exit(130)
         except (click.exceptions.Exit, click.exceptions.Abort, click.ClickException):
             raise
@@ -123,7 +124,11 @@ def user_errors(command):
             click.echo(f"error: {describe_os_error(error, _output_context(kwargs))}", err=True)
             sys.exit(1)
         except Exception as error:  # noqa: BLE001 - the last resort; specific errors are raised at their source
-            click.echo(f"error: {report_unexpected(error)}", err=True)
+            try:
+                line = report_unexpected(error)
+            except BaseException:  # noqa: BLE001 - e.g. out of memory while formatting: still one line
+                line = f"unexpected {type(error).__name__} (a bug in lmap; rerun with --debug to see where)"
+            click.echo(f"error: {line}", err=True)
             sys.exit(1)
 
     return wrapper
