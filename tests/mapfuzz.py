@@ -40,6 +40,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from export import schema
+
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "samples" / "hololens-000"
 QUERY_NAME = "00030.jpg"  # a sample frame outside the base build's frames 0:25
@@ -110,6 +112,25 @@ def relax_schema(path: Path) -> None:
         connection.close()
 
 
+def untype(path: Path, table: str, column: str) -> None:
+    """Drop ``column``'s declared type from the schema, so that SQLite stores a value as given: in a TEXT column
+    SQLite itself turns an integer or a real into text, which a hostile writer's own schema need not do."""
+    connection = sqlite3.connect(path)
+    try:
+        sql = connection.execute("SELECT sql FROM sqlite_master WHERE type = 'table' AND name = ?",
+                                 (table,)).fetchone()[0]
+        untyped = re.sub(rf"(\n\s*{column}\s+)TEXT\b", r"\1", sql, count=1)
+        assert untyped != sql, (table, column)
+        connection.execute("PRAGMA writable_schema = ON")
+        connection.execute("UPDATE sqlite_master SET sql = ? WHERE type = 'table' AND name = ?", (untyped, table))
+        version = connection.execute("PRAGMA schema_version").fetchone()[0]
+        connection.execute(f"PRAGMA schema_version = {version + 1}")
+        connection.execute("PRAGMA writable_schema = OFF")
+        connection.commit()
+    finally:
+        connection.close()
+
+
 def strip_constraints(sql: str) -> str:
     sql = re.sub(r"\s+NOT NULL", "", sql)
     out, i = [], 0
@@ -171,7 +192,6 @@ class BaseMap:
 
     @classmethod
     def read(cls, path: Path) -> BaseMap:
-        from export import schema
         from export.topomap import _schema_columns
 
         connection = sqlite3.connect(path)
@@ -189,9 +209,11 @@ class BaseMap:
         return next(i for i, k in sorted(self.kinds.items()) if k == kind)
 
 
-def update(table: str, column: str, value, row: int | str, key: str) -> Callable[[Path], None]:
+def update(table: str, column: str, value, row: int | str, key: str, typeless: bool = False) -> Callable[[Path], None]:
     def damage(path: Path) -> None:
         relax_schema(path)
+        if typeless:
+            untype(path, table, column)
         execute(path, (f"UPDATE {table} SET {column} = ? WHERE {key} = ?", (value, row)))
     return damage
 
@@ -248,11 +270,8 @@ def set_png(patch_id: int, png: bytes, *, set_size: bool) -> Callable[[Path], No
 
 # Damage values per column, by kind: (label, value, expected rule or "accept"). Columns are named table.column.
 BIG = 2**31
-REFERENCES = {  # child column -> parent table (docs/map-format.md, export.schema.REFERENCES)
-    "keyframes.camera_id": "cameras", "landmark_points.landmark_id": "landmarks",
-    "point_descriptors.point_id": "landmark_points", "landmark_views.landmark_id": "landmarks",
-    "landmark_views.keyframe_id": "keyframes", "patches.landmark_id": "landmarks", "patches.keyframe_id": "keyframes",
-    "landmark_edges.landmark_a": "landmarks", "landmark_edges.landmark_b": "landmarks"}
+# child column -> parent table, from the schema: a reference that a later version adds gets its dangling variant
+REFERENCES = {f"{r.table}.{r.column}": r.parent for r in schema.REFERENCES}
 NON_NEGATIVE = {"landmarks.extent_x", "landmarks.extent_y", "landmarks.extent_z", "landmarks.size",
                 "landmark_views.distance", "landmark_edges.distance", "landmark_edges.weight"}
 COLOURS = {"landmark_points.red", "landmark_points.green", "landmark_points.blue"}
@@ -318,7 +337,8 @@ def sql_variants(base: BaseMap, rng: random.Random) -> list[Variant]:
                 wrong = [("text", "abc"), ("integer", 7)]
             if not is_key:
                 for label, value in wrong:
-                    add("wrong-type", table, column, label, upd(value), "types")
+                    add("wrong-type", table, column, label,
+                        update(table, column, value, row, key, typeless=declared == "TEXT"), "types")
             # -- out of range
             for label, value, expect in out_of_range(base, table, column, declared, row, rng):
                 add("out-of-range", table, column, label, value if callable(value) else upd(value), expect)
@@ -490,8 +510,10 @@ def meta_variants() -> list[Variant]:
     out = []
 
     def add(category, column, label, statements, expect):
-        def damage(path: Path, statements=statements) -> None:
+        def damage(path: Path, statements=statements, column=column, category=category) -> None:
             relax_schema(path)
+            if category in ("wrong-type", "nan-inf"):  # an integer or a real stays one (see untype)
+                untype(path, "meta", column)
             execute(path, *statements)
         out.append(Variant(name=f"meta.{column}:{category}:{label}", category=category, target=f"meta.{column}",
                            damage=damage, expect=expect))
@@ -637,6 +659,19 @@ def file_variants(base_map: Path, rng: random.Random) -> list[Variant]:
             path.write_bytes(bytes(mutable))
         return damage
 
+    def overwrite_root_page(table: str) -> Callable[[Path], None]:
+        def damage(path: Path) -> None:
+            connection = sqlite3.connect(path)
+            root = connection.execute("SELECT rootpage FROM sqlite_master WHERE name = ?", (table,)).fetchone()[0]
+            connection.close()
+            mutable = bytearray(data)
+            mutable[(root - 1) * page:root * page] = random.Random(root).randbytes(page)
+            path.write_bytes(bytes(mutable))
+        return damage
+
+    for table in ("landmark_points", "patches", "keyframes"):
+        out.append(Variant(name=f"byteflip:root page of {table} overwritten", category="byteflip", target="",
+                           damage=overwrite_root_page(table), expect="integrity"))
     header_fields = [0, 5, 16, 17, 18, 19, 21, 24, 28, 31, 40, 44, 48, 52, 56, 60, 63, 92, 96]
     for p in header_fields:
         out.append(Variant(name=f"byteflip:header:{p}", category="byteflip", target="", damage=flip([p], 0xFF)))
