@@ -326,10 +326,11 @@ Examples:
                 type=click.Path(exists=True, dir_okay=False))
 @user_errors
 def validate(map_paths):
-    """Check map files: SQLite integrity, schema version, tables and columns, meta, value types,
-    blob sizes, references between tables.
+    """Check map files against every rule of docs/map-format.md: SQLite integrity, version, tables,
+    meta, types, value ranges, finite numbers, rigid poses, unit vectors, histograms, patch PNGs
+    (header before decoding), unique names, references, one ground.
 
-    Prints "ok ..." per valid map; exits 1 with the first problem found.
+    Prints "ok ..." per valid map; exits 1 with the first problem found and the rule it breaks.
     """
     from export.topomap import validate_map
 
