@@ -27,7 +27,7 @@ import contextlib
 import shutil
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -67,14 +67,14 @@ class SfmOptions:
     init_good_angle_deg: float = 16.0  # triangulation angle at which a pair scores fully (COLMAP's init_min_tri_angle)
     init_min_angle_deg: float = 3.0  # pairs under this angle are never used to start a fragment
     init_max_forward_motion: float = 1.0  # COLMAP's test on the chosen pair: |t_z| / |t| under this (COLMAP: 0.95); 1.0 = off
-    # When lmap's rule starts no fragment at all, pycolmap chooses a pair with its own limits, relaxed as plain
-    # pycolmap relaxes them (inliers halved, then the angle halved, per round): a weak start, said with a warning
-    # and in the manifest. False: stop with the diagnosis instead.
+    # When lmap's rule starts no fragment at all, plain pycolmap's incremental mapping runs instead: its own
+    # initial-pair search with its own limits (below), relaxed as it relaxes them (inliers halved, then the angle
+    # halved, twice: down to 25 inliers and 4 degrees), several models bridged as fragments. A weak start, said
+    # with a warning and in the manifest. False: stop with the diagnosis instead.
     init_fallback: bool = True
-    fallback_min_inliers: int = 100  # pycolmap's init_min_num_inliers before relaxing
-    fallback_min_angle_deg: float = 16.0  # pycolmap's init_min_tri_angle (degrees) before relaxing
+    fallback_min_inliers: int = 100  # pycolmap's init_min_num_inliers before it relaxes it
+    fallback_min_angle_deg: float = 16.0  # pycolmap's init_min_tri_angle (degrees) before it relaxes it
     fallback_max_forward_motion: float = 0.95  # pycolmap's init_max_forward_motion
-    fallback_relaxations: int = 2  # rounds; plain pycolmap's 2 end at 25 inliers and 4 degrees
     abs_pose_min_inliers: int = 25  # PnP inliers needed to register a frame (COLMAP: 30)
     min_fragment_frames: int = 4  # fragments smaller than this are not kept
     bridge_margin: int = 8  # already mapped frames offered to the next fragment at each boundary (overlap)
@@ -355,8 +355,9 @@ class SfmReport:
     mean_reprojection_error_px: float = float("nan")
     num_points: int = 0
     mean_track_length: float = 0.0
-    # Set when lmap's initial-pair rule started nothing and pycolmap's relaxed initialisation started the map:
-    # FallbackStart.to_dict() + "frames" (what the fragment from it registered) + "message" (the warning).
+    # Set when lmap's initial-pair rule started nothing and plain pycolmap's incremental mapping started the map:
+    # its limits, the models it made (frames, points, initial pair, median triangulation angle at their points),
+    # "frames" in them, "message" (the warning) and "diagnosis" (why lmap's rule refused).
     fallback: dict | None = None
 
     def to_dict(self) -> dict:
@@ -413,7 +414,7 @@ def choose_initial_pair(stats: dict[tuple[int, int], PairStat], names_allowed: s
 
 @dataclass
 class InitLimits:
-    """The limits COLMAP re-checks a fixed initial pair with before it maps from it."""
+    """Limits of pycolmap's initial-pair search."""
 
     min_inliers: int
     min_angle_deg: float
@@ -425,20 +426,15 @@ class InitLimits:
 
 def _map_fragment(database_path: Path, image_dir: Path, work_dir: Path, pair: PairStat, image_names: list[str],
                   options: SfmOptions, refine_intrinsics: bool, on_image: Callable[[], None],
-                  log_path: Path | None, limits: InitLimits | None = None) -> pycolmap.Reconstruction | None:
-    """Incremental mapping of ``image_names`` from ``pair``; ``limits`` None: the pair passed lmap's own rule."""
+                  log_path: Path | None) -> pycolmap.Reconstruction | None:
+    """Incremental mapping of ``image_names`` from ``pair`` (one lmap's rule chose)."""
     pipeline = _pipeline_options(options, refine_intrinsics)
     pipeline.init_image_id1 = pair.image_id1
     pipeline.init_image_id2 = pair.image_id2
-    if limits is None:
-        # The pair was screened here (general geometry, parallax), so COLMAP's own screening is relaxed: its
-        # forward-motion test rejects exactly the pairs a walk or a drive offers.
-        limits = InitLimits(min_inliers=options.init_min_inliers,
-                            min_angle_deg=min(options.init_good_angle_deg, 0.5 * (pair.tri_angle_deg or 0.0)),
-                            max_forward_motion=options.init_max_forward_motion)
-    pipeline.mapper.init_min_num_inliers = limits.min_inliers
-    pipeline.mapper.init_min_tri_angle = limits.min_angle_deg
-    pipeline.mapper.init_max_forward_motion = limits.max_forward_motion
+    # The pair was screened here (general geometry, parallax), so COLMAP's own screening is relaxed: its
+    # forward-motion test rejects exactly the pairs a walk or a drive offers.
+    pipeline.mapper.init_min_tri_angle = min(options.init_good_angle_deg, 0.5 * (pair.tri_angle_deg or 0.0))
+    pipeline.mapper.init_max_forward_motion = options.init_max_forward_motion
     # A refused pair must fail once, not be retried (with a fixed pair COLMAP otherwise loops
     # init_num_trials x max_num_models times).
     pipeline.init_num_trials = 1
@@ -464,28 +460,14 @@ def _offered_names(names: list[str], registered: set[str], margin: int) -> list[
     return [n for n in names if n in keep]
 
 
-@dataclass
-class FallbackStart:
-    """The pair pycolmap's own initialisation chose once lmap's rule had found none, and how weak it is."""
-
-    pair: PairStat  # in pycolmap's order (its first image is the model's origin)
-    limits: InitLimits  # the (relaxed) limits it passed
-    relaxation: int  # how many halvings of pycolmap's limits it took (0: its defaults)
-    angle_deg: float | None  # median triangulation angle of its inliers under pycolmap's relative pose
-    forward_motion: float  # |t_z| / |t| of that pose (1: straight ahead)
-
-    def to_dict(self) -> dict:
-        return {"pair": [self.pair.name1, self.pair.name2], "inliers": self.pair.num_inliers,
-                "geometry": geometry_name(self.pair.config), "angle_deg": _rounded(self.angle_deg),
-                "lmap_angle_deg": _rounded(self.pair.tri_angle_deg), "forward_motion": round(self.forward_motion, 3),
-                "limits": self.limits.to_dict(), "relaxation": self.relaxation}
+PYCOLMAP_RELAXATIONS = 2  # pycolmap's incremental pipeline relaxes its initialisation limits this often (fixed in C++)
 
 
 def fallback_levels(options: SfmOptions) -> list[InitLimits]:
     """pycolmap's initialisation limits and its relaxations: inliers halved, then the angle halved, per round."""
     inliers, angle, forward = options.fallback_min_inliers, options.fallback_min_angle_deg, options.fallback_max_forward_motion
     levels = [InitLimits(inliers, angle, forward)]
-    for _ in range(options.fallback_relaxations):
+    for _ in range(PYCOLMAP_RELAXATIONS):
         inliers //= 2
         levels.append(InitLimits(inliers, angle, forward))
         angle /= 2
@@ -493,78 +475,62 @@ def fallback_levels(options: SfmOptions) -> list[InitLimits]:
     return levels
 
 
-def find_fallback_pair(database_path: Path, allowed: set[str], stats: dict[tuple[int, int], PairStat],
-                       options: SfmOptions, log_path: Path | None = None) -> FallbackStart | None:
-    """The initial pair plain pycolmap would start from among ``allowed`` (its FindInitialImagePair, with its
-    limits relaxed level by level as its incremental pipeline relaxes them), or None."""
-    if len(allowed) < 2 or not any(p.name1 in allowed and p.name2 in allowed for p in stats.values()):
-        return None  # nothing to search (and pycolmap is given no empty cache)
-    by_ids = {(p.image_id1, p.image_id2): p for p in stats.values()}
+def _map_with_pycolmap_init(database_path: Path, image_dir: Path, work_dir: Path, image_names: list[str],
+                            options: SfmOptions, refine_intrinsics: bool, on_image: Callable[[], None],
+                            log_path: Path | None) -> list[pycolmap.Reconstruction]:
+    """Plain pycolmap's incremental mapping of ``image_names``: its own initial-pair search (its trials, its
+    limits from ``fallback_*``, relaxed as it relaxes them), several models, its mapper options; only the seed,
+    the threads, the intrinsics' refinement and the smallest model kept are lmap's. (lmap's own mapper options,
+    tuned for a well-started walk, gave 0.5-3x the ATE on blank corridors: 4 renders, 16 frames.) The models with
+    at least ``min_fragment_frames`` frames, largest first."""
+    pipeline = pycolmap.IncrementalPipelineOptions()
+    pipeline.min_model_size = options.min_fragment_frames
+    pipeline.num_threads = options.num_threads
+    pipeline.random_seed = options.seed
+    pipeline.mapper.random_seed = options.seed
+    pipeline.triangulation.random_seed = options.seed
+    pipeline.ba_refine_focal_length = refine_intrinsics
+    pipeline.ba_refine_extra_params = refine_intrinsics
+    pipeline.mapper.abs_pose_refine_focal_length = refine_intrinsics
+    pipeline.mapper.abs_pose_refine_extra_params = refine_intrinsics
+    pipeline.mapper.init_min_num_inliers = options.fallback_min_inliers
+    pipeline.mapper.init_min_tri_angle = options.fallback_min_angle_deg
+    pipeline.mapper.init_max_forward_motion = options.fallback_max_forward_motion
+    pipeline.image_names = image_names
+    if work_dir.exists():
+        shutil.rmtree(work_dir)
+    work_dir.mkdir(parents=True)
     with native_log_to(log_path):
-        db = pycolmap.Database.open(database_path)
-        try:
-            cache_options = pycolmap.DatabaseCacheOptions()
-            cache_options.min_num_matches = options.min_pair_inliers
-            cache_options.image_names = set(allowed)
-            cache = pycolmap.DatabaseCache.create(db, cache_options)
-            cameras = {camera.camera_id: camera for camera in db.read_all_cameras()}
-            camera_of = {image.image_id: image.camera_id for image in db.read_all_images()}
-            mapper = pycolmap.IncrementalMapper(cache)
-            mapper.begin_reconstruction(pycolmap.Reconstruction())
-            found, levels = None, fallback_levels(options)
-            for relaxation in range(len(levels)):
-                limits = levels[relaxation]
-                mapper_options = pycolmap.IncrementalMapperOptions()
-                mapper_options.init_min_num_inliers = limits.min_inliers
-                mapper_options.init_min_tri_angle = limits.min_angle_deg
-                mapper_options.init_max_forward_motion = limits.max_forward_motion
-                mapper_options.random_seed = options.seed
-                mapper.reset_initialization_stats()
-                found = mapper.find_initial_image_pair(mapper_options, -1, -1)
-                if found is not None:
-                    break
-            mapper.end_reconstruction(True)
-            if found is None:
-                return None
-            (id1, id2), cam2_from_cam1 = found
-            pair = by_ids.get((min(id1, id2), max(id1, id2)))
-            if pair is None:
-                return None
-            if pair.image_id1 != id1:  # pycolmap's order: its relative pose is cam2_from_cam1
-                pair = replace(pair, image_id1=pair.image_id2, image_id2=pair.image_id1, name1=pair.name2,
-                               name2=pair.name1, inliers=pair.inliers[:, ::-1])
-            points = [np.asarray(db.read_keypoints(i))[:, :2].astype(np.float64) for i in (id1, id2)]
-        finally:
-            db.close()
-    rays = [np.column_stack([cameras[camera_of[i]].cam_from_img(xy[idx]), np.ones(len(idx))])
-            for i, xy, idx in ((id1, points[0], pair.inliers[:, 0]), (id2, points[1], pair.inliers[:, 1]))]
-    rotation = np.asarray(cam2_from_cam1.rotation.matrix())
-    translation = np.asarray(cam2_from_cam1.translation, dtype=np.float64)
-    forward = abs(translation[2]) / max(float(np.linalg.norm(translation)), 1e-12)
-    return FallbackStart(pair=pair, limits=limits, relaxation=relaxation,
-                         angle_deg=median_triangulation_angle(rays[0], rays[1], rotation, translation),
-                         forward_motion=forward)
+        models = pycolmap.incremental_mapping(database_path, image_dir, work_dir, pipeline,
+                                              next_image_callback=on_image)
+    kept = [m for m in models.values() if m.num_reg_images() >= options.min_fragment_frames]
+    return sorted(kept, key=lambda m: -m.num_reg_images())
 
 
-def median_triangulation_angle(rays1: np.ndarray, rays2: np.ndarray, cam2_from_cam1_R: np.ndarray,
-                               cam2_from_cam1_t: np.ndarray) -> float | None:
-    """Median angle (degrees) between the two viewing rays of each correspondence that triangulates in front
-    of both cameras (midpoint method); None when none does."""
-    d1 = rays1 / np.linalg.norm(rays1, axis=1, keepdims=True)
-    d2 = rays2 @ cam2_from_cam1_R  # rays of camera 2 in camera 1's frame (R^T x, row-wise)
-    d2 /= np.linalg.norm(d2, axis=1, keepdims=True)
-    centre2 = -cam2_from_cam1_R.T @ cam2_from_cam1_t
-    # Depths s1, s2 minimising |s1 d1 - (centre2 + s2 d2)|.
-    b = (d1 * d2).sum(1)
-    e, f = d1 @ centre2, d2 @ centre2
-    denominator = 1.0 - b * b
-    valid = denominator > 1e-12
-    s1 = np.where(valid, (e - b * f) / np.where(valid, denominator, 1.0), -1.0)
-    s2 = np.where(valid, (b * e - f) / np.where(valid, denominator, 1.0), -1.0)
-    front = valid & (s1 > 0) & (s2 > 0)
-    if not front.any():
+def initial_pair_of(model: pycolmap.Reconstruction) -> tuple[str, str] | None:
+    """The first two frames pycolmap registered in ``model``: its initial pair (registration order is kept)."""
+    ids = list(model.reg_image_ids())[:2]
+    return (model.images[ids[0]].name, model.images[ids[1]].name) if len(ids) == 2 else None
+
+
+def median_point_angle(model: pycolmap.Reconstruction, max_points: int = 3000, seed: int = 0) -> float | None:
+    """Median over the model's points (a seeded sample of ``max_points``) of the widest angle between two of the
+    rays that observe it, in degrees: how much parallax holds the model's structure."""
+    point_ids = sorted(model.point3D_ids())
+    if not point_ids:
         return None
-    return float(np.degrees(np.median(np.arccos(np.clip(b[front], -1.0, 1.0)))))
+    if len(point_ids) > max_points:
+        point_ids = list(np.random.default_rng(seed).choice(point_ids, max_points, replace=False))
+    centres = {image_id: image.projection_center() for image_id, image in model.images.items() if image.has_pose}
+    angles = []
+    for point_id in point_ids:
+        point = model.points3D[int(point_id)]
+        rays = np.array([point.xyz - centres[e.image_id] for e in point.track.elements if e.image_id in centres][:12])
+        if len(rays) < 2:
+            continue
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        angles.append(np.degrees(np.arccos(np.clip((rays @ rays.T).min(), -1.0, 1.0))))
+    return float(np.median(angles)) if angles else None
 
 
 def geometry_name(config: int) -> str:
@@ -602,30 +568,12 @@ def reconstruct_walk(database_path: Path, traversal: Traversal, camera: CameraMo
     tried: set[tuple[int, int]] = set()
     work = out_dir / "fragments"
     start = time.perf_counter()
-    fallback: FallbackStart | None = None
     fallback_outcome = (None if options.init_fallback else
-                        "pycolmap's own relaxed initialisation was not tried (init_fallback off: --no-init-fallback)")
+                        "plain pycolmap's incremental mapping was not tried (init_fallback off: --no-init-fallback)")
     with Stage("mapping", len(names), quiet=not progress) as stage:
         for attempt in range(options.max_fragments):
             allowed = {n for n in names if n not in registered}
             pair = choose_initial_pair(stats, allowed, options, tried)
-            limits = None
-            if pair is None:
-                # lmap's rule starts nothing at all: plain pycolmap's own relaxed choice, once (a weak start).
-                if fragments or fallback_outcome is not None:
-                    break
-                fallback = find_fallback_pair(database_path, allowed, stats, options, log_path)
-                if fallback is None:
-                    lowest = fallback_levels(options)[-1]
-                    fallback_outcome = (f"pycolmap's own initialisation, relaxed down to {lowest.min_inliers} inliers "
-                                        f"and {lowest.min_angle_deg:g} deg, found no pair either")
-                    break
-                pair, limits = fallback.pair, fallback.limits
-                fallback_outcome = (f"pycolmap's own initialisation chose {pair.name1}-{pair.name2} "
-                                    f"({pair.num_inliers} inliers, triangulation angle {_angle_text(fallback.angle_deg)} "
-                                    "under its relative pose) but mapping from it registered fewer than "
-                                    f"{options.min_fragment_frames} frames")
-            tried.add((min(pair.image_id1, pair.image_id2), max(pair.image_id1, pair.image_id2)))
             offered = _offered_names(names, registered, options.bridge_margin)
             counter = {"n": 0, "before": len(registered)}
 
@@ -633,8 +581,37 @@ def reconstruct_walk(database_path: Path, traversal: Traversal, camera: CameraMo
                 counter["n"] += 1
                 stage.set(counter["before"] + counter["n"])
 
+            if pair is None:
+                # lmap's rule starts nothing at all: plain pycolmap's incremental mapping, once (a weak start).
+                if fragments or fallback_outcome is not None:
+                    break
+                models = _map_with_pycolmap_init(database_path, traversal.image_dir, work / f"{attempt:02d}", offered,
+                                                 options, refine, on_image, log_path)
+                lowest = fallback_levels(options)[-1]
+                how = (f"its own initial-pair search, limits relaxed down to {lowest.min_inliers} inliers and "
+                       f"{lowest.min_angle_deg:g} deg")
+                if not models:
+                    fallback_outcome = (f"plain pycolmap's incremental mapping ({how}) mapped no model of "
+                                        f"{options.min_fragment_frames} frames either")
+                    break
+                for model in models:  # bridged below like lmap's own fragments
+                    model_names = {image.name for image in model.images.values() if image.has_pose}
+                    fragments.append(Fragment(model, initial_pair_of(model) or (min(model_names), max(model_names)),
+                                              model_names))
+                    registered |= model_names
+                stage.set(len(registered))
+                report.fallback = {
+                    "how": how, "limits": fallback_levels(options)[0].to_dict(), "lowest_limits": lowest.to_dict(),
+                    "frames": len(registered),
+                    "models": [{"frames": m.num_reg_images(), "points": m.num_points3D(),
+                                "initial_pair": list(initial_pair_of(m) or []),
+                                "median_point_angle_deg": _rounded(median_point_angle(m, seed=options.seed))}
+                               for m in models]}
+                fallback_outcome = f"plain pycolmap's incremental mapping ({how}) started the map"
+                continue
+            tried.add((pair.image_id1, pair.image_id2))
             model = _map_fragment(database_path, traversal.image_dir, work / f"{attempt:02d}", pair, offered,
-                                  options, refine, on_image, log_path, limits)
+                                  options, refine, on_image, log_path)
             if model is None or model.num_reg_images() < options.min_fragment_frames:
                 continue
             fragment_names = {image.name for image in model.images.values() if image.has_pose}
@@ -644,10 +621,6 @@ def reconstruct_walk(database_path: Path, traversal: Traversal, camera: CameraMo
             fragments.append(Fragment(model, (pair.name1, pair.name2), fragment_names))
             registered |= fragment_names
             stage.set(len(registered))
-            if limits is not None:
-                report.fallback = fallback.to_dict() | {"frames": len(fragment_names)}
-                fallback_outcome = (f"pycolmap's own initialisation, relaxed to {limits.min_inliers} inliers and "
-                                    f"{limits.min_angle_deg:g} deg, started the map from {pair.name1}-{pair.name2}")
     report.seconds["incremental_mapping"] = time.perf_counter() - start
     if not fragments or report.fallback is not None:
         diagnosis = initialisation_diagnosis(database_path, names, stats, camera, options, fallback_outcome)
@@ -753,8 +726,9 @@ def initialisation_diagnosis(database_path: Path, names: list[str], stats: dict[
         advice.append("aim at textured surfaces (plain walls, floors and sky give few features) and avoid blur "
                       "(move slower, more light)")
     if not general and pairs:
-        advice.append("move through the scene rather than only turning or facing one flat surface, so that near and "
-                      "far things shift against each other")
+        advice.append("every pair's matches fit one plane or a pure rotation (the camera turned on the spot, faced one "
+                      "flat surface, or moved straight ahead with little parallax): move past the scene, sideways as "
+                      "well as forward, so that near and far things shift against each other")
     if general and (widest is None or widest.tri_angle_deg < options.init_min_angle_deg) and \
             (widest is not None or (widest_any is not None and widest_any.tri_angle_deg < options.init_min_angle_deg)):
         advice.append("add sideways motion: a camera moving straight ahead (a corridor, a road) sees almost no "
@@ -778,24 +752,24 @@ def initialisation_diagnosis(database_path: Path, names: list[str], stats: dict[
 
 
 def fallback_warning(diagnosis: dict, fallback: dict, num_frames: int) -> str:
-    """The warning of a map started by pycolmap's relaxed initialisation: why lmap's rule refused, how weak
-    the start is, what to record differently."""
+    """The warning of a map started by plain pycolmap's incremental mapping: why lmap's rule refused, what
+    pycolmap started from and how weak it is, what to record differently."""
     best = diagnosis.get("best_pair")
     min_angle = diagnosis["limits"]["min_angle_deg"]
     angle = "not measured" if best is None or best["angle_deg"] is None else f"{_below(best['angle_deg'], min_angle)} deg"
     refused = (f"best pair {best['pair'][0]}-{best['pair'][1]}: {best['inliers']} inliers, triangulation angle "
                f"{angle}, needs {min_angle:g} deg and "
                f"{diagnosis['limits']['min_inliers']} inliers of general geometry") if best else "no pair of general geometry"
-    limits = fallback["limits"]
-    lmap_angle = fallback.get("lmap_angle_deg")
-    return (f"no pair passes lmap's initial-pair limits ({refused}); pycolmap's own initialisation "
-            f"(limits relaxed to {limits['min_inliers']} inliers and {limits['min_angle_deg']:g} deg) started the map "
-            f"from {fallback['pair'][0]}-{fallback['pair'][1]}: {fallback['inliers']} inliers, {fallback['geometry']} "
-            f"geometry, triangulation angle {_angle_text(fallback['angle_deg'])} under its relative pose"
-            + (f" ({lmap_angle:.1f} deg by lmap's essential-matrix measure)" if lmap_angle is not None else "")
-            + f". {fallback['frames']} of {num_frames} frames registered on WEAK GEOMETRY: check the map "
-            "(lmap evaluate-map) before relying on it. To record it again: " + "; ".join(diagnosis["advice"][:-1] or
-                                                                                      ["add sideways motion"]) + ".")
+    largest = fallback["models"][0]
+    start = ("from " + "-".join(largest["initial_pair"])) if largest["initial_pair"] else ""
+    spread = f" in {len(fallback['models'])} models" if len(fallback["models"]) > 1 else ""
+    advice = [a for a in diagnosis["advice"] if not a.startswith("or lower")] or [
+        "add sideways motion (a gentle zig-zag or a sidestep) and aim at textured surfaces"]
+    return (f"no pair passes lmap's initial-pair limits ({refused}); plain pycolmap's incremental mapping "
+            f"({fallback['how']}) started the map {start} instead: {fallback['frames']} of {num_frames} frames"
+            f"{spread}, median triangulation angle at its points {_angle_text(largest['median_point_angle_deg'])}. "
+            "WEAK GEOMETRY: check the map (lmap evaluate-map, the report) before relying on it. To record it again: "
+            + "; ".join(advice) + ".")
 
 
 # --------------------------------------------------------------------------------------------- merging

@@ -26,15 +26,17 @@ def run(*args):
     return CliRunner().invoke(main, [str(a) for a in args])
 
 
-@pytest.fixture(scope="module")
-def corridor(tmp_path_factory):
-    """16 frames (320x240) walking straight down a 2 m wide, textured corridor: COLMAP classifies most pairs as
-    planar-or-rotation and the general ones have under 3 degrees of parallax."""
-    root = tmp_path_factory.mktemp("corridor")
+def render_corridor(root, blank_share: float = 0.0):
+    """16 frames (320x240) walking straight down a 2 m wide corridor of textured tiles, of which ``blank_share``
+    are painted plain grey. Returns ``root`` with images/, K.txt and poses.txt (the true world_from_cam)."""
     size, focal = (320, 240), 260.0
     K = np.array([[focal, 0, (size[0] - 1) / 2], [0, focal, (size[1] - 1) / 2], [0, 0, 1]])
     tiles = room_tiles(0, width=2.0, height=2.5, length=14.0)
-    (root / "images").mkdir()
+    rng = np.random.default_rng(1)
+    for tile in tiles:
+        if rng.random() < blank_share:
+            tile.texture = np.clip(rng.normal(150, 2, tile.texture.shape), 0, 255).astype(np.uint8)
+    (root / "images").mkdir(parents=True)
     poses = []
     for i in range(FRAMES):
         world_from_cam = np.eye(4)
@@ -44,6 +46,13 @@ def corridor(tmp_path_factory):
     np.savetxt(root / "K.txt", K)
     (root / "poses.txt").write_text("\n".join(poses) + "\n")
     return root
+
+
+@pytest.fixture(scope="module")
+def corridor(tmp_path_factory):
+    """Textured: COLMAP classifies most pairs as planar-or-rotation and the general ones have under 3 degrees of
+    parallax, so lmap's own rule finds no initial pair."""
+    return render_corridor(tmp_path_factory.mktemp("corridor"))
 
 
 def test_a_build_that_cannot_start_explains_itself(corridor, tmp_path):
@@ -99,31 +108,43 @@ def test_an_input_error_after_staging_leaves_a_report(tmp_path, sample_dir):
     assert 'stopped in stage "read input"' in page and "at least 3 frames" in page
 
 
-def plain_pycolmap_registered(database, images, work) -> int:
-    """Frames in the largest model of plain pycolmap's incremental mapper (its defaults, with its own relaxation
-    of the initialisation limits) on the same features and verified matches."""
+def plain_pycolmap(database, images, work) -> pycolmap.Reconstruction | None:
+    """The largest model of plain pycolmap's incremental mapper (its defaults, with its own relaxation of the
+    initialisation limits) on the same features and verified matches."""
     work.mkdir()
     shutil.copy(database, work / "database.db")
-    models = pycolmap.incremental_mapping(work / "database.db", images, work, pycolmap.IncrementalPipelineOptions())
-    return max((m.num_reg_images() for m in models.values()), default=0)
+    options = pycolmap.IncrementalPipelineOptions()
+    options.random_seed = 0
+    models = pycolmap.incremental_mapping(work / "database.db", images, work, options)
+    return max(models.values(), key=lambda m: m.num_reg_images(), default=None)
 
 
-def test_the_fallback_registers_what_plain_pycolmap_registers(corridor, tmp_path):
+@pytest.mark.parametrize("blank_share", [pytest.param(0.0, marks=pytest.mark.slow), 0.8],
+                         ids=["textured", "blank"])
+def test_the_fallback_registers_what_plain_pycolmap_registers(tmp_path, blank_share):
+    """On a corridor walked straight ahead (blank: 80 % of its tiles plain grey, ~170 features a frame), lmap's
+    rule finds no initial pair; plain pycolmap's incremental mapping does map it, and so must lmap."""
+    corridor = render_corridor(tmp_path / "corridor", blank_share)
     out = tmp_path / "out"
     result = run("build", corridor / "images", "--calibration", corridor / "K.txt", "-o", out, "--quiet")
     assert result.exit_code == 0, result.output
     manifest = json.loads((out / "manifest.json").read_text())
     fallback = manifest["sfm"]["fallback"]
-    assert fallback["frames"] >= 4 and len(fallback["pair"]) == 2
-    assert fallback["limits"]["min_inliers"] < 100 or fallback["limits"]["min_angle_deg"] < 16  # relaxed
-    assert "WEAK GEOMETRY" in fallback["message"] and f"{fallback['pair'][0]}-{fallback['pair'][1]}" in fallback["message"]
-    assert "Best pair" not in fallback["message"] and "best pair" in fallback["message"]  # why lmap's rule refused
+    assert fallback["frames"] >= 4 and fallback["lowest_limits"]["min_inliers"] == 25
+    assert fallback["lowest_limits"]["min_angle_deg"] == 4.0
+    largest = fallback["models"][0]
+    assert len(largest["initial_pair"]) == 2 and largest["median_point_angle_deg"] > 0
+    assert "WEAK GEOMETRY" in fallback["message"] and "-".join(largest["initial_pair"]) in fallback["message"]
+    # Why lmap's rule refused: the best pair with its figures, or that no pair had general geometry.
+    assert re.search(r"\((best pair \d{5}\.png-\d{5}\.png: \d+ inliers|no pair of general geometry)",
+                     fallback["message"]), fallback["message"]
     assert "Weak start" in (out / "report.html").read_text()
 
-    plain = plain_pycolmap_registered(out / "database.db", corridor / "images", tmp_path / "plain")
-    assert plain > 0, "the corridor is meant to be mappable by plain pycolmap"
-    assert manifest["counts"]["registered_frames"] >= plain
-    # The weak start still gives the straight corridor walk (0.75 m): within 2 cm after Sim3.
+    plain = plain_pycolmap(out / "database.db", corridor / "images", tmp_path / "plain")
+    assert plain is not None and plain.num_reg_images() > 0, "the corridor is meant to be mappable by plain pycolmap"
+    assert manifest["counts"]["registered_frames"] >= plain.num_reg_images()
+    # Weak, as said, but a walk: camera centres after Sim3 on the 0.75 m walk (measured: textured 0.002 m, blank
+    # 0.044 m; plain pycolmap on the blank one 0.03-0.16 m, depending on its seed and options).
     evaluation = run("evaluate-map", out, "--gt", corridor / "poses.txt", "--json")
     assert evaluation.exit_code == 0, evaluation.output
-    assert json.loads(evaluation.output)["ate_rmse_m"] < 0.02
+    assert json.loads(evaluation.output)["ate_rmse_m"] < (0.01 if blank_share == 0 else 0.1)
