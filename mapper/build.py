@@ -8,6 +8,7 @@ logs stay in ``OUT.partial``). Ownership, the lock and the publish are ``mapper.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import platform
 import shutil
@@ -95,10 +96,12 @@ class BuildProgress:
         return time.perf_counter() - self._started if self.current else 0.0
 
 
-def build(traversal_path: str | Path, out_dir: str | Path, options: BuildOptions) -> BuildResult:
+def build(traversal_path: str | Path, out_dir: str | Path, options: BuildOptions,
+          claimed: outdir.Claim | None = None) -> BuildResult:
     """Build into OUT's staging folder under OUT's lock and publish it (``mapper.outdir``: OUT is replaced
-    only when it is provably an earlier lmap build, and only once this one has finished)."""
-    with outdir.claim(out_dir, outdir.KIND_BUILD) as claim:
+    only when it is provably an earlier lmap build, and only once this one has finished). ``claimed``: OUT
+    already claimed by the caller (the CLI claims it before its slow imports, so a busy OUT refuses at once)."""
+    with (contextlib.nullcontext(claimed) if claimed else outdir.claim(out_dir, outdir.KIND_BUILD)) as claim:
         progress = BuildProgress()
         try:
             manifest = build_into(claim.staging, claim.build_id, traversal_path, options, progress)

@@ -221,16 +221,19 @@ def build(traversal, out_dir, calibration, camera, frame_range, every, max_frame
     TRAVERSAL is an image folder (frames in natural name order: 2.png before 10.png), a video file, or a TUM-style list file
     ("timestamp path" per line).
     """
-    from mapper.build import BuildOptions, build as run_build
-    from mapper.sfm import SfmOptions
+    from mapper import outdir
 
-    options = BuildOptions(traversal=make_traversal_options(frame_range, every, max_frames),
-                           sfm=SfmOptions(seed=seed, init_min_inliers=init_min_inliers,
-                                          init_min_angle_deg=init_min_angle, init_fallback=init_fallback),
-                           calibration=calibration, camera=camera,
-                           align_to=align_to, progress=not quiet)
-    options.sfm.retrieval.seed = seed
-    run_build(traversal, Path(out_dir), options)
+    with outdir.claim(out_dir, outdir.KIND_BUILD) as claim:  # before the slow imports: a busy OUT refuses at once
+        from mapper.build import BuildOptions, build as run_build
+        from mapper.sfm import SfmOptions
+
+        options = BuildOptions(traversal=make_traversal_options(frame_range, every, max_frames),
+                               sfm=SfmOptions(seed=seed, init_min_inliers=init_min_inliers,
+                                              init_min_angle_deg=init_min_angle, init_fallback=init_fallback),
+                               calibration=calibration, camera=camera,
+                               align_to=align_to, progress=not quiet)
+        options.sfm.retrieval.seed = seed
+        run_build(traversal, Path(out_dir), options, claimed=claim)
 
 
 @main.command(context_settings=CONTEXT, epilog="""\b
