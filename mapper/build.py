@@ -258,7 +258,7 @@ def report_failed_build(staging: Path, build_id: str, traversal_path: str | Path
     """A failed build's ``manifest.json`` (``"status": "failed"``) and ``report.html`` in its staging folder: the
     stages that ran with their figures, the one that stopped and why. Never publishes; the error's message gains
     the report's path. A failure to write them is a warning: the build's own error is what the user must see."""
-    failed = progress.current or "read_input"
+    failed = progress.current or ("report" if progress.stages else "read_input")  # after write_outputs: the report
     stages = progress.stages + [{"stage": failed, "seconds": round(progress.elapsed(), 3), "figures": {},
                                  "failed": True}]
     diagnosis = getattr(error, "diagnosis", None)
