@@ -15,8 +15,9 @@ Landmark-guided (default):
    landmarks (or one holding ``single_landmark_min_inliers``, seen from where the map saw it) that all lie in front
    of the camera: a consistent view of landmarks, not a patch of repeated texture;
 6. and, when the map holds the ground, only when the camera sits at the height above it that the map's keyframes
-   had (the robot's camera does not fly nor sink into the floor). Otherwise the query is "not localized", with
-   the reason; a pose is never guessed.
+   had (the robot's camera does not fly nor sink into the floor), moved by ``height_offset`` for a query camera
+   mounted higher or lower than the survey's (metric maps only; ``height_check=False`` turns it off). Otherwise
+   the query is "not localized", with the reason; a pose is never guessed.
 7. A query refused by 4-6 whose PnP still found ``guided_seed_inliers`` gets a second chance: every map point is
    projected with that first pose and matched to the query features near it (guided matching), and 4-6 judge
    the new matches with the same checks.
