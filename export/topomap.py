@@ -983,7 +983,7 @@ class MapReader:
             if length > schema.PATCH_MAX_BYTES:
                 self._fail(f"patches row patch_id={patch_id}: png is {length} bytes; a patch PNG is at most "
                            f"{schema.PATCH_MAX_BYTES}", "patches")
-            size = png_size(bytes(head))
+            size = png_size(bytes(head or b""))  # SQLite's substr of an empty blob is NULL
             if size is None:
                 self._fail(f"patches row patch_id={patch_id}: png is not a PNG file", "patches")
             limit = schema.PATCH_MAX_SIDE

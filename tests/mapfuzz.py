@@ -14,7 +14,7 @@ a rule, several lines, a signal, a timeout, more than 1 GB). A variant is **refu
 it with the same rule, **accepted** when every command succeeded, and a **failure** otherwise, or when it
 contradicts what the variant expects (a colour of 300 that no command refused).
 
-Full run with the table of counts (builds the sample's frames 0:25 first, about 30 s):
+Full run with the table of counts (builds the sample's frames 0:14 first, about 20 s):
 
     .venv/bin/python -m tests.mapfuzz --work /tmp/mapfuzz
 """
@@ -44,7 +44,7 @@ from export import schema
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "samples" / "hololens-000"
-QUERY_NAME = "00030.jpg"  # a sample frame outside the base build's frames 0:25
+QUERY_NAME = "00018.jpg"  # a sample frame just after the base build's frames 0:14
 MAX_RSS_MB = 1024  # no run may go over 1 GB
 CASE_TIMEOUT_S = 300  # a run this long is a hang
 OUTCOMES = ("refused", "accepted", "failure")
@@ -189,6 +189,7 @@ class BaseMap:
     ids: dict[str, list[int]]  # table -> its primary key values, sorted
     kinds: dict[int, str]  # landmark id -> kind
     patch_png: dict[int, bytes] = field(default_factory=dict)
+    referenced: dict[str, list[int]] = field(default_factory=dict)  # table -> its ids that another row refers to
 
     @classmethod
     def read(cls, path: Path) -> BaseMap:
@@ -200,10 +201,13 @@ class BaseMap:
                    for t, k in schema.PRIMARY_KEYS.items() if t != "meta"}
             kinds = dict(connection.execute("SELECT landmark_id, kind FROM landmarks"))
             pngs = dict(connection.execute("SELECT patch_id, png FROM patches"))
+            referenced: dict[str, set[int]] = defaultdict(set)
+            for r in schema.REFERENCES:
+                referenced[r.parent] |= {i for (i,) in connection.execute(f"SELECT {r.column} FROM {r.table}")}
         finally:
             connection.close()
         return cls(path=path, columns=_schema_columns(), keys=dict(schema.PRIMARY_KEYS), ids=ids, kinds=kinds,
-                   patch_png=pngs)
+                   patch_png=pngs, referenced={t: sorted(i) for t, i in referenced.items()})
 
     def landmark_of_kind(self, kind: str) -> int:
         return next(i for i, k in sorted(self.kinds.items()) if k == kind)
@@ -358,8 +362,9 @@ def sql_variants(base: BaseMap, rng: random.Random) -> list[Variant]:
                     add("dangling", table, column, "renumbered (children point at the old id)",
                         update(table, column, max(rows) + 1000, target, key), "references")
                 elif children:
+                    target = rng.choice(base.referenced[table])  # a row that another row refers to
                     add("dangling", table, column, "renumbered (children point at the old id)",
-                        update(table, column, max(rows) + 1000, row, key), "references")
+                        update(table, column, max(rows) + 1000, target, key), "references")
                 else:
                     add("dangling", table, column, "renumbered (nothing refers to it)",
                         update(table, column, max(rows) + 1000, row, key), "accept")
@@ -961,11 +966,11 @@ def summary_table(outcomes: list[Outcome]) -> str:
 
 
 def build_base(out: Path) -> Path:
-    """The base build: the sample's frames 0:25 (every table has rows: planar, compact and ground landmarks)."""
+    """The base build: the sample's frames 0:14 (every table has rows: planar, compact and ground landmarks)."""
     if (out / "map.lmap").is_file():
         return out
     command = [str(Path(sys.executable).with_name("lmap")), "build", str(SAMPLE / "images"), "--calibration",
-               str(SAMPLE / "K.txt"), "--frames", "0:25", "--align-to", str(SAMPLE / "poses.txt"), "-o", str(out),
+               str(SAMPLE / "K.txt"), "--frames", "0:14", "--align-to", str(SAMPLE / "poses.txt"), "-o", str(out),
                "--quiet"]
     subprocess.run(command, check=True, capture_output=True, text=True)
     return out

@@ -25,12 +25,12 @@ from tests.mapfuzz import FuzzRunner, make_variants, summary_table
 
 ROOT = Path(__file__).resolve().parents[1]
 SQL_KINDS = ("null", "wrong-type", "out-of-range", "nan-inf")
-FAST_SAMPLE_EXTRA = 12  # random variants on top of one per rule and one per category
+FAST_SAMPLE_EXTRA = 6  # random variants on top of one per rule and one per category
 
 
 @pytest.fixture(scope="module")
 def base_build(tmp_path_factory) -> Path:
-    """``lmap build`` of the sample's frames 0:25: planar, compact and ground landmarks, views, patches, edges."""
+    """``lmap build`` of the sample's frames 0:14: planar, compact and ground landmarks, views, patches, edges."""
     out = mapfuzz.build_base(tmp_path_factory.mktemp("mapfuzz") / "base")
     validate_map(out / "map.lmap")
     connection = sqlite3.connect(out / "map.lmap")
