@@ -19,7 +19,6 @@ from pathlib import Path
 
 import numpy as np
 
-from export.errors import MapFileError
 from export.glb import export_glb
 from export.report import write_report
 from export.topomap import write_map
@@ -105,7 +104,7 @@ def build(traversal_path: str | Path, out_dir: str | Path, options: BuildOptions
         progress = BuildProgress()
         try:
             manifest = build_into(claim.staging, claim.build_id, traversal_path, options, progress)
-        except LmapError as error:  # the staging folder explains the failure (its report), under the lock
+        except (Exception, KeyboardInterrupt) as error:  # the staging folder explains it (its report), under the lock
             report_failed_build(claim.staging, claim.build_id, traversal_path, options, progress, error)
             raise
         claim.publish()
@@ -254,7 +253,7 @@ PIPELINE = ("read_input", "features", "matching", "mapping", "detect_landmarks",
 
 
 def report_failed_build(staging: Path, build_id: str, traversal_path: str | Path, options: BuildOptions,
-                        progress: BuildProgress, error: LmapError) -> None:
+                        progress: BuildProgress, error: BaseException) -> None:
     """A failed build's ``manifest.json`` (``"status": "failed"``) and ``report.html`` in its staging folder: the
     stages that ran with their figures, the one that stopped and why. Never publishes; the error's message gains
     the report's path. A failure to write them is a warning: the build's own error is what the user must see."""
@@ -267,7 +266,9 @@ def report_failed_build(staging: Path, build_id: str, traversal_path: str | Path
         "created_unix": time.time(), "versions": dependency_versions(),
         "input": progress.context.get("input") or {"source": str(traversal_path)},
         "camera": progress.context.get("camera") or {}, "options": options_dict(options), "units": "none (failed)",
-        "failure": {"stage": failed, "error": type(error).__name__, "message": str(error),
+        "failure": {"stage": failed, "error": type(error).__name__,
+                    "message": str(error) or ("interrupted (Ctrl-C)" if isinstance(error, KeyboardInterrupt) else
+                                              "no message"),
                     "log": "logs/pycolmap.log" if (staging / "logs" / "pycolmap.log").is_file() else None},
         "stages": stages,
         "planned_stages": [s for s in PIPELINE if s != "alignment" or options.align_to],
@@ -277,10 +278,11 @@ def report_failed_build(staging: Path, build_id: str, traversal_path: str | Path
     try:
         write_text_atomic(staging / MANIFEST, json.dumps(manifest, indent=2) + "\n")
         path = write_report(staging, manifest)
-    except (OSError, LmapError, MapFileError) as problem:
+    except Exception as problem:  # never hide the build's own error behind the report's
         warn(f"could not write the failed build's report into {staging}: {problem}")
         return
-    error.args = (f"{error} (what ran and why it stopped: {path})",)
+    if isinstance(error, LmapError):  # its one line names the page; other errors keep theirs (crash log, Ctrl-C)
+        error.args = (f"{error} (what ran and why it stopped: {path})",)
 
 
 def options_dict(options: BuildOptions) -> dict:

@@ -148,3 +148,28 @@ def test_the_fallback_registers_what_plain_pycolmap_registers(tmp_path, blank_sh
     evaluation = run("evaluate-map", out, "--gt", corridor / "poses.txt", "--json")
     assert evaluation.exit_code == 0, evaluation.output
     assert json.loads(evaluation.output)["ate_rmse_m"] < (0.01 if blank_share == 0 else 0.1)
+
+
+@pytest.mark.parametrize("error", [RuntimeError("injected bug"), KeyboardInterrupt()], ids=["bug", "ctrl-c"])
+def test_an_unexpected_error_or_an_interrupt_still_leaves_a_report(tmp_path, sample_dir, monkeypatch, error):
+    from mapper import sfm
+    from mapper.build import BuildOptions, build
+
+    images = tmp_path / "frames"
+    images.mkdir()
+    for n in range(3, 7):
+        shutil.copy(sample_dir / "images" / f"{n:05d}.jpg", images)
+
+    def broken(*args, **kwargs):
+        raise error
+
+    monkeypatch.setattr(sfm, "reconstruct_walk", broken)
+    with pytest.raises(type(error)) as raised:
+        build(images, tmp_path / "out", BuildOptions(calibration=str(sample_dir / "K.txt"), progress=False))
+    assert raised.value is error and str(error) == str(raised.value)  # re-raised as it was (crash log, Ctrl-C)
+    manifest = json.loads((tmp_path / "out.partial" / "manifest.json").read_text())
+    assert manifest["failure"]["stage"] == "mapping" and manifest["failure"]["error"] == type(error).__name__
+    assert [s["stage"] for s in manifest["stages"]][:3] == ["read_input", "features", "matching"]
+    page = (tmp_path / "out.partial" / "report.html").read_text()
+    assert type(error).__name__ in page and ("injected bug" in page or "interrupted" in page)
+    assert not (tmp_path / "out").exists()
