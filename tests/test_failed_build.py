@@ -89,6 +89,12 @@ def test_a_build_that_cannot_start_explains_itself(corridor, tmp_path):
                  f"median per frame {features['median_per_frame']}", f"verified pairs {matching['verified_pairs']}",
                  f"{best.group(1)} - {best.group(2)}", "Why no reconstruction could start", "To record it again"):
         assert text in page, text
+    if shutil.which("chromium") or shutil.which("chromium-browser"):  # the page renders: its one figure, no errors
+        from tests.test_report import open_in_chromium
+
+        (tmp_path / "chromium").mkdir()
+        data, _ = open_in_chromium(partial / "report.html", tmp_path / "chromium")
+        assert int(data["images"]) == 1 and json.loads(data["broken"]) == [] and json.loads(data["errors"]) == []
     (partial / "report.html").unlink()
     again = run("report", partial)
     assert again.exit_code == 0, again.output
