@@ -795,18 +795,19 @@ class MapReader:
             raise MapFormatError(f"{self.path}: damaged SQLite file ({report})", "integrity")
         self._check_tables()
         self._check_meta()
-        first_bad = self._scan()
-        by_rule: dict[str, list[int]] = defaultdict(list)
-        for index, check in enumerate(_scalar_checks()):
-            by_rule[check.rule].append(index)
         checks = _scalar_checks()
+        first_bad = self._scan()
+        # The rules whose checks go beyond one SQL condition per row run in Python, at their place in the order.
+        in_python = {"text": self._rule_text, "finite": self._rule_finite, "magnitudes": self._rule_magnitudes,
+                     "camera": self._rule_camera, "poses": self._rule_poses, "axes": self._rule_axes,
+                     "histograms": self._rule_histograms, "patches": self._rule_patches, "unique": self._rule_unique,
+                     "references": self._rule_references, "ground": self._rule_ground}
         for rule in schema.RULE_NAMES[schema.RULE_NAMES.index("types"):]:
-            for index in by_rule.get(rule, ()):
-                if first_bad.get(index) is not None:
-                    self._refuse_row(checks[index], first_bad[index])
-            extra = getattr(self, f"_rule_{rule.replace(' ', '_').replace('-', '_')}", None)
-            if extra is not None:
-                extra()
+            for index, check in enumerate(checks):
+                if check.rule == rule and first_bad.get(index) is not None:
+                    self._refuse_row(check, first_bad[index])
+            if rule in in_python:
+                in_python[rule]()
 
     def _fail(self, message: str, rule: str) -> None:
         raise MapFormatError(f"{self.path}: {message}", rule)
@@ -862,7 +863,7 @@ class MapReader:
         values = self._rows(f"SELECT {', '.join(check.show)} FROM {check.table} WHERE {key} = ?", (row_id,))[0]
         self._fail(f"{check.table} row {key}={row_id}: {check.message(*values)}", check.rule)
 
-    # Rules with checks beyond one condition per row, called by check() at the rule's place.
+    # Rules checked in Python (check() calls them at their place in the order).
     def _rule_text(self) -> None:
         one_word, non_empty = set(schema.ONE_WORD_TEXT), set(schema.NON_EMPTY_TEXT)
         for raw_key, raw_value in self._rows("SELECT CAST(key AS BLOB), CAST(value AS BLOB) FROM meta"):

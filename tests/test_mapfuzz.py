@@ -7,6 +7,7 @@ one variant per rule; ``make test-slow`` runs them all. A table or a command tha
 
 from __future__ import annotations
 
+import json
 import random
 import re
 import shutil
@@ -16,11 +17,15 @@ from collections import Counter, defaultdict
 from pathlib import Path
 
 import pytest
+import trimesh
 
 from export import schema
+from export.convert import export_map_file
 from export.errors import MapFormatError
-from export.topomap import _schema_columns, png_problem, read_map, validate_map
+from export.topomap import _schema_columns, png_problem, read_map, validate_map, write_map
+from landmarks.types import LandmarkMap
 from tests import mapfuzz
+from tests.mapdata import make_landmark_map
 from tests.mapfuzz import FuzzRunner, make_variants, summary_table
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -152,3 +157,28 @@ def test_png_check_bounds_what_it_inflates():
     assert problem == f"inflates to more than the {64 * (1 + 3 * 64)} bytes its header allows"
     assert png_problem(mapfuzz.valid_png(5, 3), 5, 3) is None
     assert "colour type 0" in png_problem(mapfuzz.valid_png(5, 3, colour_type=0), 5, 3)
+
+
+def test_the_writer_publishes_only_what_the_validator_accepts(tmp_path):
+    """A histogram that sums to 2 passes the in-memory checks; the validator, run on the temporary file before
+    the rename, refuses it and the previous map stays."""
+    path = tmp_path / "map.lmap"
+    write_map(make_landmark_map(seed=1), path)
+    before = path.read_bytes()
+    bad = make_landmark_map(seed=2)
+    bad.landmarks[0].hsv_histogram = bad.landmarks[0].hsv_histogram * 2
+    with pytest.raises(ValueError, match=r"landmarks row landmark_id=10: hsv_histogram sums to 2.*\(rule: histograms\)"):
+        write_map(bad, path)
+    assert path.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["map.lmap"]
+
+
+def test_an_empty_map_is_valid_and_exports_everywhere(tmp_path):
+    path = tmp_path / "empty.lmap"
+    write_map(LandmarkMap(units="unscaled", cameras=[], keyframes=[], landmarks=[], points=[], views=[], patches=[],
+                          edges=[], meta={}), path)
+    assert validate_map(path).n_landmarks == 0
+    for fmt in ("json", "glb", "ply"):
+        export_map_file(path, tmp_path / f"empty.{fmt}", fmt)
+    scene = trimesh.load(tmp_path / "empty.glb")
+    assert isinstance(scene, trimesh.Scene) and scene.is_empty
+    assert json.loads((tmp_path / "empty.json").read_text())["landmarks"] == []
