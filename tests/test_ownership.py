@@ -125,6 +125,14 @@ def test_user_partial_folder_survives(tmp_path, sample_dir):
     assert tree(partial) == before and not out.exists()
 
 
+def test_an_empty_folder_is_used_and_a_new_one_made(tmp_path):
+    (tmp_path / "empty").mkdir()
+    for name in ("empty", "new/deeper"):
+        new_id = make_output(tmp_path / name)
+        assert marker_id(tmp_path / name) == new_id and (tmp_path / name / "result.txt").read_text() == "v1"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty", "new"]
+
+
 def test_an_output_named_like_a_staging_folder_is_not_taken_for_one(tmp_path):
     make_output(tmp_path / "out.partial")  # someone's `lmap build -o out.partial`
     before = tree(tmp_path / "out.partial")
@@ -139,7 +147,7 @@ def test_user_old_folder_survives_every_publish(tmp_path, monkeypatch):
     old.mkdir()
     before = user_folder(old, {"keep.txt": "the user's, not lmap's"})
     first = make_output(out)
-    second = make_output(out, text="v2")  # exchange publish: OUT.old is never looked at
+    second = make_output(out, text="v2")  # RENAME_EXCHANGE (this file system has it): OUT.old is never looked at
     assert marker_id(out) == second != first and (out / "result.txt").read_text() == "v2"
     assert tree(old) == before
 
