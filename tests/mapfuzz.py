@@ -243,14 +243,28 @@ def png_file(width: int, height: int, idat: bytes, *, bit_depth: int = 8, colour
             + png_chunk(b"IEND", b""))
 
 
+def zeros_zlib(total: int, chunk: int = 1 << 20) -> bytes:
+    """A zlib stream of ``total`` zero bytes, made in milliseconds whatever the size: one fully flushed deflate block
+    of ``chunk`` zeros (it refers only to itself, so it can be repeated), repeated, the rest, an empty final block
+    and the Adler-32 of ``total`` zeros ((total mod 65521) << 16 | 1)."""
+    def block(n: int) -> bytes:
+        compressor = zlib.compressobj(9)
+        return (compressor.compress(b"\0" * n) + compressor.flush(zlib.Z_FULL_FLUSH))[2:]  # without the header
+    count, rest = divmod(total, chunk)
+    body = block(chunk) * count + (block(rest) if rest else b"")
+    return b"\x78\xda" + body + b"\x03\x00" + struct.pack(">I", ((total % 65521) << 16) | 1)
+
+
 def png_bomb(width: int, height: int, rows: int | None = None) -> bytes:
-    """A PNG whose header says ``width`` x ``height`` with zeros compressed for ``rows`` rows (all by default):
-    a few kB that a decoder expands to width * height * 3 bytes."""
-    compressor = zlib.compressobj(9)
-    row = b"\x00" * (1 + 3 * width)
-    parts = [compressor.compress(row) for _ in range(height if rows is None else rows)]
-    parts.append(compressor.flush())
-    return png_file(width, height, b"".join(parts))
+    """A valid black PNG whose header says ``width`` x ``height`` (``rows`` rows of data when given: cut short):
+    30000 x 30000 is 2.7 MB that a decoder expands to 2.7 GB."""
+    stride = 1 + 3 * width
+    if rows is not None:
+        compressor = zlib.compressobj(9)
+        data = b"".join(compressor.compress(b"\0" * stride) for _ in range(rows)) + compressor.flush()
+    else:
+        data = zeros_zlib(stride * height)
+    return png_file(width, height, data)
 
 
 def valid_png(width: int, height: int, seed: int = 0, **kwargs) -> bytes:
@@ -608,9 +622,10 @@ def png_variants(base: BaseMap) -> list[Variant]:
                            damage=set_png(patch_id, png, set_size=set_size), expect=expect))
 
     bomb_partial = png_bomb(30000, 30000, rows=40)
-    add("bomb 30000x30000 (a few kB, rows says 30000)", bomb_partial, "patches")
+    add("bomb 30000x30000 complete (2.7 MB, 2.7 GB decoded)", png_bomb(30000, 30000), "patches")
+    add("bomb 30000x30000 cut short (a few kB, the row says 30000)", bomb_partial, "patches")
     add("bomb 30000x30000, row size left as it was", bomb_partial, "patches", set_size=False)
-    add("bomb 8000x8000 complete zeros", png_bomb(8000, 8000), "patches")
+    add("bomb 8000x8000 complete", png_bomb(8000, 8000), "patches")
     add("bomb 4097x1 just over the side limit", png_bomb(4097, 1), "patches")
     add("4096x2 at the side limit", png_bomb(4096, 2), "accept")
     # a header within the limits whose data inflates far beyond it: 64x64 that decompresses to 200 MB
