@@ -469,7 +469,7 @@ def header_html(build: BuildFolder) -> str:
     camera = m.get("camera") or {}
     camera_text = (f'{camera.get("model", "?")} {camera.get("width", "?")}x{camera.get("height", "?")} '
                    f'({camera.get("source", "?")})') if camera else "not recorded"
-    failed = " (failed)" if m.get("status") == "failed" else ""
+    failed = {"failed": " (failed)", "running": " (not finished)"}.get(str(m.get("status")), "")
     return (f"<h1>lmap build report{failed}: {esc(short_source(source))}</h1>"
             f'<p class="sub">{esc(source)} · built {esc(when)} with landmark-mapper {esc(m.get("version", "?"))} · '
             f"camera {esc(camera_text)} · map units {esc(m.get('units', '?'))}</p>")
@@ -720,9 +720,15 @@ def failure_section(build: BuildFolder) -> str:
     """Why a build stopped (a staging folder's ``manifest.json`` with ``"status": "failed"``)."""
     failure = build.manifest.get("failure") if isinstance(build.manifest.get("failure"), dict) else {}
     diagnosis = (build.manifest.get("sfm") or {}).get("initialisation") or {}
-    body = (f'<p class="fail"><b>This build did not finish: it stopped in stage '
-            f'"{esc(str(failure.get("stage", "?")).replace("_", " "))}"</b> ({esc(failure.get("error", "error"))}). '
-            f'{esc(failure.get("message", "No reason was recorded."))}</p>')
+    if build.manifest.get("status") == "running":
+        running = [s.get("stage") for s in build.manifest.get("stages") or [] if isinstance(s, dict) and s.get("running")]
+        where = f'in stage "{esc(str(running[-1]).replace("_", " "))}"' if running else "between stages"
+        body = (f'<p class="fail"><b>This build has not finished: it was {where} when it last wrote its progress.'
+                "</b> If no lmap build is running into this output, it was killed (its logs are in logs/).</p>")
+    else:
+        body = (f'<p class="fail"><b>This build did not finish: it stopped in stage '
+                f'"{esc(str(failure.get("stage", "?")).replace("_", " "))}"</b> ({esc(failure.get("error", "error"))}). '
+                f'{esc(failure.get("message", "No reason was recorded."))}</p>')
     advice = diagnosis.get("advice") if isinstance(diagnosis.get("advice"), list) else []
     if advice:
         body += "<h3>To record it again</h3><ul>" + "".join(f"<li>{esc(a)}</li>" for a in advice) + "</ul>"
@@ -733,13 +739,15 @@ def failure_section(build: BuildFolder) -> str:
     body += note_html(f"{build.folder.name} is the build's staging folder: nothing was published. `lmap report "
                       f"{build.folder.name}` writes this page again; the next `lmap build` into the same output "
                       "replaces the folder.")
-    return section_html("failure", "Build failed", body)
+    title = "Build not finished" if build.manifest.get("status") == "running" else "Build failed"
+    return section_html("failure", title, body)
 
 
 def stages_section(build: BuildFolder) -> str:
     stages = [s for s in build.manifest.get("stages") or [] if isinstance(s, dict)]
     ran = {s.get("stage") for s in stages}
-    rows = [[str(s.get("stage", "?")).replace("_", " "), "stopped here" if s.get("failed") else "done",
+    rows = [[str(s.get("stage", "?")).replace("_", " "),
+             "stopped here" if s.get("failed") else "running" if s.get("running") else "done",
              f"{s['seconds']:.2f}" if isinstance(s.get("seconds"), (int, float)) else "-",
              figures_text(s.get("figures"))] for s in stages]
     rows += [[str(name).replace("_", " "), "not run", "-", "-"] for name in build.manifest.get("planned_stages") or []
@@ -793,7 +801,7 @@ def footer_html(build: BuildFolder) -> str:
 
 
 def render_report(build: BuildFolder) -> str:
-    if build.manifest.get("status") == "failed":
+    if build.manifest.get("status") in ("failed", "running"):  # a staging folder: what ran, and why it stopped
         sections = [header_html(build), failure_section(build), stages_section(build), initialisation_section(build),
                     timing_section(build), footer_html(build)]
     else:

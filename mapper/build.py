@@ -13,6 +13,7 @@ import json
 import platform
 import shutil
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -82,14 +83,19 @@ class BuildProgress:
     stages: list[dict] = field(default_factory=list)  # {"stage", "seconds", "figures"}, in the order they ran
     current: str | None = None  # the stage running now (the one a failure stopped)
     context: dict = field(default_factory=dict)  # "input", "camera" once known
+    record: Callable[["BuildProgress"], None] | None = None  # called at each start and finish (None: nothing)
     _started: float = 0.0
 
     def start(self, stage: str) -> None:
         self.current, self._started = stage, time.perf_counter()
+        if self.record:
+            self.record(self)
 
     def finish(self, stage: str, seconds: float, **figures) -> None:
         self.stages.append({"stage": stage, "seconds": round(seconds, 3), "figures": figures})
         self.current = None
+        if self.record:
+            self.record(self)
 
     def elapsed(self) -> float:
         return time.perf_counter() - self._started if self.current else 0.0
@@ -101,7 +107,11 @@ def build(traversal_path: str | Path, out_dir: str | Path, options: BuildOptions
     only when it is provably an earlier lmap build, and only once this one has finished). ``claimed``: OUT
     already claimed by the caller (the CLI claims it before its slow imports, so a busy OUT refuses at once)."""
     with (contextlib.nullcontext(claimed) if claimed else outdir.claim(out_dir, outdir.KIND_BUILD)) as claim:
-        progress = BuildProgress()
+        # The staging folder's manifest.json says how far the build got at every stage (status "running"), so
+        # that even a killed build leaves its progress for `lmap report OUT.partial`; the last one replaces it.
+        progress = BuildProgress(record=lambda p: write_text_atomic(
+            claim.staging / MANIFEST, json.dumps(progress_manifest(claim.staging, claim.build_id, traversal_path,
+                                                                   options, p), indent=2) + "\n"))
         try:
             manifest = build_into(claim.staging, claim.build_id, traversal_path, options, progress)
         except (Exception, KeyboardInterrupt) as error:  # the staging folder explains it (its report), under the lock
@@ -257,24 +267,7 @@ def report_failed_build(staging: Path, build_id: str, traversal_path: str | Path
     """A failed build's ``manifest.json`` (``"status": "failed"``) and ``report.html`` in its staging folder: the
     stages that ran with their figures, the one that stopped and why. Never publishes; the error's message gains
     the report's path. A failure to write them is a warning: the build's own error is what the user must see."""
-    failed = progress.current or ("report" if progress.stages else "read_input")  # after write_outputs: the report
-    stages = progress.stages + [{"stage": failed, "seconds": round(progress.elapsed(), 3), "figures": {},
-                                 "failed": True}]
-    diagnosis = getattr(error, "diagnosis", None)
-    manifest = {
-        "tool": "landmark-mapper", "version": __version__, "build_id": build_id, "status": "failed",
-        "created_unix": time.time(), "versions": dependency_versions(),
-        "input": progress.context.get("input") or {"source": str(traversal_path)},
-        "camera": progress.context.get("camera") or {}, "options": options_dict(options), "units": "none (failed)",
-        "failure": {"stage": failed, "error": type(error).__name__,
-                    "message": str(error) or ("interrupted (Ctrl-C)" if isinstance(error, KeyboardInterrupt) else
-                                              "no message"),
-                    "log": "logs/pycolmap.log" if (staging / "logs" / "pycolmap.log").is_file() else None},
-        "stages": stages,
-        "planned_stages": [s for s in PIPELINE if s != "alignment" or options.align_to],
-        "seconds": {s["stage"]: s["seconds"] for s in stages} | {"total": round(sum(s["seconds"] for s in stages), 3)},
-        "sfm": {"initialisation": diagnosis} if diagnosis else {},
-    }
+    manifest = progress_manifest(staging, build_id, traversal_path, options, progress, error)
     try:
         write_text_atomic(staging / MANIFEST, json.dumps(manifest, indent=2) + "\n")
         path = write_report(staging, manifest)
@@ -283,6 +276,37 @@ def report_failed_build(staging: Path, build_id: str, traversal_path: str | Path
         return
     if isinstance(error, LmapError):  # its one line names the page; other errors keep theirs (crash log, Ctrl-C)
         error.args = (f"{error} (what ran and why it stopped: {path})",)
+
+
+def progress_manifest(staging: Path, build_id: str, traversal_path: str | Path, options: BuildOptions,
+                      progress: BuildProgress, error: BaseException | None = None) -> dict:
+    """The manifest of a build that has not finished: ``"status": "running"`` (its progress so far) or, with
+    ``error``, ``"failed"`` (the stage that stopped and why)."""
+    stopped = progress.current or ("report" if progress.stages else "read_input")  # after write_outputs: the report
+    stages = list(progress.stages)
+    if error is not None or progress.current:
+        stages.append({"stage": stopped, "seconds": round(progress.elapsed(), 3), "figures": {},
+                       "failed" if error is not None else "running": True})
+    if "versions" not in progress.context:
+        progress.context["versions"] = dependency_versions()  # once: it asks importlib for every dependency
+    manifest = {
+        "tool": "landmark-mapper", "version": __version__, "build_id": build_id,
+        "status": "running" if error is None else "failed", "created_unix": time.time(),
+        "versions": progress.context["versions"], "input": progress.context.get("input") or {"source": str(traversal_path)},
+        "camera": progress.context.get("camera") or {}, "options": options_dict(options),
+        "units": "none (not finished)", "stages": stages,
+        "planned_stages": [s for s in PIPELINE if s != "alignment" or options.align_to],
+        "seconds": {s["stage"]: s["seconds"] for s in stages} | {"total": round(sum(s["seconds"] for s in stages), 3)},
+        "sfm": {}, "failure": None,
+    }
+    if error is not None:
+        diagnosis = getattr(error, "diagnosis", None)
+        manifest["failure"] = {
+            "stage": stopped, "error": type(error).__name__,
+            "message": str(error) or ("interrupted (Ctrl-C)" if isinstance(error, KeyboardInterrupt) else "no message"),
+            "log": "logs/pycolmap.log" if (staging / "logs" / "pycolmap.log").is_file() else None}
+        manifest["sfm"] = {"initialisation": diagnosis} if diagnosis else {}
+    return manifest
 
 
 def options_dict(options: BuildOptions) -> dict:

@@ -167,6 +167,13 @@ def test_an_unexpected_error_or_an_interrupt_still_leaves_a_report(tmp_path, sam
         shutil.copy(sample_dir / "images" / f"{n:05d}.jpg", images)
 
     def broken(*args, **kwargs):
+        # While the build runs, its staging folder already says how far it got (what a killed build leaves).
+        running = json.loads((tmp_path / "out.partial" / "manifest.json").read_text())
+        assert running["status"] == "running" and running["stages"][-1] == {**running["stages"][-1], "stage": "mapping",
+                                                                             "running": True}
+        assert [s["stage"] for s in running["stages"]] == ["read_input", "features", "matching", "mapping"]
+        assert run("report", tmp_path / "out.partial").exit_code == 0
+        assert 'it was in stage "mapping"' in (tmp_path / "out.partial" / "report.html").read_text()
         raise error
 
     monkeypatch.setattr(sfm, "reconstruct_walk", broken)
