@@ -13,6 +13,7 @@ import socket
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -72,13 +73,44 @@ def refused_build(sample_dir: Path, out: Path) -> str:
                               "--quiet"))
 
 
+@dataclass
+class ConcurrentRun:
+    """What a second build into the same OUT did while the fixture's build ran."""
+
+    holder_pid: int
+    staged_id: str | None  # the running build's staging marker, before the second build
+    staged_id_after: str | None  # ... and after it
+    line: str  # the second build's error line
+    seconds: float  # how long the second build took to refuse
+
+
 @pytest.fixture(scope="module")
-def small_build(tmp_path_factory, sample_dir) -> Path:
+def concurrent_build(tmp_path_factory, sample_dir) -> tuple[Path, ConcurrentRun]:
+    """One real build of 12 frames (~10 s) in a child process; while it runs, a second build into the same OUT
+    (the one build of this file, so that the concurrency case costs nothing extra)."""
     out = tmp_path_factory.mktemp("ownership") / "out"
-    result = CliRunner().invoke(main, ["build", str(sample_dir / "images"), "--camera", CAMERA, "--frames", "0:12",
-                                       "-o", str(out), "--quiet"], catch_exceptions=False)
-    assert result.exit_code == 0, result.output
-    return out
+    staging = out.with_name("out.partial")
+    first = subprocess.Popen([sys.executable, "-m", "mapper.cli", "build", str(sample_dir / "images"), "--camera",
+                              CAMERA, "--frames", "0:12", "-o", str(out), "--quiet"], cwd=ROOT,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and not (staging / "database.db").exists() and first.poll() is None:
+            time.sleep(0.02)
+        staged = marker_id(staging)
+        started = time.perf_counter()
+        line = refused_build(sample_dir, out)
+        run = ConcurrentRun(holder_pid=first.pid, staged_id=staged, staged_id_after=marker_id(staging), line=line,
+                            seconds=time.perf_counter() - started)
+    finally:
+        _, stderr = first.communicate(timeout=300)
+    assert first.returncode == 0, stderr
+    return out, run
+
+
+@pytest.fixture(scope="module")
+def small_build(concurrent_build) -> Path:
+    return concurrent_build[0]
 
 
 # ------------------------------------------------------------------------------------------- ownership
@@ -248,26 +280,14 @@ time.sleep(120)
 """
 
 
-def test_second_build_refuses_at_once_naming_the_holder(tmp_path, sample_dir):
-    """A real build runs; a second one into the same OUT refuses at once and leaves the first's staging alone."""
-    out = tmp_path / "out"
-    first = subprocess.Popen([sys.executable, "-m", "mapper.cli", "build", str(sample_dir / "images"), "--camera",
-                              CAMERA, "--frames", "0:12", "-o", str(out), "--quiet"], cwd=ROOT,
-                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.time() + 60
-        while time.time() < deadline and not (tmp_path / "out.partial" / "database.db").exists():
-            time.sleep(0.02)
-        staged = marker_id(tmp_path / "out.partial")
-        started = time.perf_counter()
-        line = refused_build(sample_dir, out)
-        assert time.perf_counter() - started < 5
-        assert f"{out} is being written by lmap build (pid {first.pid} on {socket.gethostname()}, started " in line
-        assert marker_id(tmp_path / "out.partial") == staged
-    finally:
-        _, stderr = first.communicate(timeout=120)
-    assert first.returncode == 0, stderr
-    assert marker_id(out) == staged and (out / "map.lmap").is_file()
+def test_second_build_refuses_at_once_naming_the_holder(concurrent_build):
+    """A real build runs; a second one into the same OUT refuses at once, naming it, and leaves its staging alone;
+    the first one finishes and publishes what it staged."""
+    out, run = concurrent_build
+    assert f"{out} is being written by lmap build (pid {run.holder_pid} on {socket.gethostname()}, started " in run.line
+    assert run.seconds < 5
+    assert run.staged_id is not None and run.staged_id_after == run.staged_id == marker_id(out)
+    assert (out / "map.lmap").is_file()
 
 
 def test_lock_is_released_when_its_holder_dies(tmp_path):
