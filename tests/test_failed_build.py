@@ -186,3 +186,17 @@ def test_an_unexpected_error_or_an_interrupt_still_leaves_a_report(tmp_path, sam
     page = (tmp_path / "out.partial" / "report.html").read_text()
     assert type(error).__name__ in page and ("injected bug" in page or "interrupted" in page)
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.slow
+def test_the_first_second_of_kitti00_maps_where_plain_pycolmap_does_not(kitti_dir, tmp_path):
+    """Forward driving, 0.86 m between frames: lmap's own rule starts the map (no fallback needed); plain
+    pycolmap's forward-motion test refuses every pair (benchmarks/bench_init.py: 10 frames against 0)."""
+    out = tmp_path / "out"
+    result = run("build", kitti_dir / "images", "--frames", "0:10", "--calibration", kitti_dir / "K.txt", "-o", out,
+                 "--quiet")
+    assert result.exit_code == 0, result.output
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["sfm"]["fallback"] is None
+    plain = plain_pycolmap(out / "database.db", kitti_dir / "images", tmp_path / "plain")
+    assert manifest["counts"]["registered_frames"] == 10 >= (plain.num_reg_images() if plain else 0)
