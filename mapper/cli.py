@@ -209,9 +209,9 @@ the build has finished. OUT.lock refuses a second build into the same OUT while 
 @click.option("--init-min-angle", type=click.FloatRange(min=0.0, max=60.0), default=3.0, show_default=True,
               metavar="DEG", help="Triangulation angle (degrees) under which a pair never starts the map.")
 @click.option("--init-fallback/--no-init-fallback", default=True, show_default=True,
-              help="When no pair passes these limits, let pycolmap choose one with its own limits, relaxed as "
-                   "plain pycolmap relaxes them (down to 25 inliers and 4 deg): the map is then built on weak "
-                   "geometry, with a warning. Off: stop with the figures of the closest pairs.")
+              help="When no pair passes these limits, run plain pycolmap's incremental mapping instead (its own "
+                   "initial-pair search, its limits relaxed down to 25 inliers and 4 deg): the map is then built "
+                   "on weak geometry, with a warning. Off: stop with the figures of the closest pairs.")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @user_errors
 def build(traversal, out_dir, calibration, camera, frame_range, every, max_frames, align_to, seed, init_min_inliers,
