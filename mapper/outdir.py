@@ -19,6 +19,8 @@ lmap wrote (``files``); a build's ``manifest.json`` carries ``"tool": "landmark-
 ``results.jsonl`` a user put there later stops the replacement). Builds of lmap versions before the marker
 are accepted when ``manifest.json`` says ``"tool": "landmark-mapper"``, ``sparse/`` exists and every entry
 is a name lmap builds write; detect folders of those versions when they hold only detect's own files.
+A command that adds a file to a published OUT must add it to the marker's ``files`` (``lmap report``
+rewrites ``report.html``, which is listed already).
 
 Publish: ``renameat2(RENAME_EXCHANGE)`` swaps the staging folder and OUT atomically (Linux 3.15+, on
 ext4, xfs, btrfs, tmpfs and most others), then the old build, now at the staging name and marked, is
@@ -154,15 +156,6 @@ def inventory(folder: Path) -> list[str]:
         entries += [(relative / d).as_posix() + "/" for d in dirs]
         entries += [(relative / f).as_posix() for f in files if not (root == str(folder) and f == MARKER_FILE)]
     return sorted(entries)
-
-
-def record_files(folder: Path) -> None:
-    """Add what ``folder`` holds now to its marker's list of lmap's files (for an lmap command that writes
-    into a published OUT, e.g. ``lmap report``)."""
-    marker = read_marker(folder)
-    if marker is not None and marker.get("complete"):
-        marker["files"] = inventory(folder)
-        write_marker(folder, marker)
 
 
 def foreign_entries(folder: Path, known: set[str]) -> list[str]:
@@ -469,7 +462,6 @@ class Claim:
         self.kind = kind
         self.marker: dict = {}
         self.lock: OutLock | None = None
-        self.published = False
 
     @property
     def out(self) -> Path:
@@ -557,7 +549,6 @@ class Claim:
             raise InputError(f"cannot publish {paths.out} ({error.strerror or error}); the new output is complete "
                              f"in {staging}") from None
         _fsync_dir(paths.out.parent)
-        self.published = True
 
 
 def claim(out: str | os.PathLike, kind: str) -> Claim:

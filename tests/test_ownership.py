@@ -365,6 +365,18 @@ def test_kill_at_each_step_of_publish(tmp_path, mode, cut, after):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
 
 
+def test_a_cut_publish_without_its_new_output_is_rolled_back(tmp_path):
+    out = tmp_path / "out"
+    old_id = make_output(out, text="old")
+    killed = subprocess.run([sys.executable, "-c", CUT, str(out), "fallback", "before-rename-2"], cwd=ROOT,
+                            capture_output=True, text=True, timeout=60)
+    assert killed.returncode == 9 and not out.exists(), killed.stderr
+    shutil.rmtree(tmp_path / "out.partial")  # the new output lost (say, removed by hand)
+    assert "rolled back" in outdir.recover_if_needed(out)
+    assert marker_id(out) == old_id and (out / "result.txt").read_text() == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
 def test_a_journal_naming_other_builds_stops_recovery(tmp_path):
     out = tmp_path / "out"
     make_output(out)
