@@ -434,6 +434,18 @@ def test_malformed_manifest_and_keyframes(spaced_walk, spaced_build, tmp_path):
     for broken in cases.values():
         (out / "manifest.json").write_text(json.dumps(broken))
         assert_one_error(run("evaluate-map", out, "--gt", root / "poses.txt"), "input.frame_names")
+    sfm_report = manifest["sfm"]
+    report_cases = {
+        "input.frame_names must be a list of names": {**manifest, "input": {**manifest["input"], "frame_names": 5}},
+        "seconds must be an object": {**manifest, "seconds": "x"},
+        "alignment must be an object": {**manifest, "alignment": "x"},
+        "alignment.residual_rmse (metres) is missing": {**manifest, "alignment": {"scale": 1.0}},
+        "sfm.fragments[0].first must be text": {**manifest, "sfm": {**sfm_report, "fragments": [{"first": [1]}]}},
+        "detection.frames must be a whole number": {**manifest, "detection": {"frames": 2.5}},
+    }
+    for message, broken in report_cases.items():
+        (out / "manifest.json").write_text(json.dumps(broken))
+        assert_one_error(run("report", out), "manifest.json: field " + message)
     (out / "manifest.json").write_text(json.dumps(manifest))
     (out / "keyframes.txt").write_bytes(BINARY[128:])
     assert_one_error(run("evaluate-map", out, "--gt", root / "poses.txt"), "keyframes.txt", "not UTF-8 text")
