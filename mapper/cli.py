@@ -135,7 +135,10 @@ def user_errors(command):
 
 
 def traversal_options(command):
-    """--frames / --every / --max-frames, shared by every command that reads a traversal."""
+    """--frames / --every / --max-frames / --max-pixels, shared by every command that reads a traversal."""
+    command = click.option("--max-pixels", type=click.IntRange(min=1), default=MAX_IMAGE_PIXELS, show_default=True,
+                           help="Skip (in a folder) or refuse (in a list) a frame whose header declares more pixels "
+                                "(width x height) than this, before decoding it.")(command)
     command = click.option("--max-frames", type=click.IntRange(min=1), default=None,
                            help="Stop after this many frames.")(command)
     command = click.option("--every", type=click.IntRange(min=1), default=1, show_default=True,
@@ -155,11 +158,11 @@ def camera_options(command):
     return command
 
 
-def make_traversal_options(frame_range, every, max_frames):
+def make_traversal_options(frame_range, every, max_frames, max_pixels=MAX_IMAGE_PIXELS):
     from mapper.traversal import FrameRange, TraversalOptions
 
     frames = FrameRange.parse(frame_range) if frame_range else FrameRange()
-    return TraversalOptions(frames=frames, every=every, max_frames=max_frames)
+    return TraversalOptions(frames=frames, every=every, max_frames=max_frames, max_pixels=max_pixels)
 
 
 @click.group(context_settings=CONTEXT, epilog="""\b
@@ -214,8 +217,8 @@ the build has finished. OUT.lock refuses a second build into the same OUT while 
                    "on weak geometry, with a warning. Off: stop with the figures of the closest pairs.")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @user_errors
-def build(traversal, out_dir, calibration, camera, frame_range, every, max_frames, align_to, seed, init_min_inliers,
-          init_min_angle, init_fallback, quiet):
+def build(traversal, out_dir, calibration, camera, frame_range, every, max_frames, max_pixels, align_to, seed,
+          init_min_inliers, init_min_angle, init_fallback, quiet):
     """Reconstruct one recorded walk into one map.
 
     TRAVERSAL is an image folder (frames in natural name order: 2.png before 10.png), a video file, or a TUM-style list file
@@ -227,7 +230,7 @@ def build(traversal, out_dir, calibration, camera, frame_range, every, max_frame
         from mapper.build import BuildOptions, build as run_build
         from mapper.sfm import SfmOptions
 
-        options = BuildOptions(traversal=make_traversal_options(frame_range, every, max_frames),
+        options = BuildOptions(traversal=make_traversal_options(frame_range, every, max_frames, max_pixels),
                                sfm=SfmOptions(seed=seed, init_min_inliers=init_min_inliers,
                                               init_min_angle_deg=init_min_angle, init_fallback=init_fallback),
                                calibration=calibration, camera=camera,
@@ -275,7 +278,7 @@ pixels), OUT/tracks.npz (points with track ids), OUT/detections_contact_sheet.pn
 @click.option("--overlays", is_flag=True, help="Also draw every frame's points and boxes into OUT/overlays/.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @user_errors
-def detect(traversal, out_dir, calibration, camera, frame_range, every, max_frames, overlays, quiet):
+def detect(traversal, out_dir, calibration, camera, frame_range, every, max_frames, max_pixels, overlays, quiet):
     """Run the paper's live landmark detector on every frame of a traversal.
 
     FAST on an image pyramid on the first and every 5th frame, pyramidal Lucas-Kanade tracking in
@@ -288,7 +291,7 @@ def detect(traversal, out_dir, calibration, camera, frame_range, every, max_fram
     from mapper.traversal import open_traversal
 
     with outdir.claim(out_dir, outdir.KIND_DETECT) as claim:  # staged and published like a build
-        source = open_traversal(traversal, make_traversal_options(frame_range, every, max_frames),
+        source = open_traversal(traversal, make_traversal_options(frame_range, every, max_frames, max_pixels),
                                 frames_dir=claim.staging / "frames")
         if calibration or camera:
             resolve_camera(calibration, camera, source.width, source.height)

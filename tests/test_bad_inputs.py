@@ -160,6 +160,13 @@ def test_a_folder_skips_a_fifo_a_cut_jpeg_and_a_bomb_with_warnings(tmp_path, sam
     assert [name for name, _ in query_images([str(folder)], tmp_path / "q")] == traversal.names()
 
 
+def test_max_pixels_option_for_build_and_detect(tmp_path, sample_dir):
+    for command in ("build", "detect"):
+        result = run(command, sample_dir / "images", "-o", tmp_path / command, "--max-pixels", "100000")
+        assert_one_error(result, "holds no usable images: 80 skipped", "540x360 = 0.2 megapixels, over the limit "
+                                                                      "of 0.1 megapixels")
+
+
 def test_a_list_naming_a_cut_jpeg_is_refused_with_its_line(tmp_path, sample_dir):
     shutil.copy(sample_dir / "images" / "00003.jpg", tmp_path / "a.jpg")
     truncated_copy(sample_dir / "images" / "00004.jpg", tmp_path / "b.jpg")
