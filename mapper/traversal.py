@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from mapper.errors import InputError
+from mapper.poses import pose_name_ok
 from mapper.inputs import (MAX_IMAGE_PIXELS, ImageFileError, natural_key, read_image_header,
                            read_text_input, require_regular_file)
 
@@ -170,8 +171,8 @@ def list_image_folder(folder: Path, max_pixels: int | None = MAX_IMAGE_PIXELS) -
     other file with an image extension was skipped.
 
     The one listing that ``build``, ``detect`` and ``localize`` use. A file with an image extension that is not a
-    regular file, whose name is not valid Unicode, or whose header is bad (not an image, cut short, above
-    ``max_pixels``) is skipped with a warning; nothing is decoded here.
+    regular file, whose name is not valid Unicode or cannot be written in a ``NAME + 16 numbers`` line, or whose
+    header is bad (not an image, cut short, above ``max_pixels``) is skipped with a warning; nothing is decoded.
     """
     from mapper.console import warn
 
@@ -188,6 +189,10 @@ def list_image_folder(folder: Path, max_pixels: int | None = MAX_IMAGE_PIXELS) -
             entry.name.encode("utf-8")
         except UnicodeEncodeError:
             skipped.append(f"{entry.name.encode('utf-8', 'replace').decode()}: its name is not valid UTF-8")
+            continue
+        if not pose_name_ok(entry.name):  # keyframes.txt could not hold it: the build would fail at its end
+            skipped.append(f"{entry.name!r}: a name that starts or ends with a space, starts with '#' or holds a "
+                           "line break cannot be written in NAME + 16 numbers files")
             continue
         try:
             read_image_header(entry, max_pixels)

@@ -131,3 +131,10 @@ def test_fifo_and_cut_jpeg(tmp_path, sample_dir):
     (tmp_path / "list.txt").write_text("0 f/00003.jpg\n1 f/00005.jpg\n")
     with pytest.raises(InputError, match=r"list.txt:2: .*00005.jpg: a JPEG without its end-of-image \(EOI\) marker"):
         open_traversal(tmp_path / "list.txt")
+
+
+def test_names_no_pose_file_can_hold_are_skipped(tmp_path):
+    """A leading space, a leading '#' (a comment in NAME + 16 numbers files) or a line break: skipped with a
+    warning up front rather than failing the build when keyframes.txt is written at its end."""
+    write_frames(tmp_path / "f", 0, names=[" lead.png", "#hash.png", "line\nbreak.png", "a 1.png", "a 2.png"])
+    assert open_traversal(tmp_path / "f").names() == ["a 1.png", "a 2.png"]
