@@ -185,7 +185,7 @@ def _require_tail(handle, size: int, marker: bytes, kind: str, what: str, start:
     begin = max(start, size - _TAIL_BYTES)
     handle.seek(begin)
     if handle.read().rfind(marker) < 0:
-        raise _Bad(f"a {kind} without its {what}: the file is cut short (an interrupted copy or download?)")
+        raise _Bad(f"a {kind} cut short: its {what} is missing (an interrupted copy or download?)")
 
 
 def _jpeg(handle, size: int) -> ImageHeader:
@@ -224,7 +224,7 @@ def _jpeg(handle, size: int) -> ImageHeader:
         elif code == 0xDA:  # start of scan: the entropy-coded data follows
             if dims is None:
                 raise _Bad("a JPEG whose image data comes before its frame header")
-            _require_tail(handle, size, b"\xff\xd9", "JPEG", "end-of-image (EOI) marker", start)
+            _require_tail(handle, size, b"\xff\xd9", "JPEG", "end-of-image marker (EOI)", start)
             return ImageHeader(format="jpeg", width=dims[0], height=dims[1])
         if start + length - 2 > size:
             raise _Bad("a JPEG that ends inside a segment: the file is cut short")

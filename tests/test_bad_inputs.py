@@ -144,7 +144,8 @@ def test_not_images(tmp_path):
 
 # ------------------------------------------------------------------------------------------ folders and lists
 
-def test_a_folder_skips_a_fifo_a_cut_jpeg_and_a_bomb_with_warnings(tmp_path, sample_dir, capfd):
+def test_a_folder_skips_a_fifo_a_cut_jpeg_and_a_bomb_with_warnings(tmp_path, sample_dir, capfd, monkeypatch):
+    monkeypatch.setattr("mapper.console._console", None)  # warnings go to a copy of fd 2: make it capfd's
     folder = tmp_path / "frames"
     folder.mkdir()
     for name in ("00003.jpg", "00004.jpg", "00005.jpg"):
@@ -155,7 +156,7 @@ def test_a_folder_skips_a_fifo_a_cut_jpeg_and_a_bomb_with_warnings(tmp_path, sam
     traversal = open_traversal(folder)
     assert traversal.names() == ["00003.jpg", "00004.jpg", "00005.jpg"]
     warnings = capfd.readouterr().err
-    assert "00006.jpg: it is a FIFO" in warnings and "00007.jpg: a JPEG without its end-of-image" in warnings
+    assert "00006.jpg: it is a FIFO" in warnings and "00007.jpg: a JPEG cut short: its end-of-image marker (EOI) is missing" in warnings
     assert "00008.png is 30000x30000" in warnings
     assert [name for name, _ in query_images([str(folder)], tmp_path / "q")] == traversal.names()
 

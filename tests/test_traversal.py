@@ -129,7 +129,7 @@ def test_fifo_and_cut_jpeg(tmp_path, sample_dir):
     os.mkfifo(folder / "00006.jpg")
     assert open_traversal(folder).names() == ["00003.jpg", "00004.jpg"]
     (tmp_path / "list.txt").write_text("0 f/00003.jpg\n1 f/00005.jpg\n")
-    with pytest.raises(InputError, match=r"list.txt:2: .*00005.jpg: a JPEG without its end-of-image \(EOI\) marker"):
+    with pytest.raises(InputError, match=r"list.txt:2: .*00005.jpg: a JPEG cut short: its end-of-image marker \(EOI\) is missing"):
         open_traversal(tmp_path / "list.txt")
 
 
