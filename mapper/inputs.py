@@ -27,6 +27,12 @@ from mapper.errors import InputError
 MAX_IMAGE_PIXELS = 50_000_000
 
 
+# Text inputs (pose files, lists, calibrations, results) larger than this are refused before being read: a video
+# or a map named by mistake as --gt would otherwise be read whole into memory. A pose line is ~200 bytes, so this
+# holds over two million frames.
+MAX_TEXT_BYTES = 512 * 1024 * 1024
+
+
 class ImageFileError(InputError):
     """An image file that cannot be used: not a regular file, not an image, truncated, or too large."""
 
@@ -73,6 +79,10 @@ def read_text_input(path: str | os.PathLike, what: str) -> str:
     """The text of a user's input file (UTF-8, a BOM allowed), or an InputError that names the file and the
     line that is not text."""
     path = require_regular_file(path, what)
+    size = path.stat().st_size
+    if size > MAX_TEXT_BYTES:
+        raise InputError(f"{what} {path} is {size / 1e6:.0f} MB, too large for a text input (limit "
+                         f"{MAX_TEXT_BYTES / 1e6:.0f} MB); is this the right file?")
     try:
         data = path.read_bytes()
     except OSError as error:

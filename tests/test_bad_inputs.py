@@ -476,3 +476,12 @@ def test_queries_cut_short_or_too_large_fail_alone_without_decoding(spaced_walk,
     small_limit = run("localize", out / "map.lmap", good, "-o", results, "--quiet", "--max-pixels", "1000")
     assert small_limit.exit_code == 0
     assert "over the limit of 0.001 megapixels" in json.loads(results.read_text())["reason"]
+
+
+def test_a_huge_file_named_as_a_text_input_is_refused_before_reading(tmp_path, monkeypatch):
+    import mapper.inputs
+
+    monkeypatch.setattr(mapper.inputs, "MAX_TEXT_BYTES", 1000)
+    (tmp_path / "walk.mp4.txt").write_bytes(b"0" * 2000)
+    with pytest.raises(Exception, match=r"walk.mp4.txt is 0 MB, too large for a text input"):
+        mapper.inputs.read_text_input(tmp_path / "walk.mp4.txt", "pose file")
