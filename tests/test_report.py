@@ -244,8 +244,8 @@ def test_lmap_report_on_bad_input(small_build, tmp_path):
     result = run("report", damaged)
     assert result.exit_code == 1 and result.output.startswith("error: ") and "map.lmap" in result.output
 
-    result = run("report", tmp_path / "nowhere")
-    assert result.exit_code == 2  # click: the path does not exist (a usage error, like every other command)
+    result = run("report", tmp_path / "nowhere")  # OUT may be missing after a cut publish: checked by lmap, not click
+    assert result.exit_code == 1 and result.output.startswith("error: ") and "nowhere" in result.output
 
 
 def test_report_help_has_examples():
