@@ -1,10 +1,11 @@
 """The landmark map file: writer, reader and validator, one symmetric module.
 
 ``write_map`` is the only code that writes a map: it checks the ``LandmarkMap`` first (ids, references,
-shapes, finite numbers), writes a temporary SQLite file beside the target, fsyncs it and renames it into
-place, so a crash leaves either the previous map or the new one, never half a map. ``read_map`` /
-``open_map`` read it back with nothing but ``sqlite3`` and numpy (no pycolmap, no OpenCV). ``validate_map``
-reports the first problem of a file (damage, schema, meta, value types, blob sizes, references).
+shapes, finite numbers), writes a temporary SQLite file beside the target, fsyncs it, validates it and renames
+it into place, so a crash leaves either the previous map or the new one, never half a map, and what it
+publishes every reader accepts. ``open_map`` checks every rule of ``export.schema.RULES`` before it returns a
+reader (``MapFileError`` naming the first rule broken), so ``read_map``, ``validate_map`` and every command that
+opens a map share one check; they need nothing but ``sqlite3``, ``zlib`` and numpy (no pycolmap, no OpenCV).
 
 The format is defined in ``export.schema`` and documented in ``docs/map-format.md``.
 """
