@@ -35,6 +35,7 @@ import numpy as np
 from export.buildfiles import DETECTIONS_FILE, NotABuildError, read_detections
 from export.figures import figure_png, new_figure
 from export.files import write_text_atomic
+from export.posefile import PoseFileError, parse_pose_text
 from export.style import format_bytes, kind_hex
 from export.topomap import MapSummary, open_map
 from landmarks.grouping import walk_down
@@ -145,25 +146,13 @@ def check_manifest_field(node: object, path: str, kind: str, where: str, done: s
 
 
 def read_keyframes(path: Path) -> dict[str, np.ndarray]:
-    """NAME + 16 numbers (row-major world_from_cam) per line; '#' lines are comments. Order kept. The name is
-    everything before the last 16 fields (it may hold spaces), as mapper.poses writes it."""
-    poses: dict[str, np.ndarray] = {}
+    """keyframes.txt: ``NAME + 16 numbers`` per line (export.posefile), order kept."""
     try:
-        text = path.read_text(encoding="utf-8")
+        return parse_pose_text(path.read_text(encoding="utf-8"), str(path), require_poses=False)
     except (OSError, UnicodeDecodeError) as error:
         raise NotABuildError(f"{path}: not a readable keyframes file ({error}); rebuild with `lmap build`") from None
-    for number, line in enumerate(text.split("\n"), start=1):
-        if not line.strip() or line.lstrip().startswith("#"):
-            continue
-        fields = line.strip().rsplit(None, 16)
-        try:
-            values = np.array([float(v) for v in fields[1:]])
-        except ValueError:
-            values = np.zeros(0)
-        if len(values) != 16 or not np.all(np.isfinite(values)):
-            raise NotABuildError(f"{path} line {number}: expected NAME + 16 numbers, all finite, got {line[:60]!r}")
-        poses[fields[0]] = values.reshape(4, 4)
-    return poses
+    except PoseFileError as error:
+        raise NotABuildError(f"{error}; rebuild with `lmap build`") from None
 
 
 def read_ply_xyz(path: Path) -> np.ndarray:

@@ -1,10 +1,8 @@
 """Pose files and similarity alignment.
 
-The pose-file format shared by ``../shared/data`` and our outputs: one line per frame,
-``NAME m00 m01 m02 m03 m10 ... m33``, the row-major 4x4 **world_from_cam** (camera-to-world) matrix.
-The name is everything before the last 16 fields, so it may hold spaces (``frame 1.png``); lines starting
-with ``#`` are comments.
-"""
+The pose-file format (``NAME + 16 numbers``, row-major 4x4 **world_from_cam**, the name everything before the
+last 16 fields) is read and written by ``export.posefile``; here a user's pose file is read with the input
+checks of ``mapper.inputs`` and its errors become InputErrors."""
 
 from __future__ import annotations
 
@@ -13,67 +11,26 @@ from pathlib import Path
 
 import numpy as np
 
+from export import posefile
+from export.posefile import PoseFileError, parse_pose_text
 from mapper.errors import InputError
 from mapper.inputs import read_text_input
 
 
-def split_pose_line(text: str) -> tuple[str, list[str]]:
-    """``(NAME, 16 fields)`` of a stripped ``NAME + 16 numbers`` line: the name is everything before the last
-    16 whitespace-separated fields (it may hold spaces). Fewer than 17 fields: ``(text, [])``."""
-    parts = text.rsplit(None, 16)
-    if len(parts) != 17:
-        return text, []
-    return parts[0], parts[1:]
-
-
 def read_pose_file(path: str | Path) -> dict[str, np.ndarray]:
-    """``{name: 4x4 world_from_cam}``; a clear error for any malformed line."""
-    path = Path(path)
-    poses: dict[str, np.ndarray] = {}
-    for line_no, line in enumerate(read_text_input(path, "pose file").split("\n"), 1):
-        text = line.strip()
-        if not text or text.startswith("#"):
-            continue
-        name, fields = split_pose_line(text)
-        if not fields:
-            raise InputError(f"{path}:{line_no}: expected NAME and 16 numbers (row-major 4x4 world_from_cam), "
-                             f"got {len(text.split())} fields")
-        values = []
-        for k, field in enumerate(fields, 1):
-            try:
-                values.append(float(field))
-            except ValueError:
-                raise InputError(f"{path}:{line_no}: matrix entry {k} of 16 ({field!r}) is not a number") from None
-            if not np.isfinite(values[-1]):
-                raise InputError(f"{path}:{line_no}: matrix entry {k} of 16 ({field!r}) is not a finite number")
-        matrix = np.array(values).reshape(4, 4)
-        if not np.allclose(matrix[3], [0, 0, 0, 1], atol=1e-6):
-            raise InputError(f"{path}:{line_no}: the last row of a pose must be 0 0 0 1")
-        rotation = matrix[:3, :3]
-        if not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-3) or np.linalg.det(rotation) < 0:
-            raise InputError(f"{path}:{line_no}: the upper-left 3x3 block is not a rotation")
-        if name in poses:
-            raise InputError(f"{path}:{line_no}: frame {name} appears twice")
-        poses[name] = matrix
-    if not poses:
-        raise InputError(f"pose file {path} holds no poses")
-    return poses
+    """``{name: 4x4 world_from_cam}`` of a user's pose file; an InputError naming the line for any malformed one."""
+    try:
+        return parse_pose_text(read_text_input(path, "pose file"), str(path))
+    except PoseFileError as error:
+        raise InputError(str(error)) from None
 
 
 def format_pose_lines(poses: dict[str, np.ndarray], names: list[str] | None = None) -> str:
     """``NAME + 16 numbers`` lines that :func:`read_pose_file` reads back (names may hold inner spaces)."""
-    names = names if names is not None else sorted(poses)
-    for name in names:
-        if not pose_name_ok(name):
-            raise InputError(f"frame name {name!r} cannot be written in a NAME + 16 numbers line: it is empty, "
-                             "starts or ends with a space, starts with '#' or holds a line break")
-    return "".join(name + " " + " ".join(f"{v:.9g}" for v in poses[name].reshape(-1)) + "\n" for name in names)
-
-
-def pose_name_ok(name: str) -> bool:
-    """Whether ``name`` survives a ``NAME + 16 numbers`` line unchanged."""
-    return bool(name) and name == name.strip() and not name.startswith("#") and not any(
-        c in name for c in "\n\r\x0b\x0c\x1c\x1d\x1e\x85\u2028\u2029")
+    try:
+        return posefile.format_pose_lines(poses, names)
+    except PoseFileError as error:
+        raise InputError(str(error)) from None
 
 
 def match_priors(priors: dict[str, np.ndarray], names: list[str], source: str) -> dict[str, np.ndarray]:

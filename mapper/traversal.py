@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from mapper.errors import InputError
-from mapper.poses import pose_name_ok
+from export.posefile import pose_name_ok
 from mapper.inputs import (MAX_IMAGE_PIXELS, ImageFileError, natural_key, read_image_header,
                            read_text_input, require_regular_file)
 

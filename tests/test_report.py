@@ -232,7 +232,7 @@ def test_lmap_report_on_bad_input(small_build, tmp_path):
     with (damaged / "keyframes.txt").open("a") as f:
         f.write("00999.jpg 1 2 3\n")
     result = run("report", damaged)
-    assert result.exit_code == 1 and "keyframes.txt line" in result.output and "NAME + 16 numbers" in result.output
+    assert result.exit_code == 1 and "keyframes.txt:27:" in result.output and "NAME and 16 numbers" in result.output
 
     (damaged / "keyframes.txt").write_text((small_build / "keyframes.txt").read_text())
     (damaged / "points.ply").write_bytes((small_build / "points.ply").read_bytes()[:-100])
