@@ -7,6 +7,7 @@ import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from export.buildfiles import MANIFEST_FILE, read_manifest
 from mapper.errors import InputError
 from mapper.inputs import read_text_input
 from mapper.poses import read_pose_file, trajectory_error
@@ -39,20 +40,9 @@ class MapEvaluation:
 
 
 def load_build(out_dir: Path) -> tuple[dict, dict]:
-    """The manifest and the keyframe poses of a finished build."""
+    """The manifest and the keyframe poses of a finished build (export.buildfiles reads and checks the manifest)."""
     out_dir = Path(out_dir)
-    manifest_path = out_dir / "manifest.json"
-    if not manifest_path.is_file():
-        partial = out_dir.with_name(out_dir.name + ".partial")
-        hint = f" ({partial} holds an unfinished one)" if partial.exists() else ""
-        raise InputError(f"{out_dir} is not a finished lmap build: no manifest.json{hint}")
-    try:
-        manifest = json.loads(read_text_input(manifest_path, "manifest"))
-    except json.JSONDecodeError as error:
-        raise InputError(f"{manifest_path} is not valid JSON ({error})") from None
-    if not isinstance(manifest, dict):
-        raise InputError(f"{manifest_path}: not an lmap manifest (a JSON object); rebuild with `lmap build`")
-    return manifest, read_pose_file(out_dir / "keyframes.txt")
+    return read_manifest(out_dir), read_pose_file(out_dir / "keyframes.txt")
 
 
 def manifest_frame_names(manifest: dict, where: Path) -> list[str]:
@@ -67,7 +57,7 @@ def manifest_frame_names(manifest: dict, where: Path) -> list[str]:
 def evaluate_map(out_dir: Path, ground_truth: Path) -> MapEvaluation:
     manifest, keyframes = load_build(out_dir)
     reference = read_pose_file(ground_truth)
-    names = manifest_frame_names(manifest, Path(out_dir) / "manifest.json")
+    names = manifest_frame_names(manifest, Path(out_dir) / MANIFEST_FILE)
     ate = trajectory_error(keyframes, reference)
     return MapEvaluation(frames=len(names), registered=len(keyframes), frames_with_ground_truth=ate.num_frames,
                          longest_unregistered_run=longest_missing_run(names, set(names) - set(keyframes)),

@@ -219,7 +219,7 @@ def test_lmap_report_on_bad_input(small_build, tmp_path):
     (tmp_path / "photos").mkdir()
     result = run("report", tmp_path / "photos")
     assert result.exit_code == 1
-    assert result.output.strip() == (f"error: {tmp_path / 'photos'} is not an lmap build: it has no manifest.json "
+    assert result.output.strip() == (f"error: {tmp_path / 'photos'} is not a finished lmap build: it has no manifest.json "
                                      "(give the folder `lmap build -o OUT` wrote)")
     assert not (tmp_path / "photos" / REPORT_FILE).exists()
 
