@@ -156,7 +156,8 @@ RULES: tuple[tuple[str, str], ...] = (
     ("format", "it has the table `meta` and `meta.format` is `landmark-map`"),
     ("version", "`meta.schema_version` is text `MAJOR.MINOR` of a major this reader knows (1), and `PRAGMA "
                 "user_version` is MAJOR * 1000 + MINOR"),
-    ("integrity", "SQLite's `PRAGMA quick_check` finds no damage, and every query the reader makes succeeds"),
+    ("integrity", "SQLite's `PRAGMA integrity_check` finds no damage (it also compares every index with its "
+                  "table), and every query the reader makes succeeds"),
     ("tables", "every table and column of the file's minor version is there (a newer minor may add more), and each "
                "table's id column is its primary key"),
     ("meta", "the required keys are there (`format`, `schema_version`, `units`, `tool_version` and the "

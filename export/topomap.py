@@ -789,7 +789,9 @@ class MapReader:
         """Raise MapFormatError naming the first rule of ``schema.RULES`` that the file breaks (``file``,
         ``format`` and ``version`` were checked on opening). One scan per table evaluates every per-row
         condition; blobs, text and PNGs are checked in Python, each at its rule's place in the order."""
-        integrity = self._rows("PRAGMA quick_check")
+        # integrity_check, not quick_check: it also compares every index with its table, and the reader's queries
+        # by landmark go through indexes (15 ms more on a 10 MB map)
+        integrity = self._rows("PRAGMA integrity_check")
         if integrity != [("ok",)]:
             report = str(integrity[0][0])
             report = report if len(report) <= 200 else report[:197] + "..."
