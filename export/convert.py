@@ -5,12 +5,15 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from export import glb, json_export, ply
+from export.files import check_overwritable
 from export.glb import export_glb
 from export.json_export import export_json
 from export.ply import export_ply
 from export.topomap import read_map
 
 EXPORT_FORMATS = ("json", "glb", "ply")
+SIGNATURES = {"json": json_export.SIGNATURE, "glb": glb.SIGNATURE, "ply": ply.SIGNATURE}
 
 
 def export_map_file(map_path: str | os.PathLike, out_path: str | os.PathLike, export_format: str, *,
@@ -22,8 +25,9 @@ def export_map_file(map_path: str | os.PathLike, out_path: str | os.PathLike, ex
     """
     if export_format not in EXPORT_FORMATS:
         raise ValueError(f"export format {export_format!r}: expected one of {EXPORT_FORMATS}")
-    landmark_map = read_map(map_path)
     out_path = Path(out_path)
+    check_overwritable(out_path, SIGNATURES[export_format], f"a {export_format.upper()} export")
+    landmark_map = read_map(map_path)
     if export_format == "json":
         export_json(landmark_map, out_path, include_patches=include_patches)
     elif export_format == "glb":

@@ -26,3 +26,7 @@ class MapVersionError(MapFileError):
 
     def __init__(self, message: str, rule: str | None = "version"):
         super().__init__(message, rule)
+
+
+class ForeignFileError(MapFileError):
+    """An output path holds a file that lmap did not write: lmap refuses to overwrite it."""

@@ -4,8 +4,13 @@ so a crash never leaves half a file under the final name."""
 from __future__ import annotations
 
 import os
+import stat
 import tempfile
 from pathlib import Path
+
+from export.errors import ForeignFileError
+
+SIGNATURE_BYTES = 1 << 20  # an lmap output's signature stands in its first MiB (a GLB lists its scene nodes before it)
 
 
 def new_file_mode() -> int:
@@ -35,3 +40,26 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     write_bytes_atomic(path, text.encode("utf-8"))
+
+
+def check_overwritable(path: str | os.PathLike, signature: bytes, what: str) -> None:
+    """Refuse (ForeignFileError) to replace ``path`` unless it is absent or an earlier lmap output of the same
+    kind: a regular file whose first bytes hold ``signature``. Call it before the work, so a refusal costs
+    nothing."""
+    path = Path(path)
+    try:
+        mode = os.lstat(path).st_mode
+    except FileNotFoundError:
+        return
+    except OSError as error:
+        raise ForeignFileError(f"{path}: cannot check it before writing ({error.strerror})") from None
+    if not stat.S_ISREG(mode):
+        raise ForeignFileError(f"{path} exists and is not a regular file; choose another output path")
+    try:
+        with open(path, "rb") as f:
+            head = f.read(SIGNATURE_BYTES)
+    except OSError as error:
+        raise ForeignFileError(f"{path}: cannot read it to check it is lmap's ({error.strerror})") from None
+    if signature not in head:
+        raise ForeignFileError(f"{path} exists and is not {what} written by lmap; lmap overwrites only its own "
+                               "outputs: choose another output path or move the file away")

@@ -20,6 +20,8 @@ from export.files import write_bytes_atomic
 from export.style import kind_rgb
 from landmarks.types import LandmarkMap
 
+GENERATOR = "landmark-mapper"
+SIGNATURE = f'"{GENERATOR}"'.encode()  # asset.generator, in the JSON chunk's first bytes: files.check_overwritable
 CAMERA_PATH_COLOUR = (220, 30, 30, 255)
 FRUSTUM_COLOUR = (60, 60, 60, 255)
 MIN_THICKNESS_FRACTION = 0.02  # a flat landmark's box is drawn this fraction of its size thick
@@ -95,12 +97,16 @@ def glb_bytes(landmark_map: LandmarkMap) -> bytes:
     scene = map_scene(landmark_map)
     if scene.is_empty:  # an empty map (valid: docs/map-format.md) is an empty scene, which trimesh cannot export
         return empty_glb()
-    return scene.export(file_type="glb")
+    return scene.export(file_type="glb", tree_postprocessor=say_who_wrote_it)
+
+
+def say_who_wrote_it(tree: dict) -> None:
+    tree["asset"]["generator"] = GENERATOR  # trimesh names itself; lmap names itself, so it can prove the file is its own
 
 
 def empty_glb() -> bytes:
     """A valid glTF 2.0 binary with one scene and no nodes (what an empty map looks like)."""
-    document = json.dumps({"asset": {"version": "2.0", "generator": "landmark-mapper"}, "scene": 0,
+    document = json.dumps({"asset": {"version": "2.0", "generator": GENERATOR}, "scene": 0,
                            "scenes": [{"name": "empty map", "nodes": []}]}, separators=(",", ":")).encode()
     document += b" " * (-len(document) % 4)  # chunks are 4-byte aligned, JSON padded with spaces
     chunk = struct.pack("<II", len(document), 0x4E4F534A) + document  # "JSON"

@@ -21,6 +21,8 @@ from export.files import write_text_atomic
 from export.topomap import png_size
 from landmarks.types import LandmarkMap
 
+SIGNATURE = f'"format": "{schema.FORMAT_NAME}"'.encode()  # meta comes first (files.check_overwritable)
+
 
 def _floats(array) -> list:
     return np.asarray(array, dtype=np.float64).tolist()

@@ -14,6 +14,8 @@ import numpy as np
 from export.files import write_bytes_atomic
 from landmarks.types import LandmarkMap
 
+SIGNATURE = b"comment landmark-map points"  # the header line that says lmap wrote it (files.check_overwritable)
+
 COLOUR_BY = ("rgb", "landmark")
 
 _VERTEX = np.dtype([("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("red", "u1"), ("green", "u1"), ("blue", "u1"),
@@ -36,7 +38,7 @@ def ply_bytes(landmark_map: LandmarkMap, *, colour_by: str = "rgb") -> bytes:
         vertices[i] = (*np.asarray(point.xyz, dtype=np.float64), *rgb, point.landmark_id)
     header = "\n".join([
         "ply", "format binary_little_endian 1.0",
-        f"comment landmark-map points ({landmark_map.units}), colour by {colour_by}",
+        f"comment {SIGNATURE.decode()} ({landmark_map.units}), colour by {colour_by}",
         f"element vertex {len(vertices)}",
         "property double x", "property double y", "property double z",
         "property uchar red", "property uchar green", "property uchar blue",

@@ -362,7 +362,8 @@ ply:  the landmark points (x y z double, red green blue, landmark_id).
 @click.option("--format", "export_format", required=True, type=click.Choice(["json", "glb", "ply"]),
               help="Output format.")
 @click.option("-o", "--out", "out_path", required=True, type=click.Path(dir_okay=False),
-              help="Output file (written to a temporary file, then renamed).")
+              help="Output file (written to a temporary file, then renamed); an existing file is replaced only when it "
+                   "is an lmap export of the same format.")
 @click.option("--with-patches", is_flag=True, help="json: include the patch images as base64 PNG.")
 @click.option("--colour-by", type=click.Choice(["rgb", "landmark"]), default="rgb", show_default=True,
               help="ply: the points' own colours, or one colour per landmark.")
@@ -415,7 +416,8 @@ A query that cannot be localized says why; it never gets a guessed pose.
 @click.argument("map_path", metavar="MAP", type=click.Path(exists=True, dir_okay=False))
 @click.argument("queries", nargs=-1, required=True, type=click.Path(exists=True))
 @click.option("-o", "--out", "results_path", required=True, type=click.Path(dir_okay=False),
-              help="Results file (JSON lines), written when every query is done.")
+              help="Results file (JSON lines), written when every query is done; an existing file is replaced "
+                   "only when it is an lmap results file.")
 @camera_options
 @click.option("--against", type=click.Choice(["landmarks", "full"]), default="landmarks", show_default=True,
               help="landmarks: the map file's landmark points, checked by landmark consistency; full: every "
@@ -445,9 +447,11 @@ def localize(map_path, queries, results_path, calibration, camera, against, guid
     """
     import tempfile
 
-    from export.files import write_text_atomic
-    from mapper.localize import Localizer, LocalizeOptions, format_results_summary, localize_queries, query_images
+    from export.files import check_overwritable, write_text_atomic
+    from mapper.localize import (RESULTS_SIGNATURE, Localizer, LocalizeOptions, format_results_summary,
+                                 localize_queries, query_images)
 
+    check_overwritable(results_path, RESULTS_SIGNATURE, "a results file")  # before the work, not after it
     map_file = Path(map_path)
     if guided is None:
         guided = against == "landmarks"

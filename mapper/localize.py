@@ -49,6 +49,9 @@ from mapper.errors import InputError
 from mapper.inputs import MAX_IMAGE_PIXELS
 
 
+RESULTS_SIGNATURE = b'{"image": '  # how every line of a results file starts (LocalizationResult.to_record)
+
+
 @dataclass(kw_only=True)
 class LocalizeOptions:
     """Localization. Every threshold is in pixels or counts, so it works on metric and unscaled maps."""

@@ -187,3 +187,21 @@ def test_export_end_to_end(map_path, landmark_map, tmp_path, export_format, extr
 def test_export_needs_a_known_format(map_path, tmp_path):
     result = run("export", map_path, "--format", "obj", "-o", tmp_path / "x.obj")
     assert result.exit_code == 2 and not (tmp_path / "x.obj").exists()
+
+
+@pytest.mark.parametrize("export_format", ["json", "glb", "ply"])
+def test_export_overwrites_only_its_own_output(map_path, tmp_path, export_format):
+    out = tmp_path / f"map.{export_format}"
+    assert run("export", map_path, "--format", export_format, "-o", out).exit_code == 0
+    again = run("export", map_path, "--format", export_format, "-o", out)  # an earlier export of lmap's: replaced
+    assert again.exit_code == 0, again.output
+    user_file = tmp_path / f"mine.{export_format}"
+    user_file.write_bytes(b"the user's own file\n" * 10)
+    refused = run("export", map_path, "--format", export_format, "-o", user_file)
+    assert refused.exit_code == 1 and refused.output.count("\n") == 1
+    assert refused.output.startswith(f"error: {user_file} exists and is not") and "written by lmap" in refused.output
+    assert user_file.read_bytes() == b"the user's own file\n" * 10
+    other = "glb" if export_format != "glb" else "json"  # lmap's, but another format: not replaced by this one
+    assert run("export", map_path, "--format", other, "-o", out).exit_code == 1
+    assert run("export", map_path, "--format", export_format, "-o", map_path).exit_code == 1  # never the map itself
+    assert run("validate", map_path).exit_code == 0

@@ -90,6 +90,17 @@ def test_bad_queries_fail_alone_with_their_reason(sample_map, sample_dir, tmp_pa
     assert "cannot read" in records["broken.jpg"]["reason"]
     assert not any(records[n]["localized"] for n in ("small.png", "black.png", "broken.jpg"))
     assert records[good.name]["localized"]  # the other queries are still processed
+    again = run("localize", sample_map / "out" / "map.lmap", good, "-o", results_path, "--quiet")
+    assert again.exit_code == 0, again.output  # lmap's own results file is replaced
+
+
+def test_results_never_overwrite_a_file_lmap_did_not_write(sample_map, sample_dir, tmp_path):
+    notes = tmp_path / "notes.jsonl"
+    notes.write_text('{"mine": 1}\n')
+    result = run("localize", sample_map / "out" / "map.lmap", sample_dir / "images" / HELD_OUT[1], "-o", notes,
+                 "--quiet")
+    assert result.exit_code == 1 and result.output.startswith(f"error: {notes} exists and is not a results file")
+    assert notes.read_text() == '{"mine": 1}\n'
 
 
 def test_missing_or_wrong_version_map(sample_map, sample_dir, tmp_path):
