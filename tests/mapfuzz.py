@@ -612,6 +612,40 @@ def structural_variants(base: BaseMap) -> list[Variant]:
     return out
 
 
+def extreme_variants(base: BaseMap) -> list[Variant]:
+    """Valid maps at the edges of the rules: every reader must cope (GLB's float32, the frusta, the report's
+    figures, localization's geometry)."""
+    out = []
+    camera = base.ids["cameras"][0]
+    keyframe = base.ids["keyframes"][0]
+    planar = base.landmark_of_kind("planar")
+    point = base.ids["landmark_points"][0]
+
+    def add(label, damage):
+        out.append(Variant(name=f"extreme:{label}", category="extreme", target="", damage=damage, expect="accept"))
+
+    add("focal length 1e-300", update("cameras", "params", f64(1e-300, 1e-300, 270.0, 170.0), camera, "camera_id"))
+    add("focal length 1e9", update("cameras", "params", f64(1e9, 1e9, 270.0, 170.0), camera, "camera_id"))
+    add("camera 2^31-1 pixels wide", update("cameras", "width", 2**31 - 1, camera, "camera_id"))
+    add("a keyframe 1e9 away", lambda path: write_blob(path, "keyframes", "world_from_cam", "keyframe_id", keyframe, [
+        *read_blob(path, "keyframes", "world_from_cam", "keyframe_id", keyframe, 16)[:3], 1e9,
+        *read_blob(path, "keyframes", "world_from_cam", "keyframe_id", keyframe, 16)[4:]]))
+    add("a landmark centre at 1e9", update_sql("landmarks", "center_x = 1e9, center_y = -1e9", planar, "landmark_id"))
+    add("a landmark 1e9 big", update_sql("landmarks", "extent_x = 1e9, extent_y = 1e9, extent_z = 1e9, size = 1e9",
+                                         planar, "landmark_id"))
+    add("a zero-size landmark", update_sql("landmarks", "extent_x = 0, extent_y = 0, extent_z = 0, size = 0", planar,
+                                           "landmark_id"))
+    add("a point at 1e9", update_sql("landmark_points", "x = 1e9, y = 1e9, z = -1e9", point, "point_id"))
+    add("all points at one place", lambda path: execute(path, "UPDATE landmark_points SET x = 1, y = 2, z = 3"))
+
+    def renumber(path: Path, new: int = 2**31 - 1) -> None:  # a landmark id at the top of the range, everywhere
+        execute(path, *[(f"UPDATE {r.table} SET {r.column} = ? WHERE {r.column} = ?", (new, planar))
+                        for r in schema.REFERENCES if r.parent == "landmarks"],
+                ("UPDATE landmarks SET landmark_id = ? WHERE landmark_id = ?", (new, planar)))
+    add("a landmark id of 2^31-1", renumber)
+    return out
+
+
 def png_variants(base: BaseMap) -> list[Variant]:
     patch_id = sorted(base.patch_png)[0]
     original = base.patch_png[patch_id]
@@ -709,7 +743,7 @@ def file_variants(base_map: Path, rng: random.Random) -> list[Variant]:
 def make_variants(base_map: Path, seed: int = 0) -> list[Variant]:
     rng = random.Random(seed)
     base = BaseMap.read(base_map)
-    variants = file_variants(base_map, rng) + sql_variants(base, rng) + png_variants(base)
+    variants = file_variants(base_map, rng) + sql_variants(base, rng) + png_variants(base) + extreme_variants(base)
     names = Counter(v.name for v in variants)
     for v in variants:  # unique names (two out-of-range labels may coincide)
         if names[v.name] > 1:
