@@ -1,7 +1,8 @@
 """The map as a 3-D scene (glTF binary), for a look in any viewer (Blender, three.js, gltf.report).
 
 Nodes: ``landmark_<id>`` one oriented box per landmark (``center``, ``axes``, ``extent``) coloured by kind
-(planar orange, compact blue, other grey; flat boxes get a small thickness so they are visible),
+(planar orange, compact blue, other grey; flat boxes get a small thickness so they are visible), its glTF
+``extras`` ``{landmark_id, kind, size, num_views, num_keyframes, colour}``,
 ``camera_path`` the keyframe centres in recording order, ``camera_frusta`` a small wire frustum per
 keyframe (from its camera's intrinsics), and ``points`` the landmark points in their own colours.
 Map frame and units as in the map file; glTF's +Y-up is not imposed (the map has no gravity direction).
@@ -97,7 +98,22 @@ def glb_bytes(landmark_map: LandmarkMap) -> bytes:
     scene = map_scene(landmark_map)
     if scene.is_empty:  # an empty map (valid: docs/map-format.md) is an empty scene, which trimesh cannot export
         return empty_glb()
-    return scene.export(file_type="glb", tree_postprocessor=say_who_wrote_it)
+    extras = {f"landmark_{lm.landmark_id}": landmark_extras(lm) for lm in landmark_map.objects}
+
+    def postprocess(tree: dict) -> None:
+        say_who_wrote_it(tree)
+        for node in tree.get("nodes", []):
+            if node.get("name") in extras:
+                node["extras"] = extras[node["name"]]
+
+    return scene.export(file_type="glb", tree_postprocessor=postprocess)
+
+
+def landmark_extras(landmark) -> dict:
+    """What a viewer or script reads from a landmark's glTF node (``extras``): id, kind, size, views."""
+    return {"landmark_id": int(landmark.landmark_id), "kind": landmark.kind, "size": float(landmark.size),
+            "num_views": int(landmark.num_views), "num_keyframes": len(landmark.keyframe_ids),
+            "colour": landmark.colour_name}
 
 
 def say_who_wrote_it(tree: dict) -> None:

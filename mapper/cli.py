@@ -148,6 +148,17 @@ def traversal_options(command):
     return command
 
 
+def bag_options(command):
+    """--topic / --time: which images of a ROS bag make the walk (build, detect)."""
+    command = click.option("--time", "time_range", default=None, metavar="START:END",
+                           help="A bag's seconds from its first message to keep, END excluded (e.g. 10:70, 5:); "
+                                "applied before --frames and --every.")(command)
+    command = click.option("--topic", default=None, metavar="NAME",
+                           help="A bag's image topic (sensor_msgs/Image or CompressedImage); needed only when the "
+                                "bag holds several.")(command)
+    return command
+
+
 def camera_options(command):
     command = click.option("--camera", default=None, metavar='"MODEL W H p1,p2,..."',
                            help="Camera in COLMAP's model names, parameter order and pixel convention "
@@ -158,11 +169,13 @@ def camera_options(command):
     return command
 
 
-def make_traversal_options(frame_range, every, max_frames, max_pixels=MAX_IMAGE_PIXELS):
+def make_traversal_options(frame_range, every, max_frames, max_pixels=MAX_IMAGE_PIXELS, topic=None, time_range=None):
+    from mapper.bags import TimeRange
     from mapper.traversal import FrameRange, TraversalOptions
 
     frames = FrameRange.parse(frame_range) if frame_range else FrameRange()
-    return TraversalOptions(frames=frames, every=every, max_frames=max_frames, max_pixels=max_pixels)
+    return TraversalOptions(frames=frames, every=every, max_frames=max_frames, max_pixels=max_pixels, topic=topic,
+                            time=TimeRange.parse(time_range) if time_range else None)
 
 
 @click.group(context_settings=CONTEXT, epilog="""\b
@@ -190,6 +203,8 @@ Examples:
   lmap build samples/hololens-000/images --calibration samples/hololens-000/K.txt -o out/demo
   lmap build walk.mp4 --every 3 --camera "PINHOLE 640 480 535.4,539.2,320.6,248.1" -o out/walk
   lmap build frames/ --calibration cam.yaml --align-to odometry.txt --frames 0:500 -o out/site
+  lmap build run.bag --topic /cam/image_raw/compressed --align-to-topic /odom -o out/run
+  lmap build rosbag2_run/ --time 10:70 --every 2 -o out/run2   (a ROS 2 bag folder, or its .db3/.mcap)
 \b
 Writes OUT/map.lmap (the landmark map), OUT/report.html, OUT/map.glb, OUT/sparse/ (COLMAP
 binary model), OUT/keyframes.txt (NAME + 16 numbers, row-major world_from_cam), OUT/points.ply,
@@ -203,9 +218,16 @@ the build has finished. OUT.lock refuses a second build into the same OUT while 
                    "once this build has finished). Anything else is refused, never deleted.")
 @camera_options
 @traversal_options
+@bag_options
 @click.option("--align-to", type=click.Path(dir_okay=False, exists=True), default=None,
               help="Pose priors (NAME + 16 numbers, row-major world_from_cam, metres): Sim3-align the map "
                    "to them so it is metric and in their frame.")
+@click.option("--align-to-topic", default=None, metavar="TOPIC",
+              help="A bag's nav_msgs/Odometry or geometry_msgs/PoseStamped topic, interpolated at each frame's "
+                   "stamp, as --align-to priors (the camera's mounting from /tf_static or --camera-mount; with "
+                   "neither, the topic is taken as the camera's own pose).")
+@click.option("--camera-mount", default=None, metavar="X,Y,Z,QX,QY,QZ,QW",
+              help="The camera's pose in the odometry's child frame (metres, quaternion), instead of /tf_static.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed (same input + seed = same map).")
 @click.option("--init-min-inliers", type=click.IntRange(min=15), default=100, show_default=True,
               help="Verified inlier matches a pair of frames needs to start the map.")
@@ -217,24 +239,32 @@ the build has finished. OUT.lock refuses a second build into the same OUT while 
                    "on weak geometry, with a warning. Off: stop with the figures of the closest pairs.")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @user_errors
-def build(traversal, out_dir, calibration, camera, frame_range, every, max_frames, max_pixels, align_to, seed,
-          init_min_inliers, init_min_angle, init_fallback, quiet):
+def build(traversal, out_dir, calibration, camera, frame_range, every, max_frames, max_pixels, topic, time_range,
+          align_to, align_to_topic, camera_mount, seed, init_min_inliers, init_min_angle, init_fallback, quiet):
     """Reconstruct one recorded walk into one map.
 
-    TRAVERSAL is an image folder (frames in natural name order: 2.png before 10.png), a video file, or a TUM-style list file
-    ("timestamp path" per line).
+    TRAVERSAL is an image folder (frames in natural name order: 2.png before 10.png), a video file, a TUM-style list file
+    ("timestamp path" per line), or a ROS bag (ROS 1 .bag, a ROS 2 bag folder or its .db3/.mcap file; its
+    CameraInfo is the calibration when none is given).
     """
     from mapper import outdir
+
+    if align_to and align_to_topic:
+        raise click.UsageError("give --align-to or --align-to-topic, not both")
+    if camera_mount and not align_to_topic:
+        raise click.UsageError("--camera-mount applies to --align-to-topic")
 
     with outdir.claim(out_dir, outdir.KIND_BUILD) as claim:  # before the slow imports: a busy OUT refuses at once
         from mapper.build import BuildOptions, build as run_build
         from mapper.sfm import SfmOptions
 
-        options = BuildOptions(traversal=make_traversal_options(frame_range, every, max_frames, max_pixels),
+        options = BuildOptions(traversal=make_traversal_options(frame_range, every, max_frames, max_pixels, topic,
+                                                                time_range),
                                sfm=SfmOptions(seed=seed, init_min_inliers=init_min_inliers,
                                               init_min_angle_deg=init_min_angle, init_fallback=init_fallback),
                                calibration=calibration, camera=camera,
-                               align_to=align_to, progress=not quiet)
+                               align_to=align_to, align_to_topic=align_to_topic, camera_mount=camera_mount,
+                               progress=not quiet)
         options.sfm.retrieval.seed = seed
         run_build(traversal, Path(out_dir), options, claimed=claim)
 
@@ -264,6 +294,7 @@ def report(out_dir):
 Examples:
   lmap detect samples/hololens-000/images -o out/detect --overlays
   lmap detect walk.mp4 --every 2 --max-frames 300 -o out/walk-detect
+  lmap detect run.bag --topic /cam/image_raw --time 0:30 -o out/run-detect
 \b
 Writes OUT/detections.jsonl (one line per frame: frame, index, detected, points, boxes in frame
 pixels), OUT/tracks.npz (points with track ids), OUT/detections_contact_sheet.png and, with
@@ -275,10 +306,12 @@ pixels), OUT/tracks.npz (points with track ids), OUT/detections_contact_sheet.pn
                    "(replaced once this run has finished; staged in OUT.partial, locked by OUT.lock).")
 @camera_options
 @traversal_options
+@bag_options
 @click.option("--overlays", is_flag=True, help="Also draw every frame's points and boxes into OUT/overlays/.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @user_errors
-def detect(traversal, out_dir, calibration, camera, frame_range, every, max_frames, max_pixels, overlays, quiet):
+def detect(traversal, out_dir, calibration, camera, frame_range, every, max_frames, max_pixels, topic, time_range,
+           overlays, quiet):
     """Run the paper's live landmark detector on every frame of a traversal.
 
     FAST on an image pyramid on the first and every 5th frame, pyramidal Lucas-Kanade tracking in
@@ -291,10 +324,11 @@ def detect(traversal, out_dir, calibration, camera, frame_range, every, max_fram
     from mapper.traversal import open_traversal
 
     with outdir.claim(out_dir, outdir.KIND_DETECT) as claim:  # staged and published like a build
-        source = open_traversal(traversal, make_traversal_options(frame_range, every, max_frames, max_pixels),
+        source = open_traversal(traversal, make_traversal_options(frame_range, every, max_frames, max_pixels, topic,
+                                                                  time_range),
                                 frames_dir=claim.staging / "frames")
-        if calibration or camera:
-            resolve_camera(calibration, camera, source.width, source.height)
+        if calibration or camera or source.carried_camera:
+            resolve_camera(calibration, camera, source.width, source.height, source.carried_camera)
         summary = run_detection(source, claim.staging, overlays=overlays, progress=not quiet)
         claim.publish()
     click.echo(summary.moved_to(claim.out).format_summary())
@@ -352,29 +386,64 @@ Examples:
   lmap export out/demo/map.lmap --format glb -o demo.glb
   lmap export out/demo/map.lmap --format json -o demo.json --with-patches
   lmap export out/demo/map.lmap --format ply --colour-by landmark -o demo-points.ply
+  lmap export out/demo/map.lmap --format pcd -o demo.pcd
+  lmap export out/demo/map.lmap --format occupancy -o demo-grid.yaml --resolution 0.1 --max-height 0.8
+  lmap export out/demo/map.lmap --format graph -o demo.graphml
 \b
-json: meta, cameras, keyframes, landmarks (with views, points, patches), edges; SIFT descriptors
-      are omitted, patch PNGs too unless --with-patches (base64).
-glb:  landmark boxes coloured by kind, camera path and frusta, points.
-ply:  the landmark points (x y z double, red green blue, landmark_id).
+json:      meta, cameras, keyframes, landmarks (with views, points, patches), edges; SIFT
+           descriptors are omitted, patch PNGs too unless --with-patches (base64).
+glb:       landmark boxes coloured by kind (glTF extras: landmark_id, kind, size, num_views),
+           camera path and frusta, points.
+ply:       the landmark points (x y z double, red green blue, landmark_id).
+pcd:       the landmark points as binary PCD (x y z float, packed rgb), for PCL / ROS tools.
+occupancy: NAME.pgm + NAME.yaml (-o NAME.yaml names both), the grid ROS map_server and Nav2
+           load, on the ground landmark's plane (free 254, occupied 0, unknown 205); the YAML
+           adds map_from_grid (the grid frame in the map frame). Metric defaults: resolution
+           0.05 m, obstacles 0.05..1.5 m above the floor, rays up to 5 m; an unscaled map
+           needs all four options in map units. A map without a ground landmark is refused.
+graph:     landmarks and keyframes as nodes; covisibility, route, observation and walk edges
+           with weights; GraphML (.graphml) or node-link JSON (.json), or --graph-format.
 """)
 @click.argument("map_path", metavar="MAP", type=click.Path(exists=True, dir_okay=False))
-@click.option("--format", "export_format", required=True, type=click.Choice(["json", "glb", "ply"]),
-              help="Output format.")
+@click.option("--format", "export_format", required=True,
+              type=click.Choice(["json", "glb", "ply", "pcd", "occupancy", "graph"]), help="Output format.")
 @click.option("-o", "--out", "out_path", required=True, type=click.Path(dir_okay=False),
               help="Output file (written to a temporary file, then renamed); an existing file is replaced only when it "
-                   "is an lmap export of the same format.")
+                   "is an lmap export of the same format. occupancy: NAME.yaml, with NAME.pgm beside it.")
 @click.option("--with-patches", is_flag=True, help="json: include the patch images as base64 PNG.")
 @click.option("--colour-by", type=click.Choice(["rgb", "landmark"]), default="rgb", show_default=True,
               help="ply: the points' own colours, or one colour per landmark.")
+@click.option("--resolution", type=float, default=None,
+              help="occupancy: cell side in map units [default: 0.05 on a metric map].")
+@click.option("--min-height", type=float, default=None,
+              help="occupancy: lowest obstacle point above the floor, map units [default: 0.05 on a metric map].")
+@click.option("--max-height", type=float, default=None,
+              help="occupancy: the robot's height: highest obstacle point above the floor, map units "
+                   "[default: 1.5 on a metric map].")
+@click.option("--max-range", type=float, default=None,
+              help="occupancy: longest free ray from a keyframe to a floor point, map units [default: 5 on a metric "
+                   "map].")
+@click.option("--graph-format", type=click.Choice(["graphml", "json"]), default=None,
+              help="graph: file format [default: from the suffix of -o, .graphml or .json].")
 @user_errors
-def export_command(map_path, export_format, out_path, with_patches, colour_by):
-    """Export a map file as JSON, GLB (3-D scene) or PLY (points)."""
+def export_command(map_path, export_format, out_path, with_patches, colour_by, resolution, min_height, max_height,
+                   max_range, graph_format):
+    """Export a map file as JSON, GLB (3-D scene), PLY or PCD (points), an occupancy grid or a graph."""
     from export.convert import export_map_file
+    from export.graph import graph_format_of
+    from export.occupancy import OccupancyOptions
 
+    if export_format == "graph":
+        try:
+            graph_format_of(out_path, graph_format)
+        except ValueError as error:
+            raise click.BadParameter(str(error), param_hint="'-o' / '--out'") from None
+    options = OccupancyOptions(resolution=resolution, min_height=min_height, max_height=max_height,
+                               max_range=max_range)
     written = export_map_file(map_path, out_path, export_format, include_patches=with_patches,
-                              colour_by=colour_by)
-    click.echo(f"wrote {written} ({written.stat().st_size} bytes)")
+                              colour_by=colour_by, occupancy_options=options, graph_format=graph_format)
+    for file in written:
+        click.echo(f"wrote {file} ({file.stat().st_size} bytes)")
 
 
 @main.command("evaluate-map", context_settings=CONTEXT, epilog="""\b
@@ -408,6 +477,7 @@ Examples:
   lmap localize out/site/map.lmap walk.mp4 -o results-full.jsonl --against full
   lmap localize out/site/map.lmap queries/ -o results-full-guided.jsonl --against full --guided
   lmap localize out/site/map.lmap robot/ --calibration robot_cam.yaml --height-offset -1.1 -o results.jsonl
+  lmap localize out/site/map.lmap run.bag --topic /cam/image_raw/compressed -o results.jsonl
 \b
 One JSON line per query: image, localized, world_from_cam (16 numbers, row-major, map frame) or
 null, landmarks (ids recognised), nearest_keyframe, inliers, time_ms, reason (when not localized).
@@ -436,13 +506,15 @@ A query that cannot be localized says why; it never gets a guessed pose.
 @click.option("--max-pixels", type=click.IntRange(min=1), default=MAX_IMAGE_PIXELS, show_default=True,
               help="Refuse a query image whose header declares more pixels (width x height) than this, before "
                    "decoding it (a small file can declare a huge image).")
+@click.option("--topic", default=None, metavar="NAME",
+              help="The image topic of the ROS bags among QUERIES; needed only when a bag holds several.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @user_errors
 def localize(map_path, queries, results_path, calibration, camera, against, guided, height_offset, no_height_check,
-             max_pixels, quiet):
+             max_pixels, topic, quiet):
     """Localize query images against a prebuilt map.
 
-    QUERIES are image files, image folders or videos. The camera defaults to the map's; give
+    QUERIES are image files, image folders, videos or ROS bags (frames named SEC.NANOSEC). The camera defaults to the map's; give
     --calibration or --camera when the robot's camera differs.
     """
     import tempfile
@@ -473,7 +545,7 @@ def localize(map_path, queries, results_path, calibration, camera, against, guid
 
         localizer.set_camera(query_camera(calibration, camera, localizer.camera.width, localizer.camera.height))
     with tempfile.TemporaryDirectory(prefix="lmap-queries-") as frames_dir:
-        results = localize_queries(localizer, query_images(list(queries), Path(frames_dir), max_pixels),
+        results = localize_queries(localizer, query_images(list(queries), Path(frames_dir), max_pixels, topic),
                                    progress=not quiet, max_pixels=max_pixels)
     write_text_atomic(Path(results_path), "".join(json.dumps(r.to_record()) + "\n" for r in results))
     click.echo(format_results_summary(results))

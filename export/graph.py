@@ -1,0 +1,107 @@
+"""The map as a graph a planner can load (networkx): GraphML (``.graphml``) or node-link JSON (``.json``).
+
+Nodes (ids are strings; every attribute is a scalar, as GraphML requires):
+
+* ``landmark_<id>``: ``node_type`` "landmark", ``id``, ``kind`` (planar, compact, ground), ``x y z`` (centre),
+  ``size``, ``num_views``, ``num_keyframes``, ``colour``;
+* ``keyframe_<id>``: ``node_type`` "keyframe", ``id``, ``name``, ``index`` (recording order), ``x y z`` (camera
+  centre), ``timestamp`` (only when the recording has one).
+
+Edges (a multigraph: two nodes may share edges of different kinds; ``kind`` is also the edge key):
+
+* ``covisibility`` (landmark-landmark): ``weight`` = keyframes that see both; ``route`` (landmark-landmark):
+  ``weight`` = 1 / frames between them; both with ``distance`` (centre to centre), from the map's edges;
+* ``observation`` (landmark-keyframe): the keyframe's detector boxes of the landmark, ``weight`` = the landmark
+  points inside them, ``distance`` camera centre to landmark centre;
+* ``walk`` (keyframe-keyframe): consecutive keyframes of the recording, ``weight`` 1, ``distance`` between centres.
+
+Graph attributes: ``format`` "landmark-map graph" (the signature), ``units``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import networkx as nx
+import numpy as np
+
+from export.files import write_bytes_atomic, write_text_atomic
+from landmarks.types import LandmarkMap
+
+FORMAT = "landmark-map graph"
+SIGNATURE = FORMAT.encode()  # the graph attribute "format", before the nodes in both files: files.check_overwritable
+GRAPH_FORMATS = ("graphml", "json")
+
+
+def graph_format_of(path: str | os.PathLike, graph_format: str | None = None) -> str:
+    """``graph_format`` when given, else from the suffix (.graphml, .json); ValueError when neither says."""
+    if graph_format is not None:
+        if graph_format not in GRAPH_FORMATS:
+            raise ValueError(f"graph format {graph_format!r}: expected one of {GRAPH_FORMATS}")
+        return graph_format
+    suffix = Path(path).suffix.lower()
+    if suffix in (".graphml", ".xml"):
+        return "graphml"
+    if suffix == ".json":
+        return "json"
+    raise ValueError(f"{path}: cannot tell the graph format from the suffix {suffix or '(none)'!r}; name the file "
+                     ".graphml or .json, or give --graph-format")
+
+
+def map_graph(landmark_map: LandmarkMap) -> nx.MultiGraph:
+    graph = nx.MultiGraph(format=FORMAT, units=landmark_map.units)
+    centre_of = {}
+    for landmark in landmark_map.landmarks:
+        node = f"landmark_{landmark.landmark_id}"
+        centre = np.asarray(landmark.center, dtype=np.float64)
+        centre_of[node] = centre
+        graph.add_node(node, node_type="landmark", id=int(landmark.landmark_id), kind=landmark.kind,
+                       x=float(centre[0]), y=float(centre[1]), z=float(centre[2]), size=float(landmark.size),
+                       num_views=int(landmark.num_views), num_keyframes=len(landmark.keyframe_ids),
+                       colour=landmark.colour_name)
+    keyframes = sorted(landmark_map.keyframes, key=lambda k: k.index)
+    for keyframe in keyframes:
+        node = f"keyframe_{keyframe.keyframe_id}"
+        centre = np.asarray(keyframe.world_from_cam[:3, 3], dtype=np.float64)
+        centre_of[node] = centre
+        attributes = dict(node_type="keyframe", id=int(keyframe.keyframe_id), name=keyframe.name,
+                          index=int(keyframe.index), x=float(centre[0]), y=float(centre[1]), z=float(centre[2]))
+        if keyframe.timestamp is not None:
+            attributes["timestamp"] = float(keyframe.timestamp)
+        graph.add_node(node, **attributes)
+    for edge in landmark_map.edges:
+        graph.add_edge(f"landmark_{edge.landmark_a}", f"landmark_{edge.landmark_b}", key=edge.kind, kind=edge.kind,
+                       weight=float(edge.weight), distance=float(edge.distance))
+    observed: dict[tuple[str, str], list] = {}
+    for view in landmark_map.views:
+        pair = (f"landmark_{view.landmark_id}", f"keyframe_{view.keyframe_id}")
+        entry = observed.setdefault(pair, [0, 0])
+        entry[0] += int(view.num_points)
+        entry[1] += 1
+    for (landmark, keyframe), (points, boxes) in observed.items():
+        graph.add_edge(landmark, keyframe, key="observation", kind="observation", weight=float(points), boxes=boxes,
+                       distance=float(np.linalg.norm(centre_of[landmark] - centre_of[keyframe])))
+    for a, b in zip(keyframes[:-1], keyframes[1:]):
+        na, nb = f"keyframe_{a.keyframe_id}", f"keyframe_{b.keyframe_id}"
+        graph.add_edge(na, nb, key="walk", kind="walk", weight=1.0,
+                       distance=float(np.linalg.norm(centre_of[na] - centre_of[nb])))
+    return graph
+
+
+def graphml_bytes(graph: nx.MultiGraph) -> bytes:
+    return "\n".join(nx.generate_graphml(graph, prettyprint=True)).encode("utf-8") + b"\n"
+
+
+def json_text(graph: nx.MultiGraph) -> str:
+    document = nx.node_link_data(graph, edges="edges")  # networkx >= 3.4 names the list "edges"
+    return json.dumps({"format": FORMAT, **document}, indent=1) + "\n"
+
+
+def export_graph(landmark_map: LandmarkMap, path: str | os.PathLike, graph_format: str | None = None) -> None:
+    graph = map_graph(landmark_map)
+    if graph_format_of(path, graph_format) == "graphml":
+        write_bytes_atomic(path, graphml_bytes(graph))
+    else:
+        write_text_atomic(path, json_text(graph))
