@@ -52,6 +52,8 @@ class BuildOptions:
     detector: DetectorOptions = field(default_factory=DetectorOptions)  # the live detector (paper 3.1)
     landmarks: LandmarkOptions = field(default_factory=LandmarkOptions)  # views -> landmarks (paper 3, 3.2)
     align_to: str | None = None  # pose priors (NAME + 16 numbers, world_from_cam, metres) to Sim3-align to
+    align_to_topic: str | None = None  # a bag's Odometry/PoseStamped topic, interpolated per frame, as the priors
+    camera_mount: str | None = None  # "X,Y,Z,QX,QY,QZ,QW" base_from_camera for align_to_topic (None: /tf_static)
     progress: bool = True  # progress bars on stderr
 
 
@@ -135,10 +137,14 @@ def build_into(staging: Path, build_id: str, traversal_path: str | Path, options
     t0 = time.perf_counter()
     progress.start("read_input")
     traversal = open_traversal(traversal_path, options.traversal, frames_dir=staging / "frames")
-    camera = resolve_camera(options.calibration, options.camera, traversal.width, traversal.height)
+    camera = resolve_camera(options.calibration, options.camera, traversal.width, traversal.height,
+                            traversal.carried_camera)
     priors = read_pose_file(options.align_to) if options.align_to else None
+    priors_source = options.align_to
+    if options.align_to_topic:
+        priors, priors_source = topic_priors(traversal, options)
     if priors is not None:
-        match_priors(priors, traversal.names(), options.align_to)  # a naming mismatch stops here, before any work
+        match_priors(priors, traversal.names(), priors_source)  # a naming mismatch stops here, before any work
     if not camera.calibrated:
         warn("no calibration given: the focal length is guessed from the image size and refined by SfM; "
              "give --calibration or --camera for a reliable map")
@@ -187,7 +193,7 @@ def build_into(staging: Path, build_id: str, traversal_path: str | Path, options
     if priors is not None:
         t0 = time.perf_counter()
         progress.start("alignment")
-        alignment = align_to_priors(reconstruction, priors, options.align_to)
+        alignment = align_to_priors(reconstruction, priors, priors_source)
         seconds["alignment"] = time.perf_counter() - t0
         progress.finish("alignment", seconds["alignment"], frames_used=alignment.frames_used,
                         residual_rmse_m=round(alignment.residual_rmse, 4))
@@ -238,6 +244,24 @@ def build_into(staging: Path, build_id: str, traversal_path: str | Path, options
     manifest["seconds"]["report"] = round(time.perf_counter() - t0, 3)
     write_text_atomic(staging / MANIFEST, json.dumps(manifest, indent=2) + "\n")
     return manifest
+
+
+def topic_priors(traversal: Traversal, options: BuildOptions) -> tuple[dict[str, np.ndarray], str]:
+    """``--align-to-topic``: the bag's pose topic at each frame's stamp, and what to call them."""
+    from mapper.bags import parse_mount, pose_priors
+
+    if traversal.bag is None:
+        raise InputError(f"--align-to-topic reads a pose topic of a ROS bag; {traversal.source} is not a bag "
+                         "(give a pose file with --align-to)")
+    mount = parse_mount(options.camera_mount) if options.camera_mount else None
+    priors = pose_priors(traversal.bag, options.align_to_topic, mount)
+    if priors.mounting == "none":
+        warn(f"--align-to-topic {options.align_to_topic}: no camera mounting (no /tf_static path from the "
+             "odometry's child frame to the images' frame, no --camera-mount): the topic is taken as the camera's "
+             "own pose")
+    else:
+        info(f"priors from {options.align_to_topic}, camera mounting from {priors.mounting}")
+    return priors.poses, priors.source
 
 
 def align_to_priors(reconstruction, priors: dict[str, np.ndarray], source: str) -> Alignment:
@@ -295,7 +319,7 @@ def progress_manifest(staging: Path, build_id: str, traversal_path: str | Path, 
         "versions": progress.context["versions"], "input": progress.context.get("input") or {"source": str(traversal_path)},
         "camera": progress.context.get("camera") or {}, "options": options_dict(options),
         "units": "none (not finished)", "stages": stages,
-        "planned_stages": [s for s in PIPELINE if s != "alignment" or options.align_to],
+        "planned_stages": [s for s in PIPELINE if s != "alignment" or options.align_to or options.align_to_topic],
         "seconds": {s["stage"]: s["seconds"] for s in stages} | {"total": round(sum(s["seconds"] for s in stages), 3)},
         "sfm": {}, "failure": None,
     }
@@ -369,7 +393,7 @@ def print_summary(out_dir: Path, manifest: dict) -> None:
     if manifest["alignment"]:
         a = manifest["alignment"]
         lines.append(f"  alignment residual  {a['residual_rmse']:.3f} m RMSE over {a['frames_used']} frames "
-                     f"(max {a['residual_max']:.3f} m)")
+                     f"(max {a['residual_max']:.3f} m), priors {a['source']}")
     for frame in sfm_report["unregistered"][:10]:
         lines.append(f"  unregistered {frame['name']}: {frame['reason']} (features {frame['features']}, "
                      f"verified pairs {frame['verified_pairs']}, best inliers {frame['best_inliers']})")

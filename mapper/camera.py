@@ -298,9 +298,7 @@ def _parse_ros_yaml(path: Path, text: str) -> tuple[np.ndarray, np.ndarray | Non
         raise InputError(f"calibration {path}: no 3x3 'camera_matrix' (or 'K') with 9 numbers")
     distortion = matrix("distortion_coefficients", "D", "d")
     model = str(data.get("distortion_model", "plumb_bob")).lower()
-    if model not in ("plumb_bob", "rational_polynomial", "equidistant", "fisheye", "none", ""):
-        raise InputError(f"calibration {path}: distortion_model {model!r} is not supported "
-                         "(plumb_bob, rational_polynomial, equidistant)")
+    fisheye = ros_fisheye(model, f"calibration {path}")
     width_key = "image_width" if "image_width" in data else "width"
     height_key = "image_height" if "image_height" in data else "height"
     width, height = data.get(width_key), data.get(height_key)
@@ -308,7 +306,44 @@ def _parse_ros_yaml(path: Path, text: str) -> tuple[np.ndarray, np.ndarray | Non
     if width is not None and height is not None:
         size = (_size_field(path, width_key, width), _size_field(path, height_key, height))
     distortion = None if distortion is None else _finite(path, "distortion_coefficients", distortion)
-    return _finite(path, "camera_matrix", K).reshape(3, 3), distortion, size, model in ("equidistant", "fisheye")
+    return _finite(path, "camera_matrix", K).reshape(3, 3), distortion, size, fisheye
+
+
+def ros_fisheye(model: str, where: str) -> bool:
+    """Whether a ROS ``distortion_model`` is the fisheye one; refuses a model lmap cannot convert."""
+    if model not in ("plumb_bob", "rational_polynomial", "equidistant", "fisheye", "none", ""):
+        raise InputError(f"{where}: distortion_model {model!r} is not supported "
+                         "(plumb_bob, rational_polynomial, equidistant)")
+    return model in ("equidistant", "fisheye")
+
+
+@dataclass(frozen=True)
+class CameraInfo:
+    """A ``sensor_msgs/CameraInfo`` message as a bag carries it (OpenCV/ROS pixel convention)."""
+
+    K: np.ndarray  # 9 numbers, row-major 3x3
+    D: np.ndarray  # distortion coefficients in ROS order
+    distortion_model: str  # plumb_bob | rational_polynomial | equidistant
+    width: int
+    height: int
+    source: str  # "BAG:TOPIC", for messages and the manifest
+
+
+def from_camera_info(info: CameraInfo, width: int, height: int) -> CameraModel:
+    """A bag's CameraInfo for frames of ``width`` x ``height``, converted as a ROS camera_info YAML is."""
+    if (info.width, info.height) != (width, height) and info.width and info.height:
+        raise InputError(f"camera_info {info.source} is for {info.width}x{info.height} images but the frames are "
+                         f"{width}x{height}: give --calibration or --camera for these frames")
+    fisheye = ros_fisheye(info.distortion_model.lower(), f"camera_info {info.source}")
+    K = np.asarray(info.K, dtype=float)
+    if K.size != 9 or not np.all(np.isfinite(K)) or not np.all(np.isfinite(info.D)):
+        raise InputError(f"camera_info {info.source}: K must be 9 finite numbers and D finite, got K={K.tolist()}")
+    if not np.any(K):
+        raise InputError(f"camera_info {info.source}: K is all zeros (an uncalibrated camera); give --calibration")
+    distortion = np.asarray(info.D, dtype=float)
+    if distortion.size > 8 and not np.any(distortion[8:]):
+        distortion = distortion[:8]  # some drivers pad rational_polynomial to 14 zeros
+    return from_opencv(K.reshape(3, 3), distortion, width, height, source=info.source, fisheye=fisheye)
 
 
 def _opencv_detail(error: Exception) -> str:
@@ -346,8 +381,10 @@ def estimated_camera(width: int, height: int) -> CameraModel:
                        params=(focal, width / 2.0, height / 2.0, 0.0), calibrated=False, source="estimated")
 
 
-def resolve_camera(calibration: str | Path | None, camera: str | None, width: int, height: int) -> CameraModel:
-    """The camera for a traversal of ``width`` x ``height`` frames from the CLI's two options."""
+def resolve_camera(calibration: str | Path | None, camera: str | None, width: int, height: int,
+                   carried: CameraInfo | None = None) -> CameraModel:
+    """The camera for a traversal of ``width`` x ``height`` frames from the CLI's two options; else the
+    calibration the traversal carries (a bag's CameraInfo); else a guess."""
     if calibration and camera:
         raise InputError("give --calibration or --camera, not both")
     if camera:
@@ -358,6 +395,8 @@ def resolve_camera(calibration: str | Path | None, camera: str | None, width: in
         return model
     if calibration:
         return load_calibration(calibration, width, height)
+    if carried is not None:
+        return from_camera_info(carried, width, height)
     return estimated_camera(width, height)
 
 

@@ -504,19 +504,25 @@ def landmark_ranges(landmark_map: LandmarkMap) -> dict[int, tuple[np.ndarray, fl
 
 # -------------------------------------------------------------------------------------------- many queries
 
-def query_images(sources: list[str], frames_dir: Path, max_pixels: int | None = MAX_IMAGE_PIXELS
-                 ) -> list[tuple[str, Path]]:
-    """(name, path) of every query: image files, image folders (natural name order, as ``build``) or videos
-    (decoded). A FIFO or other non-regular file named directly is refused without being opened; one in a
+def query_images(sources: list[str], frames_dir: Path, max_pixels: int | None = MAX_IMAGE_PIXELS,
+                 topic: str | None = None) -> list[tuple[str, Path]]:
+    """(name, path) of every query: image files, image folders (natural name order, as ``build``), videos
+    (decoded) or ROS bags (``topic``, or the bag's only image topic; written one message at a time). A FIFO or other non-regular file named directly is refused without being opened; one in a
     folder is skipped with a warning, as is a folder's image that is cut short or above ``max_pixels``."""
+    from mapper.bags import is_bag
     from mapper.inputs import require_regular_file
     from mapper.traversal import IMAGE_EXTENSIONS, TraversalOptions, list_image_folder, open_traversal
 
     queries: list[tuple[str, Path]] = []
-    for source in sources:
+    for number, source in enumerate(sources):
         path = Path(source)
         if not path.exists():
             raise InputError(f"query {path} does not exist")
+        if is_bag(path):  # a ROS 2 bag is a folder: before the image-folder case
+            traversal = open_traversal(path, TraversalOptions(max_pixels=max_pixels, topic=topic),
+                                       frames_dir=frames_dir / f"{number}-{path.name}")
+            queries.extend((frame.name, traversal.path(frame)) for frame in traversal.frames)
+            continue
         if path.is_dir():
             names, skipped = list_image_folder(path, max_pixels)
             if not names:

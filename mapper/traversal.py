@@ -1,16 +1,17 @@
 """Traversal input: the frames of one recorded walk, in recording order.
 
 A traversal is an image folder (frames in natural name order: ``2.png`` before ``10.png``), a video file
-(decoded with OpenCV), or a TUM-style list file (``timestamp path`` per line, ``#`` comments). Selection
-options are applied in this order: ``frames`` (a range of recording positions), then ``every``, then
+(decoded with OpenCV), a TUM-style list file (``timestamp path`` per line, ``#`` comments), or a ROS bag
+(:mod:`mapper.bags`: ROS 1 ``.bag``, a ROS 2 bag folder or its ``.db3``/``.mcap`` file). Selection options are
+applied in this order: ``time`` (bags only), ``frames`` (a range of recording positions), then ``every``, then
 ``max_frames``.
 
 Every frame's header is read before any frame is decoded (:func:`mapper.inputs.read_image_header`): in a
 folder, a file that is not a regular file (a FIFO, a folder named like an image), not an image, cut short or
 above the pixel limit is skipped with a warning; a frame a list file names is refused with its line.
 
-pycolmap reads frames from files, so a video is decoded once into ``frames_dir`` (PNG, lossless);
-image folders and lists are used in place.
+pycolmap reads frames from files, so a video is decoded once into ``frames_dir`` (PNG, lossless), and a
+bag's selected images are written there one message at a time; image folders and lists are used in place.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -29,6 +31,10 @@ from mapper.errors import InputError
 from export.posefile import pose_name_ok
 from mapper.inputs import (MAX_IMAGE_PIXELS, ImageFileError, natural_key, read_image_header,
                            read_text_input, require_regular_file)
+
+if TYPE_CHECKING:
+    from mapper.bags import BagSource, TimeRange
+    from mapper.camera import CameraInfo
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg")
@@ -71,6 +77,8 @@ class TraversalOptions:
     every: int = 1  # keep every N-th frame of the selected range (1 = all)
     max_frames: int | None = None  # stop after this many frames (None = no limit)
     max_pixels: int | None = MAX_IMAGE_PIXELS  # frames above width x height (read from the header) are refused; None = no limit
+    topic: str | None = None  # a bag's image topic (None: the bag's only one)
+    time: "TimeRange | None" = None  # a bag's seconds from its start to keep (None: all)
 
 
 @dataclass(frozen=True)
@@ -88,11 +96,17 @@ class Traversal:
     """The selected frames of one recording, all of one size, readable by name."""
 
     source: Path
-    kind: str  # "images" | "video" | "list"
+    kind: str  # "images" | "video" | "list" | "bag"
     image_dir: Path  # folder that holds every frame's file under ``Frame.name``
     frames: list[Frame]
     width: int
     height: int
+    bag: "BagSource | None" = None  # a bag's topic, stamps and CameraInfo (None: not a bag)
+
+    @property
+    def carried_camera(self) -> "CameraInfo | None":
+        """The calibration the recording itself carries (a bag's CameraInfo), if any."""
+        return self.bag.camera_info if self.bag else None
 
     def path(self, frame: Frame) -> Path:
         return self.image_dir / frame.name
@@ -130,8 +144,10 @@ def open_traversal(source: str | os.PathLike, options: TraversalOptions | None =
                    frames_dir: str | os.PathLike | None = None) -> Traversal:
     """Open an image folder, a video or a TUM-style list, apply the selection, check every frame.
 
-    ``frames_dir`` is where a video's frames are decoded; it is required for videos.
+    ``frames_dir`` is where a video's or a bag's frames are written; it is required for those.
     """
+    from mapper.bags import is_bag, open_bag
+
     options = options or TraversalOptions()
     if options.every < 1:
         raise InputError(f"--every {options.every}: must be 1 or more")
@@ -139,7 +155,16 @@ def open_traversal(source: str | os.PathLike, options: TraversalOptions | None =
         raise InputError(f"--max-frames {options.max_frames}: must be 1 or more")
     source = Path(source)
     if not source.exists():
-        raise InputError(f"traversal {source} does not exist: give an image folder, a video file or a list file")
+        raise InputError(f"traversal {source} does not exist: give an image folder, a video file, a list file or "
+                         "a ROS bag")
+    if is_bag(source):  # before the folder test: a ROS 2 bag is a folder, never an image folder
+        if source.is_file():
+            require_regular_file(source, "bag")
+        return _checked(open_bag(source, options, None if frames_dir is None else Path(frames_dir)),
+                        options.max_pixels)
+    if options.topic is not None or (options.time is not None and not options.time.everything):
+        raise InputError(f"--topic and --time select from a ROS bag; {source} is not one (.bag, .db3, .mcap or a "
+                         "folder with metadata.yaml)")
     if source.is_dir():
         return _open_image_folder(source, options)
     try:
