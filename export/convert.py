@@ -16,8 +16,8 @@ from export.topomap import read_map
 
 EXPORT_FORMATS = ("json", "glb", "ply", "pcd", "occupancy", "graph")
 SIGNATURES = {"json": json_export.SIGNATURE, "glb": glb.SIGNATURE, "ply": ply.SIGNATURE, "pcd": pcd.SIGNATURE,
-              "occupancy": occupancy.SIGNATURE, "graph": graph.SIGNATURE}
-WHAT = {"occupancy": "an occupancy grid export", "graph": "a graph export"}
+              "occupancy": occupancy.SIGNATURE}  # graph: graph.SIGNATURES, by file format
+WHAT = {"occupancy": "an occupancy grid export"}
 
 
 def output_files(out_path: Path, export_format: str) -> list[Path]:
@@ -42,9 +42,12 @@ def export_map_file(map_path: str | os.PathLike, out_path: str | os.PathLike, ex
     out_path = Path(out_path)
     if export_format == "graph":
         graph_format = graph.graph_format_of(out_path, graph_format)
+        signature, what = graph.SIGNATURES[graph_format], f"a {graph_format} graph export"
+    else:
+        signature, what = SIGNATURES[export_format], WHAT.get(export_format, f"a {export_format.upper()} export")
     files = output_files(out_path, export_format)
     for file in files:
-        check_overwritable(file, SIGNATURES[export_format], WHAT.get(export_format, f"a {export_format.upper()} export"))
+        check_overwritable(file, signature, what)
     landmark_map = read_map(map_path)
     if export_format == "json":
         export_json(landmark_map, out_path, include_patches=include_patches)

@@ -1,10 +1,11 @@
 """The map as a graph a planner can load (networkx): GraphML (``.graphml``) or node-link JSON (``.json``).
 
-Nodes (ids are strings; every attribute is a scalar, as GraphML requires):
+Nodes (ids are strings; every attribute is a scalar, as GraphML requires; no attribute is called ``id``, which
+node-link JSON uses for the node itself):
 
-* ``landmark_<id>``: ``node_type`` "landmark", ``id``, ``kind`` (planar, compact, ground), ``x y z`` (centre),
+* ``landmark_<id>``: ``node_type`` "landmark", ``landmark_id``, ``kind`` (planar, compact, ground), ``x y z`` (centre),
   ``size``, ``num_views``, ``num_keyframes``, ``colour``;
-* ``keyframe_<id>``: ``node_type`` "keyframe", ``id``, ``name``, ``index`` (recording order), ``x y z`` (camera
+* ``keyframe_<id>``: ``node_type`` "keyframe", ``keyframe_id``, ``name``, ``index`` (recording order), ``x y z`` (camera
   centre), ``timestamp`` (only when the recording has one).
 
 Edges (a multigraph: two nodes may share edges of different kinds; ``kind`` is also the edge key):
@@ -31,7 +32,9 @@ from export.files import write_bytes_atomic, write_text_atomic
 from landmarks.types import LandmarkMap
 
 FORMAT = "landmark-map graph"
-SIGNATURE = FORMAT.encode()  # the graph attribute "format", before the nodes in both files: files.check_overwritable
+# The graph attribute "format", before the nodes, as each file format spells it (files.check_overwritable): a GraphML
+# export replaces only a GraphML export, a JSON one only a JSON one.
+SIGNATURES = {"graphml": f">{FORMAT}</data>".encode(), "json": f'"format": "{FORMAT}"'.encode()}
 GRAPH_FORMATS = ("graphml", "json")
 
 
@@ -57,7 +60,7 @@ def map_graph(landmark_map: LandmarkMap) -> nx.MultiGraph:
         node = f"landmark_{landmark.landmark_id}"
         centre = np.asarray(landmark.center, dtype=np.float64)
         centre_of[node] = centre
-        graph.add_node(node, node_type="landmark", id=int(landmark.landmark_id), kind=landmark.kind,
+        graph.add_node(node, node_type="landmark", landmark_id=int(landmark.landmark_id), kind=landmark.kind,
                        x=float(centre[0]), y=float(centre[1]), z=float(centre[2]), size=float(landmark.size),
                        num_views=int(landmark.num_views), num_keyframes=len(landmark.keyframe_ids),
                        colour=landmark.colour_name)
@@ -66,7 +69,7 @@ def map_graph(landmark_map: LandmarkMap) -> nx.MultiGraph:
         node = f"keyframe_{keyframe.keyframe_id}"
         centre = np.asarray(keyframe.world_from_cam[:3, 3], dtype=np.float64)
         centre_of[node] = centre
-        attributes = dict(node_type="keyframe", id=int(keyframe.keyframe_id), name=keyframe.name,
+        attributes = dict(node_type="keyframe", keyframe_id=int(keyframe.keyframe_id), name=keyframe.name,
                           index=int(keyframe.index), x=float(centre[0]), y=float(centre[1]), z=float(centre[2]))
         if keyframe.timestamp is not None:
             attributes["timestamp"] = float(keyframe.timestamp)

@@ -138,7 +138,8 @@ def occupancy_grid(landmark_map: LandmarkMap, options: OccupancyOptions | None =
 
     def cells(grid_xy: np.ndarray) -> np.ndarray:
         """(n, 2) int32 (column, image row) of grid-frame points."""
-        column_row = np.floor(np.asarray(grid_xy)[:, :2] / resolution) - low
+        column_row = np.floor((np.asarray(grid_xy)[:, :2] - origin) / resolution)  # as map_server reads origin
+        column_row = np.clip(column_row, 0, [cols - 1, rows - 1])  # rounding at the last cell's far edge
         return np.column_stack([column_row[:, 0], rows - 1 - column_row[:, 1]]).astype(np.int32)
 
     free = np.zeros((rows, cols), dtype=np.uint8)
@@ -236,3 +237,41 @@ def preview_png(image: np.ndarray, scale: int = 1) -> bytes:
     if not ok:
         raise MapFileError("could not encode the occupancy grid as PNG")
     return png.tobytes()
+
+
+def read_pgm(path: str | os.PathLike) -> np.ndarray:
+    """An 8-bit binary PGM (P5) as a (rows, cols) uint8 array; MapFileError when it is not one."""
+    path = Path(path)
+    data = path.read_bytes()
+    fields: list[bytes] = []
+    position = 0
+    while len(fields) < 4:  # magic, width, height, maxval; '#' starts a comment up to the end of its line
+        while position < len(data) and data[position:position + 1].isspace():
+            position += 1
+        if data[position:position + 1] == b"#":
+            end = data.find(b"\n", position)
+            position = len(data) if end < 0 else end + 1
+            continue
+        start = position
+        while position < len(data) and not data[position:position + 1].isspace():
+            position += 1
+        if start == position:
+            raise MapFileError(f"{path}: the PGM header ends early; the file is truncated or not a PGM")
+        fields.append(data[start:position])
+    position += 1  # the single whitespace byte before the pixels
+    if fields[0] != b"P5" or not all(f.isdigit() for f in fields[1:]) or int(fields[3]) != 255:
+        raise MapFileError(f"{path}: not an 8-bit binary PGM (expected P5 and maxval 255)")
+    cols, rows = int(fields[1]), int(fields[2])
+    if len(data) - position != cols * rows:
+        raise MapFileError(f"{path}: {len(data) - position} pixel bytes, expected {cols} x {rows}; the file is "
+                           "truncated or damaged")
+    return np.frombuffer(data, dtype=np.uint8, offset=position).reshape(rows, cols)
+
+
+def free_components(image: np.ndarray) -> tuple[int, float]:
+    """(number of 8-connected free regions, share of the free cells in the largest one)."""
+    count, labels = cv2.connectedComponents((image == FREE).astype(np.uint8), connectivity=8)
+    if count <= 1:
+        return 0, 0.0
+    sizes = np.bincount(labels.ravel())[1:]
+    return int(count - 1), float(sizes.max() / sizes.sum())

@@ -676,6 +676,37 @@ def mapfile_section(build: BuildFolder) -> str:
     return section_html("mapfile", title, body)
 
 
+def occupancy_section(build: BuildFolder) -> str:
+    """The build's occupancy grid (occupancy.pgm, the Nav2 / map_server grid on the floor) and its shares."""
+    from export.errors import MapFileError
+    from export.occupancy import FREE, OCCUPIED, free_components, preview_png, read_pgm
+
+    title = "Occupancy grid"
+    path = build.folder / "occupancy.pgm"
+    if not path.is_file():
+        why = ("the map has no ground landmark" if build.landmark_map is not None and build.landmark_map.ground is None
+               else "the map is unscaled or the build predates it" if build.landmark_map is not None
+               else "no map file")
+        return section_html("occupancy", title, note_html(f"No occupancy.pgm in this build ({why}); "
+                                                          "`lmap export MAP --format occupancy` writes one."))
+    try:
+        image = read_pgm(path)
+    except (MapFileError, OSError) as error:
+        return section_html("occupancy", title, note_html(f"occupancy.pgm cannot be read: {error}"))
+    total = image.size or 1
+    free, occupied = np.count_nonzero(image == FREE) / total, np.count_nonzero(image == OCCUPIED) / total
+    regions, largest = free_components(image)
+    rows = [["cells", f"{image.shape[1]} x {image.shape[0]}"], ["free", f"{100 * free:.1f} %"],
+            ["occupied", f"{100 * occupied:.1f} %"], ["unknown", f"{100 * (1 - free - occupied):.1f} %"],
+            ["free regions (8-connected)", f"{regions}, the largest holds {100 * largest:.1f} % of the free cells"]]
+    scale = max(1, min(4, 600 // max(image.shape)))
+    body = table_html(["figure", "value"], rows) + figure_html(
+        preview_png(image, scale), "occupancy grid",
+        "occupancy.pgm + occupancy.yaml (ROS map_server / Nav2): free white, occupied black, unknown grey; on the "
+        "ground landmark's plane, obstacles are map points in the robot's height band (see occupancy.yaml).")
+    return section_html("occupancy", title, body)
+
+
 # ----------------------------------------------------------------------------------------- a failed build
 
 def figures_text(figures: object) -> str:
@@ -776,7 +807,7 @@ def render_report(build: BuildFolder) -> str:
     else:
         sections = [header_html(build), glance_html(build), topdown_section(build), gallery_section(build),
                     timing_section(build), detector_section(build), sfm_section(build), mapfile_section(build),
-                    footer_html(build)]
+                    occupancy_section(build), footer_html(build)]
     title = f"lmap build report: {short_source((build.manifest.get('input') or {}).get('source', ''))}"
     return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
             "<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">"

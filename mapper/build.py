@@ -21,6 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from export.glb import export_glb
+from export.occupancy import occupancy_grid, write_occupancy
+from export.pcd import write_pcd
 from export.report import write_report
 from export.topomap import write_map
 from landmarks.landmark_options import LandmarkOptions
@@ -225,6 +227,11 @@ def build_into(staging: Path, build_id: str, traversal_path: str | Path, options
                       f" ({'metres' if alignment else 'SfM units, unscaled'})\n"
                       + format_pose_lines(world_from_cam, registered_names))
     sfm.export_ply(reconstruction, staging / "points.ply")
+    write_pcd(staging / "points.pcd", point_map.xyz, point_map.rgb, units)  # the model's points, as points.ply
+    navigation_outputs = {"points_pcd": "points.pcd"}
+    if landmark_map.ground is not None and units == "metres":  # an unscaled map has no default resolution
+        write_occupancy(occupancy_grid(landmark_map), staging / "occupancy.yaml")
+        navigation_outputs.update(occupancy="occupancy.yaml", occupancy_image="occupancy.pgm")
     shutil.rmtree(staging / "work", ignore_errors=True)
     seconds["write_outputs"] = time.perf_counter() - t0
     progress.finish("write_outputs", seconds["write_outputs"], registered_frames=len(registered_names))
@@ -238,6 +245,7 @@ def build_into(staging: Path, build_id: str, traversal_path: str | Path, options
     manifest["detection"] = {k: v for k, v in detection.to_dict().items() if k != "options"}
     manifest["detection"].update({k: Path(v).name for k, v in manifest["detection"].items()
                                   if k in ("detections", "tracks", "contact_sheet") and v})
+    manifest["outputs"].update(navigation_outputs)
     manifest["outputs"]["report"] = "report.html"
     t0 = time.perf_counter()
     write_report(staging, manifest)
