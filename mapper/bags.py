@@ -326,6 +326,8 @@ def _static_transforms(reader) -> dict[tuple[str, str], np.ndarray]:
     """``(parent, child) -> parent_from_child`` of every ``/tf_static`` transform."""
     edges = {}
     connections = [c for c in reader.connections if c.topic == "/tf_static" and c.msgtype == TF]
+    if not connections:  # (rosbags reads every message when given no connection)
+        return edges
     for connection, _, raw in reader.messages(connections=connections):
         for t in reader.deserialize(raw, connection.msgtype).transforms:
             tr, q = t.transform.translation, t.transform.rotation

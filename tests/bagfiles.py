@@ -60,6 +60,10 @@ def write_bag(path: Path, spec: BagSpec) -> Path:
 
     ros1 = spec.storage == "ros1"
     store = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
+    if "tf2_msgs/msg/TFMessage" not in store.types:  # rosbags' Noetic store lacks tf2_msgs
+        from rosbags.typesys import get_types_from_msg
+
+        store.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage"))
     T = store.types
     Time, Header = T["builtin_interfaces/msg/Time"], T["std_msgs/msg/Header"]
     serialize = store.serialize_ros1 if ros1 else store.serialize_cdr
