@@ -35,6 +35,7 @@ bench: setup
 	$(BIN)/python benchmarks/bench_detect.py
 	$(BIN)/python benchmarks/bench_mapper.py --data $(DATA)
 	$(BIN)/python benchmarks/bench_localize.py --data $(DATA)
+	$(BIN)/python benchmarks/bench_bags.py
 
 clean:
 	rm -rf out .pytest_cache
