@@ -363,72 +363,131 @@ class PosePriors:
     mounting: str  # where base_from_camera came from ("/tf_static base_link -> cam", "--camera-mount", "none")
 
 
-def pose_priors(bag: BagSource, topic: str, mount: np.ndarray | None = None) -> PosePriors:
-    """``--align-to-topic``: the pose topic (``nav_msgs/Odometry`` or ``geometry_msgs/PoseStamped``)
-    interpolated at each frame's stamp (linear position, slerp rotation; frames outside the topic's time span get
-    none), times the camera's mounting: ``mount`` when given, else ``/tf_static`` from the odometry's child frame
-    to the images' frame, else none (the pose topic is taken as the camera's own pose)."""
-    from scipy.spatial.transform import Rotation, Slerp
+class _Track:
+    """Timed poses of one frame in another (a pose topic, or one dynamic /tf edge), interpolated on demand."""
 
+    def __init__(self, what: str) -> None:
+        self.what = what
+        self.stamps: list[int] = []
+        self.values: list[list[float]] = []  # x y z qx qy qz qw
+
+    def add(self, ns: int, position, orientation) -> None:
+        self.stamps.append(ns)
+        self.values.append([position.x, position.y, position.z, orientation.x, orientation.y, orientation.z,
+                            orientation.w])
+
+    def at(self, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """4x4 poses at the ``query`` stamps (ns) and which stamps lie within the track (no extrapolation):
+        linear in position, slerp in rotation."""
+        from scipy.spatial.transform import Rotation, Slerp
+
+        if len(self.stamps) < 2:
+            raise InputError(f"{self.what}: only {len(self.stamps)} pose(s) to interpolate between; 2 or more "
+                             "are needed")
+        order = np.argsort(self.stamps, kind="stable")
+        times = np.array(self.stamps, dtype=np.int64)[order]
+        values = np.array(self.values, dtype=float)[order]
+        keep = np.concatenate([[True], np.diff(times) > 0])  # one pose per stamp
+        times, values = times[keep], values[keep]
+        norms = np.linalg.norm(values[:, 3:], axis=1)
+        if not np.all(np.isfinite(values)) or np.any(norms < 1e-6):
+            raise InputError(f"{self.what}: a pose holds a non-finite number or a zero quaternion")
+        valid = (query >= times[0]) & (query <= times[-1])
+        t0 = times[0]  # relative seconds: float64 keeps nanoseconds over days from here
+        seconds = (np.clip(query, times[0], times[-1]) - t0) / 1e9
+        poses = np.tile(np.eye(4), (len(query), 1, 1))
+        poses[:, :3, :3] = Slerp((times - t0) / 1e9, Rotation.from_quat(values[:, 3:] / norms[:, None]))(
+            seconds).as_matrix()
+        for axis in range(3):
+            poses[:, axis, 3] = np.interp(seconds, (times - t0) / 1e9, values[:, axis])
+        return poses, valid
+
+
+def _tf_chain(reader, target: str, window: tuple[int, int], static: dict) -> tuple[list, str]:
+    """The edges from the root of ``target``'s tf tree down to ``target`` (each a _Track or a static matrix),
+    read from ``/tf`` within ``window`` (ns, by log time), and the root's name."""
+    tracks: dict[tuple[str, str], _Track] = {}
+    connections = [c for c in reader.connections if c.topic == "/tf" and c.msgtype == TF]
+    if connections:
+        for connection, _, raw in reader.messages(connections=connections, start=window[0], stop=window[1]):
+            for t in reader.deserialize(raw, connection.msgtype).transforms:
+                key = (t.header.frame_id.lstrip("/"), t.child_frame_id.lstrip("/"))
+                ns = int(t.header.stamp.sec) * 1_000_000_000 + int(t.header.stamp.nanosec)
+                tracks.setdefault(key, _Track(f"/tf {key[0]} -> {key[1]}")).add(
+                    ns, t.transform.translation, t.transform.rotation)
+    parent_of = {child: (parent, matrix) for (parent, child), matrix in static.items()}
+    parent_of.update({child: (parent, track) for (parent, child), track in tracks.items()})
+    if target not in parent_of:
+        frames = sorted({f for edge in list(tracks) + list(static) for f in edge})
+        raise InputError(f"--align-to-topic /tf:{target}: no /tf or /tf_static transform has child frame {target} "
+                         f"within the walk's time span; frames there: {', '.join(frames[:12]) or 'none'}")
+    edges, frame = [], target
+    while frame in parent_of and len(edges) < 64:
+        parent, edge = parent_of[frame]
+        edges.insert(0, edge)
+        frame = parent
+    return edges, frame
+
+
+def pose_priors(bag: BagSource, topic: str, mount: np.ndarray | None = None) -> PosePriors:
+    """``--align-to-topic``: the pose topic (``nav_msgs/Odometry`` or ``geometry_msgs/PoseStamped``), or
+    ``/tf:FRAME`` (FRAME's pose in the root of its tf tree, through /tf and /tf_static), interpolated at each
+    frame's stamp (linear position, slerp rotation; frames outside the poses' time span get none), times the
+    camera's mounting: ``mount`` when given, else ``/tf_static`` from the odometry's child frame (or FRAME) to the
+    images' frame, else none (the poses are taken as the camera's own)."""
+    names = list(bag.stamps_ns)
+    query = np.array([bag.stamps_ns[n] for n in names], dtype=np.int64)
     reader = _open_reader(bag.path)
     try:
         topics = reader.topics
-        if topic not in topics:
-            poses_like = {n: i for n, i in topics.items() if i.msgtype in (ODOMETRY, POSE_STAMPED)}
-            raise InputError(f"--align-to-topic {topic}: bag {bag.path} has no such topic; its pose topics: "
-                             f"{_topics_line(poses_like) or 'none'}")
-        msgtype = topics[topic].msgtype
-        if msgtype not in (ODOMETRY, POSE_STAMPED):
-            raise InputError(f"--align-to-topic {topic} is {msgtype}; lmap reads nav_msgs/Odometry and "
-                             "geometry_msgs/PoseStamped (a /tf chain is not read yet)")
-        stamps, positions, quaternions, child = [], [], [], ""
-        connections = [c for c in reader.connections if c.topic == topic]
-        for connection, log_time, raw in reader.messages(connections=connections):
-            message = reader.deserialize(raw, connection.msgtype)
-            pose = message.pose.pose if msgtype == ODOMETRY else message.pose
-            child = child or (str(message.child_frame_id).lstrip("/") if msgtype == ODOMETRY else "")
-            stamps.append(_stamp_ns(message, log_time))
-            positions.append([pose.position.x, pose.position.y, pose.position.z])
-            quaternions.append([pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w])
-        edges = _static_transforms(reader) if mount is None else {}
+        static = _static_transforms(reader)
+        if topic.startswith("/tf:"):
+            child = topic.split(":", 1)[1].lstrip("/")
+            margin = 2_000_000_000  # poses this far around the walk bracket its first and last frames
+            edges, root = _tf_chain(reader, child, (int(query.min()) - margin, int(query.max()) + margin), static)
+            world_from_base, valid = np.tile(np.eye(4), (len(query), 1, 1)), np.ones(len(query), bool)
+            for edge in edges:
+                if isinstance(edge, _Track):
+                    poses, inside = edge.at(query)
+                    world_from_base, valid = world_from_base @ poses, valid & inside
+                else:
+                    world_from_base = world_from_base @ edge
+            described = f"/tf {root} -> {child}"
+        else:
+            if topic not in topics:
+                poses_like = {n: i for n, i in topics.items() if i.msgtype in (ODOMETRY, POSE_STAMPED)}
+                raise InputError(f"--align-to-topic {topic}: bag {bag.path} has no such topic; its pose topics: "
+                                 f"{_topics_line(poses_like) or 'none'} (or /tf:FRAME for a frame in /tf)")
+            msgtype = topics[topic].msgtype
+            if msgtype not in (ODOMETRY, POSE_STAMPED):
+                raise InputError(f"--align-to-topic {topic} is {msgtype}; lmap reads nav_msgs/Odometry, "
+                                 "geometry_msgs/PoseStamped or /tf:FRAME (a frame's pose through /tf)")
+            track, child = _Track(f"--align-to-topic {topic}"), ""
+            connections = [c for c in reader.connections if c.topic == topic]
+            for connection, log_time, raw in reader.messages(connections=connections):
+                message = reader.deserialize(raw, connection.msgtype)
+                pose = message.pose.pose if msgtype == ODOMETRY else message.pose
+                child = child or (str(message.child_frame_id).lstrip("/") if msgtype == ODOMETRY else "")
+                track.add(_stamp_ns(message, log_time), pose.position, pose.orientation)
+            world_from_base, valid = track.at(query)
+            described = f"{topic} in {bag.path.name}"
     except InputError:
         raise
     except Exception as error:
         raise InputError(f"bag {bag.path}: reading {topic} failed ({_detail(error)}); the bag is damaged") from None
     finally:
         reader.close()
-    if len(stamps) < 2:
-        raise InputError(f"--align-to-topic {topic}: {len(stamps)} pose message(s); interpolation needs 2 or more")
-    order = np.argsort(stamps, kind="stable")
-    times = np.array(stamps, dtype=np.int64)[order]
-    keep = np.concatenate([[True], np.diff(times) > 0])  # one pose per stamp
-    times, positions = times[keep], np.array(positions, dtype=float)[order][keep]
-    quats = np.array(quaternions, dtype=float)[order][keep]
-    norms = np.linalg.norm(quats, axis=1)
-    if not np.all(np.isfinite(positions)) or not np.all(np.isfinite(quats)) or np.any(norms < 1e-6):
-        raise InputError(f"--align-to-topic {topic}: a pose holds a non-finite number or a zero quaternion")
-    rotations = Rotation.from_quat(quats / norms[:, None])
 
+    camera_frame = bag.frame_id.lstrip("/")
     if mount is not None:
         base_from_cam, mounting = mount, "--camera-mount"
     else:
-        found = chain(edges, child, bag.frame_id.lstrip("/")) if child and bag.frame_id else None
+        found = chain(static, child, camera_frame) if child and camera_frame else None
         base_from_cam = found if found is not None else np.eye(4)
-        mounting = f"/tf_static {child} -> {bag.frame_id.lstrip('/')}" if found is not None else "none"
-
-    names = [n for n, t in bag.stamps_ns.items() if times[0] <= t <= times[-1]]
-    poses: dict[str, np.ndarray] = {}
-    if names:
-        query = np.array([bag.stamps_ns[n] for n in names], dtype=np.int64)
-        t0 = times[0]  # relative seconds: float64 keeps nanoseconds over days from here
-        slerp = Slerp((times - t0) / 1e9, rotations)
-        rotation = slerp((query - t0) / 1e9).as_matrix()
-        position = np.stack([np.interp((query - t0) / 1e9, (times - t0) / 1e9, positions[:, a]) for a in range(3)], 1)
-        for i, name in enumerate(names):
-            world_from_base = np.eye(4)
-            world_from_base[:3, :3], world_from_base[:3, 3] = rotation[i], position[i]
-            poses[name] = world_from_base @ base_from_cam
-    source = f"{topic} in {bag.path.name}" + (
-        "" if mounting != "none" else " (taken as the camera's own pose: no /tf_static path from the odometry's "
-                                      "child frame to the camera frame, no --camera-mount)")
+        mounting = "none" if found is None else (
+            f"/tf_static {child} -> {camera_frame}" if child != camera_frame else f"{child} is the camera's frame")
+    poses = {name: world_from_base[i] @ base_from_cam for i, name in enumerate(names) if valid[i]}
+    source = described + ("" if mounting != "none" else
+                          " (taken as the camera's own pose: no /tf_static path from the odometry's child frame to "
+                          "the camera frame, no --camera-mount)")
     return PosePriors(poses=poses, source=source, mounting=mounting)

@@ -223,9 +223,9 @@ the build has finished. OUT.lock refuses a second build into the same OUT while 
               help="Pose priors (NAME + 16 numbers, row-major world_from_cam, metres): Sim3-align the map "
                    "to them so it is metric and in their frame.")
 @click.option("--align-to-topic", default=None, metavar="TOPIC",
-              help="A bag's nav_msgs/Odometry or geometry_msgs/PoseStamped topic, interpolated at each frame's "
-                   "stamp, as --align-to priors (the camera's mounting from /tf_static or --camera-mount; with "
-                   "neither, the topic is taken as the camera's own pose).")
+              help="A bag's nav_msgs/Odometry or geometry_msgs/PoseStamped topic, or /tf:FRAME (FRAME's pose in "
+                   "the root of its tf tree), interpolated at each frame's stamp, as --align-to priors (the camera's "
+                   "mounting from /tf_static or --camera-mount; with neither, the poses are the camera's own).")
 @click.option("--camera-mount", default=None, metavar="X,Y,Z,QX,QY,QZ,QW",
               help="The camera's pose in the odometry's child frame (metres, quaternion), instead of /tf_static.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed (same input + seed = same map).")

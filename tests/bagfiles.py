@@ -25,6 +25,7 @@ class BagSpec:
     odometry_topic: str = "/odom"
     pose_stamped: bool = False  # geometry_msgs/PoseStamped instead of nav_msgs/Odometry
     tf_static: list[tuple[str, str, np.ndarray]] = field(default_factory=list)  # (parent, child, parent_from_child)
+    tf: list[tuple[int, str, str, np.ndarray]] = field(default_factory=list)  # /tf: (ns, parent, child, matrix)
     extra_image_topics: list[str] = field(default_factory=list)  # more raw image topics with the same frames
 
 
@@ -135,18 +136,24 @@ def write_bag(path: Path, spec: BagSpec) -> Path:
                                       twist=T["geometry_msgs/msg/Twist"](linear=zero, angular=zero),
                                       covariance=np.zeros(36)))
                 writes.append((ns, connection, serialize(msg, kind)))
+        def transform(ns, parent, child, matrix):
+            x, y, z, w = Rotation.from_matrix(matrix[:3, :3]).as_quat()
+            return T["geometry_msgs/msg/TransformStamped"](
+                header=header(ns, parent), child_frame_id=child,
+                transform=T["geometry_msgs/msg/Transform"](
+                    translation=T["geometry_msgs/msg/Vector3"](x=matrix[0, 3], y=matrix[1, 3], z=matrix[2, 3]),
+                    rotation=T["geometry_msgs/msg/Quaternion"](x=x, y=y, z=z, w=w)))
+
         if spec.tf_static:
             connection = writer.add_connection("/tf_static", "tf2_msgs/msg/TFMessage", typestore=store)
-            transforms = []
-            for parent, child, matrix in spec.tf_static:
-                x, y, z, w = Rotation.from_matrix(matrix[:3, :3]).as_quat()
-                transforms.append(T["geometry_msgs/msg/TransformStamped"](
-                    header=header(spec.images[0][0], parent), child_frame_id=child,
-                    transform=T["geometry_msgs/msg/Transform"](
-                        translation=T["geometry_msgs/msg/Vector3"](x=matrix[0, 3], y=matrix[1, 3], z=matrix[2, 3]),
-                        rotation=T["geometry_msgs/msg/Quaternion"](x=x, y=y, z=z, w=w))))
-            msg = T["tf2_msgs/msg/TFMessage"](transforms=transforms)
+            msg = T["tf2_msgs/msg/TFMessage"](transforms=[transform(spec.images[0][0], parent, child, matrix)
+                                                          for parent, child, matrix in spec.tf_static])
             writes.append((spec.images[0][0], connection, serialize(msg, "tf2_msgs/msg/TFMessage")))
+        if spec.tf:
+            connection = writer.add_connection("/tf", "tf2_msgs/msg/TFMessage", typestore=store)
+            for ns, parent, child, matrix in spec.tf:
+                msg = T["tf2_msgs/msg/TFMessage"](transforms=[transform(ns, parent, child, matrix)])
+                writes.append((ns, connection, serialize(msg, "tf2_msgs/msg/TFMessage")))
         for ns, connection, data in sorted(writes, key=lambda w: w[0]):
             writer.write(connection, ns, data)
     return path

@@ -201,6 +201,31 @@ def test_odometry_with_tf_static_mount_gives_camera_poses(tmp_path, storage):
     assert np.allclose(priors.poses[traversal.frames[1].name], base_mid @ mount(), atol=1e-9)
 
 
+@pytest.mark.parametrize("storage", ["ros1", "mcap"])
+def test_tf_chain_to_a_named_frame(tmp_path, storage):
+    """``/tf:base_link``: map -> odom (static) -> base_link (/tf at 5 Hz) -> camera_optical (static) gives the
+    camera poses; a frame /tf never names is refused with the frames it has."""
+    count = 9
+    cams = walk_poses(count)
+    map_from_odom = np.eye(4)
+    map_from_odom[:3, :3] = Rotation.from_euler("z", 30, degrees=True).as_matrix()
+    map_from_odom[:3, 3] = [5.0, -2.0, 0.0]
+    tf = [(T0 + i * STEP, "odom", "base_link", np.linalg.inv(map_from_odom) @ cams[i] @ np.linalg.inv(mount()))
+          for i in range(0, count, 2)]
+    bag = write_bag(bag_path(tmp_path, storage), BagSpec(
+        storage=storage, images=noise_images(count), tf=tf,
+        tf_static=[("base_link", "camera_optical", mount()), ("map", "odom", map_from_odom)]))
+    traversal = open_traversal(bag, frames_dir=tmp_path / "f")
+    priors = pose_priors(traversal.bag, "/tf:base_link")
+    assert priors.mounting == "/tf_static base_link -> camera_optical" and priors.source.startswith("/tf map")
+    for frame in traversal.frames[::2]:
+        assert np.allclose(priors.poses[frame.name], cams[frame.source_index], atol=1e-9)
+    camera = pose_priors(traversal.bag, "/tf:camera_optical")  # the camera frame itself: no mounting on top
+    assert np.allclose(camera.poses[traversal.frames[4].name], cams[4], atol=1e-9)
+    with pytest.raises(InputError, match="no /tf or /tf_static transform has child frame gripper"):
+        pose_priors(traversal.bag, "/tf:gripper")
+
+
 def test_pose_stamped_without_mount_is_the_camera_pose_or_takes_camera_mount(tmp_path):
     count = 5
     cams = walk_poses(count)
