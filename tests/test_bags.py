@@ -330,6 +330,11 @@ def test_build_from_mcap_with_camera_info_and_odometry(tmp_path, sample_dir):
     by_stamp = {f"{stem(ns)}.jpg": p.name for ns, p in zip(stamps, paths)}
     errors = [np.linalg.norm(pose[:3, 3] - gt[by_stamp[name]][:3, 3]) for name, pose in keyframes.items()]
     assert len(errors) >= 8 and np.median(errors) < 0.05  # the map sits in the odometry (= ground truth) frame
+    located = run("localize", tmp_path / "out" / "map.lmap", bag, "--quiet", "-o", tmp_path / "results.jsonl")
+    assert located.exit_code == 0, located.output
+    results = [json.loads(line) for line in (tmp_path / "results.jsonl").read_text().splitlines()]
+    assert [r["image"] for r in results] == list(by_stamp)
+    assert sum(r["localized"] for r in results) >= 8
     refused = run("build", bag, "--align-to-topic", "/nope", "--quiet", "-o", tmp_path / "out2")
     assert_one_error(refused, "--align-to-topic /nope", "no such topic", "/odom")
     assert not (tmp_path / "out2").exists()
