@@ -276,6 +276,21 @@ def test_bad_bags_one_error_line(tmp_path):
         assert not (tmp_path / out).exists()
 
 
+@pytest.mark.parametrize("storage", ["ros1", "sqlite3", "mcap"])
+def test_truncated_bag_one_error_line(tmp_path, storage):
+    """A bag cut short (an interrupted copy), given as the bag and as its storage file; a file named .bag that
+    is not one."""
+    good = write_bag(bag_path(tmp_path, storage), BagSpec(storage=storage, images=noise_images(8, size=(160, 120))))
+    storage_file = good if good.is_file() else next(p for p in good.iterdir() if p.suffix in (".db3", ".mcap"))
+    storage_file.write_bytes(storage_file.read_bytes()[:storage_file.stat().st_size * 2 // 3])
+    for target in {good, storage_file}:
+        assert_one_error(run("detect", target, "-o", tmp_path / "out"), str(target), "cannot read it")
+        assert not (tmp_path / "out").exists()
+    fake = tmp_path / "notes.bag"
+    fake.write_text("not a bag\n")
+    assert_one_error(run("detect", fake, "-o", tmp_path / "out"), "notes.bag", "cannot read it")
+
+
 def write_odometry_only(path: Path) -> Path:
     """A ROS 1 bag with an Odometry topic and no image topic."""
     from rosbags.rosbag1 import Writer
