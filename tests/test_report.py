@@ -89,7 +89,7 @@ def open_in_chromium(report: Path, work: Path) -> tuple[dict[str, str], Path]:
 def test_report_renders_in_chromium(small_build, tmp_path):
     data, screenshot = open_in_chromium(small_build / REPORT_FILE, tmp_path)
     landmark_map = read_map(small_build / "map.lmap")
-    figures = 5  # top-down, seconds, detections, registration, map size; then one <img> per gallery patch
+    figures = 6  # top-down, seconds, detections, registration, map size, occupancy grid; then one <img> per patch
     assert int(data["images"]) == figures + len(landmark_map.patches)
     assert json.loads(data["broken"]) == [], "figures that did not render"
     assert json.loads(data["errors"]) == [], "errors while loading the page"
@@ -141,7 +141,7 @@ def test_report_says_what_a_build_lacks(small_build, tmp_path):
     """An old build: no map file, no points, no detections, not aligned; the page says so, every figure it has
     still renders."""
     folder = copy_build(small_build, tmp_path / "old")
-    for name in ("map.lmap", "points.ply", "detections.jsonl"):
+    for name in ("map.lmap", "points.ply", "detections.jsonl", "occupancy.pgm", "occupancy.yaml"):
         (folder / name).unlink()
 
     def strip(manifest: dict) -> None:
@@ -155,6 +155,7 @@ def test_report_says_what_a_build_lacks(small_build, tmp_path):
     assert "No landmark map (map.lmap) in this build." in page and "No map file (map.lmap) in this build." in page
     assert "no detections.jsonl" in page and "The manifest records no detector figures." in page
     assert "Not aligned: built without --align-to" in page
+    assert "No occupancy.pgm in this build (no map file)" in page
     assert page.count("<img") == 3  # top-down (trajectory only), seconds, registration
     if shutil.which("chromium"):
         data, _ = open_in_chromium(folder / REPORT_FILE, tmp_path)
