@@ -130,7 +130,7 @@ def occupancy_grid(landmark_map: LandmarkMap, options: OccupancyOptions | None =
         raise MapFileError("the map has neither ground points nor keyframes: the occupancy grid would be empty")
     low = np.floor(extent.min(axis=0) / resolution) - MARGIN_CELLS
     high = np.floor(extent.max(axis=0) / resolution) + MARGIN_CELLS + 1
-    cols, rows = (high - low).astype(np.int64)
+    cols, rows = (int(n) for n in high - low)  # Python ints: a far keyframe must not overflow cols * rows
     if cols * rows > MAX_CELLS:
         raise MapFileError(f"the occupancy grid would be {cols} x {rows} cells at resolution {resolution:g}; "
                            f"choose a coarser --resolution (at most {MAX_CELLS} cells)")

@@ -3,7 +3,7 @@
 ``make_variants(base_map)`` returns the damaged variants of a map that ``lmap build`` wrote: truncations at many
 offsets, byte flips, SQL-level damage to every column of every table (NULL, wrong type, out of range,
 NaN/infinity, dangling reference), PNG bombs and garbage PNGs. ``FuzzRunner`` runs every map-opening command on
-each variant (``lmap info``, ``validate``, ``export --format json|glb|ply``, ``localize`` against the landmarks
+each variant (``lmap info``, ``validate``, ``export --format json|glb|ply|pcd|occupancy|graph``, ``localize`` against the landmarks
 and ``--against full``, ``evaluate --map``, ``report`` on a build folder that holds the damaged map, and the
 Python ``read_map``), each in a child forked from a server process that imported everything once, so a case costs
 milliseconds plus its own work; the child's peak RSS comes from ``os.wait4``.
@@ -59,12 +59,26 @@ COMMANDS: dict[str, list[str]] = {
     "export-json": ["export", "{map}", "--format", "json", "-o", "{out}/map.json", "--with-patches"],
     "export-glb": ["export", "{map}", "--format", "glb", "-o", "{out}/map.glb"],
     "export-ply": ["export", "{map}", "--format", "ply", "-o", "{out}/map.ply", "--colour-by", "landmark"],
+    "export-pcd": ["export", "{map}", "--format", "pcd", "-o", "{out}/map.pcd"],
+    "export-occupancy": ["export", "{map}", "--format", "occupancy", "-o", "{out}/grid.yaml"],
+    "export-graph": ["export", "{map}", "--format", "graph", "-o", "{out}/map.graphml"],
+    "export-graph-json": ["export", "{map}", "--format", "graph", "-o", "{out}/graph.json"],
     "localize": ["localize", "{map}", "{query}", "-o", "{out}/results.jsonl", "--quiet"],
     "localize-full": ["localize", "{map}", "{query}", "-o", "{out}/results-full.jsonl", "--against", "full",
                       "--quiet"],
     "evaluate-map": ["evaluate", "{results}", "--gt", "{gt}", "--map", "{map}"],
     "report": ["report", "{dir}"],
     "read_map": ["<read_map>", "{map}"],  # the Python reader, export.topomap.read_map
+}
+
+
+# What a command may answer on a valid map that holds nothing for its task (one error line, exit 1): declining
+# the task, not refusing the map. Anything else without a rule is a failure.
+DECLINES: dict[str, tuple[str, ...]] = {
+    "localize": ("the map holds no landmark points",),
+    "export-pcd": ("the map has no points",),
+    "export-occupancy": ("the map has no ground landmark", "the map has neither ground points nor keyframes",
+                         "the occupancy grid would be"),
 }
 
 
@@ -87,9 +101,6 @@ class Variant:
     target: str  # table.column for SQL-level and PNG damage, "" for file-level damage
     damage: Callable[[Path], None]  # applies the damage to a copy of the base map, in place
     expect: str | None = None
-    # command -> words of the one error line that is the right answer on this (valid) map: an empty map cannot
-    # localize anything, and saying so is not a refusal of the map
-    allowed: dict[str, str] = field(default_factory=dict)
 
 
 
@@ -574,7 +585,7 @@ def structural_variants(base: BaseMap) -> list[Variant]:
     tables and columns missing, a table without its primary key, duplicate rows."""
     out = []
 
-    def add(label, statements, expect, category="control", target="", allowed=None):
+    def add(label, statements, expect, category="control", target=""):
         def damage(path: Path, statements=statements) -> None:
             relax_schema(path)
             for statement in statements:
@@ -583,7 +594,7 @@ def structural_variants(base: BaseMap) -> list[Variant]:
                 else:
                     execute(path, statement)
         out.append(Variant(name=f"{category}:{label}", category=category, target=target, damage=damage,
-                           expect=expect, allowed=allowed or {}))
+                           expect=expect))
 
     add("constraints dropped, values intact", [], "accept")
     add("an extra unknown table", ["CREATE TABLE extra (x INTEGER)"], "accept")
@@ -606,9 +617,8 @@ def structural_variants(base: BaseMap) -> list[Variant]:
         "landmark_views.landmark_id")
     add("empty map", [f"DELETE FROM {t}" for t in ("landmark_edges", "patches", "landmark_views", "point_descriptors",
                                                     "landmark_points", "landmarks", "keyframes", "cameras")],
-        "accept", "control", allowed={"localize": "the map holds no landmark points"})
-    add("no landmark points", ["DELETE FROM point_descriptors", "DELETE FROM landmark_points"], "accept", "control",
-        allowed={"localize": "the map holds no landmark points"})
+        "accept", "control")
+    add("no landmark points", ["DELETE FROM point_descriptors", "DELETE FROM landmark_points"], "accept", "control")
     return out
 
 
@@ -972,9 +982,10 @@ class FuzzRunner:
         for name in self.commands:
             result = self.run_command(name, folder / "map.lmap", folder, self.work / "scratch" / name)
             result["class"], result["detail"] = classify(result, self.rules)
-            if name in variant.allowed and result["class"] == "failure" and result["code"] == 1 \
-                    and result["detail"].startswith("no rule named") and variant.allowed[name] in result["detail"]:
-                result["class"], result["detail"] = "ok", "declined, as allowed: " + result["detail"][15:]
+            declines = DECLINES.get(name, ())
+            if result["class"] == "failure" and result["code"] == 1 and result["detail"].startswith("no rule named") \
+                    and any(words in result["detail"] for words in declines):
+                result["class"], result["detail"] = "ok", "declined: " + result["detail"][len("no rule named: "):]
             runs[name] = result
         classes = {r["class"] for r in runs.values()}
         max_rss = max(r["maxrss_mb"] for r in runs.values())
