@@ -19,6 +19,7 @@ from export.files import write_bytes_atomic
 from landmarks.types import LandmarkMap
 
 SIGNATURE = b"# landmark-map points"  # a header comment line: files.check_overwritable
+EMPTY_FIRST_LINE = "# .PCD v0.7 - Point Cloud Data file format"  # what open3d writes first
 
 
 def pcd_bytes(xyz: np.ndarray, rgb: np.ndarray, units: str, directory: str | os.PathLike) -> bytes:
@@ -28,8 +29,9 @@ def pcd_bytes(xyz: np.ndarray, rgb: np.ndarray, units: str, directory: str | os.
 
     xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
     rgb = np.asarray(rgb, dtype=np.uint8).reshape(-1, 3)
-    if len(xyz) == 0:
-        raise MapFileError("the map has no points: there is nothing to write as a point cloud")
+    if len(xyz) == 0:  # open3d refuses to write an empty cloud; an empty map (valid) is a PCD of 0 points
+        return (f"{EMPTY_FIRST_LINE}\n{SIGNATURE.decode()} ({units})\nVERSION 0.7\nFIELDS x y z rgb\nSIZE 4 4 4 4\n"
+                "TYPE F F F U\nCOUNT 1 1 1 1\nWIDTH 0\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 0\nDATA binary\n").encode()
     cloud = o3d.geometry.PointCloud()
     cloud.points = o3d.utility.Vector3dVector(xyz)
     cloud.colors = o3d.utility.Vector3dVector(rgb.astype(np.float64) / 255.0)  # open3d packs round(c * 255)

@@ -260,3 +260,18 @@ def test_build_writes_points_pcd_and_the_occupancy_grid(tmp_path, sample_dir):
     assert yaml.safe_load((out / "occupancy.yaml").read_text())["image"] == "occupancy.pgm"
     assert np.count_nonzero(image == FREE) > 0
     assert 'id="occupancy"' in (out / "report.html").read_text()
+
+
+def test_an_empty_map_exports_an_empty_cloud_and_graph_but_no_grid(tmp_path):
+    from landmarks.types import LandmarkMap
+
+    path = tmp_path / "empty.lmap"
+    write_map(LandmarkMap(units="unscaled", cameras=[], keyframes=[], landmarks=[], points=[], views=[], patches=[],
+                          edges=[], meta={}), path)
+    assert run("export", path, "--format", "pcd", "-o", tmp_path / "empty.pcd").exit_code == 0
+    head = (tmp_path / "empty.pcd").read_bytes()
+    assert head.endswith(b"POINTS 0\nDATA binary\n") and b"# landmark-map points (unscaled)\n" in head
+    assert run("export", path, "--format", "graph", "-o", tmp_path / "empty.graphml").exit_code == 0
+    assert nx.read_graphml(tmp_path / "empty.graphml").number_of_nodes() == 0
+    result = run("export", path, "--format", "occupancy", "-o", tmp_path / "empty.yaml")
+    assert result.exit_code == 1 and "no ground landmark" in result.output and result.output.count("\n") == 1
