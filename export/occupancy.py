@@ -145,10 +145,13 @@ def occupancy_grid(landmark_map: LandmarkMap, options: OccupancyOptions | None =
     free = np.zeros((rows, cols), dtype=np.uint8)
     floor_cells, foot_cells = cells(floor), cells(feet)
     cameras = {c.camera_id: c for c in landmark_map.cameras}
+    floor_index = floor_cells[:, 1].astype(np.int64) * cols + floor_cells[:, 0]  # 1-D: np.unique is fast on it
     for keyframe, foot in zip(keyframes, foot_cells):
-        for target in np.unique(floor_cells[_in_view(keyframe, cameras[keyframe.camera_id], floor_map,
-                                                     values["max_range"])], axis=0):
-            cv2.line(free, (int(foot[0]), int(foot[1])), (int(target[0]), int(target[1])), 1)
+        seen = np.unique(floor_index[_in_view(keyframe, cameras[keyframe.camera_id], floor_map, values["max_range"])])
+        targets = np.column_stack([seen % cols, seen // cols])
+        if len(targets):  # one segment per seen floor cell, drawn in one call
+            segments = np.stack([np.broadcast_to(foot, targets.shape), targets], axis=1).astype(np.int32)
+            cv2.polylines(free, list(segments), False, 1)
     for a, b in zip(foot_cells[:-1], foot_cells[1:]):
         cv2.line(free, (int(a[0]), int(a[1])), (int(b[0]), int(b[1])), 1)
     free[floor_cells[:, 1], floor_cells[:, 0]] = 1
@@ -171,7 +174,7 @@ def _in_view(keyframe, camera, xyz: np.ndarray, max_range: float) -> np.ndarray:
     u = K[0, 0] * pixels[:, 0] + K[0, 2]
     v = K[1, 1] * pixels[:, 1] + K[1, 2]
     inside = (u >= -0.5) & (u < camera.width - 0.5) & (v >= -0.5) & (v < camera.height - 0.5)
-    return in_front & inside & (np.linalg.norm(cam, axis=1) <= max_range)
+    return in_front & inside & (np.einsum("ij,ij->i", cam, cam) <= max_range * max_range)
 
 
 def pgm_bytes(grid: OccupancyGrid) -> bytes:
