@@ -130,10 +130,11 @@ def occupancy_grid(landmark_map: LandmarkMap, options: OccupancyOptions | None =
         raise MapFileError("the map has neither ground points nor keyframes: the occupancy grid would be empty")
     low = np.floor(extent.min(axis=0) / resolution) - MARGIN_CELLS
     high = np.floor(extent.max(axis=0) / resolution) + MARGIN_CELLS + 1
-    cols, rows = (int(n) for n in high - low)  # Python ints: a far keyframe must not overflow cols * rows
-    if cols * rows > MAX_CELLS:
-        raise MapFileError(f"the occupancy grid would be {cols} x {rows} cells at resolution {resolution:g}; "
-                           f"choose a coarser --resolution (at most {MAX_CELLS} cells)")
+    span = high - low  # floats: a far keyframe or a tiny --resolution must not overflow before it is refused
+    if not np.all(np.isfinite(span)) or float(span[0]) * float(span[1]) > MAX_CELLS:
+        raise MapFileError(f"the occupancy grid would be {span[0]:.3g} x {span[1]:.3g} cells at resolution "
+                           f"{resolution:g}; choose a coarser --resolution (at most {MAX_CELLS} cells)")
+    cols, rows = (int(n) for n in span)
     origin = (float(low[0] * resolution), float(low[1] * resolution))
 
     def cells(grid_xy: np.ndarray) -> np.ndarray:
