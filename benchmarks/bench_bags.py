@@ -148,18 +148,24 @@ def main() -> None:
         rows[kind] = (out, seconds, rss, evaluate(out, bag_gt))
 
     to_folder_name = {f"{stem(ns)}.jpg": n for n, ns in zip(names, stamps)}
-    folder_registered = set(read_poses(rows["folder"][0] / "keyframes.txt"))
+    folder_poses = read_poses(rows["folder"][0] / "keyframes.txt")
     folder_ate = rows["folder"][3]["ate_rmse_m"]
     print(f"\n{'input':8s} {'registered':>10s} {'same frames':>11s} {'ATE m':>8s} {'dATE mm':>8s} "
-          f"{'align RMSE m':>12s} {'camera':>28s} {'seconds':>8s} {'peak RSS MB':>11s}")
+          f"{'max dcentre mm':>14s} {'align RMSE m':>12s} {'seconds':>8s} {'peak RSS MB':>11s}")
+    cameras = []
     for kind, (out, seconds, rss, result) in rows.items():
         manifest = json.loads((out / "manifest.json").read_text())
-        registered = set(read_poses(out / "keyframes.txt"))
-        same = {to_folder_name.get(n, n) for n in registered} == folder_registered
-        camera = f"{manifest['camera']['model']} ({manifest['camera']['source']})"[:28]
+        poses = {to_folder_name.get(n, n): pose for n, pose in read_poses(out / "keyframes.txt").items()}
+        same = set(poses) == set(folder_poses)
+        moved = max(np.linalg.norm(pose[:3, 3] - folder_poses[n][:3, 3]) for n, pose in poses.items()
+                    if n in folder_poses)  # camera centres against the folder build's, metres
+        camera = manifest["camera"]
+        cameras.append(f"  {kind:8s} {camera['model']} {', '.join(f'{p:.4f}' for p in camera['params'])} "
+                       f"from {camera['source']}")
         print(f"{kind:8s} {result['registered']:>5d}/{result['frames']:<4d} {str(same):>11s} "
-              f"{result['ate_rmse_m']:8.4f} {1000 * (result['ate_rmse_m'] - folder_ate):8.2f} "
-              f"{manifest['alignment']['residual_rmse']:12.4f} {camera:>28s} {seconds:8.1f} {rss:11.0f}")
+              f"{result['ate_rmse_m']:8.4f} {1000 * (result['ate_rmse_m'] - folder_ate):8.4f} {1000 * moved:14.4f} "
+              f"{manifest['alignment']['residual_rmse']:12.4f} {seconds:8.1f} {rss:11.0f}")
+    print("cameras (COLMAP convention):\n" + "\n".join(cameras))
     print(f"\nwork folder: {work}" + ("" if args.keep or args.work else " (removed)"))
     if not (args.keep or args.work):
         shutil.rmtree(work)
