@@ -29,7 +29,7 @@ import numpy as np
 
 from export import schema
 from export.errors import MapFileError, MapFormatError, MapVersionError
-from export.files import new_file_mode
+from export.files import fsync_directory, new_file_mode
 from export.style import format_bytes
 from landmarks.types import (
     Edge,
@@ -191,23 +191,9 @@ def write_map(landmark_map: LandmarkMap, path: str | os.PathLike, *, tool_versio
     except BaseException:
         temporary.unlink(missing_ok=True)
         raise
-    _fsync_directory(path.parent)
+    fsync_directory(path.parent)
     summary.path = str(path)
     return summary
-
-
-def _fsync_directory(directory: Path) -> None:
-    """Make the rename itself durable (POSIX); a no-op where directories cannot be opened."""
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def _write_database(file: Path, landmark_map: LandmarkMap, meta: dict[str, str]) -> None:

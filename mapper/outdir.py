@@ -46,6 +46,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from export.files import fsync_directory
 from mapper import __version__
 from mapper.console import warn
 from mapper.errors import InputError
@@ -435,19 +436,6 @@ def rename_new(source: Path, target: Path) -> None:
         os.rename(source, target)
 
 
-def _fsync_dir(folder: Path) -> None:
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 # ---------------------------------------------------------------------------------------------- claim
 
 
@@ -540,7 +528,7 @@ class Claim:
                     raise OwnershipError(f"{error} (the new output is complete in {staging})") from None
                 old_id = adopt(paths.out, self.kind)
                 if exchange(staging, paths.out):
-                    _fsync_dir(paths.out.parent)
+                    fsync_directory(paths.out.parent)
                     if not remove_owned(staging, old_id):
                         warn(f"the previous {paths.out} is now {staging} and could not be removed")
                 else:
@@ -548,7 +536,7 @@ class Claim:
         except OSError as error:
             raise InputError(f"cannot publish {paths.out} ({error.strerror or error}); the new output is complete "
                              f"in {staging}") from None
-        _fsync_dir(paths.out.parent)
+        fsync_directory(paths.out.parent)
 
 
 def claim(out: str | os.PathLike, kind: str) -> Claim:
@@ -586,10 +574,10 @@ def publish_with_journal(paths: OutPaths, old_id: str | None, new_id: str) -> No
     write_text_atomic(paths.journal, json.dumps({"tool": TOOL, "out": str(paths.out), "old": str(paths.old),
                                                  "staging": str(paths.staging), "old_id": old_id,
                                                  "new_id": new_id}) + "\n")
-    _fsync_dir(paths.out.parent)
+    fsync_directory(paths.out.parent)
     rename(paths.out, paths.old)
     rename(paths.staging, paths.out)
-    _fsync_dir(paths.out.parent)
+    fsync_directory(paths.out.parent)
     remove_owned(paths.old, old_id)
     paths.journal.unlink()
 
@@ -637,7 +625,7 @@ def recover(paths: OutPaths) -> str | None:
         raise InputError(f"{paths.journal} records an interrupted publish of {paths.out} that lmap cannot "
                          f"finish (build ids changed); look at {paths.out}, {paths.old} and {paths.staging}, "
                          "keep the right one as OUT and delete the journal")
-    _fsync_dir(paths.out.parent)
+    fsync_directory(paths.out.parent)
     if paths.old.is_dir():
         if old_id is not None:
             remove_owned(paths.old, old_id)
