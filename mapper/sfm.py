@@ -439,16 +439,22 @@ def _map_fragment(database_path: Path, image_dir: Path, work_dir: Path, pair: Pa
     # init_num_trials x max_num_models times).
     pipeline.init_num_trials = 1
     pipeline.max_num_models = 1
+    models = _run_incremental(database_path, image_dir, work_dir, pipeline, image_names, on_image, log_path)
+    if not models:
+        return None
+    return max(models.values(), key=lambda r: r.num_reg_images())
+
+
+def _run_incremental(database_path: Path, image_dir: Path, work_dir: Path, pipeline, image_names: list[str],
+                     on_image: Callable[[], None], log_path: Path | None) -> dict:
+    """pycolmap's incremental mapping of ``image_names`` into a fresh ``work_dir`` (lmap's own scratch folder
+    inside the staging folder), its log into ``log_path``; the models by index."""
     pipeline.image_names = image_names
     if work_dir.exists():
         shutil.rmtree(work_dir)
     work_dir.mkdir(parents=True)
     with native_log_to(log_path):
-        models = pycolmap.incremental_mapping(database_path, image_dir, work_dir, pipeline,
-                                              next_image_callback=on_image)
-    if not models:
-        return None
-    return max(models.values(), key=lambda r: r.num_reg_images())
+        return pycolmap.incremental_mapping(database_path, image_dir, work_dir, pipeline, next_image_callback=on_image)
 
 
 def _offered_names(names: list[str], registered: set[str], margin: int) -> list[str]:
@@ -496,13 +502,7 @@ def _map_with_pycolmap_init(database_path: Path, image_dir: Path, work_dir: Path
     pipeline.mapper.init_min_num_inliers = options.fallback_min_inliers
     pipeline.mapper.init_min_tri_angle = options.fallback_min_angle_deg
     pipeline.mapper.init_max_forward_motion = options.fallback_max_forward_motion
-    pipeline.image_names = image_names
-    if work_dir.exists():
-        shutil.rmtree(work_dir)
-    work_dir.mkdir(parents=True)
-    with native_log_to(log_path):
-        models = pycolmap.incremental_mapping(database_path, image_dir, work_dir, pipeline,
-                                              next_image_callback=on_image)
+    models = _run_incremental(database_path, image_dir, work_dir, pipeline, image_names, on_image, log_path)
     kept = [m for m in models.values() if m.num_reg_images() >= options.min_fragment_frames]
     return sorted(kept, key=lambda m: -m.num_reg_images())
 
