@@ -24,6 +24,7 @@ Steps (each a function taking options, inputs and an output location):
 from __future__ import annotations
 
 import contextlib
+import os
 import shutil
 import time
 from collections.abc import Callable, Iterator
@@ -1067,7 +1068,7 @@ class QueryFeatureExtractor:
         options.sift.max_num_features = max_num_features
         options.sift.peak_threshold = peak_threshold
         options.sift.first_octave = first_octave
-        with native_log_to(None):
+        with native_log_to(Path(os.devnull)):  # glog's "Creating SIFT CPU feature extractor" is not for the console
             self._extractor = pycolmap.FeatureExtractor.create(options, pycolmap.Device.cpu)
 
     def extract(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
