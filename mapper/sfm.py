@@ -370,20 +370,26 @@ class SfmReport:
         return longest_missing_run(names, {u.name for u in self.unregistered})
 
 
-def _pipeline_options(options: SfmOptions, refine_intrinsics: bool) -> pycolmap.IncrementalPipelineOptions:
+def _lmap_pipeline_basics(options: SfmOptions, refine_intrinsics: bool) -> pycolmap.IncrementalPipelineOptions:
+    """pycolmap's defaults with what every lmap mapping sets: smallest model, threads, seeds, intrinsics."""
     pipeline = pycolmap.IncrementalPipelineOptions()
-    pipeline.multiple_models = False
     pipeline.min_model_size = options.min_fragment_frames
     pipeline.num_threads = options.num_threads
     pipeline.random_seed = options.seed
     pipeline.mapper.random_seed = options.seed
     pipeline.triangulation.random_seed = options.seed
-    pipeline.min_num_matches = options.min_pair_inliers
     pipeline.ba_refine_focal_length = refine_intrinsics
     pipeline.ba_refine_extra_params = refine_intrinsics
     pipeline.ba_refine_principal_point = False
     pipeline.mapper.abs_pose_refine_focal_length = refine_intrinsics
     pipeline.mapper.abs_pose_refine_extra_params = refine_intrinsics
+    return pipeline
+
+
+def _pipeline_options(options: SfmOptions, refine_intrinsics: bool) -> pycolmap.IncrementalPipelineOptions:
+    pipeline = _lmap_pipeline_basics(options, refine_intrinsics)
+    pipeline.multiple_models = False
+    pipeline.min_num_matches = options.min_pair_inliers
     pipeline.mapper.abs_pose_min_num_inliers = options.abs_pose_min_inliers
     pipeline.mapper.init_min_num_inliers = options.init_min_inliers
     # Global BA less often than COLMAP's every-10 %-growth: a walk is well held by local BA between rounds.
@@ -490,16 +496,7 @@ def _map_with_pycolmap_init(database_path: Path, image_dir: Path, work_dir: Path
     the threads, the intrinsics' refinement and the smallest model kept are lmap's. (lmap's own mapper options,
     tuned for a well-started walk, gave 0.5-3x the ATE on blank corridors: 4 renders, 16 frames.) The models with
     at least ``min_fragment_frames`` frames, largest first."""
-    pipeline = pycolmap.IncrementalPipelineOptions()
-    pipeline.min_model_size = options.min_fragment_frames
-    pipeline.num_threads = options.num_threads
-    pipeline.random_seed = options.seed
-    pipeline.mapper.random_seed = options.seed
-    pipeline.triangulation.random_seed = options.seed
-    pipeline.ba_refine_focal_length = refine_intrinsics
-    pipeline.ba_refine_extra_params = refine_intrinsics
-    pipeline.mapper.abs_pose_refine_focal_length = refine_intrinsics
-    pipeline.mapper.abs_pose_refine_extra_params = refine_intrinsics
+    pipeline = _lmap_pipeline_basics(options, refine_intrinsics)
     pipeline.mapper.init_min_num_inliers = options.fallback_min_inliers
     pipeline.mapper.init_min_tri_angle = options.fallback_min_angle_deg
     pipeline.mapper.init_max_forward_motion = options.fallback_max_forward_motion
