@@ -103,24 +103,26 @@ class Variant:
     expect: str | None = None
 
 
-
-
 def relax_schema(path: Path) -> None:
     """Rewrite the CREATE TABLE statements of ``path`` without NOT NULL and CHECK constraints (the record format
     does not change, so the file stays sound): the values a damaged or hostile writer could store."""
     connection = sqlite3.connect(path)
     try:
         rows = connection.execute("SELECT name, sql FROM sqlite_master WHERE type = 'table'").fetchall()
-        connection.execute("PRAGMA writable_schema = ON")
-        for name, sql in rows:
-            connection.execute("UPDATE sqlite_master SET sql = ? WHERE type = 'table' AND name = ?",
-                               (strip_constraints(sql), name))
-        version = connection.execute("PRAGMA schema_version").fetchone()[0]
-        connection.execute(f"PRAGMA schema_version = {version + 1}")
-        connection.execute("PRAGMA writable_schema = OFF")
-        connection.commit()
+        rewrite_schema(connection, {name: strip_constraints(sql) for name, sql in rows})
     finally:
         connection.close()
+
+
+def rewrite_schema(connection: sqlite3.Connection, sql_by_table: dict[str, str]) -> None:
+    """Replace tables' CREATE statements in place (writable_schema) and bump schema_version so SQLite rereads them."""
+    connection.execute("PRAGMA writable_schema = ON")
+    for name, sql in sql_by_table.items():
+        connection.execute("UPDATE sqlite_master SET sql = ? WHERE type = 'table' AND name = ?", (sql, name))
+    version = connection.execute("PRAGMA schema_version").fetchone()[0]
+    connection.execute(f"PRAGMA schema_version = {version + 1}")
+    connection.execute("PRAGMA writable_schema = OFF")
+    connection.commit()
 
 
 def untype(path: Path, table: str, column: str) -> None:
@@ -132,12 +134,7 @@ def untype(path: Path, table: str, column: str) -> None:
                                  (table,)).fetchone()[0]
         untyped = re.sub(rf"(\n\s*{column}\s+)TEXT\b", r"\1", sql, count=1)
         assert untyped != sql, (table, column)
-        connection.execute("PRAGMA writable_schema = ON")
-        connection.execute("UPDATE sqlite_master SET sql = ? WHERE type = 'table' AND name = ?", (untyped, table))
-        version = connection.execute("PRAGMA schema_version").fetchone()[0]
-        connection.execute(f"PRAGMA schema_version = {version + 1}")
-        connection.execute("PRAGMA writable_schema = OFF")
-        connection.commit()
+        rewrite_schema(connection, {table: untyped})
     finally:
         connection.close()
 
