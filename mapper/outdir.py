@@ -198,11 +198,13 @@ def why_not_replaceable(folder: Path, kind: str) -> str | None:
         adopted = marker.get("adopted")  # an earlier version's build, marked just before its replacement
         if manifest is None or (not adopted and manifest.get("build_id") != marker["build_id"]):
             return f"has lmap's marker but its {MANIFEST_FILE} is missing or from another build"
-    if "files" in marker:
-        extra = foreign_entries(folder, set(marker["files"]))
-        if extra:
-            shown = ", ".join(extra[:3]) + (f" and {len(extra) - 3} more" if len(extra) > 3 else "")
-            return f"holds {shown}, which lmap did not write"
+    if not marker.get("complete") or not isinstance(marker.get("files"), list):
+        # A staging folder's marker lists nothing, so it cannot prove what else the folder holds.
+        return "is an unfinished lmap run's working folder (a failed build renamed?), not a published output"
+    extra = foreign_entries(folder, set(marker["files"]))
+    if extra:
+        shown = ", ".join(extra[:3]) + (f" and {len(extra) - 3} more" if len(extra) > 3 else "")
+        return f"holds {shown}, which lmap did not write"
     return None
 
 
@@ -529,8 +531,7 @@ class Claim:
                 old_id = adopt(paths.out, self.kind)
                 if exchange(staging, paths.out):
                     fsync_directory(paths.out.parent)
-                    if not remove_owned(staging, old_id):
-                        warn(f"the previous {paths.out} is now {staging} and could not be removed")
+                    remove_previous(staging, old_id)
                 else:
                     publish_with_journal(paths, old_id, self.build_id)
         except OSError as error:
@@ -578,8 +579,10 @@ def publish_with_journal(paths: OutPaths, old_id: str | None, new_id: str) -> No
     rename(paths.out, paths.old)
     rename(paths.staging, paths.out)
     fsync_directory(paths.out.parent)
-    remove_owned(paths.old, old_id)
-    paths.journal.unlink()
+    try:
+        remove_previous(paths.old, old_id)
+    finally:
+        paths.journal.unlink()  # the new output is OUT: nothing is left to finish or roll back
 
 
 def read_journal(path: Path) -> dict | None:
@@ -626,21 +629,34 @@ def recover(paths: OutPaths) -> str | None:
                          f"finish (build ids changed); look at {paths.out}, {paths.old} and {paths.staging}, "
                          "keep the right one as OUT and delete the journal")
     fsync_directory(paths.out.parent)
-    if paths.old.is_dir():
-        if old_id is not None:
-            remove_owned(paths.old, old_id)
-        else:
-            _remove_if_empty(paths.old)
-    paths.journal.unlink()
+    try:
+        if paths.old.is_dir():
+            remove_previous(paths.old, old_id)
+    finally:
+        paths.journal.unlink()
     warn(done)
     return done
 
 
-def _remove_if_empty(folder: Path) -> None:
+def remove_previous(folder: Path, build_id: str | None) -> None:
+    """After a publish, delete the previous output now at ``folder`` (lmap's, with ``build_id``; an empty folder
+    when None). Best effort: the new OUT is in place whatever happens here, so a failure is a warning."""
+    try:
+        removed = remove_owned(folder, build_id) if build_id is not None else _remove_if_empty(folder)
+    except OSError as error:
+        warn(f"the previous output is now {folder} and could not be removed ({error.strerror or error}); "
+             "delete it by hand")
+        return
+    if not removed:
+        warn(f"the previous output is now {folder} and is not provably lmap's any more; it was left in place")
+
+
+def _remove_if_empty(folder: Path) -> bool:
     try:
         folder.rmdir()
+        return True
     except OSError:
-        pass
+        return False
 
 
 def recover_if_needed(out: str | os.PathLike) -> str | None:

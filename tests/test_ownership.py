@@ -405,3 +405,31 @@ def test_evaluate_map_recovers_a_build_cut_between_renames(tmp_path, small_build
     assert "warning: finished an interrupted publish" in evaluated.stderr
     assert json.loads(evaluated.stdout)["registered"] == 10  # the new build (10 frames), not the old (12)
     assert marker_id(out) != before and sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+def test_an_unfinished_run_folder_is_never_taken_for_an_output(tmp_path):
+    """A staging folder lists no files, so it proves nothing about what else it holds (a failed build renamed to
+    OUT, then a user's file added): refused, the user's file survives."""
+    out = tmp_path / "out"
+    with outdir.claim(out, outdir.KIND_BUILD) as claim:
+        (claim.staging / "manifest.json").write_text(json.dumps({"tool": outdir.TOOL, "build_id": claim.build_id,
+                                                                 "status": "failed"}))
+        staged = claim.staging
+    staged.rename(out)
+    (out / "notes.txt").write_text("mine")
+    with pytest.raises(outdir.OwnershipError, match="unfinished lmap run"):
+        make_output(out, text="next")
+    assert (out / "notes.txt").read_text() == "mine"
+
+
+def test_a_failure_to_remove_the_previous_output_does_not_undo_the_publish(tmp_path, monkeypatch):
+    out = tmp_path / "out"
+    make_output(out, text="old")
+
+    def refuse(folder, build_id):
+        raise PermissionError(13, "Permission denied", str(folder))
+
+    monkeypatch.setattr(outdir, "remove_owned", refuse)
+    new_id = make_output(out, text="new")  # no error: the new output is OUT
+    assert (out / "result.txt").read_text() == "new" and marker_id(out) == new_id
+    assert not (tmp_path / "out.publishing").exists()
