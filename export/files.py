@@ -36,19 +36,31 @@ def fsync_directory(directory: str | os.PathLike) -> None:
 
 
 def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    write_files_atomic([(path, data)])
+
+
+def write_files_atomic(files: list[tuple[str | os.PathLike, bytes]]) -> None:
+    """Write every file to a temporary file beside it first, then rename them all into place: files that go
+    together (a PGM and the YAML that describes it) are never left as a new one beside an old one because a
+    write failed halfway."""
+    temporaries: list[tuple[str, Path]] = []
     try:
-        os.chmod(temporary, new_file_mode())
-        with os.fdopen(handle, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(temporary, path)
+        for path, data in files:
+            path = Path(path)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+            temporaries.append((temporary, path))
+            os.chmod(temporary, new_file_mode())
+            with os.fdopen(handle, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+        for temporary, path in temporaries:
+            os.replace(temporary, path)
     except BaseException:
-        if os.path.exists(temporary):
-            os.unlink(temporary)
+        for temporary, _ in temporaries:
+            if os.path.exists(temporary):
+                os.unlink(temporary)
         raise
 
 

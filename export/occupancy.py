@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 
 from export.errors import MapFileError
-from export.files import write_bytes_atomic, write_text_atomic
+from export.files import write_files_atomic
 from landmarks.types import LandmarkMap
 
 SIGNATURE = b"# landmark-map occupancy grid"  # the PGM's header comment and the YAML's first line
@@ -220,10 +220,9 @@ def output_paths(yaml_path: str | os.PathLike) -> tuple[Path, Path]:
 
 
 def write_occupancy(grid: OccupancyGrid, yaml_path: str | os.PathLike) -> tuple[Path, Path]:
-    """The PGM first, then the YAML that names it (each atomically); returns (pgm, yaml)."""
+    """The PGM and the YAML that names it, both written before either is renamed into place; (pgm, yaml)."""
     pgm_path, yaml_path = output_paths(yaml_path)
-    write_bytes_atomic(pgm_path, pgm_bytes(grid))
-    write_text_atomic(yaml_path, yaml_text(grid, pgm_path.name))
+    write_files_atomic([(pgm_path, pgm_bytes(grid)), (yaml_path, yaml_text(grid, pgm_path.name).encode("utf-8"))])
     return pgm_path, yaml_path
 
 

@@ -22,9 +22,10 @@ SIGNATURE = b"# landmark-map points"  # a header comment line: files.check_overw
 EMPTY_FIRST_LINE = "# .PCD v0.7 - Point Cloud Data file format"  # what open3d writes first
 
 
-def pcd_bytes(xyz: np.ndarray, rgb: np.ndarray, units: str, directory: str | os.PathLike) -> bytes:
-    """The binary PCD of ``xyz`` (N, 3) and ``rgb`` (N, 3) uint8, encoded by open3d in a temporary file in
-    ``directory`` (open3d writes only to a path; the caller renames the final bytes into place)."""
+def pcd_bytes(xyz: np.ndarray, rgb: np.ndarray, units: str) -> bytes:
+    """The binary PCD of ``xyz`` (N, 3) and ``rgb`` (N, 3) uint8, encoded by open3d in a temporary file of the
+    system's temporary folder (open3d writes only to a path; never beside the user's output, where a kill would
+    leave it), read back for the caller to write atomically."""
     import open3d as o3d  # large: imported only by the PCD export
 
     xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
@@ -35,11 +36,11 @@ def pcd_bytes(xyz: np.ndarray, rgb: np.ndarray, units: str, directory: str | os.
     cloud = o3d.geometry.PointCloud()
     cloud.points = o3d.utility.Vector3dVector(xyz)
     cloud.colors = o3d.utility.Vector3dVector(rgb.astype(np.float64) / 255.0)  # open3d packs round(c * 255)
-    handle, temporary = tempfile.mkstemp(dir=directory, prefix=".lmap-pcd.", suffix=".pcd")  # open3d reads the suffix
+    handle, temporary = tempfile.mkstemp(prefix="lmap-pcd-", suffix=".pcd")  # open3d reads the suffix
     os.close(handle)
     try:
         if not o3d.io.write_point_cloud(temporary, cloud, write_ascii=False, compressed=False, print_progress=False):
-            raise MapFileError(f"open3d could not write a PCD file in {directory}")
+            raise MapFileError(f"open3d could not write a PCD file at {temporary}")
         data = Path(temporary).read_bytes()
     finally:
         os.unlink(temporary)
@@ -50,7 +51,7 @@ def pcd_bytes(xyz: np.ndarray, rgb: np.ndarray, units: str, directory: str | os.
 def write_pcd(path: str | os.PathLike, xyz: np.ndarray, rgb: np.ndarray, units: str) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    write_bytes_atomic(path, pcd_bytes(xyz, rgb, units, path.parent))
+    write_bytes_atomic(path, pcd_bytes(xyz, rgb, units))
 
 
 def export_pcd(landmark_map: LandmarkMap, path: str | os.PathLike) -> None:

@@ -243,6 +243,11 @@ def open_bag(path: Path, options, frames_dir: Path | None):
                     break
         except InputError:
             raise
+        except OSError as error:
+            if error.filename is not None and str(error.filename) != str(path):
+                raise  # writing a frame failed (a full disk, no permission): the CLI names that path, not the bag
+            raise InputError(f"bag {path}: reading {topic} failed after {len(frames)} frames ({_detail(error)}); "
+                             "the bag is damaged or cut short (an interrupted recording or copy?)") from None
         except Exception as error:  # a chunk or row cut short surfaces from rosbags or the deserialiser
             raise InputError(f"bag {path}: reading {topic} failed after {len(frames)} frames ({_detail(error)}); "
                              "the bag is damaged or cut short (an interrupted recording or copy?)") from None

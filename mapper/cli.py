@@ -100,6 +100,10 @@ def report_unexpected(error: BaseException) -> str:
                     "please report it with that file)")
 
 
+PUBLISHING_COMMANDS = ("build", "detect")  # the commands that stage their output in OUT.partial
+LMAP_PACKAGES = ("mapper", "export", "landmarks")
+
+
 def user_errors(command):
     """Every failure as one ``error: ...`` line: LmapError (and a bad map file's MapFileError) and OS errors
     exit 1; anything else exits 1 with a crash log; Ctrl-C exits 130; never a traceback on the console
@@ -114,8 +118,15 @@ def user_errors(command):
             sys.exit(1)
         except KeyboardInterrupt:
             click.echo("interrupted: nothing was published (partial work stays in OUT.partial)"
-                       if kwargs.get("out_dir") else "interrupted", err=True)
+                       if command.__name__ in PUBLISHING_COMMANDS else "interrupted", err=True)
             sys.exit(130)
+        except ModuleNotFoundError as error:
+            if (error.name or "").split(".")[0] in LMAP_PACKAGES:
+                click.echo(f"error: {report_unexpected(error)}", err=True)  # lmap's own module: a bug
+            else:  # a broken install, not a bug in lmap
+                click.echo(f"error: {one_line(error)}: a dependency of lmap is missing; reinstall it (make setup, "
+                           "or pip install -e . in the checkout)", err=True)
+            sys.exit(1)
         except (click.exceptions.Exit, click.exceptions.Abort, click.ClickException):
             raise
         except OSError as error:
@@ -254,12 +265,17 @@ def build(traversal, out_dir, calibration, camera, frame_range, every, max_frame
     if camera_mount and not align_to_topic:
         raise click.UsageError("--camera-mount applies to --align-to-topic")
 
+    # Options are parsed before OUT is claimed: a typo must not cost the last run's OUT.partial and its report.
+    selection = make_traversal_options(frame_range, every, max_frames, max_pixels, topic, time_range)
+    if camera_mount:
+        from mapper.bags import parse_mount
+
+        parse_mount(camera_mount)
     with outdir.claim(out_dir, outdir.KIND_BUILD) as claim:  # before the slow imports: a busy OUT refuses at once
         from mapper.build import BuildOptions, build as run_build
         from mapper.sfm import SfmOptions
 
-        options = BuildOptions(traversal=make_traversal_options(frame_range, every, max_frames, max_pixels, topic,
-                                                                time_range),
+        options = BuildOptions(traversal=selection,
                                sfm=SfmOptions(seed=seed, init_min_inliers=init_min_inliers,
                                               init_min_angle_deg=init_min_angle, init_fallback=init_fallback),
                                calibration=calibration, camera=camera,
@@ -323,10 +339,9 @@ def detect(traversal, out_dir, calibration, camera, frame_range, every, max_fram
     from mapper.detect import run_detection
     from mapper.traversal import open_traversal
 
+    selection = make_traversal_options(frame_range, every, max_frames, max_pixels, topic, time_range)
     with outdir.claim(out_dir, outdir.KIND_DETECT) as claim:  # staged and published like a build
-        source = open_traversal(traversal, make_traversal_options(frame_range, every, max_frames, max_pixels, topic,
-                                                                  time_range),
-                                frames_dir=claim.staging / "frames")
+        source = open_traversal(traversal, selection, frames_dir=claim.staging / "frames")
         if calibration or camera or source.carried_camera:
             resolve_camera(calibration, camera, source.width, source.height, source.carried_camera)
         summary = run_detection(source, claim.staging, overlays=overlays, progress=not quiet)

@@ -485,3 +485,28 @@ def test_a_huge_file_named_as_a_text_input_is_refused_before_reading(tmp_path, m
     (tmp_path / "walk.mp4.txt").write_bytes(b"0" * 2000)
     with pytest.raises(Exception, match=r"walk.mp4.txt is 0 MB, too large for a text input"):
         mapper.inputs.read_text_input(tmp_path / "walk.mp4.txt", "pose file")
+
+
+def test_a_missing_dependency_is_one_line_that_says_to_reinstall(monkeypatch, tmp_path):
+    import export.convert
+
+    def missing(*args, **kwargs):
+        raise ModuleNotFoundError("No module named 'trimesh'", name="trimesh")
+
+    monkeypatch.setattr(export.convert, "export_map_file", missing)
+    (tmp_path / "map.lmap").write_bytes(b"")
+    result = CliRunner().invoke(main, ["export", str(tmp_path / "map.lmap"), "--format", "json",
+                                       "-o", str(tmp_path / "x.json")])
+    assert result.exit_code == 1 and result.output.count("\n") == 1
+    assert result.output.startswith("error: No module named 'trimesh': a dependency of lmap is missing")
+
+
+def test_an_option_typo_keeps_the_last_failed_run_and_its_report(tmp_path):
+    from mapper import outdir
+
+    out = tmp_path / "out"
+    with outdir.claim(out, outdir.KIND_BUILD) as claim:  # a failed run: staged, never published
+        (claim.staging / "report.html").write_text("why it stopped")
+    result = CliRunner().invoke(main, ["build", str(tmp_path), "--frames", "oops", "-o", str(out)])
+    assert result.exit_code == 1 and "--frames 'oops'" in result.output
+    assert (tmp_path / "out.partial" / "report.html").read_text() == "why it stopped"
