@@ -343,7 +343,12 @@ def _open_or_create_lock(path: Path, record: dict) -> int | None:
                 fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644)
             except FileExistsError:
                 return None
-            _write_lock_record(fd, record)
+            try:
+                _write_lock_record(fd, record)
+            except BaseException:  # a lock file without its record would read as someone else's forever
+                os.close(fd)
+                os.unlink(path)
+                raise
             return fd
         return os.open(path, os.O_RDWR | os.O_NOFOLLOW)
     except FileNotFoundError:
