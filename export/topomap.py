@@ -552,7 +552,8 @@ def _matrix_problem(matrices: np.ndarray, rigid: bool) -> tuple[int, str] | None
 
 
 class MapReader:
-    """An open map file, read-only. Cheap to open (header, meta and version only); read what you need.
+    """An open map file, read-only. Opening runs every rule of the format (``open_map``: 0.26 s on a 10 MB map);
+    then read what you need.
 
     Lists come back sorted by their id (views and edges in the order they were written); a landmark's
     ``keyframe_ids`` and ``point_ids`` are derived from its views and points, sorted.
