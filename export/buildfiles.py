@@ -12,6 +12,7 @@ from export.style import format_bytes
 
 DETECTIONS_FILE = "detections.jsonl"
 MANIFEST_FILE = "manifest.json"
+TOOL = "landmark-mapper"  # a build manifest's "tool", lmap's marker files' too
 MAX_MANIFEST_BYTES = 256_000_000  # a manifest is kilobytes to a few MB (frame names); anything this big is not one
 
 
@@ -68,7 +69,7 @@ def read_manifest(folder: Path) -> dict:
 
 
 def check_manifest(manifest: object, where: str) -> dict:
-    if not isinstance(manifest, dict) or manifest.get("tool") != "landmark-mapper":
+    if not isinstance(manifest, dict) or manifest.get("tool") != TOOL:
         raise NotABuildError(f"{where}: not an lmap build manifest (no \"tool\": \"landmark-mapper\")")
     for path, kind in MANIFEST_FIELDS.items():
         check_manifest_field(manifest, path, kind, where)

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from export.buildfiles import MANIFEST_FILE, TOOL
 from export.glb import export_glb
 from export.occupancy import occupancy_grid, write_occupancy
 from export.pcd import write_pcd
@@ -38,7 +39,6 @@ from export.style import format_bytes
 from mapper.poses import common_centres, format_pose_lines, match_priors, read_pose_file, robust_umeyama
 from mapper.traversal import Traversal, TraversalOptions, open_traversal
 
-MANIFEST = "manifest.json"
 DEPENDENCIES = ("pycolmap", "opencv-contrib-python-headless", "open3d", "scikit-learn", "numpy", "scipy",
                 "trimesh", "click", "matplotlib", "pyyaml")
 
@@ -114,7 +114,7 @@ def build(traversal_path: str | Path, out_dir: str | Path, options: BuildOptions
         # The staging folder's manifest.json says how far the build got at every stage (status "running"), so
         # that even a killed build leaves its progress for `lmap report OUT.partial`; the last one replaces it.
         progress = BuildProgress(record=lambda p: write_text_atomic(
-            claim.staging / MANIFEST, json.dumps(progress_manifest(claim.staging, claim.build_id, traversal_path,
+            claim.staging / MANIFEST_FILE, json.dumps(progress_manifest(claim.staging, claim.build_id, traversal_path,
                                                                    options, p), indent=2) + "\n"))
         try:
             manifest = build_into(claim.staging, claim.build_id, traversal_path, options, progress)
@@ -250,7 +250,7 @@ def build_into(staging: Path, build_id: str, traversal_path: str | Path, options
     t0 = time.perf_counter()
     write_report(staging, manifest)
     manifest["seconds"]["report"] = round(time.perf_counter() - t0, 3)
-    write_text_atomic(staging / MANIFEST, json.dumps(manifest, indent=2) + "\n")
+    write_text_atomic(staging / MANIFEST_FILE, json.dumps(manifest, indent=2) + "\n")
     return manifest
 
 
@@ -301,7 +301,7 @@ def report_failed_build(staging: Path, build_id: str, traversal_path: str | Path
     the report's path. A failure to write them is a warning: the build's own error is what the user must see."""
     manifest = progress_manifest(staging, build_id, traversal_path, options, progress, error)
     try:
-        write_text_atomic(staging / MANIFEST, json.dumps(manifest, indent=2) + "\n")
+        write_text_atomic(staging / MANIFEST_FILE, json.dumps(manifest, indent=2) + "\n")
         path = write_report(staging, manifest)
     except Exception as problem:  # never hide the build's own error behind the report's
         warn(f"could not write the failed build's report into {staging}: {problem}")
@@ -322,7 +322,7 @@ def progress_manifest(staging: Path, build_id: str, traversal_path: str | Path, 
     if "versions" not in progress.context:
         progress.context["versions"] = dependency_versions()  # once: it asks importlib for every dependency
     manifest = {
-        "tool": "landmark-mapper", "version": __version__, "build_id": build_id,
+        "tool": TOOL, "version": __version__, "build_id": build_id,
         "status": "running" if error is None else "failed", "created_unix": time.time(),
         "versions": progress.context["versions"], "input": progress.context.get("input") or {"source": str(traversal_path)},
         "camera": progress.context.get("camera") or {}, "options": options_dict(options),
@@ -362,7 +362,7 @@ def make_manifest(traversal: Traversal, camera: CameraModel, options: BuildOptio
                   report: sfm.SfmReport, alignment: Alignment | None, seconds: dict[str, float],
                   registered_names: list[str]) -> dict:
     return {
-        "tool": "landmark-mapper",
+        "tool": TOOL,
         "version": __version__,
         "created_unix": time.time(),
         "versions": dependency_versions(),

@@ -46,14 +46,13 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from export.buildfiles import MANIFEST_FILE, TOOL
 from export.files import fsync_directory
 from mapper import __version__
 from mapper.console import warn
 from mapper.errors import InputError
 
-TOOL = "landmark-mapper"
 MARKER_FILE = ".lmap-out"
-MANIFEST_FILE = "manifest.json"
 KIND_BUILD = "build"
 KIND_DETECT = "detect"
 STAGING_SUFFIX = ".partial"
