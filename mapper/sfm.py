@@ -688,7 +688,7 @@ def initialisation_diagnosis(database_path: Path, names: list[str], stats: dict[
     Angles are measured here for every general pair (the rule itself measures only pairs with enough inliers),
     so that no figure is a placeholder."""
     with native_log_to(None):
-        features = [len(k) for k in read_keypoints(database_path, names)]
+        features = feature_counts(database_path, names)
         measure_triangulation_angles(stats, database_path, camera, options.min_pair_inliers)
     pairs = sorted(stats.values(), key=lambda p: (-p.num_inliers, p.image_id1, p.image_id2))
     general = [p for p in pairs if p.config in (CALIBRATED, UNCALIBRATED)]
@@ -930,7 +930,7 @@ def _fill_report(report: SfmReport, reconstruction: pycolmap.Reconstruction, nam
     missing = [n for n in names if n not in registered]
     if not missing:
         return
-    keypoints = dict(zip(names, (len(k) for k in read_keypoints(database_path, names))))
+    keypoints = dict(zip(names, feature_counts(database_path, names)))
     for name in missing:
         pairs = [p for p in stats.values() if name in (p.name1, p.name2)]
         to_registered = [p.num_inliers for p in pairs if (p.name2 if p.name1 == name else p.name1) in registered]
