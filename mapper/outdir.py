@@ -43,7 +43,7 @@ import socket
 import stat
 import tempfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from export.buildfiles import MANIFEST_FILE, TOOL
@@ -261,7 +261,6 @@ class OutLock:
 
     path: Path
     fd: int
-    record: dict = field(default_factory=dict)
 
     @classmethod
     def acquire(cls, paths: OutPaths, command: str) -> "OutLock":
@@ -294,7 +293,7 @@ class OutLock:
                     raise OwnershipError(f"{paths.lock} exists and is not lmap's lock file; move it away or "
                                          "choose another -o")
                 _write_lock_record(fd, record)
-                return cls(path=paths.lock, fd=fd, record=record)
+                return cls(path=paths.lock, fd=fd)
             except BaseException:
                 if fd is not None:
                     try:
