@@ -51,7 +51,11 @@ class SfmOptions:
     """SfM of a walk. Defaults are tuned on indoor walks (hololens-000) and outdoor driving (kitti00)."""
 
     seed: int = 0  # seeds RANSAC, k-means and the mapper: same input + same seed = same map
-    num_threads: int = -1  # -1 = all cores
+    num_threads: int = -1  # features and matching; -1 = all cores
+    # Mapping and bundle adjustment on one thread: Ceres' multithreaded sums depend on which thread finishes
+    # first, so two runs differ (1e-15 at first, 1e-4 m after RANSAC and BA amplify it), and on walk-sized
+    # problems two threads were slower anyway (hololens-000 sample: 13.2 s against 15.7 s). Same seed = same map.
+    mapping_threads: int = 1
     # features
     max_num_features: int = 4096  # SIFT features kept per frame (matching cost grows with its square)
     sift_peak_threshold: float = 0.002  # COLMAP's default 0.0067 finds ~500 features on plain office walls; lower = more
@@ -374,7 +378,7 @@ def _lmap_pipeline_basics(options: SfmOptions, refine_intrinsics: bool) -> pycol
     """pycolmap's defaults with what every lmap mapping sets: smallest model, threads, seeds, intrinsics."""
     pipeline = pycolmap.IncrementalPipelineOptions()
     pipeline.min_model_size = options.min_fragment_frames
-    pipeline.num_threads = options.num_threads
+    pipeline.num_threads = options.mapping_threads
     pipeline.random_seed = options.seed
     pipeline.mapper.random_seed = options.seed
     pipeline.triangulation.random_seed = options.seed
@@ -912,6 +916,7 @@ def _triangulate_and_adjust(reconstruction: pycolmap.Reconstruction, database_pa
     ba.refine_extra_params = refine_intrinsics
     ba.refine_principal_point = False
     ba.print_summary = False
+    ba.ceres.solver_options.num_threads = options.mapping_threads
     # Plain squared loss: pycolmap 4.2's Cauchy loss with free poses diverged on hololens-000 (errors 1e154);
     # outliers are filtered by reprojection error between the two adjustments instead.
     pycolmap.bundle_adjustment(reconstruction, ba)
