@@ -18,9 +18,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import pycolmap
 from click.testing import CliRunner
 
 from mapper import sfm
+from mapper.camera import CameraModel
 from mapper.cli import describe_os_error, main
 from mapper.inputs import ImageFileError, ImageTooLargeError, read_image_header
 from mapper.localize import query_images
@@ -399,15 +401,15 @@ def test_names_with_spaces_and_unpadded_numbers_build(spaced_walk, spaced_build)
 def test_the_pairs_file_alias_restores_names_with_spaces(spaced_walk, tmp_path):
     root, _ = spaced_walk
     traversal = open_traversal(root / "frames")
-    camera = sfm.CameraModel(model="PINHOLE", width=320, height=240, params=(250.0, 250.0, 160.0, 120.0),
-                             calibrated=True, source="test")
+    camera = CameraModel(model="PINHOLE", width=320, height=240, params=(250.0, 250.0, 160.0, 120.0),
+                         calibrated=True, source="test")
     options = sfm.SfmOptions(seed=1)
     database = tmp_path / "db.db"
     sfm.extract_features(database, traversal, camera, options, tmp_path / "log.txt", progress=False)
     _, counts = sfm.match_walk(database, traversal.names(), options, tmp_path / "work", tmp_path / "log.txt",
                                progress=False)
     assert counts["verified_pairs"] >= len(traversal.names()) - 1
-    db = sfm.pycolmap.Database.open(database)
+    db = pycolmap.Database.open(database)
     try:
         assert sorted(image.name for image in db.read_all_images()) == sorted(traversal.names())
     finally:

@@ -110,7 +110,7 @@ def test_fragments_are_bridged_into_one_model(tmp_path, split):
     for k, subset in enumerate((first, second)):
         pair = sfm.choose_initial_pair(stats, set(subset), options, set())
         with native_log_to(log):
-            model = sfm._map_fragment(database_path, images, tmp_path / f"frag{k}", pair, subset, options, False,
+            model = sfm.map_fragment(database_path, images, tmp_path / f"frag{k}", pair, subset, options, False,
                                       lambda: None, log)
         assert model is not None and model.num_reg_images() == len(subset)
         fragments.append(sfm.Fragment(model, (pair.name1, pair.name2), set(subset)))
@@ -118,8 +118,8 @@ def test_fragments_are_bridged_into_one_model(tmp_path, split):
                                                          [5.0, -1.0, 2.0]))
     report = sfm.SfmReport(num_frames=12)
     with native_log_to(log):
-        merged = sfm._merge_fragments(fragments, stats, database_path, options, report)
-        merged = sfm._triangulate_and_adjust(merged, database_path, images, tmp_path / "tri", options, False)
+        merged = sfm.merge_fragments(fragments, stats, database_path, options, report)
+        merged = sfm.triangulate_and_adjust(merged, database_path, images, tmp_path / "tri", options, False)
     assert merged.num_reg_images() == 12
     assert report.bridges and report.bridges[0]["joined_to"] is not None
     assert report.bridges[0]["inliers"] >= options.bridge_min_inliers

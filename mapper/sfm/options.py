@@ -1,0 +1,87 @@
+"""What lmap asks of pycolmap: :class:`SfmOptions` and its translation into pycolmap's pipeline options."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import pycolmap
+
+from mapper.retrieval import RetrievalOptions
+
+
+
+CALIBRATED = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
+
+
+UNCALIBRATED = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
+
+
+@dataclass(kw_only=True)
+class SfmOptions:
+    """SfM of a walk. Defaults are tuned on indoor walks (hololens-000) and outdoor driving (kitti00)."""
+
+    seed: int = 0  # seeds RANSAC, k-means and the mapper: same input + same seed = same map
+    num_threads: int = -1  # features and matching; -1 = all cores
+    # Mapping and bundle adjustment on one thread: Ceres' multithreaded sums depend on which thread finishes
+    # first, so two runs differ (1e-15 at first, 1e-4 m after RANSAC and BA amplify it), and on walk-sized
+    # problems two threads were slower anyway (hololens-000 sample: 13.2 s against 15.7 s). Same seed = same map.
+    mapping_threads: int = 1
+    # features
+    max_num_features: int = 4096  # SIFT features kept per frame (matching cost grows with its square)
+    sift_peak_threshold: float = 0.002  # COLMAP's default 0.0067 finds ~500 features on plain office walls; lower = more
+    # matching
+    sequential_overlap: int = 12  # each frame is matched with the next N frames
+    quadratic_overlap: bool = True  # also frame i+2^k for 2^k > N (long links; cheap)
+    retrieval: RetrievalOptions = field(default_factory=RetrievalOptions)  # loop closure; num_neighbors=0 turns it off
+    min_pair_inliers: int = 15  # verified pairs with fewer inlier matches are discarded
+    match_block_size: int = 150  # pairs per matching call (granularity of the progress bar)
+    # mapping
+    refine_intrinsics: bool | None = None  # None: refine only an estimated (uncalibrated) camera
+    # initialisation: which verified pair may start a fragment (lmap's own rule, see choose_initial_pair)
+    init_min_inliers: int = 100  # an initial pair needs at least this many verified inliers (COLMAP: 100)
+    init_good_angle_deg: float = 16.0  # triangulation angle at which a pair scores fully (COLMAP's init_min_tri_angle)
+    init_min_angle_deg: float = 3.0  # pairs under this angle are never used to start a fragment
+    init_max_forward_motion: float = 1.0  # COLMAP's test on the chosen pair: |t_z| / |t| under this (COLMAP: 0.95); 1.0 = off
+    # When lmap's rule starts no fragment at all, plain pycolmap's incremental mapping runs instead: its own
+    # initial-pair search with its own limits (below), relaxed as it relaxes them (inliers halved, then the angle
+    # halved, twice: down to 25 inliers and 4 degrees), several models bridged as fragments. A weak start, said
+    # with a warning and in the manifest. False: stop with the diagnosis instead.
+    init_fallback: bool = True
+    fallback_min_inliers: int = 100  # pycolmap's init_min_num_inliers before it relaxes it
+    fallback_min_angle_deg: float = 16.0  # pycolmap's init_min_tri_angle (degrees) before it relaxes it
+    fallback_max_forward_motion: float = 0.95  # pycolmap's init_max_forward_motion
+    abs_pose_min_inliers: int = 25  # PnP inliers needed to register a frame (COLMAP: 30)
+    min_fragment_frames: int = 4  # fragments smaller than this are not kept
+    bridge_margin: int = 8  # already mapped frames offered to the next fragment at each boundary (overlap)
+    max_fragments: int = 30  # safety bound on fragment starts
+    bridge_min_inliers: int = 20  # 3-D correspondences a Sim3 bridge needs
+    global_ba_rounds: int = 2  # re-triangulate + global bundle adjustment rounds after merging
+    max_reprojection_error: float = 4.0  # px; observations beyond are filtered after bundle adjustment
+
+
+def lmap_pipeline_basics(options: SfmOptions, refine_intrinsics: bool) -> pycolmap.IncrementalPipelineOptions:
+    """pycolmap's defaults with what every lmap mapping sets: smallest model, threads, seeds, intrinsics."""
+    pipeline = pycolmap.IncrementalPipelineOptions()
+    pipeline.min_model_size = options.min_fragment_frames
+    pipeline.num_threads = options.mapping_threads
+    pipeline.random_seed = options.seed
+    pipeline.mapper.random_seed = options.seed
+    pipeline.triangulation.random_seed = options.seed
+    pipeline.ba_refine_focal_length = refine_intrinsics
+    pipeline.ba_refine_extra_params = refine_intrinsics
+    pipeline.ba_refine_principal_point = False
+    pipeline.mapper.abs_pose_refine_focal_length = refine_intrinsics
+    pipeline.mapper.abs_pose_refine_extra_params = refine_intrinsics
+    return pipeline
+
+
+def pipeline_options(options: SfmOptions, refine_intrinsics: bool) -> pycolmap.IncrementalPipelineOptions:
+    pipeline = lmap_pipeline_basics(options, refine_intrinsics)
+    pipeline.multiple_models = False
+    pipeline.min_num_matches = options.min_pair_inliers
+    pipeline.mapper.abs_pose_min_num_inliers = options.abs_pose_min_inliers
+    pipeline.mapper.init_min_num_inliers = options.init_min_inliers
+    # Global BA less often than COLMAP's every-10 %-growth: a walk is well held by local BA between rounds.
+    pipeline.ba_global_frames_ratio = 1.25
+    pipeline.ba_global_points_ratio = 1.25
+    return pipeline
