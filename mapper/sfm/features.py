@@ -17,8 +17,10 @@ from mapper.sfm.options import SfmOptions
 
 
 def extract_features(database_path: Path, traversal: Traversal, camera: CameraModel, options: SfmOptions,
-                     log_path: Path | None = None, progress: bool = True) -> Stage:
-    """Import the frames (one camera, ids in recording order) and extract SIFT into ``database_path``."""
+                     log_path: Path | None = None, progress: bool = True,
+                     names: list[str] | None = None) -> Stage:
+    """Import the frames (one camera, ids in recording order) and extract SIFT into ``database_path``.
+    ``names``: the frames to import, in recording order (None: every frame of the traversal)."""
     if database_path.exists():
         database_path.unlink()
     reader = pycolmap.ImageReaderOptions()
@@ -29,7 +31,7 @@ def extract_features(database_path: Path, traversal: Traversal, camera: CameraMo
     extraction.num_threads = options.num_threads
     extraction.sift.max_num_features = options.max_num_features
     extraction.sift.peak_threshold = options.sift_peak_threshold
-    names = traversal.names()
+    names = traversal.names() if names is None else list(names)
     with native_log_to(log_path):
         pycolmap.Database.open(database_path).close()
         pycolmap.import_images(database_path, traversal.image_dir, pycolmap.CameraMode.SINGLE, names, reader)

@@ -177,9 +177,11 @@ def _rounded(value: float | None, digits: int = 2) -> float | None:
 
 def reconstruct_walk(database_path: Path, traversal: Traversal, camera: CameraModel, out_dir: Path,
                      options: SfmOptions, log_path: Path | None = None,
-                     progress: bool = True) -> tuple[pycolmap.Reconstruction, SfmReport]:
-    """ONE model of the walk: fragments mapped incrementally, bridged, merged, bundle-adjusted."""
-    names = traversal.names()
+                     progress: bool = True, names: list[str] | None = None
+                     ) -> tuple[pycolmap.Reconstruction, SfmReport]:
+    """ONE model of the walk: fragments mapped incrementally, bridged, merged, bundle-adjusted. ``names``: the
+    frames to map, in recording order (the keyframes; None: every frame of the traversal)."""
+    names = traversal.names() if names is None else list(names)
     report = SfmReport(num_frames=len(names))
     refine = (not camera.calibrated) if options.refine_intrinsics is None else options.refine_intrinsics
     stats = read_pair_stats(database_path)
