@@ -30,9 +30,11 @@ from mapper.sfm.features import (  # noqa: F401
     QueryFeatureExtractor, extract_features, feature_counts, read_descriptors, read_keypoints,
 )
 from mapper.sfm.mapping import (  # noqa: F401
-    PYCOLMAP_RELAXATIONS, InitLimits, choose_initial_pair, fallback_levels, fallback_warning, geometry_name,
-    initial_pair_of, initialisation_diagnosis, map_fragment, median_point_angle, reconstruct_walk,
+    PYCOLMAP_RELAXATIONS, FragmentRun, InitLimits, SegmentRecord, choose_initial_pair, fallback_levels,
+    fallback_warning, geometry_name, initial_pair_of, initialisation_diagnosis, map_fragment, map_fragments,
+    map_segment, median_point_angle, reconstruct_walk,
 )
+from mapper.sfm.segments import plan_segments, run_tasks  # noqa: F401
 from mapper.sfm.matching import (  # noqa: F401
     PairStat, match_walk, measure_triangulation_angles, read_pair_stats, sequential_pairs,
 )

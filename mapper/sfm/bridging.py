@@ -16,35 +16,55 @@ from mapper.sfm.records import Fragment, SfmReport
 
 
 
-def _point_correspondences(source: Fragment, target: Fragment,
-                           stats: dict[tuple[int, int], PairStat]) -> tuple[np.ndarray, np.ndarray]:
-    """3-D point pairs (source frame, target frame) seen through the same keypoint or a verified match."""
-    src_images = {image.name: image for image in source.reconstruction.images.values() if image.has_pose}
-    tgt_images = {image.name: image for image in target.reconstruction.images.values() if image.has_pose}
-    links: dict[tuple[int, int], int] = {}
+def _point_ids(fragment: Fragment) -> dict[str, np.ndarray]:
+    """Per registered frame of ``fragment``: the 3-D point id behind each keypoint (-1: none), from the tracks."""
+    model = fragment.reconstruction
+    ids = {image.image_id: np.full(image.num_points2D(), -1, np.int64)
+           for image in model.images.values() if image.has_pose}
+    for point_id, point in model.points3D.items():
+        for element in point.track.elements:
+            if element.image_id in ids:
+                ids[element.image_id][element.point2D_idx] = point_id
+    return {model.images[image_id].name: point_ids for image_id, point_ids in ids.items()}
 
-    def link(src_image, src_idx, tgt_image, tgt_idx):
-        p_src = src_image.points2D[int(src_idx)]
-        p_tgt = tgt_image.points2D[int(tgt_idx)]
-        if p_src.has_point3D() and p_tgt.has_point3D():
-            key = (p_src.point3D_id, p_tgt.point3D_id)
-            links[key] = links.get(key, 0) + 1
 
-    for name in src_images.keys() & tgt_images.keys():
-        for idx in range(src_images[name].num_points2D()):
-            link(src_images[name], idx, tgt_images[name], idx)
-    for pair in stats.values():
+def _pairs_by_name(stats: dict[tuple[int, int], PairStat]) -> dict[str, list[int]]:
+    """The verified pairs each frame takes part in, as positions in ``stats``' order."""
+    index: dict[str, list[int]] = {}
+    for position, pair in enumerate(stats.values()):
+        index.setdefault(pair.name1, []).append(position)
+        index.setdefault(pair.name2, []).append(position)
+    return index
+
+
+def _point_correspondences(source: dict[str, np.ndarray], target: dict[str, np.ndarray],
+                           source_model: pycolmap.Reconstruction, target_model: pycolmap.Reconstruction,
+                           pairs: list[PairStat], pairs_by_name: dict[str, list[int]]) -> tuple[np.ndarray, np.ndarray]:
+    """3-D point pairs (source frame, target frame) seen through the same keypoint or a verified match.
+
+    ``source`` / ``target``: :func:`_point_ids` of the two fragments; ``pairs``: the verified pairs, indexed by
+    :func:`_pairs_by_name`. Only the pairs that touch a source frame are looked at, so the cost follows the two
+    fragments, not the walk. Order (shared frames by name, then the pairs in their order, each pair's keypoints in order; first occurrence kept) is fixed, so the Sim3's
+    RANSAC sees the same input in every run (a set's order changes with Python's string hashing)."""
+    links = []
+    for name in sorted(source.keys() & target.keys()):
+        src_ids, tgt_ids = source[name], target[name]
+        n = min(len(src_ids), len(tgt_ids))
+        links.append(np.stack([src_ids[:n], tgt_ids[:n]], axis=1))
+    for position in sorted({position for name in source for position in pairs_by_name.get(name, ())}):
+        pair = pairs[position]
         for a, b, flip in ((pair.name1, pair.name2, False), (pair.name2, pair.name1, True)):
-            if a in src_images and b in tgt_images and a != b:
+            if a in source and b in target and a != b:
                 matches = pair.inliers[:, ::-1] if flip else pair.inliers
-                for ia, ib in matches:
-                    link(src_images[a], ia, tgt_images[b], ib)
-    if not links:
+                links.append(np.stack([source[a][matches[:, 0]], target[b][matches[:, 1]]], axis=1))
+    links = np.concatenate(links) if links else np.zeros((0, 2), np.int64)
+    links = links[(links >= 0).all(axis=1)]
+    if not len(links):
         return np.zeros((0, 3)), np.zeros((0, 3))
-    src_points = source.reconstruction.points3D
-    tgt_points = target.reconstruction.points3D
-    keys = list(links)
-    return (np.array([src_points[s].xyz for s, _ in keys]), np.array([tgt_points[t].xyz for _, t in keys]))
+    _, first = np.unique(links, axis=0, return_index=True)
+    links = links[np.sort(first)]
+    src_points, tgt_points = source_model.points3D, target_model.points3D
+    return (np.array([src_points[int(s)].xyz for s, _ in links]), np.array([tgt_points[int(t)].xyz for _, t in links]))
 
 
 def _robust_sim3(src: np.ndarray, tgt: np.ndarray, target: Fragment, options: SfmOptions) -> tuple[pycolmap.Sim3d | None, int]:
@@ -68,19 +88,37 @@ def _robust_sim3(src: np.ndarray, tgt: np.ndarray, target: Fragment, options: Sf
 
 def merge_fragments(fragments: list[Fragment], stats: dict, database_path: Path, options: SfmOptions,
                      report: SfmReport) -> pycolmap.Reconstruction:
-    """Join every fragment that can be bridged into the frame of the largest; return poses-only model."""
+    """Join every fragment that can be bridged into the frame of the largest; return poses-only model.
+
+    ``fragments`` are models in their own gauges: a walk's fragments, a long walk's segments' fragments, or
+    whole walks (names unique across them; ``stats`` the verified pairs of one database holding them all).
+    Greedy: each round bridges the pending fragment with the most Sim3 inliers to one already placed. A
+    bridge depends only on its two fragments (each in its own frame), so each pair's correspondence search and
+    Sim3 run at most once, however many rounds follow."""
     order = sorted(range(len(fragments)), key=lambda i: -len(fragments[i].names))
     base = fragments[order[0]]
     world_from_fragment: dict[int, pycolmap.Sim3d] = {order[0]: pycolmap.Sim3d()}
     pending = order[1:]
+    point_ids = [_point_ids(fragment) for fragment in fragments]
+    pairs = list(stats.values())
+    pairs_by_name = _pairs_by_name(stats)
+    bridges: dict[tuple[int, int], tuple[pycolmap.Sim3d | None, int, int]] = {}  # (i, j) -> sim, inliers, candidates
+
+    def bridge(i: int, j: int) -> tuple[pycolmap.Sim3d | None, int, int]:
+        if (i, j) not in bridges:
+            src, tgt = _point_correspondences(point_ids[i], point_ids[j], fragments[i].reconstruction,
+                                              fragments[j].reconstruction, pairs, pairs_by_name)
+            sim, inliers = _robust_sim3(src, tgt, fragments[j], options)
+            bridges[(i, j)] = (sim, inliers, len(src))
+        return bridges[(i, j)]
+
     while pending:
         best = None
         for i in pending:
             for j in world_from_fragment:
-                src, tgt = _point_correspondences(fragments[i], fragments[j], stats)
-                sim, inliers = _robust_sim3(src, tgt, fragments[j], options)
+                sim, inliers, candidates = bridge(i, j)
                 if sim is not None and inliers >= options.bridge_min_inliers and (best is None or inliers > best[2]):
-                    best = (i, j, inliers, sim, len(src))
+                    best = (i, j, inliers, sim, candidates)
         if best is None:
             break
         i, j, inliers, sim, candidates = best
@@ -142,8 +180,12 @@ def _poses_only_model(database_path: Path, camera: pycolmap.Camera,
 
 
 def triangulate_and_adjust(reconstruction: pycolmap.Reconstruction, database_path: Path, image_dir: Path,
-                            work_dir: Path, options: SfmOptions, refine_intrinsics: bool) -> pycolmap.Reconstruction:
-    """Re-triangulate every track from the verified matches, then a global BA with free poses."""
+                            work_dir: Path, options: SfmOptions, refine_intrinsics: bool,
+                            max_ba_iterations: int | None = None) -> pycolmap.Reconstruction:
+    """Re-triangulate every track from the verified matches, then a global BA with free poses.
+
+    ``max_ba_iterations``: a cap on each of the two adjustments' Ceres iterations (None: Ceres' own, 100), so that
+    the cost of a long walk's join is bounded by its size times the cap."""
     if work_dir.exists():
         shutil.rmtree(work_dir)
     work_dir.mkdir(parents=True)
@@ -157,6 +199,8 @@ def triangulate_and_adjust(reconstruction: pycolmap.Reconstruction, database_pat
     ba.refine_principal_point = False
     ba.print_summary = False
     ba.ceres.solver_options.num_threads = options.mapping_threads
+    if max_ba_iterations is not None:
+        ba.ceres.solver_options.max_num_iterations = max_ba_iterations
     # Plain squared loss: pycolmap 4.2's Cauchy loss with free poses diverged on hololens-000 (errors 1e154);
     # outliers are filtered by reprojection error between the two adjustments instead.
     pycolmap.bundle_adjustment(reconstruction, ba)

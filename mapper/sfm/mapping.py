@@ -21,6 +21,7 @@ from mapper.sfm.features import feature_counts
 from mapper.sfm.matching import PairStat, measure_triangulation_angles, read_pair_stats
 from mapper.sfm.options import CALIBRATED, UNCALIBRATED, SfmOptions, lmap_pipeline_basics, pipeline_options
 from mapper.sfm.records import Fragment, InitialisationError, SfmReport, UnregisteredFrame
+from mapper.sfm.segments import plan_segments, run_tasks
 
 
 
@@ -175,91 +176,223 @@ def _rounded(value: float | None, digits: int = 2) -> float | None:
     return None if value is None else round(float(value), digits)
 
 
+@dataclass
+class FragmentRun:
+    """What incremental mapping of one set of frames made."""
+
+    fragments: list[Fragment]
+    # SfmReport.fallback's figures (without "message" and "diagnosis") when plain pycolmap started the map
+    fallback: dict | None
+    fallback_outcome: str | None  # what the fallback did, for the diagnosis (None: it was not needed)
+
+
+def map_fragments(database_path: Path, image_dir: Path, names: list[str], stats: dict[tuple[int, int], PairStat],
+                  options: SfmOptions, refine: bool, work: Path, log_path: Path | None,
+                  on_progress: Callable[[int], None] = lambda registered: None) -> FragmentRun:
+    """Incremental mapping of ``names`` one fragment at a time (each from the best pair left, offered with a margin
+    of mapped frames), plain pycolmap's mapping once when lmap's rule starts nothing. ``stats``: the verified pairs
+    with their triangulation angles measured; ``on_progress(frames registered so far)``."""
+    fragments: list[Fragment] = []
+    registered: set[str] = set()
+    tried: set[tuple[int, int]] = set()
+    fallback: dict | None = None
+    fallback_outcome = (None if options.init_fallback else
+                        "plain pycolmap's incremental mapping was not tried (init_fallback off: --no-init-fallback)")
+    for attempt in range(options.max_fragments):
+        allowed = {n for n in names if n not in registered}
+        pair = choose_initial_pair(stats, allowed, options, tried)
+        offered = _offered_names(names, registered, options.bridge_margin)
+        counter = {"n": 0, "before": len(registered)}
+
+        def on_image(counter=counter) -> None:  # called by pycolmap after each registered frame
+            counter["n"] += 1
+            on_progress(counter["before"] + counter["n"])
+
+        if pair is None:
+            # lmap's rule starts nothing at all: plain pycolmap's incremental mapping, once (a weak start).
+            if fragments or fallback_outcome is not None:
+                break
+            models = _map_with_pycolmap_init(database_path, image_dir, work / f"{attempt:02d}", offered,
+                                             options, refine, on_image, log_path)
+            lowest = fallback_levels(options)[-1]
+            how = (f"its own initial-pair search, limits relaxed down to {lowest.min_inliers} inliers and "
+                   f"{lowest.min_angle_deg:g} deg")
+            if not models:
+                fallback_outcome = (f"plain pycolmap's incremental mapping ({how}) mapped no model of "
+                                    f"{options.min_fragment_frames} frames either")
+                break
+            for model in models:  # bridged below like lmap's own fragments
+                model_names = {image.name for image in model.images.values() if image.has_pose}
+                fragments.append(Fragment(model, initial_pair_of(model) or (min(model_names), max(model_names)),
+                                          model_names))
+                registered |= model_names
+            on_progress(len(registered))
+            fallback = {
+                "how": how, "limits": fallback_levels(options)[0].to_dict(), "lowest_limits": lowest.to_dict(),
+                "frames": len(registered),
+                "models": [{"frames": m.num_reg_images(), "points": m.num_points3D(),
+                            "initial_pair": list(initial_pair_of(m) or []),
+                            "median_point_angle_deg": _rounded(median_point_angle(m, seed=options.seed))}
+                           for m in models]}
+            fallback_outcome = f"plain pycolmap's incremental mapping ({how}) started the map"
+            continue
+        tried.add((pair.image_id1, pair.image_id2))
+        model = map_fragment(database_path, image_dir, work / f"{attempt:02d}", pair, offered,
+                              options, refine, on_image, log_path)
+        if model is None or model.num_reg_images() < options.min_fragment_frames:
+            continue
+        fragment_names = {image.name for image in model.images.values() if image.has_pose}
+        new = fragment_names - registered
+        if len(new) < 1:
+            continue
+        fragments.append(Fragment(model, (pair.name1, pair.name2), fragment_names))
+        registered |= fragment_names
+        on_progress(len(registered))
+    return FragmentRun(fragments, fallback, fallback_outcome)
+
+
+def _refine_intrinsics(camera: CameraModel, options: SfmOptions) -> bool:
+    return (not camera.calibrated) if options.refine_intrinsics is None else options.refine_intrinsics
+
+
+@dataclass
+class SegmentRecord:
+    """What :func:`map_segment` wrote: small and picklable (paths, names, figures), for a scheduler."""
+
+    names: list[str]  # the frames the segment was given, in recording order
+    model_dirs: list[str]  # its fragments, COLMAP binary models, in the order they were mapped
+    initial_pairs: list[list[str]]  # each fragment's initial pair
+    fallback: dict | None  # as FragmentRun.fallback
+    fallback_outcome: str | None
+    seconds: float
+    log_path: str  # pycolmap's log of this segment
+
+    def fragments(self) -> list[Fragment]:
+        """The fragments, read back from disk."""
+        out = []
+        for model_dir, pair in zip(self.model_dirs, self.initial_pairs):
+            model = pycolmap.Reconstruction(model_dir)
+            out.append(Fragment(model, (pair[0], pair[1]),
+                                {image.name for image in model.images.values() if image.has_pose}))
+        return out
+
+
+def map_segment(database_path: Path, image_dir: Path, names: list[str], camera: CameraModel, options: SfmOptions,
+                work_dir: Path) -> SegmentRecord:
+    """One segment of a long walk mapped on its own, as :func:`reconstruct_walk` maps a short walk: the verified
+    pairs among ``names``, their angles, fragments (lmap's initial pair, the fallback), each written as a COLMAP
+    model under ``work_dir`` (replaced; lmap's own scratch folder). Seeds are set here, so the result is the same in
+    any process and in any order of segments. Raises nothing when no fragment starts: the record holds none."""
+    import cv2
+
+    start = time.perf_counter()
+    if work_dir.exists():
+        shutil.rmtree(work_dir)
+    work_dir.mkdir(parents=True)
+    log_path = work_dir / "pycolmap.log"
+    segment = set(names)
+    stats = {key: pair for key, pair in read_pair_stats(database_path).items()
+             if pair.name1 in segment and pair.name2 in segment}
+    cv2.setRNGSeed(options.seed)
+    measure_triangulation_angles(stats, database_path, camera, options.init_min_inliers)
+    pycolmap.set_random_seed(options.seed)
+    run = map_fragments(database_path, image_dir, names, stats, options, _refine_intrinsics(camera, options),
+                        work_dir / "fragments", log_path)
+    model_dirs = []
+    for k, fragment in enumerate(run.fragments):
+        model_dir = work_dir / f"model-{k:02d}"
+        model_dir.mkdir()
+        fragment.reconstruction.write(model_dir)
+        model_dirs.append(str(model_dir))
+    shutil.rmtree(work_dir / "fragments", ignore_errors=True)
+    return SegmentRecord(names=list(names), model_dirs=model_dirs,
+                         initial_pairs=[list(f.initial_pair) for f in run.fragments], fallback=run.fallback,
+                         fallback_outcome=run.fallback_outcome, seconds=time.perf_counter() - start,
+                         log_path=str(log_path))
+
+
+def _map_segments(database_path: Path, image_dir: Path, names: list[str], plan: list[tuple[int, int]],
+                  camera: CameraModel, options: SfmOptions, work: Path, log_path: Path | None, stage: Stage
+                  ) -> tuple[FragmentRun, list[int], list[SegmentRecord]]:
+    """Every segment of ``plan`` mapped by :func:`map_segment` (``segment_workers`` at once), read back in segment
+    order: the fragments of all, the segment of each fragment, the records."""
+    tasks = [(database_path, image_dir, names[a:b], camera, options, work / f"segment-{k:03d}")
+             for k, (a, b) in enumerate(plan)]
+    done_names: set[str] = set()
+
+    def on_done(index: int, record: SegmentRecord) -> None:
+        done_names.update(record.names)
+        stage.set(len(done_names))
+
+    records = run_tasks(map_segment, tasks, options.segment_workers, on_done)
+    if log_path is not None:
+        with open(log_path, "ab") as log:  # the segments' logs in segment order, whoever finished first
+            for record in records:
+                log.write(Path(record.log_path).read_bytes())
+    fragments: list[Fragment] = []
+    segment_of: list[int] = []
+    for k, record in enumerate(records):
+        loaded = record.fragments()
+        fragments += loaded
+        segment_of += [k] * len(loaded)
+    fallbacks = [(k, r.fallback) for k, r in enumerate(records) if r.fallback is not None]
+    fallback = None
+    if fallbacks:
+        fallback = dict(fallbacks[0][1], frames=sum(f["frames"] for _, f in fallbacks),
+                        models=sorted((m for _, f in fallbacks for m in f["models"]), key=lambda m: -m["frames"]),
+                        segments=[k for k, _ in fallbacks])
+    outcome = next((r.fallback_outcome for r in records if r.fallback_outcome is not None), None)
+    return FragmentRun(fragments, fallback, outcome), segment_of, records
+
+
 def reconstruct_walk(database_path: Path, traversal: Traversal, camera: CameraModel, out_dir: Path,
                      options: SfmOptions, log_path: Path | None = None,
                      progress: bool = True, names: list[str] | None = None
                      ) -> tuple[pycolmap.Reconstruction, SfmReport]:
     """ONE model of the walk: fragments mapped incrementally, bridged, merged, bundle-adjusted. ``names``: the
-    frames to map, in recording order (the keyframes; None: every frame of the traversal)."""
+    frames to map, in recording order (the keyframes; None: every frame of the traversal). More than
+    ``segment_frames`` frames: overlapping segments mapped independently (:func:`map_segment`), joined by the same
+    bridging, then a bounded global adjustment (docs/sfm.md, "Segments")."""
     names = traversal.names() if names is None else list(names)
     report = SfmReport(num_frames=len(names))
-    refine = (not camera.calibrated) if options.refine_intrinsics is None else options.refine_intrinsics
-    stats = read_pair_stats(database_path)
-    import cv2
-    cv2.setRNGSeed(options.seed)
-    measure_triangulation_angles(stats, database_path, camera, options.init_min_inliers)
-    pycolmap.set_random_seed(options.seed)
-    fragments: list[Fragment] = []
-    registered: set[str] = set()
-    tried: set[tuple[int, int]] = set()
-    work = out_dir / "fragments"
+    refine = _refine_intrinsics(camera, options)
+    plan = plan_segments(len(names), options.segment_frames, options.segment_overlap)
+    segmented = len(plan) > 1
+    work = out_dir / ("segments" if segmented else "fragments")
+    if not segmented:
+        stats = read_pair_stats(database_path)
+        import cv2
+        cv2.setRNGSeed(options.seed)
+        measure_triangulation_angles(stats, database_path, camera, options.init_min_inliers)
+        pycolmap.set_random_seed(options.seed)
     start = time.perf_counter()
-    fallback_outcome = (None if options.init_fallback else
-                        "plain pycolmap's incremental mapping was not tried (init_fallback off: --no-init-fallback)")
     with Stage("mapping", len(names), quiet=not progress) as stage:
-        for attempt in range(options.max_fragments):
-            allowed = {n for n in names if n not in registered}
-            pair = choose_initial_pair(stats, allowed, options, tried)
-            offered = _offered_names(names, registered, options.bridge_margin)
-            counter = {"n": 0, "before": len(registered)}
-
-            def on_image(counter=counter) -> None:  # called by pycolmap after each registered frame
-                counter["n"] += 1
-                stage.set(counter["before"] + counter["n"])
-
-            if pair is None:
-                # lmap's rule starts nothing at all: plain pycolmap's incremental mapping, once (a weak start).
-                if fragments or fallback_outcome is not None:
-                    break
-                models = _map_with_pycolmap_init(database_path, traversal.image_dir, work / f"{attempt:02d}", offered,
-                                                 options, refine, on_image, log_path)
-                lowest = fallback_levels(options)[-1]
-                how = (f"its own initial-pair search, limits relaxed down to {lowest.min_inliers} inliers and "
-                       f"{lowest.min_angle_deg:g} deg")
-                if not models:
-                    fallback_outcome = (f"plain pycolmap's incremental mapping ({how}) mapped no model of "
-                                        f"{options.min_fragment_frames} frames either")
-                    break
-                for model in models:  # bridged below like lmap's own fragments
-                    model_names = {image.name for image in model.images.values() if image.has_pose}
-                    fragments.append(Fragment(model, initial_pair_of(model) or (min(model_names), max(model_names)),
-                                              model_names))
-                    registered |= model_names
-                stage.set(len(registered))
-                report.fallback = {
-                    "how": how, "limits": fallback_levels(options)[0].to_dict(), "lowest_limits": lowest.to_dict(),
-                    "frames": len(registered),
-                    "models": [{"frames": m.num_reg_images(), "points": m.num_points3D(),
-                                "initial_pair": list(initial_pair_of(m) or []),
-                                "median_point_angle_deg": _rounded(median_point_angle(m, seed=options.seed))}
-                               for m in models]}
-                fallback_outcome = f"plain pycolmap's incremental mapping ({how}) started the map"
-                continue
-            tried.add((pair.image_id1, pair.image_id2))
-            model = map_fragment(database_path, traversal.image_dir, work / f"{attempt:02d}", pair, offered,
-                                  options, refine, on_image, log_path)
-            if model is None or model.num_reg_images() < options.min_fragment_frames:
-                continue
-            fragment_names = {image.name for image in model.images.values() if image.has_pose}
-            new = fragment_names - registered
-            if len(new) < 1:
-                continue
-            fragments.append(Fragment(model, (pair.name1, pair.name2), fragment_names))
-            registered |= fragment_names
-            stage.set(len(registered))
+        if segmented:
+            run, segment_of, records = _map_segments(database_path, traversal.image_dir, names, plan, camera,
+                                                     options, work, log_path, stage)
+        else:
+            run = map_fragments(database_path, traversal.image_dir, names, stats, options, refine, work, log_path,
+                                stage.set)
     report.seconds["incremental_mapping"] = time.perf_counter() - start
+    fragments = run.fragments
+    report.fallback = run.fallback
+    if segmented:
+        stats = read_pair_stats(database_path)
+        report.counts["segments"] = len(plan)
+        report.seconds["segments_summed"] = sum(r.seconds for r in records)  # over wall time: the workers' speed-up
     if not fragments or report.fallback is not None:
-        diagnosis = initialisation_diagnosis(database_path, names, stats, camera, options, fallback_outcome)
+        diagnosis = initialisation_diagnosis(database_path, names, stats, camera, options, run.fallback_outcome)
         if not fragments:
             raise InitialisationError(diagnosis["message"], diagnosis)
         report.fallback["message"] = fallback_warning(diagnosis, report.fallback, len(names))
         report.fallback["diagnosis"] = diagnosis
         warn(report.fallback["message"])
-    for fragment in fragments:
+    for k, fragment in enumerate(fragments):
         first, last = fragment.first_last
         report.fragments.append({"frames": len(fragment.names), "first": first, "last": last,
                                  "initial_pair": list(fragment.initial_pair),
-                                 "points": fragment.reconstruction.num_points3D()})
+                                 "points": fragment.reconstruction.num_points3D(),
+                                 **({"segment": segment_of[k]} if segmented else {})})
     if len(fragments) == 1:
         merged = fragments[0].reconstruction  # incremental mapping already used every verified match
     else:
@@ -267,12 +400,16 @@ def reconstruct_walk(database_path: Path, traversal: Traversal, camera: CameraMo
         with native_log_to(log_path):
             merged = merge_fragments(fragments, stats, database_path, options, report)
         report.seconds["merge_fragments"] = time.perf_counter() - start
+        # A segmented walk's join is bounded: its segments are adjusted already, the join only settles the seams
+        # and the loops, so fewer rounds and a cap on iterations (docs/sfm.md, "Segments").
+        rounds, max_iterations = ((options.segment_ba_rounds, options.segment_ba_max_iterations) if segmented
+                                  else (options.global_ba_rounds, None))
         start = time.perf_counter()
-        with Stage("bundle adjustment", options.global_ba_rounds, quiet=not progress) as stage:
-            for _ in range(options.global_ba_rounds):
+        with Stage("bundle adjustment", rounds, quiet=not progress) as stage:
+            for _ in range(rounds):
                 with native_log_to(log_path):
                     merged = triangulate_and_adjust(merged, database_path, traversal.image_dir,
-                                                     out_dir / "triangulated", options, refine)
+                                                     out_dir / "triangulated", options, refine, max_iterations)
                 stage.advance()
         report.seconds["global_bundle_adjustment"] = time.perf_counter() - start
     shutil.rmtree(work, ignore_errors=True)

@@ -57,6 +57,13 @@ class SfmOptions:
     bridge_min_inliers: int = 20  # 3-D correspondences a Sim3 bridge needs
     global_ba_rounds: int = 2  # re-triangulate + global bundle adjustment rounds after merging
     max_reprojection_error: float = 4.0  # px; observations beyond are filtered after bundle adjustment
+    # segments (long walks, docs/sfm.md "Segments"): more frames than segment_frames are split into overlapping
+    # segments mapped independently, then joined by the bridging and one bounded global adjustment
+    segment_frames: int = 300  # most frames per segment: incremental mapping's cost per frame grows with its model
+    segment_overlap: int = 30  # frames two neighbouring segments share: the bridge's correspondences (10 % of 300)
+    segment_workers: int = 2  # segments mapped at once, one process each (mapping itself is single-threaded)
+    segment_ba_rounds: int = 1  # re-triangulate + global BA rounds after joining segments (the walk's: 2)
+    segment_ba_max_iterations: int = 50  # Ceres iterations per global BA after joining segments (Ceres: 100)
 
 
 def lmap_pipeline_basics(options: SfmOptions, refine_intrinsics: bool) -> pycolmap.IncrementalPipelineOptions:
