@@ -120,3 +120,18 @@ def check_manifest_field(node: object, path: str, kind: str, where: str, done: s
     if not test(value):
         raise NotABuildError(f"{where}: field {name} must be {words}, got {json.dumps(value)[:40]}; "
                              "rebuild with `lmap build`")
+
+
+# Where a build keeps each output when its manifest does not say (builds before the walks/LABEL/ layout kept the
+# walk's files at the top of OUT, under these names).
+LEGACY_OUTPUTS = {"database": "database.db", "detections": DETECTIONS_FILE, "tracks": "tracks.npz", "model": "sparse"}
+
+
+def build_output(folder: Path, manifest: dict | None, key: str) -> Path:
+    """A build folder's output ``key`` ("database", "detections", "tracks", "model", ...): the path its manifest's
+    ``outputs`` names (relative to the folder), else where builds before the walks/ layout put it."""
+    outputs = manifest.get("outputs") if isinstance(manifest, dict) else None
+    relative = outputs.get(key) if isinstance(outputs, dict) else None
+    if not isinstance(relative, str) or not relative.strip("/") or Path(relative).is_absolute() or ".." in Path(relative).parts:
+        relative = LEGACY_OUTPUTS.get(key, key)
+    return Path(folder) / relative.strip("/")

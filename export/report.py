@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from export.buildfiles import (DETECTIONS_FILE, NotABuildError, check_manifest,
+from export.buildfiles import (NotABuildError, build_output, check_manifest,
                                read_detections, read_manifest)
 from export.figures import figure_png, new_figure
 from export.files import write_text_atomic
@@ -132,7 +132,7 @@ def load_build(folder: Path, manifest: dict | None = None) -> BuildFolder:
     world_from_cam = read_keyframes(keyframes_path) if keyframes_path.is_file() else {}
     if not keyframes_path.is_file():
         notes.append("no keyframes.txt: no trajectory to draw; registration is taken from the manifest")
-    detections_path = folder / DETECTIONS_FILE
+    detections_path = build_output(folder, manifest, "detections")  # walks/LABEL/, or OUT/ before that layout
     detections = read_detections(detections_path) if detections_path.is_file() else None
     if detections is None:
         notes.append("no detections.jsonl: no per-frame detector figures")
@@ -662,7 +662,7 @@ def mapfile_section(build: BuildFolder) -> str:
             ["views", summary.n_views], ["points (with SIFT descriptors)", summary.n_points],
             ["patches (PNG)", summary.n_patches], ["edges", f"{summary.n_edges} ({edges})"]]
     sizes = {"map.lmap": summary.bytes, "sparse/ (COLMAP model)": folder_bytes(build.folder / "sparse"),
-             "database.db (COLMAP)": folder_bytes(build.folder / "database.db")}
+             "database.db (COLMAP)": folder_bytes(build_output(build.folder, build.manifest, "database"))}
     sizes = {k: v for k, v in sizes.items() if v > 0}
     body = table_html(["figure", "value"], rows)
     if len(sizes) > 1:
@@ -732,13 +732,14 @@ def failure_section(build: BuildFolder) -> str:
     advice = diagnosis.get("advice") if isinstance(diagnosis.get("advice"), list) else []
     if advice:
         body += "<h3>To record it again</h3><ul>" + "".join(f"<li>{esc(a)}</li>" for a in advice) + "</ul>"
-    present = [[name, format_bytes(folder_bytes(build.folder / name))] for name in
-               ("database.db", "logs/pycolmap.log", "detections.jsonl", "frames") if (build.folder / name).exists()]
+    present = [[path.relative_to(build.folder).as_posix(), format_bytes(folder_bytes(path))] for path in
+               [build_output(build.folder, build.manifest, key) for key in ("database", "logs", "detections", "frames")]
+               if path.exists()]
     if present:
         body += "<h3>What this folder holds</h3>" + table_html(["file", "size"], present)
     body += note_html(f"{build.folder.name} is the build's staging folder: nothing was published. `lmap report "
                       f"{build.folder.name}` writes this page again; the next `lmap build` into the same output "
-                      "replaces the folder.")
+                      "reuses its finished steps (--fresh: none) and replaces the rest.")
     title = "Build not finished" if build.manifest.get("status") == "running" else "Build failed"
     return section_html("failure", title, body)
 

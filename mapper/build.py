@@ -1,16 +1,24 @@
 """``lmap build``: one recorded walk in, one map folder out.
 
-The pipeline reads as a list of steps. Everything is written into a staging folder beside OUT
-(``OUT.partial``, marked as lmap's) and swapped in as OUT only when every output exists, with
-``manifest.json`` written last: an interrupted or failed run never leaves an OUT that looks complete (its
-logs stay in ``OUT.partial``). Ownership, the lock and the publish are ``mapper.outdir``'s.
+The pipeline reads as a list of steps (:func:`build_into`), run by one runner (``mapper.steps``) that
+fingerprints each step's inputs and options, reuses what an earlier run of the same OUT already made (a
+failed or killed run's ``OUT.partial``, or the published OUT; ``--fresh``: nothing), times it and records it.
+What depends on one walk alone lives in ``OUT.partial/walks/LABEL/`` (features.db, database.db, model/,
+detections.jsonl, tracks.npz, decoded frames); the site's outputs (map.lmap, sparse/, keyframes.txt, ...) at
+the top. Everything is written into that staging folder beside OUT (marked as lmap's) and swapped in as OUT
+only when every output exists, with ``manifest.json`` written last: an interrupted or failed run never leaves
+an OUT that looks complete (its logs stay in ``OUT.partial``). Ownership, the lock and the publish are
+``mapper.outdir``'s.
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
+import os
 import platform
+import re
 import shutil
 import time
 from collections.abc import Callable
@@ -37,7 +45,8 @@ from mapper.errors import InputError, LmapError
 from export.files import write_text_atomic
 from export.style import format_bytes
 from mapper.poses import common_centres, format_pose_lines, match_priors, read_pose_file, robust_umeyama
-from mapper.traversal import Traversal, TraversalOptions, open_traversal
+from mapper.steps import Content, Produced, Step, StepRunner, canonical_json, clone_or_copy
+from mapper.traversal import Traversal, TraversalOptions, longest_missing_run, open_traversal
 
 DEPENDENCIES = ("pycolmap", "opencv-contrib-python-headless", "open3d", "scikit-learn", "numpy", "scipy",
                 "trimesh", "click", "matplotlib", "pyyaml")
@@ -57,6 +66,7 @@ class BuildOptions:
     align_to_topic: str | None = None  # a bag's Odometry/PoseStamped topic, interpolated per frame, as the priors
     camera_mount: str | None = None  # "X,Y,Z,QX,QY,QZ,QW" base_from_camera for align_to_topic (None: /tf_static)
     progress: bool = True  # progress bars on stderr
+    fresh: bool = False  # reuse no step of an earlier run (--fresh); default: reuse every step whose fingerprint matches
 
 
 @dataclass
@@ -95,8 +105,8 @@ class BuildProgress:
         if self.record:
             self.record(self)
 
-    def finish(self, stage: str, seconds: float, **figures) -> None:
-        self.stages.append({"stage": stage, "seconds": round(seconds, 3), "figures": figures})
+    def finish(self, stage: str, seconds: float, status: str = "ran", **figures) -> None:
+        self.stages.append({"stage": stage, "seconds": round(seconds, 3), "figures": figures, "status": status})
         self.current = None
         if self.record:
             self.record(self)
@@ -109,15 +119,19 @@ def build(traversal_path: str | Path, out_dir: str | Path, options: BuildOptions
           claimed: outdir.Claim | None = None) -> BuildResult:
     """Build into OUT's staging folder under OUT's lock and publish it (``mapper.outdir``: OUT is replaced
     only when it is provably an earlier lmap build, and only once this one has finished). ``claimed``: OUT
-    already claimed by the caller (the CLI claims it before its slow imports, so a busy OUT refuses at once)."""
-    with (contextlib.nullcontext(claimed) if claimed else outdir.claim(out_dir, outdir.KIND_BUILD)) as claim:
+    already claimed by the caller (the CLI claims it before its slow imports, so a busy OUT refuses at once).
+    Steps whose fingerprint matches are reused from the staging folder an earlier run left or from the
+    published OUT (``mapper.steps``), unless ``options.fresh``."""
+    with (contextlib.nullcontext(claimed) if claimed
+          else outdir.claim(out_dir, outdir.KIND_BUILD, resume=not options.fresh)) as claim:
         # The staging folder's manifest.json says how far the build got at every stage (status "running"), so
         # that even a killed build leaves its progress for `lmap report OUT.partial`; the last one replaces it.
         progress = BuildProgress(record=lambda p: write_text_atomic(
             claim.staging / MANIFEST_FILE, json.dumps(progress_manifest(claim.staging, claim.build_id, traversal_path,
                                                                    options, p), indent=2) + "\n"))
+        sources = [] if options.fresh or claim.previous_build() is None else [claim.out]
         try:
-            manifest = build_into(claim.staging, claim.build_id, traversal_path, options, progress)
+            manifest = build_into(claim.staging, claim.build_id, traversal_path, options, progress, sources)
         except (Exception, KeyboardInterrupt) as error:  # the staging folder explains it (its report), under the lock
             report_failed_build(claim.staging, claim.build_id, traversal_path, options, progress, error)
             raise
@@ -127,18 +141,169 @@ def build(traversal_path: str | Path, out_dir: str | Path, options: BuildOptions
 
 
 def build_into(staging: Path, build_id: str, traversal_path: str | Path, options: BuildOptions,
-               progress: BuildProgress | None = None) -> dict:
-    """Every output of a build, written into ``staging`` (new, marked by lmap), the manifest last; returns it.
-    ``progress`` records each stage's seconds and figures as it finishes (for a failed build's report)."""
+               progress: BuildProgress | None = None, sources: list[Path] | None = None) -> dict:
+    """Every output of a build, written into ``staging`` (marked by lmap; new, or what an earlier run of this
+    OUT left), the manifest last; returns it. The build is the list of steps below, run by one
+    :class:`mapper.steps.StepRunner`; ``progress`` records each stage's seconds and figures as it finishes (for
+    a failed build's report); ``sources``: finished builds to reuse step outputs from (the published OUT)."""
     progress = progress if progress is not None else BuildProgress()
-    (staging / "logs").mkdir()
-    log = staging / "logs" / "pycolmap.log"
-    seconds: dict[str, float] = {}
+    runner = StepRunner(staging, sources=sources or [], fresh=options.fresh, progress=progress,
+                        versions=dependency_versions())
+    runner.begin()  # what an earlier run left: reusable step outputs stay, everything else goes
     started = time.perf_counter()
+    (staging / "logs").mkdir(exist_ok=True)
+    label = walk_label(traversal_path)
+    walk = staging / WALKS_DIR / label
+    run = StepContext(log=staging / "logs" / "pycolmap.log", progress=options.progress, walk=walk)
 
+    traversal, camera, priors, priors_source = runner.call(
+        "read_input", lambda: read_input(traversal_path, options, walk, progress), walk=label)
+    frames = Content(traversal, traversal.fingerprint())  # every frame's name and bytes, hashed once
+    camera_input = Content(camera, canonical_json(camera.to_dict()))
+
+    features = runner.run(Step(
+        name="features", walk=label, out_dir=walk, run=features_step, options=(options.sfm, run),
+        key=sfm_fields(options.sfm, SFM_FEATURE_FIELDS), inputs={"frames": frames, "camera": camera_input},
+        outputs=(FEATURES_DB,)))
+    matching = runner.run(Step(
+        name="matching", walk=label, out_dir=walk, run=matching_step, options=(options.sfm, run),
+        key=sfm_fields(options.sfm, SFM_MATCHING_FIELDS), inputs={"frames": frames}, after=("features",),
+        outputs=(DATABASE,)))
+    mapping = runner.run(Step(
+        name="mapping", walk=label, out_dir=walk, run=mapping_step, options=(options.sfm, run),
+        key=sfm_fields(options.sfm), inputs={"frames": frames, "camera": camera_input,
+                                             "match_counts": matching["counts"]},
+        after=("features", "matching"), outputs=(WALK_MODEL,)))
+    if mapping["sfm"].get("fallback") and runner.entries[-1]["status"] == "reused":
+        warn(mapping["sfm"]["fallback"]["message"])  # the weak start is said on every build that uses it
+    detection = runner.run(Step(
+        name="detect_landmarks", walk=label, out_dir=walk, run=detection_step, options=(options.detector, run),
+        key=options.detector, inputs={"frames": frames}, outputs=DETECTION_OUTPUTS))
+
+    model_step = "mapping"
+    alignment = None
+    if priors is not None:
+        alignment = runner.run(Step(
+            name="alignment", out_dir=staging, run=alignment_step, options=priors_source,
+            inputs={"model": Produced(walk / WALK_MODEL), "priors": Content(priors, priors_digest(priors))},
+            after=("mapping",), outputs=("sparse",)))["alignment"]
+        model_step = "alignment"
+    map_model = staging / "sparse" if priors is not None else walk / WALK_MODEL
+    units = "metres" if priors is not None else "unscaled"
+    landmarks = runner.run(Step(
+        name="landmarks_and_map", out_dir=staging, run=landmarks_step,
+        options=(LandmarksStep(landmarks=options.landmarks, units=units, source=str(traversal.source),
+                               source_sha256=frames.digest), run), key=LandmarksStep(
+            landmarks=options.landmarks, units=units, source=str(traversal.source), source_sha256=frames.digest),
+        inputs={"frames": frames, "model": Produced(map_model), "database": Produced(walk / DATABASE),
+                "detections": Produced(walk)},
+        after=(model_step, "matching", "detect_landmarks"), outputs=LANDMARK_OUTPUTS))
+    written = runner.run(Step(
+        name="write_outputs", out_dir=staging, run=write_outputs_step, options=units,
+        inputs={"frames": frames, "model": Produced(map_model)}, after=(model_step,),
+        outputs=("keyframes.txt", "points.ply") + (() if priors is not None else ("sparse",))))
+    runner.finish()  # records of steps this build no longer has go, with their outputs
+
+    seconds = {s["stage"]: s["seconds"] for s in progress.stages}
+    seconds["total"] = time.perf_counter() - started
+    walk_folder = (WALKS_DIR / label).as_posix()
+    manifest = make_manifest(traversal, camera, options, frames.digest, mapping["sfm"], alignment, seconds,
+                             written["registered_names"])
+    manifest["build_id"] = build_id  # the same id as the folder's marker: proof that lmap wrote both
+    manifest["steps"] = runner.entries  # per step: "ran" or "reused", its fingerprint, seconds
+    manifest["walks"] = {label: {"folder": walk_folder, "source": str(traversal.source), "frames": len(traversal.frames),
+                                 "features": features["figures"]["features"]}}
+    manifest["landmarks"] = landmarks["summary"]
+    manifest["map_file"] = {"path": "map.lmap", **landmarks["map_file"]}
+    manifest["detection"] = detection["summary"]
+    manifest["outputs"].update({k: v for k, v in walk_outputs(label).items() if k != "frames"})
+    if traversal.image_dir.is_relative_to(staging):  # a video's or a bag's frames, decoded into the walk's folder
+        manifest["outputs"]["frames"] = traversal.image_dir.relative_to(staging).as_posix() + "/"
+    manifest["outputs"].update(landmarks["navigation_outputs"])
+    manifest["outputs"]["report"] = "report.html"
     t0 = time.perf_counter()
-    progress.start("read_input")
-    traversal = open_traversal(traversal_path, options.traversal, frames_dir=staging / "frames")
+    write_report(staging, manifest)
+    manifest["seconds"]["report"] = round(time.perf_counter() - t0, 3)
+    write_text_atomic(staging / MANIFEST_FILE, json.dumps(manifest, indent=2) + "\n")
+    return manifest
+
+
+# ------------------------------------------------------------------------------------------------- steps
+# Each step: (options, inputs, its output folder) -> a small JSON-able record (mapper.steps). "figures" are what
+# the stages table of the report shows.
+
+WALKS_DIR = Path("walks")  # OUT/walks/LABEL/: everything that depends on one walk alone (GUIDE.md section 9)
+FEATURES_DB = "features.db"  # COLMAP database after feature extraction (cameras, images, keypoints, descriptors)
+DATABASE = "database.db"  # the same plus matches and verified geometries: matching works on its own copy
+WALK_MODEL = "model"  # the walk's COLMAP model as mapping made it (SfM frame; OUT/sparse is the map frame)
+DETECTION_OUTPUTS = ("detections.jsonl", "tracks.npz", "detections_contact_sheet.png")
+LANDMARK_OUTPUTS = ("map.lmap", "map.glb", "landmarks_gallery.png", "landmarks_topdown.png", "landmarks_summary.json",
+                    "points.pcd")
+# Which SfmOptions decide which step's outputs. A field in none of these sets (a new one) enters every step's
+# fingerprint: a stale cache is wrong, a missed reuse is only slower. num_threads is how many cores, not what
+# comes out (every frame and every pair is computed alone).
+SFM_FEATURE_FIELDS = {"max_num_features", "sift_peak_threshold"}
+SFM_MATCHING_FIELDS = {"seed", "sequential_overlap", "quadratic_overlap", "retrieval", "min_pair_inliers",
+                       "match_block_size"}
+SFM_NOT_OUTPUTS = {"num_threads"}
+SFM_MAPPING_FIELDS = {"mapping_threads", "refine_intrinsics", "init_min_inliers", "init_good_angle_deg",
+                      "init_min_angle_deg", "init_max_forward_motion", "init_fallback", "fallback_min_inliers",
+                      "fallback_min_angle_deg", "fallback_max_forward_motion", "abs_pose_min_inliers",
+                      "min_fragment_frames", "bridge_margin", "max_fragments", "bridge_min_inliers",
+                      "global_ba_rounds", "max_reprojection_error"}
+GENERIC_FOLDER_NAMES = {"images", "image", "frames", "rgb", "color", "colour", "imgs", "img", "cam0", "data"}
+
+
+def walk_label(traversal_path: str | Path) -> str:
+    """The walk's folder name under OUT/walks/: the input's name without its extension (a generic folder name
+    such as ``images`` or ``frames`` takes its parent's: samples/hololens-000/images -> hololens-000), every
+    character but letters, digits, '.', '_' and '-' as '_', at most 64 characters; "walk" when nothing is left."""
+    path = Path(os.path.abspath(traversal_path))
+    name = path.stem if path.is_file() else path.name
+    if name.lower() in GENERIC_FOLDER_NAMES and path.parent.name:
+        name = path.parent.name
+    label = re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._-")[:64]
+    return label or "walk"
+
+
+def walk_outputs(label: str) -> dict[str, str]:
+    """The manifest's ``outputs`` entries of one walk's files (relative to OUT)."""
+    folder = (WALKS_DIR / label).as_posix()
+    return {"database": f"{folder}/{DATABASE}", "features": f"{folder}/{FEATURES_DB}",
+            "walk_model": f"{folder}/{WALK_MODEL}/", "detections": f"{folder}/{DETECTION_OUTPUTS[0]}",
+            "tracks": f"{folder}/{DETECTION_OUTPUTS[1]}", "frames": f"{folder}/frames/", "logs": "logs/"}
+
+
+def sfm_fields(options: sfm.SfmOptions, fields: set[str] | None = None) -> dict:
+    """The SfmOptions that decide a step's outputs: ``fields`` plus every unclassified field (None: all that
+    decide outputs)."""
+    data = asdict(options)
+    classified = SFM_FEATURE_FIELDS | SFM_MATCHING_FIELDS | SFM_MAPPING_FIELDS | SFM_NOT_OUTPUTS
+    return {k: v for k, v in data.items()
+            if k not in SFM_NOT_OUTPUTS and (fields is None or k in fields or k not in classified)}
+
+
+@dataclass(kw_only=True)
+class StepContext:
+    """Where a build's steps log and whether they draw progress bars (never fingerprinted: not results)."""
+
+    log: Path  # pycolmap's log
+    progress: bool  # progress bars on stderr
+    walk: Path  # the walk's folder
+
+
+@dataclass(kw_only=True)
+class LandmarksStep:
+    landmarks: LandmarkOptions  # views -> landmarks
+    units: str  # "metres" (aligned to metric priors) or "unscaled"
+    source: str  # the input, as the map file's meta says
+    source_sha256: str  # the frames' fingerprint, as the map file's meta says
+
+
+def read_input(traversal_path: str | Path, options: BuildOptions, walk: Path, progress: BuildProgress):
+    """The traversal (a video's or a bag's frames decoded into the walk's folder), the camera, the priors; every
+    check that must hold before any work."""
+    traversal = open_traversal(traversal_path, options.traversal, frames_dir=walk / "frames")
     camera = resolve_camera(options.calibration, options.camera, traversal.width, traversal.height,
                             traversal.carried_camera)
     priors = read_pose_file(options.align_to) if options.align_to else None
@@ -152,106 +317,122 @@ def build_into(staging: Path, build_id: str, traversal_path: str | Path, options
              "give --calibration or --camera for a reliable map")
     if len(traversal.frames) < 3:
         raise InputError(f"a walk needs at least 3 frames, {traversal.source} gives {len(traversal.frames)}")
-    fingerprint = traversal.fingerprint()
-    seconds["read_input"] = time.perf_counter() - t0
     progress.context.update(input={"source": str(traversal.source), "kind": traversal.kind,
                                    "frames": len(traversal.frames), "width": traversal.width,
                                    "height": traversal.height, "frame_names": traversal.names()},
                             camera=camera.to_dict())
-    progress.finish("read_input", seconds["read_input"], frames=len(traversal.frames),
-                    size=f"{traversal.width}x{traversal.height}", camera=camera.describe())
     info(f"{len(traversal.frames)} frames {traversal.width}x{traversal.height} from {traversal.source}; "
          f"camera {camera.describe()} ({camera.source})")
+    figures = {"frames": len(traversal.frames), "size": f"{traversal.width}x{traversal.height}",
+               "camera": camera.describe()}
+    return (traversal, camera, priors, priors_source), figures
 
-    database = staging / "database.db"
-    progress.start("features")
-    stage = sfm.extract_features(database, traversal, camera, options.sfm, log, options.progress)
-    seconds["features"] = stage.seconds
-    features = sfm.feature_counts(database, traversal.names())
-    progress.finish("features", stage.seconds, frames=len(features), features=int(sum(features)),
-                    median_per_frame=int(np.median(features)) if features else 0)
-    progress.start("matching")
-    stage, match_counts = sfm.match_walk(database, traversal.names(), options.sfm, staging / "work", log,
-                                         options.progress)
-    seconds["matching"] = stage.seconds
-    progress.finish("matching", stage.seconds, **match_counts)
-    t0 = time.perf_counter()
-    progress.start("mapping")
-    reconstruction, sfm_report = sfm.reconstruct_walk(database, traversal, camera, staging, options.sfm, log,
-                                                      options.progress)
-    sfm_report.counts.update(match_counts)
-    seconds["mapping"] = time.perf_counter() - t0
-    progress.finish("mapping", seconds["mapping"], registered_frames=sfm_report.registered,
-                    fragments=len(sfm_report.fragments), points=sfm_report.num_points,
-                    **({"weak_start": "pycolmap's relaxed initialisation"} if sfm_report.fallback else {}))
 
-    t0 = time.perf_counter()
-    progress.start("detect_landmarks")
-    detection = run_detection(traversal, staging, options.detector, progress=options.progress)
-    seconds["detect_landmarks"] = time.perf_counter() - t0  # wall time with decoding; detector alone: manifest "detection"
-    progress.finish("detect_landmarks", seconds["detect_landmarks"], frames=detection.frames, boxes=detection.boxes)
+def features_step(options: tuple[sfm.SfmOptions, StepContext], inputs: dict, out: Path) -> dict:
+    """SIFT of every frame into ``features.db``."""
+    sfm_options, run = options
+    database = out / FEATURES_DB
+    sfm.extract_features(database, inputs["frames"], inputs["camera"], sfm_options, run.log, run.progress)
+    counts = sfm.feature_counts(database, inputs["frames"].names())
+    return {"figures": {"frames": len(counts), "features": int(sum(counts)),
+                        "median_per_frame": int(np.median(counts)) if counts else 0}}
 
-    alignment = None
-    if priors is not None:
-        t0 = time.perf_counter()
-        progress.start("alignment")
-        alignment = align_to_priors(reconstruction, priors, priors_source)
-        seconds["alignment"] = time.perf_counter() - t0
-        progress.finish("alignment", seconds["alignment"], frames_used=alignment.frames_used,
-                        residual_rmse_m=round(alignment.residual_rmse, 4))
 
-    t0 = time.perf_counter()
-    progress.start("landmarks_and_map")
-    units = "metres" if alignment else "unscaled"
-    point_map = sfm.point_map(reconstruction, database, traversal.names(),
+def matching_step(options: tuple[sfm.SfmOptions, StepContext], inputs: dict, out: Path) -> dict:
+    """Pairs matched and verified into ``database.db``, a copy of ``features.db`` (COLMAP writes its matches
+    into the database it reads the features from; the copy keeps features.db as the features step left it)."""
+    sfm_options, run = options
+    clone_or_copy(out / FEATURES_DB, out / DATABASE)
+    _stage, counts = sfm.match_walk(out / DATABASE, inputs["frames"].names(), sfm_options, out / "work", run.log,
+                                    run.progress)
+    shutil.rmtree(out / "work", ignore_errors=True)
+    return {"counts": counts, "figures": counts}
+
+
+def mapping_step(options: tuple[sfm.SfmOptions, StepContext], inputs: dict, out: Path) -> dict:
+    """ONE model of the walk into ``model/`` (sfm.reconstruct_walk); the SfM report as the record."""
+    sfm_options, run = options
+    reconstruction, report = sfm.reconstruct_walk(out / DATABASE, inputs["frames"], inputs["camera"], out,
+                                                  sfm_options, run.log, run.progress)
+    report.counts.update(inputs["match_counts"])
+    sfm.write_model(reconstruction, out / WALK_MODEL)
+    figures = {"registered_frames": report.registered, "fragments": len(report.fragments),
+               "points": report.num_points}
+    if report.fallback:
+        figures["weak_start"] = "pycolmap's relaxed initialisation"
+    return {"sfm": report.to_dict(), "figures": figures}
+
+
+def detection_step(options: tuple[DetectorOptions, StepContext], inputs: dict, out: Path) -> dict:
+    """The live detector on every frame: detections.jsonl, tracks.npz, the contact sheet."""
+    detector, run = options
+    detection = run_detection(inputs["frames"], out, detector, progress=run.progress)
+    summary = {k: v for k, v in detection.to_dict().items() if k != "options"}
+    staging = out.parent.parent
+    summary.update({k: Path(v).relative_to(staging).as_posix() for k, v in summary.items()
+                    if k in ("detections", "tracks", "contact_sheet") and v})
+    # wall time with decoding in the stage's seconds; the detector alone: detector_seconds
+    return {"summary": summary, "figures": {"frames": detection.frames, "boxes": detection.boxes}}
+
+
+def alignment_step(source: str, inputs: dict, out: Path) -> dict:
+    """The walk's model Sim3-aligned onto the priors, as the map-frame model ``sparse/``."""
+    reconstruction = sfm.read_model(inputs["model"])
+    alignment = align_to_priors(reconstruction, inputs["priors"], source)
+    sfm.write_model(reconstruction, out / "sparse")
+    return {"alignment": alignment.to_dict(),
+            "figures": {"frames_used": alignment.frames_used, "residual_rmse_m": round(alignment.residual_rmse, 4)}}
+
+
+def priors_digest(priors: dict[str, np.ndarray]) -> str:
+    """The priors' content (names and every number), whichever file or topic they came from."""
+    digest = hashlib.sha256()
+    for name in sorted(priors):
+        digest.update(name.encode() + b"\0" + np.asarray(priors[name], dtype=np.float64).tobytes())
+    return digest.hexdigest()
+
+
+def landmarks_step(options: tuple[LandmarksStep, StepContext], inputs: dict, out: Path) -> dict:
+    """Landmarks from the map-frame model and the detections; the map file and what is drawn from it."""
+    options, run = options
+    traversal = inputs["frames"]
+    reconstruction = sfm.read_model(inputs["model"])
+    point_map = sfm.point_map(reconstruction, inputs["database"], traversal.names(),
                               {f.name: f.timestamp for f in traversal.frames},
                               extra_descriptors_per_point=options.landmarks.extra_descriptors,
                               extra_min_distance=options.landmarks.extra_descriptor_min_distance)
-    landmark_map, landmark_summary = build_landmarks(point_map, traversal, read_detections(staging),
-                                                     options.landmarks, staging, units, options.progress)
-    landmark_map.meta.update({"tool_version": __version__, "source": str(traversal.source),
-                              "source_sha256": fingerprint, "built_unix": f"{time.time():.0f}"})
-    map_summary = write_map(landmark_map, staging / "map.lmap", tool_version=__version__)
-    export_glb(landmark_map, staging / "map.glb")
-    seconds["landmarks_and_map"] = time.perf_counter() - t0
-    progress.finish("landmarks_and_map", seconds["landmarks_and_map"], landmarks=landmark_summary.landmarks,
-                    map_bytes=map_summary.bytes)
+    landmark_map, summary = build_landmarks(point_map, traversal, read_detections(inputs["detections"]),
+                                            options.landmarks, out, options.units, run.progress)
+    landmark_map.meta.update({"tool_version": __version__, "source": options.source,
+                              "source_sha256": options.source_sha256, "built_unix": f"{time.time():.0f}"})
+    map_summary = write_map(landmark_map, out / "map.lmap", tool_version=__version__)
+    export_glb(landmark_map, out / "map.glb")
+    write_pcd(out / "points.pcd", point_map.xyz, point_map.rgb, options.units)  # the model's points, as points.ply
+    navigation = {"points_pcd": "points.pcd"}
+    extra = []
+    if landmark_map.ground is not None and options.units == "metres":  # an unscaled map has no default resolution
+        write_occupancy(occupancy_grid(landmark_map), out / "occupancy.yaml")
+        navigation.update(occupancy="occupancy.yaml", occupancy_image="occupancy.pgm")
+        extra = ["occupancy.yaml", "occupancy.pgm"]
+    return {"summary": summary.to_dict(), "navigation_outputs": navigation, "outputs": extra,
+            "map_file": {k: v for k, v in map_summary.to_dict().items() if k != "path"},
+            "figures": {"landmarks": summary.landmarks, "map_bytes": map_summary.bytes}}
 
-    t0 = time.perf_counter()
-    progress.start("write_outputs")
+
+def write_outputs_step(units: str, inputs: dict, out: Path) -> dict:
+    """keyframes.txt and points.ply from the map-frame model (and that model as sparse/ when no alignment
+    wrote it)."""
+    reconstruction = sfm.read_model(inputs["model"])
+    if not (out / "sparse").is_dir():
+        sfm.write_model(reconstruction, out / "sparse")
     world_from_cam = sfm.world_from_cam_poses(reconstruction)
-    registered_names = [n for n in traversal.names() if n in world_from_cam]
-    sfm.write_model(reconstruction, staging / "sparse")
-    write_text_atomic(staging / "keyframes.txt",
+    registered_names = [n for n in inputs["frames"].names() if n in world_from_cam]
+    write_text_atomic(out / "keyframes.txt",
                       "# NAME + row-major 4x4 world_from_cam, map frame"
-                      f" ({'metres' if alignment else 'SfM units, unscaled'})\n"
+                      f" ({'metres' if units == 'metres' else 'SfM units, unscaled'})\n"
                       + format_pose_lines(world_from_cam, registered_names))
-    sfm.export_ply(reconstruction, staging / "points.ply")
-    write_pcd(staging / "points.pcd", point_map.xyz, point_map.rgb, units)  # the model's points, as points.ply
-    navigation_outputs = {"points_pcd": "points.pcd"}
-    if landmark_map.ground is not None and units == "metres":  # an unscaled map has no default resolution
-        write_occupancy(occupancy_grid(landmark_map), staging / "occupancy.yaml")
-        navigation_outputs.update(occupancy="occupancy.yaml", occupancy_image="occupancy.pgm")
-    shutil.rmtree(staging / "work", ignore_errors=True)
-    seconds["write_outputs"] = time.perf_counter() - t0
-    progress.finish("write_outputs", seconds["write_outputs"], registered_frames=len(registered_names))
-    seconds["total"] = time.perf_counter() - started
-
-    manifest = make_manifest(traversal, camera, options, fingerprint, sfm_report, alignment, seconds,
-                             registered_names)
-    manifest["build_id"] = build_id  # the same id as the folder's marker: proof that lmap wrote both
-    manifest["landmarks"] = landmark_summary.to_dict()
-    manifest["map_file"] = {"path": "map.lmap", **{k: v for k, v in map_summary.to_dict().items() if k != "path"}}
-    manifest["detection"] = {k: v for k, v in detection.to_dict().items() if k != "options"}
-    manifest["detection"].update({k: Path(v).name for k, v in manifest["detection"].items()
-                                  if k in ("detections", "tracks", "contact_sheet") and v})
-    manifest["outputs"].update(navigation_outputs)
-    manifest["outputs"]["report"] = "report.html"
-    t0 = time.perf_counter()
-    write_report(staging, manifest)
-    manifest["seconds"]["report"] = round(time.perf_counter() - t0, 3)
-    write_text_atomic(staging / MANIFEST_FILE, json.dumps(manifest, indent=2) + "\n")
-    return manifest
+    sfm.export_ply(reconstruction, out / "points.ply")
+    return {"registered_names": registered_names, "figures": {"registered_frames": len(registered_names)}}
 
 
 def topic_priors(traversal: Traversal, options: BuildOptions) -> tuple[dict[str, np.ndarray], str]:
@@ -329,7 +510,7 @@ def progress_manifest(staging: Path, build_id: str, traversal_path: str | Path, 
         "units": "none (not finished)", "stages": stages,
         "planned_stages": [s for s in PIPELINE if s != "alignment" or options.align_to or options.align_to_topic],
         "seconds": {s["stage"]: s["seconds"] for s in stages} | {"total": round(sum(s["seconds"] for s in stages), 3)},
-        "sfm": {}, "failure": None,
+        "sfm": {}, "failure": None, "outputs": walk_outputs(walk_label(traversal_path)),
     }
     if error is not None:
         diagnosis = getattr(error, "diagnosis", None)
@@ -359,8 +540,10 @@ def dependency_versions() -> dict[str, str]:
 
 
 def make_manifest(traversal: Traversal, camera: CameraModel, options: BuildOptions, fingerprint: str,
-                  report: sfm.SfmReport, alignment: Alignment | None, seconds: dict[str, float],
+                  report: dict, alignment: dict | None, seconds: dict[str, float],
                   registered_names: list[str]) -> dict:
+    """``report``: the SfM report (``SfmReport.to_dict()``), ``alignment``: ``Alignment.to_dict()`` or None."""
+    unregistered = {u["name"] for u in report["unregistered"]}
     return {
         "tool": TOOL,
         "version": __version__,
@@ -372,18 +555,16 @@ def make_manifest(traversal: Traversal, camera: CameraModel, options: BuildOptio
         "options": options_dict(options),
         "camera": camera.to_dict(),
         "units": "metres" if alignment else "unscaled SfM units",
-        "alignment": alignment.to_dict() if alignment else None,
-        "sfm": report.to_dict(),
+        "alignment": alignment,
+        "sfm": report,
         "counts": {"frames": len(traversal.frames), "registered_frames": len(registered_names),
                    "unregistered_frames": len(traversal.frames) - len(registered_names),
-                   "longest_unregistered_run": report.longest_gap(traversal.names()),
-                   "points": report.num_points, "fragments": len(report.fragments)},
+                   "longest_unregistered_run": longest_missing_run(traversal.names(), unregistered),
+                   "points": report["num_points"], "fragments": len(report["fragments"])},
         "seconds": {k: round(v, 3) for k, v in seconds.items()},
         "outputs": {"map": "map.lmap", "map_glb": "map.glb", "model": "sparse/", "keyframes": "keyframes.txt",
                     "points": "points.ply", "landmark_gallery": "landmarks_gallery.png",
-                    "landmark_topdown": "landmarks_topdown.png",
-                    "database": "database.db", "detections": "detections.jsonl", "tracks": "tracks.npz",
-                    "logs": "logs/"},
+                    "landmark_topdown": "landmarks_topdown.png", "logs": "logs/"},
     }
 
 

@@ -219,9 +219,13 @@ Examples:
 \b
 Writes OUT/map.lmap (the landmark map), OUT/report.html, OUT/map.glb, OUT/sparse/ (COLMAP
 binary model), OUT/keyframes.txt (NAME + 16 numbers, row-major world_from_cam), OUT/points.ply,
-OUT/database.db, OUT/detections.jsonl, landmark PNGs, OUT/manifest.json and OUT/logs/.
+landmark PNGs, OUT/manifest.json, OUT/logs/ and, per walk, OUT/walks/LABEL/ (database.db,
+features.db, model/, detections.jsonl, tracks.npz).
 Work happens in OUT.partial (kept with its logs when a build fails); OUT is swapped in only when
 the build has finished. OUT.lock refuses a second build into the same OUT while one runs.
+A build into the same OUT reuses every step whose inputs and options are unchanged, from the
+OUT.partial a failed or killed build left or from the finished OUT (it says what it reused);
+--fresh reuses nothing.
 """)
 @click.argument("traversal", type=click.Path(exists=True))
 @click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False),
@@ -248,10 +252,12 @@ the build has finished. OUT.lock refuses a second build into the same OUT while 
               help="When no pair passes these limits, run plain pycolmap's incremental mapping instead (its own "
                    "initial-pair search, its limits relaxed down to 25 inliers and 4 deg): the map is then built "
                    "on weak geometry, with a warning. Off: stop with the figures of the closest pairs.")
+@click.option("--fresh", is_flag=True,
+              help="Reuse nothing of an earlier build of OUT (its OUT.partial is deleted, OUT is replaced at the end).")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @user_errors
 def build(traversal, out_dir, calibration, camera, frame_range, every, max_frames, max_pixels, topic, time_range,
-          align_to, align_to_topic, camera_mount, seed, init_min_inliers, init_min_angle, init_fallback, quiet):
+          align_to, align_to_topic, camera_mount, seed, init_min_inliers, init_min_angle, init_fallback, fresh, quiet):
     """Reconstruct one recorded walk into one map.
 
     TRAVERSAL is an image folder (frames in natural name order: 2.png before 10.png), a video file, a TUM-style list file
@@ -271,7 +277,8 @@ def build(traversal, out_dir, calibration, camera, frame_range, every, max_frame
         from mapper.bags import parse_mount
 
         parse_mount(camera_mount)
-    with outdir.claim(out_dir, outdir.KIND_BUILD) as claim:  # before the slow imports: a busy OUT refuses at once
+    # before the slow imports: a busy OUT refuses at once
+    with outdir.claim(out_dir, outdir.KIND_BUILD, resume=not fresh) as claim:
         from mapper.build import BuildOptions, build as run_build
         from mapper.sfm import SfmOptions
 
@@ -280,7 +287,7 @@ def build(traversal, out_dir, calibration, camera, frame_range, every, max_frame
                                               init_min_angle_deg=init_min_angle, init_fallback=init_fallback),
                                calibration=calibration, camera=camera,
                                align_to=align_to, align_to_topic=align_to_topic, camera_mount=camera_mount,
-                               progress=not quiet)
+                               progress=not quiet, fresh=fresh)
         options.sfm.retrieval.seed = seed
         run_build(traversal, Path(out_dir), options, claimed=claim)
 

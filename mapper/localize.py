@@ -38,6 +38,7 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
+from export.buildfiles import build_output
 from landmarks.detector import LandmarkDetector
 from landmarks.options import DetectorOptions
 from landmarks.labeling import inside
@@ -46,6 +47,7 @@ from landmarks.patches import (crop, decode_png, histogram_intersection, hsv_his
 from landmarks.types import Keyframe, LandmarkMap, MapCamera
 from mapper import sfm
 from mapper.errors import InputError
+from mapper.outdir import read_manifest_tool
 from mapper.inputs import MAX_IMAGE_PIXELS
 
 
@@ -243,10 +245,11 @@ class Localizer:
         Without ``options`` guided matching is off: the plain point-map localization the landmark map is
         compared with (pass options to run the baseline with it)."""
         build_dir = Path(build_dir)
-        if not (build_dir / "sparse").is_dir() or not (build_dir / "database.db").is_file():
-            raise InputError(f"--against full needs the build folder's sparse/ and database.db beside the map; "
-                             f"{build_dir} has not both")
-        index = sfm.full_point_index(build_dir / "sparse", build_dir / "database.db")
+        database = build_output(build_dir, read_manifest_tool(build_dir), "database")  # walks/LABEL/database.db
+        if not (build_dir / "sparse").is_dir() or not database.is_file():
+            raise InputError(f"--against full needs the build folder's sparse/ and its COLMAP database "
+                             f"({database.relative_to(build_dir)}) beside the map; {build_dir} has not both")
+        index = sfm.full_point_index(build_dir / "sparse", database)
         return cls(point_xyz=index.xyz, descriptors=index.descriptors, descriptor_point=index.descriptor_point,
                    point_landmark=None, keyframes=index.keyframes, camera=camera or index.camera,
                    options=options or LocalizeOptions(guided_radius_px=0.0), kind="full")

@@ -450,9 +450,11 @@ class Claim:
     Use as a context manager; leaving it (normally or by an error) releases the lock and leaves the
     staging folder, with its logs, when it was not published."""
 
-    def __init__(self, out: str | os.PathLike, kind: str) -> None:
+    def __init__(self, out: str | os.PathLike, kind: str, resume: bool = False) -> None:
         self.paths = OutPaths.of(out)
         self.kind = kind
+        self.resume = resume  # keep an earlier build's staging folder of this OUT for its reusable step outputs
+        self.resumed_from: str | None = None  # the build id of the staging folder kept (None: a new one)
         self.marker: dict = {}
         self.lock: OutLock | None = None
 
@@ -497,6 +499,14 @@ class Claim:
             if marker is not None and Path(str(marker.get("out"))).name != self.paths.out.name:
                 raise OwnershipError(f"{staging} is lmap output made for {marker.get('out')}, not a staging folder "
                                      f"of {self.paths.out}; move it away or choose another -o")
+            if self.resume and marker is not None and marker["kind"] == self.kind == KIND_BUILD:
+                # A failed or killed build of this OUT (or the previous output a publish left at this name): kept
+                # as it is, under a new marker, so that nothing it holds is deleted before the new build has
+                # taken what it can reuse (mapper.steps.StepRunner.begin removes the rest). OUT is not touched.
+                self.resumed_from = marker["build_id"]
+                self.marker = new_marker(self.kind, self.paths.out) | {"resumed_from": marker["build_id"]}
+                write_marker(staging, self.marker)
+                return
             if not remove_owned(staging, None):  # lmap's (we hold OUT's lock, so no run is using it) or empty
                 raise OwnershipError(
                     f"{staging} is not an lmap staging folder (no {MARKER_FILE} marker); lmap deletes only "
@@ -508,6 +518,15 @@ class Claim:
             raise InputError(f"cannot create {staging} ({error.strerror})") from None
         self.marker = new_marker(self.kind, self.paths.out)
         write_marker(staging, self.marker)
+
+    def previous_build(self) -> Path | None:
+        """OUT when it is a finished lmap output of this kind (marked complete, holding only what lmap wrote): a
+        source a new build may copy reusable step outputs from. Read only; it stays as it is until publish."""
+        out = self.paths.out
+        marker = read_marker(out) if out.is_dir() and not out.is_symlink() else None
+        if marker is None or marker["kind"] != self.kind or not marker.get("complete"):
+            return None
+        return out if why_not_replaceable(out, self.kind) is None else None
 
     def publish(self) -> None:
         """Make the finished staging folder OUT. For a build, ``manifest.json`` must exist and carry
@@ -543,9 +562,10 @@ class Claim:
         fsync_directory(paths.out.parent)
 
 
-def claim(out: str | os.PathLike, kind: str) -> Claim:
-    """``with claim(OUT, KIND_BUILD) as c: ...write into c.staging...; c.publish()``."""
-    return Claim(out, kind)
+def claim(out: str | os.PathLike, kind: str, resume: bool = False) -> Claim:
+    """``with claim(OUT, KIND_BUILD) as c: ...write into c.staging...; c.publish()``. ``resume``: an earlier
+    build's staging folder of this OUT is kept (with a new marker) instead of removed, for its reusable steps."""
+    return Claim(out, kind, resume)
 
 
 def adopt(folder: Path, kind: str) -> str | None:

@@ -428,7 +428,7 @@ def test_misnamed_align_to_is_refused_before_any_feature_is_extracted(spaced_wal
                             f"first frames without one: {frame_name(1)}, {frame_name(2)}, {frame_name(3)}")
     assert "12 frames" in line
     staging = out.with_name("out.partial")
-    assert not (staging / "database.db").exists() and not (staging / "logs" / "pycolmap.log").exists()
+    assert not any(staging.glob("walks/*/*.db")) and not (staging / "logs" / "pycolmap.log").exists()
     assert not out.exists()
 
 

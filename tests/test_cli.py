@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
+from export.buildfiles import build_output
 from mapper import sfm
 from mapper.cli import main
 from mapper.errors import ReconstructionError
@@ -41,10 +42,14 @@ def test_every_help_shows_an_example(command):
 
 def test_build_outputs(sample_build, sample_dir):
     for name in ("sparse/cameras.bin", "sparse/images.bin", "sparse/points3D.bin", "keyframes.txt", "points.ply",
-                 "database.db", "manifest.json", "detections.jsonl", "tracks.npz", "logs/pycolmap.log"):
+                 "manifest.json", "logs/pycolmap.log"):
         assert (sample_build / name).exists(), name
     assert not sample_build.with_name("out.partial").exists()
     manifest = json.loads((sample_build / "manifest.json").read_text())
+    walk = "walks/hololens-000"  # the walk's own files, named for the input (samples/hololens-000/images)
+    for key, name in (("database", "database.db"), ("detections", "detections.jsonl"), ("tracks", "tracks.npz"),
+                      ("features", "features.db"), ("walk_model", "model/images.bin")):
+        assert manifest["outputs"][key].startswith(walk) and (sample_build / walk / name).is_file(), key
     assert manifest["counts"]["frames"] == 25 and manifest["counts"]["registered_frames"] == 25
     assert manifest["units"] == "metres" and manifest["alignment"]["residual_rmse"] < 0.05
     assert set(manifest["seconds"]) >= {"features", "matching", "mapping", "detect_landmarks", "total"}
@@ -52,7 +57,8 @@ def test_build_outputs(sample_build, sample_dir):
     assert manifest["options"]["sfm"]["seed"] == 0
     keyframes = read_pose_file(sample_build / "keyframes.txt")
     assert sorted(keyframes) == manifest["input"]["frame_names"]
-    detections = [json.loads(line) for line in (sample_build / "detections.jsonl").read_text().splitlines()]
+    detections = [json.loads(line) for line in
+                  build_output(sample_build, manifest, "detections").read_text().splitlines()]
     assert [d["frame"] for d in detections] == manifest["input"]["frame_names"]
     model = sfm.read_model(sample_build / "sparse")
     assert model.num_reg_images() == 25
@@ -94,7 +100,7 @@ def test_killed_build_never_leaves_a_complete_looking_out(sample_dir, tmp_path):
                                 "--quiet"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                cwd=Path(__file__).resolve().parents[1])
     deadline = time.time() + 60
-    while time.time() < deadline and not (tmp_path / "out.partial" / "database.db").exists():
+    while time.time() < deadline and not any((tmp_path / "out.partial").glob("walks/*/database.db")):
         time.sleep(0.05)
     process.send_signal(signal.SIGKILL)
     process.wait()

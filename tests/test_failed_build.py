@@ -15,6 +15,7 @@ import pycolmap
 import pytest
 from click.testing import CliRunner
 
+from export.buildfiles import build_output
 from mapper.cli import main
 from tests.scenes import render, room_tiles
 
@@ -146,7 +147,7 @@ def test_the_fallback_registers_what_plain_pycolmap_registers(tmp_path, blank_sh
                      fallback["message"]), fallback["message"]
     assert "Weak start" in (out / "report.html").read_text()
 
-    plain = plain_pycolmap(out / "database.db", corridor / "images", tmp_path / "plain")
+    plain = plain_pycolmap(build_output(out, manifest, "database"), corridor / "images", tmp_path / "plain")
     assert plain is not None and plain.num_reg_images() > 0, "the corridor is meant to be mappable by plain pycolmap"
     assert manifest["counts"]["registered_frames"] >= plain.num_reg_images()
     # Weak, as said, but a walk: camera centres after Sim3 on the 0.75 m walk (measured: textured 0.002 m, blank
@@ -198,5 +199,5 @@ def test_the_first_second_of_kitti00_maps_where_plain_pycolmap_does_not(kitti_di
     assert result.exit_code == 0, result.output
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["sfm"]["fallback"] is None
-    plain = plain_pycolmap(out / "database.db", kitti_dir / "images", tmp_path / "plain")
+    plain = plain_pycolmap(build_output(out, manifest, "database"), kitti_dir / "images", tmp_path / "plain")
     assert manifest["counts"]["registered_frames"] == 10 >= (plain.num_reg_images() if plain else 0)

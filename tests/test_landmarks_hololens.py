@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from landmarks.types import KIND_PLANAR
+from export.buildfiles import build_output
 from mapper.detect import read_detections
 from mapper.landmark_step import build_landmarks
 from mapper.traversal import open_traversal
@@ -53,8 +54,8 @@ def landmarks_of_build(aligned_build, hololens_dir):
 
     manifest = json.loads((aligned_build / "manifest.json").read_text())
     assert manifest["units"] == "metres", "the test needs a map aligned with --align-to"
-    detections = read_detections(aligned_build)
-    point_map = sfm.point_map(sfm.read_model(aligned_build / "sparse"), aligned_build / "database.db",
+    detections = read_detections(build_output(aligned_build, manifest, "detections").parent)
+    point_map = sfm.point_map(sfm.read_model(aligned_build / "sparse"), build_output(aligned_build, manifest, "database"),
                               [r["frame"] for r in detections])
     landmark_map, summary = build_landmarks(point_map, open_traversal(hololens_dir / "images"), detections,
                                             units="metres", progress=False)

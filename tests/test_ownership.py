@@ -95,7 +95,7 @@ def concurrent_build(tmp_path_factory, sample_dir) -> tuple[Path, ConcurrentRun]
                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.time() + 120
-        while time.time() < deadline and not (staging / "database.db").exists() and first.poll() is None:
+        while time.time() < deadline and not any(staging.glob("walks/*/database.db")) and first.poll() is None:
             time.sleep(0.02)
         staged = marker_id(staging)
         started = time.perf_counter()

@@ -1,0 +1,386 @@
+"""Steps of a build and the one runner that runs them (GUIDE.md section 9; hloc's ``main(conf, paths)`` is the
+model). A step is a function of (options, inputs, output folder) that writes its outputs into that folder and
+returns a small JSON-able record. The runner, for every step:
+
+* fingerprints it: its options (canonical JSON), its inputs by content (a file: size + SHA-256; a folder: every
+  file's relative name, size and SHA-256; an in-memory input: the digest it carries, e.g. the traversal's
+  ``fingerprint()``, computed once), the fingerprints of the steps it reads from (``after``) and the versions of
+  lmap and its dependencies (other code, other outputs);
+* reuses it when a record of a finished run with the same fingerprint exists and every output it listed is
+  intact, first in the staging folder itself (a failed or killed run of this OUT, kept by ``mapper.outdir``),
+  then in the published OUT (copied in, never linked: OUT must stay as it is until the new build publishes);
+* otherwise removes whatever an earlier run left under its output names and runs it;
+* times it, records it into the build's ``BuildProgress`` (what a failed build's manifest and report show), says
+  on the console what it reused, and keeps a manifest entry per step: ``ran`` or ``reused``, fingerprint, seconds.
+
+A step's record lives beside its outputs, ``OUT_DIR/steps/NAME.json``, and is written only after the step has
+finished: a step cut short leaves no record, so it runs again. Outputs are never changed after their step has
+finished (a later step that needs to change a file works on its own copy), which is what makes "intact" a cheap
+test: the size and modification time (ns) of every output file, as listed in the record, are unchanged. That is
+not a checksum (a write that keeps size and mtime goes unseen), but every writer through the file system API
+moves the mtime, and hashing gigabytes of SIFT descriptors on every re-run would cost what the cache saves.
+"""
+
+from __future__ import annotations
+
+import errno
+import fcntl
+import hashlib
+import json
+import os
+import shutil
+import stat
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import asdict, dataclass, field, is_dataclass
+from pathlib import Path
+from typing import Any
+
+from export.buildfiles import TOOL
+from export.files import write_text_atomic
+from mapper.console import info
+from mapper.outdir import MARKER_FILE
+
+RECORD_DIR = "steps"  # a step's record: OUT_DIR/steps/NAME.json
+RECORD_FORMAT = 1  # the record's layout; a record of another format is never reused
+FICLONE = 0x40049409  # Linux ioctl: a copy-on-write clone of a whole file (btrfs, xfs, bcachefs; others refuse)
+
+
+@dataclass(frozen=True)
+class Produced:
+    """An input that an earlier step wrote (a path in the staging folder): passed on as it is, fingerprinted
+    through that step (``Step.after``), never hashed again (COLMAP's database is gigabytes on a long walk)."""
+
+    path: Path
+
+
+@dataclass(frozen=True)
+class Content:
+    """An in-memory input with the digest of its content, computed once by whoever made it (the traversal's
+    frames: ``Traversal.fingerprint()``, SHA-256 over every frame's name and bytes)."""
+
+    value: Any
+    digest: str
+
+
+@dataclass(kw_only=True)
+class Step:
+    """One step: ``run(options, inputs, out_dir) -> record``. The record is JSON-able; its ``figures`` (a dict)
+    are what the build's stages table shows, its ``outputs`` (relative paths) add to the declared ``outputs``."""
+
+    name: str  # the stage name the console, the manifest, the report and the cache use ("features")
+    run: Callable[[Any, dict[str, Any], Path], dict]
+    out_dir: Path  # where it writes: OUT.partial/walks/LABEL for a walk's steps, OUT.partial for the site's
+    options: Any = None  # passed to run: a dataclass or JSON-able value
+    key: Any = None  # what of ``options`` decides the outputs, fingerprinted (None: all of options)
+    inputs: dict[str, Any] = field(default_factory=dict)  # name -> Path (by content) | Content | Produced | JSON value
+    after: tuple[str, ...] = ()  # the steps whose outputs it reads: their fingerprints enter its own
+    outputs: tuple[str, ...] = ()  # what it writes, relative to out_dir: checked before a reuse, removed before a run
+    walk: str | None = None  # the walk it belongs to (None: the site)
+
+    @property
+    def qualified_name(self) -> str:
+        """Unique within a build: ``LABEL/NAME`` for a walk's step, ``NAME`` for the site's."""
+        return f"{self.walk}/{self.name}" if self.walk else self.name
+
+
+def canonical_json(value: Any) -> str:
+    """One text per value: dataclasses as dicts, keys sorted, paths and other objects as their str()."""
+    if is_dataclass(value) and not isinstance(value, type):
+        value = asdict(value)
+    return json.dumps(value, sort_keys=True, separators=(",", ":"), default=str, ensure_ascii=True)
+
+
+def file_digest(path: Path) -> str:
+    with open(path, "rb") as handle:
+        return hashlib.file_digest(handle, "sha256").hexdigest()
+
+
+def content_digest(path: Path) -> str:
+    """A file's size + SHA-256, or a folder's files (relative names, sizes, SHA-256) in name order."""
+    path = Path(path)
+    if path.is_dir():
+        digest = hashlib.sha256()
+        for file in sorted(p for p in path.rglob("*") if p.is_file()):
+            digest.update(f"{file.relative_to(path).as_posix()}\0{file.stat().st_size}\0{file_digest(file)}\n".encode())
+        return "dir:" + digest.hexdigest()
+    return f"file:{path.stat().st_size}:{file_digest(path)}"
+
+
+SQLITE_MAGIC = b"SQLite format 3\0"
+# An SQLite file's header bytes that a reader's empty write transaction changes: the file change counter (24-27)
+# and the version-valid-for number (92-95). COLMAP opens its database read-write and commits one on every open, so
+# a later step (mapping, the landmark step) or a later command (lmap localize --against full) moves its mtime and
+# these 8 bytes and nothing else.
+SQLITE_COUNTERS = ((24, 28), (92, 96))
+
+
+def sqlite_digest(path: Path) -> str | None:
+    """SHA-256 of an SQLite file with its change counters zeroed (None: not an SQLite file)."""
+    with open(path, "rb") as handle:
+        header = bytearray(handle.read(100))
+        if not header.startswith(SQLITE_MAGIC):
+            return None
+        for start, end in SQLITE_COUNTERS:
+            header[start:end] = bytes(end - start)
+        digest = hashlib.sha256(header)
+        while chunk := handle.read(1 << 22):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def list_outputs(out_dir: Path, names: Iterable[str], known: dict | None = None) -> dict[str, list]:
+    """Every file of the outputs ``names`` (files or folders, relative to ``out_dir``): relative path ->
+    [size, mtime_ns] (+ the counter-blind digest of an SQLite file). ``known``: an earlier listing whose digests
+    still hold for files of the same size and mtime (a copy keeps both). A missing output is an error of the step
+    that should have written it."""
+    known = known or {}
+    listed: dict[str, list] = {}
+    for name in names:
+        path = out_dir / name
+        if path.is_dir():
+            files = sorted(p for p in path.rglob("*") if p.is_file())
+        elif path.is_file():
+            files = [path]
+        else:
+            raise RuntimeError(f"step output {path} was not written")
+        for file in files:
+            status = file.stat()
+            relative = file.relative_to(out_dir).as_posix()
+            entry = [status.st_size, status.st_mtime_ns]
+            before = known.get(relative)
+            if before is not None and before[:2] == entry:
+                entry = list(before)
+            else:
+                digest = sqlite_digest(file)
+                entry += [digest] if digest else []
+            listed[relative] = entry
+    return listed
+
+
+def outputs_intact(out_dir: Path, listed: dict) -> bool:
+    """Every listed file is there with its size and mtime, or (an SQLite file a reader has opened since) its
+    content apart from the change counters."""
+    for name, entry in listed.items():
+        path = out_dir / name
+        try:
+            status = path.lstat()
+        except OSError:
+            return False
+        if not stat.S_ISREG(status.st_mode) or status.st_size != entry[0]:
+            return False
+        if status.st_mtime_ns != entry[1] and (len(entry) < 3 or sqlite_digest(path) != entry[2]):
+            return False
+    return True
+
+
+def read_record(path: Path) -> dict | None:
+    """A step record lmap wrote, or None (missing, damaged, another format)."""
+    try:
+        record = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError):
+        return None
+    if not (isinstance(record, dict) and record.get("tool") == TOOL and record.get("format") == RECORD_FORMAT
+            and isinstance(record.get("fingerprint"), str) and isinstance(record.get("files"), dict)
+            and isinstance(record.get("outputs"), list) and isinstance(record.get("record"), dict)):
+        return None
+    return record
+
+
+def clone_or_copy(source: Path, target: Path) -> None:
+    """``target`` as a new, independent file with ``source``'s bytes and times: a copy-on-write clone where the
+    file system offers one (instant, no extra space), else a plain copy. Never a hard link: a later step or a
+    later command may open a carried file for writing (SQLite opens COLMAP's database read-write), and through a
+    link that write would change the published OUT, which must stay intact until the new build replaces it."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with open(source, "rb") as src, open(target, "xb") as dst:
+        try:
+            fcntl.ioctl(dst.fileno(), FICLONE, src.fileno())
+        except OSError as error:
+            if error.errno not in (errno.EOPNOTSUPP, errno.ENOTTY, errno.EXDEV, errno.EINVAL, errno.ENOSYS,
+                                   errno.EBADF, errno.EPERM):
+                raise
+            shutil.copyfileobj(src, dst, 1 << 22)
+    shutil.copystat(source, target)
+
+
+def remove_path(path: Path) -> None:
+    if path.is_symlink() or path.is_file():
+        path.unlink()
+    elif path.is_dir():
+        shutil.rmtree(path)
+
+
+class StepRunner:
+    """Runs a build's steps in the staging folder, reusing what matches (module docstring).
+
+    ``sources``: finished earlier builds to copy matching step outputs from (the published OUT);
+    ``fresh``: reuse nothing; ``progress``: the build's ``BuildProgress`` (None: not recorded)."""
+
+    def __init__(self, staging: Path, *, sources: Iterable[Path] = (), fresh: bool = False, progress=None,
+                 versions: dict | None = None) -> None:
+        self.staging = Path(staging)
+        self.sources = [Path(s) for s in sources]
+        self.fresh = fresh
+        self.progress = progress
+        self.versions = versions or {}
+        self.fingerprints: dict[str, str] = {}  # step name (and key) -> fingerprint, for the steps run so far
+        self.entries: list[dict] = []  # one per step, in order: what the manifest's "steps" holds
+        self._digests: dict[Path, str] = {}
+        self._records: set[Path] = set()  # records this run made or reused
+        self._outputs: set[Path] = set()  # every output file of this run's steps
+
+    # ------------------------------------------------------------------------------------ the staging folder
+
+    def begin(self) -> None:
+        """Keep only what can be reused from the staging folder an earlier run of this OUT left (every step
+        record with intact outputs, and those outputs; ``mapper.outdir`` kept the folder for this); everything
+        else it holds (reports, logs, half-written outputs of the step that was cut) goes. With ``fresh``, the
+        folder is expected to be new (outdir made it so)."""
+        keep: set[Path] = set()
+        for path in self._record_files(self.staging):
+            record = read_record(path)
+            out_dir = path.parent.parent
+            if record is None or not outputs_intact(out_dir, record["files"]):
+                continue
+            keep.add(path)
+            keep.update(out_dir / name for name in record["files"])
+        for root, dirs, files in os.walk(self.staging, topdown=False):
+            root_path = Path(root)
+            for name in files:
+                path = root_path / name
+                if path.parent == self.staging and name.startswith(MARKER_FILE):
+                    continue  # the marker (outdir's), or its atomic writer's temporary file
+                if path not in keep:
+                    path.unlink()
+            for name in dirs:
+                path = root_path / name
+                if path.is_symlink():
+                    path.unlink()
+                elif not any(path.iterdir()):
+                    path.rmdir()
+
+    def finish(self) -> None:
+        """Remove records (and their outputs) of steps this run did not have (another walk label, a step that
+        no longer exists): the published folder holds this build's steps only."""
+        for path in self._record_files(self.staging):
+            if path in self._records:
+                continue
+            record = read_record(path)
+            out_dir = path.parent.parent
+            for name in (record or {}).get("files", {}):
+                if out_dir / name not in self._outputs:
+                    (out_dir / name).unlink(missing_ok=True)
+            path.unlink()
+        for root, dirs, _files in os.walk(self.staging, topdown=False):
+            for name in dirs:
+                path = Path(root) / name
+                if not path.is_symlink() and not any(path.iterdir()):
+                    path.rmdir()
+
+    @staticmethod
+    def _record_files(folder: Path) -> list[Path]:
+        return sorted(p for p in folder.rglob(f"{RECORD_DIR}/*.json") if p.is_file() and not p.is_symlink())
+
+    # ------------------------------------------------------------------------------------------- one step
+
+    def fingerprint(self, step: Step) -> str:
+        inputs = {}
+        for name, value in sorted(step.inputs.items()):
+            if isinstance(value, Content):
+                inputs[name] = value.digest
+            elif isinstance(value, Produced):
+                inputs[name] = "after"
+            elif isinstance(value, Path):
+                if value not in self._digests:
+                    self._digests[value] = content_digest(value)
+                inputs[name] = self._digests[value]
+            else:
+                inputs[name] = canonical_json(value)
+        missing = [name for name in step.after if name not in self.fingerprints]
+        if missing:
+            raise RuntimeError(f"step {step.qualified_name} runs after {', '.join(missing)}, which have not run")
+        text = canonical_json({"step": step.name, "walk": step.walk,
+                               "options": step.options if step.key is None else step.key, "inputs": inputs,
+                               "after": {name: self.fingerprints[name] for name in step.after},
+                               "versions": self.versions})
+        return hashlib.sha256(text.encode()).hexdigest()
+
+    def run(self, step: Step) -> dict:
+        """Run ``step`` (or reuse it); its record."""
+        fingerprint = self.fingerprint(step)
+        record_path = step.out_dir / RECORD_DIR / f"{step.name}.json"
+        if self.progress is not None:
+            self.progress.start(step.name)
+        started = time.perf_counter()
+        found = None if self.fresh else self._find(step, fingerprint)
+        if found is not None:
+            source, stored = found
+            if source != self.staging:
+                self._carry(step, source, stored, record_path)
+            record, status, where = stored["record"], "reused", source
+            info(f"{step.name}: reused (fingerprint {fingerprint[:8]}…{'' if source == self.staging else f', from {source}'})")
+        else:
+            record_path.unlink(missing_ok=True)  # first: a run cut short must leave no record behind
+            for name in step.outputs:
+                remove_path(step.out_dir / name)
+            step.out_dir.mkdir(parents=True, exist_ok=True)
+            record = step.run(step.options, {k: v.value if isinstance(v, Content) else v.path if isinstance(v, Produced)
+                                             else v for k, v in step.inputs.items()}, step.out_dir)
+            outputs = list(step.outputs) + [o for o in record.get("outputs", []) if o not in step.outputs]
+            stored = {"tool": TOOL, "format": RECORD_FORMAT, "step": step.name, "walk": step.walk,
+                      "fingerprint": fingerprint, "seconds": round(time.perf_counter() - started, 3),
+                      "finished_unix": round(time.time(), 3), "outputs": outputs,
+                      "files": list_outputs(step.out_dir, outputs), "record": record}
+            write_text_atomic(record_path, json.dumps(stored, indent=1) + "\n")
+            status, where = "ran", None
+        seconds = time.perf_counter() - started
+        self.fingerprints[step.name] = self.fingerprints[step.qualified_name] = fingerprint
+        self._records.add(record_path)
+        self._outputs.update(step.out_dir / name for name in stored["files"])
+        entry = {"step": step.name, "walk": step.walk, "status": status, "fingerprint": fingerprint,
+                 "seconds": round(seconds, 3)}
+        if status == "reused":
+            entry["seconds_when_run"] = stored.get("seconds")
+            entry["reused_from"] = "OUT.partial" if where == self.staging else "OUT"
+        self.entries.append(entry)
+        if self.progress is not None:
+            self.progress.finish(step.name, seconds, status=status, **record.get("figures", {}))
+        return record
+
+    def call(self, name: str, work: Callable[[], tuple[Any, dict]], walk: str | None = None) -> Any:
+        """A stage that is not cached (reading the input itself, the report): ``work()`` returns (a value, its
+        figures); timed and recorded like a step, entry status "ran" without a fingerprint."""
+        if self.progress is not None:
+            self.progress.start(name)
+        started = time.perf_counter()
+        value, figures = work()
+        seconds = time.perf_counter() - started
+        self.entries.append({"step": name, "walk": walk, "status": "ran", "fingerprint": None,
+                             "seconds": round(seconds, 3)})
+        if self.progress is not None:
+            self.progress.finish(name, seconds, **figures)
+        return value
+
+    def _find(self, step: Step, fingerprint: str) -> tuple[Path, dict] | None:
+        """A finished run of ``step`` with ``fingerprint`` and intact outputs: in the staging folder, then in a
+        source; (the folder, its record) or None."""
+        relative = step.out_dir.relative_to(self.staging)
+        for folder in [self.staging, *self.sources]:
+            out_dir = folder / relative
+            stored = read_record(out_dir / RECORD_DIR / f"{step.name}.json")
+            if stored is not None and stored["fingerprint"] == fingerprint and \
+                    outputs_intact(out_dir, stored["files"]) and all((out_dir / o).exists() for o in stored["outputs"]):
+                return folder, stored
+        return None
+
+    def _carry(self, step: Step, source: Path, stored: dict, record_path: Path) -> None:
+        """Copy a source's outputs of ``step`` into the staging folder, then its record (listing the copies)."""
+        source_dir = source / step.out_dir.relative_to(self.staging)
+        record_path.unlink(missing_ok=True)
+        for name in set(step.outputs) | set(stored["outputs"]):
+            remove_path(step.out_dir / name)
+        for name in stored["files"]:
+            clone_or_copy(source_dir / name, step.out_dir / name)
+        stored["files"] = list_outputs(step.out_dir, stored["outputs"], known=stored["files"])
+        write_text_atomic(record_path, json.dumps(stored, indent=1) + "\n")
