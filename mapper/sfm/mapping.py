@@ -537,8 +537,12 @@ def _fill_report(report: SfmReport, reconstruction: pycolmap.Reconstruction, nam
     if not missing:
         return
     keypoints = dict(zip(names, feature_counts(database_path, names)))
+    pairs_of: dict[str, list[PairStat]] = {}  # one pass over the pairs, not one per missing frame
+    for pair in stats.values():
+        pairs_of.setdefault(pair.name1, []).append(pair)
+        pairs_of.setdefault(pair.name2, []).append(pair)
     for name in missing:
-        pairs = [p for p in stats.values() if name in (p.name1, p.name2)]
+        pairs = pairs_of.get(name, [])
         to_registered = [p.num_inliers for p in pairs if (p.name2 if p.name1 == name else p.name1) in registered]
         best = max(to_registered, default=0)
         if keypoints[name] < 100:
