@@ -15,10 +15,13 @@ returns a small JSON-able record. The runner, for every step:
 
 A step's record lives beside its outputs, ``OUT_DIR/steps/NAME.json``, and is written only after the step has
 finished: a step cut short leaves no record, so it runs again. Outputs are never changed after their step has
-finished (a later step that needs to change a file works on its own copy), which is what makes "intact" a cheap
-test: the size and modification time (ns) of every output file, as listed in the record, are unchanged. That is
-not a checksum (a write that keeps size and mtime goes unseen), but every writer through the file system API
-moves the mtime, and hashing gigabytes of SIFT descriptors on every re-run would cost what the cache saves.
+finished (a later step that needs to change a file works on its own copy: matching copies features.db), which is
+what makes "intact" a cheap test: the size and modification time (ns) of every output file, as listed in the
+record, are unchanged. That is not a checksum (a write that keeps size and mtime goes unseen), but every writer
+through the file system API moves the mtime, and hashing gigabytes of SIFT descriptors on every re-run would cost
+what the cache saves. One exception: COLMAP opens its database read-write and commits an empty transaction on every
+open (SQLite's change counters in the header move, and the mtime); an SQLite output therefore also carries a
+SHA-256 of its bytes with those counters zeroed, checked when its mtime has moved.
 """
 
 from __future__ import annotations
@@ -113,7 +116,7 @@ SQLITE_MAGIC = b"SQLite format 3\0"
 # a later step (mapping, the landmark step) or a later command (lmap localize --against full) moves its mtime and
 # these 8 bytes and nothing else.
 SQLITE_COUNTERS = ((24, 28), (92, 96))
-
+SQLITE_SIDE_FILES = ("-wal", "-journal", "-shm")  # what SQLite keeps beside a database while it is open
 
 def sqlite_digest(path: Path) -> str | None:
     """SHA-256 of an SQLite file with its change counters zeroed (None: not an SQLite file)."""
@@ -169,9 +172,18 @@ def outputs_intact(out_dir: Path, listed: dict) -> bool:
             return False
         if not stat.S_ISREG(status.st_mode) or status.st_size != entry[0]:
             return False
+        if len(entry) == 3 and any(_pending(path, suffix) for suffix in SQLITE_SIDE_FILES):
+            return False  # a writer's changes still in its write-ahead log or journal: not the file listed
         if status.st_mtime_ns != entry[1] and (len(entry) < 3 or sqlite_digest(path) != entry[2]):
             return False
     return True
+
+
+def _pending(path: Path, suffix: str) -> bool:
+    try:
+        return path.with_name(path.name + suffix).stat().st_size > 0
+    except OSError:
+        return False
 
 
 def read_record(path: Path) -> dict | None:
@@ -183,6 +195,12 @@ def read_record(path: Path) -> dict | None:
     if not (isinstance(record, dict) and record.get("tool") == TOOL and record.get("format") == RECORD_FORMAT
             and isinstance(record.get("fingerprint"), str) and isinstance(record.get("files"), dict)
             and isinstance(record.get("outputs"), list) and isinstance(record.get("record"), dict)):
+        return None
+    names = [*record["outputs"], *record["files"]]
+    if not all(isinstance(n, str) and n and not Path(n).is_absolute() and ".." not in Path(n).parts for n in names):
+        return None  # a record names only paths inside its step's folder
+    if not all(isinstance(e, list) and len(e) in (2, 3) and all(isinstance(v, int) for v in e[:2])
+               for e in record["files"].values()):
         return None
     return record
 
@@ -205,8 +223,12 @@ def clone_or_copy(source: Path, target: Path) -> None:
 
 
 def remove_path(path: Path) -> None:
+    """Remove an output (a file with SQLite's side files: a stale write-ahead log beside a new database of the
+    same name would be replayed into it; or a folder)."""
     if path.is_symlink() or path.is_file():
         path.unlink()
+        for suffix in SQLITE_SIDE_FILES:
+            path.with_name(path.name + suffix).unlink(missing_ok=True)
     elif path.is_dir():
         shutil.rmtree(path)
 
@@ -321,9 +343,7 @@ class StepRunner:
             record, status, where = stored["record"], "reused", source
             info(f"{step.name}: reused (fingerprint {fingerprint[:8]}…{'' if source == self.staging else f', from {source}'})")
         else:
-            record_path.unlink(missing_ok=True)  # first: a run cut short must leave no record behind
-            for name in step.outputs:
-                remove_path(step.out_dir / name)
+            self._remove_outputs(step, record_path)
             step.out_dir.mkdir(parents=True, exist_ok=True)
             record = step.run(step.options, {k: v.value if isinstance(v, Content) else v.path if isinstance(v, Produced)
                                              else v for k, v in step.inputs.items()}, step.out_dir)
@@ -374,12 +394,19 @@ class StepRunner:
                 return folder, stored
         return None
 
+    def _remove_outputs(self, step: Step, record_path: Path, more: Iterable[str] = ()) -> None:
+        """Before ``step`` runs or is carried in: its record goes first (a run cut short must leave none behind),
+        then whatever an earlier run left under its names, including the outputs that run listed beyond the
+        declared ones (occupancy.* of a metric map), so that no stale file is published with the new ones."""
+        earlier = read_record(record_path)
+        record_path.unlink(missing_ok=True)
+        for name in {*step.outputs, *more, *(earlier["outputs"] if earlier else [])}:
+            remove_path(step.out_dir / name)
+
     def _carry(self, step: Step, source: Path, stored: dict, record_path: Path) -> None:
         """Copy a source's outputs of ``step`` into the staging folder, then its record (listing the copies)."""
         source_dir = source / step.out_dir.relative_to(self.staging)
-        record_path.unlink(missing_ok=True)
-        for name in set(step.outputs) | set(stored["outputs"]):
-            remove_path(step.out_dir / name)
+        self._remove_outputs(step, record_path, stored["outputs"])
         for name in stored["files"]:
             clone_or_copy(source_dir / name, step.out_dir / name)
         stored["files"] = list_outputs(step.out_dir, stored["outputs"], known=stored["files"])

@@ -87,7 +87,7 @@ def test_rebuild_replaces_an_earlier_build(sample_dir, tmp_path, monkeypatch):
         raise ReconstructionError("no model: injected failure")
 
     monkeypatch.setattr(sfm, "reconstruct_walk", failing)
-    result = CliRunner().invoke(main, [str(a) for a in args])
+    result = CliRunner().invoke(main, [str(a) for a in args] + ["--fresh"])  # else mapping is reused, not run
     assert result.exit_code == 1 and "error: no model: injected failure" in result.output
     assert (out / "manifest.json").read_text() == before
     assert (tmp_path / "out.partial" / "logs").is_dir()

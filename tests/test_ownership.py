@@ -230,6 +230,8 @@ def test_builds_of_earlier_versions_without_the_marker(tmp_path, small_build):
     out = tmp_path / "out"
     shutil.copytree(small_build, out)
     (out / outdir.MARKER_FILE).unlink()
+    for name in ("walks", "steps"):  # the step layout came after the marker: no earlier version wrote these
+        shutil.rmtree(out / name)
     manifest = json.loads((out / "manifest.json").read_text())
     del manifest["build_id"]
     (out / "manifest.json").write_text(json.dumps(manifest))
