@@ -39,7 +39,8 @@ from mapper.sfm.matching import (  # noqa: F401
     PairStat, match_walk, measure_triangulation_angles, read_pair_stats, sequential_pairs,
 )
 from mapper.sfm.model import (  # noqa: F401
-    apply_sim3, distinct_descriptors, export_ply, point_map, read_model, registered_keyframes, versions,
+    apply_sim3, distinct_descriptors, export_ply, point_map, read_model, registered_keyframes, track_medoid,
+    track_medoids, versions,
     world_from_cam_poses, write_model,
 )
 from mapper.sfm.options import (  # noqa: F401

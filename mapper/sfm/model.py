@@ -59,25 +59,35 @@ def point_map(reconstruction: pycolmap.Reconstruction, database_path: Path, name
                 obs_keypoint.append(idx)
     obs_frame_a = np.asarray(obs_frame, dtype=np.int32)
     obs_point_a = np.asarray(obs_point, dtype=np.int32)
-    descriptors = np.zeros((len(point_ids), 128), dtype=np.uint8)
+    obs_keypoint_a = np.asarray(obs_keypoint, dtype=np.int64)
+    # Only the observed rows of each image's descriptors are kept: all of them would be 0.5 MB a frame (15 GB
+    # for 30,000 frames of 4,096 features), the observed ones are what the tracks hold.
+    obs_descriptors = np.zeros((len(obs_frame_a), 128), dtype=np.uint8)
+    frame_order = np.argsort(obs_frame_a, kind="stable")
+    frame_bounds = np.searchsorted(obs_frame_a[frame_order], np.arange(len(images) + 1))
     db = pycolmap.Database.open(database_path)
     try:
-        per_frame = [np.asarray(db.read_descriptors(im.image_id).data) for im in images]
+        for k, image in enumerate(images):
+            rows = frame_order[frame_bounds[k]:frame_bounds[k + 1]]
+            if len(rows):
+                obs_descriptors[rows] = np.asarray(db.read_descriptors(image.image_id).data)[obs_keypoint_a[rows]]
     finally:
         db.close()
-    track_descriptors: list[list[np.ndarray]] = [[] for _ in point_ids]
-    for k, p, kp in zip(obs_frame, obs_point, obs_keypoint):
-        track_descriptors[p].append(per_frame[k][kp])
+    medoid_rows = track_medoids(obs_descriptors, obs_point_a, len(point_ids))
+    descriptors = np.zeros((len(point_ids), 128), dtype=np.uint8)
+    descriptors[medoid_rows >= 0] = obs_descriptors[medoid_rows[medoid_rows >= 0]]
     extra, extra_point = [], []
-    for p, track in enumerate(track_descriptors):
-        stack = np.asarray(track, dtype=np.float32)
-        medoid = 0
-        if len(stack) > 2:
-            medoid = int(np.argmin(np.linalg.norm(stack[:, None, :] - stack[None, :, :], axis=2).sum(1)))
-        descriptors[p] = stack[medoid]
-        for i in distinct_descriptors(stack, medoid, extra_descriptors_per_point, extra_min_distance):
-            extra.append(stack[i])
-            extra_point.append(p)
+    if extra_descriptors_per_point > 0:
+        order = np.argsort(obs_point_a, kind="stable")  # each track's observations, in image then keypoint order
+        bounds = np.searchsorted(obs_point_a[order], np.arange(len(point_ids) + 1))
+        position_of_row = np.empty(len(order), dtype=np.int64)
+        position_of_row[order] = np.arange(len(order))
+        for p in range(len(point_ids)):
+            stack = obs_descriptors[order[bounds[p]:bounds[p + 1]]]
+            medoid_position = int(position_of_row[medoid_rows[p]] - bounds[p])
+            for i in distinct_descriptors(stack, medoid_position, extra_descriptors_per_point, extra_min_distance):
+                extra.append(stack[i])
+                extra_point.append(p)
     points = [reconstruction.points3D[int(pid)] for pid in point_ids]
     return PointMap(point_ids=point_ids,
                     xyz=np.array([pt.xyz for pt in points], dtype=np.float64).reshape(-1, 3),
@@ -89,6 +99,70 @@ def point_map(reconstruction: pycolmap.Reconstruction, database_path: Path, name
                     obs_frame=obs_frame_a, obs_point=obs_point_a,
                     obs_xy=np.asarray(obs_xy, dtype=np.float32).reshape(-1, 2), keyframes=keyframes,
                     camera=map_camera)
+
+
+MEDOID_EXACT_LIMIT = 256  # a track this long or shorter gets its exact medoid (all pairs: 8 MB of work per chunk)
+MEDOID_CHUNK_BYTES = 16 << 20  # float32 differences computed at once: bounds the medoid's memory at any length
+MEDOID_BATCH_LENGTH = 64  # tracks up to this long are done many at once (one numpy call per batch, not per track)
+MEDOID_SEED = 0  # the sample a very long track's medoid is scored against: fixed, so maps are repeatable
+
+
+def track_medoid(stack: np.ndarray, exact_limit: int = MEDOID_EXACT_LIMIT, seed: int = MEDOID_SEED) -> int:
+    """Row of the (L, 128) descriptors ``stack`` whose summed L2 distance to the others is smallest (0 for L <= 2).
+
+    Up to ``exact_limit`` rows it is the exact medoid, computed in row chunks of at most ``MEDOID_CHUNK_BYTES``
+    (the same sums, bit for bit, as one (L, L, 128) array, which is 2 GB at L = 2,000). A longer track scores
+    every row against a seeded sample of ``exact_limit`` of its rows: O(L x exact_limit) time, the medoid of the
+    whole track up to the sample's noise (any row can still win), repeatable for the same input.
+    """
+    length = len(stack)
+    if length <= 2:
+        return 0
+    stack = np.asarray(stack, dtype=np.float32)
+    reference = stack
+    if length > exact_limit:
+        chosen = np.random.default_rng(seed).choice(length, size=exact_limit, replace=False)
+        reference = stack[np.sort(chosen)]
+    rows = max(1, MEDOID_CHUNK_BYTES // (len(reference) * stack.shape[1] * 4))
+    sums = np.empty(length, dtype=np.float32)
+    for start in range(0, length, rows):
+        block = stack[start:start + rows]
+        sums[start:start + rows] = np.linalg.norm(block[:, None, :] - reference[None, :, :], axis=2).sum(1)
+    return int(np.argmin(sums))
+
+
+def track_medoids(obs_descriptors: np.ndarray, obs_point: np.ndarray, n_points: int,
+                  exact_limit: int = MEDOID_EXACT_LIMIT) -> np.ndarray:
+    """(n_points,) row of ``obs_descriptors`` (M, 128) that is the medoid of each point's track (``obs_point``
+    (M,) gives each row's point; a track's rows are taken in their order in the arrays): :func:`track_medoid` of
+    every track, -1 for a point without observations.
+
+    Short tracks (most of a walk's) are grouped by length and done in batches of bounded memory, so the cost is
+    linear in the observations, not a Python call per point.
+    """
+    obs_point = np.asarray(obs_point, dtype=np.int64)
+    order = np.argsort(obs_point, kind="stable")
+    counts = np.bincount(obs_point, minlength=n_points)[:n_points]
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    position = starts.copy()  # tracks of 1 or 2 observations: the first one (as track_medoid)
+    for length in np.unique(counts[counts > 2]).tolist():
+        tracks = np.flatnonzero(counts == length)
+        if length <= min(MEDOID_BATCH_LENGTH, exact_limit):
+            batch = max(1, MEDOID_CHUNK_BYTES // (length * length * obs_descriptors.shape[1] * 4))
+            for first in range(0, len(tracks), batch):
+                chosen = tracks[first:first + batch]
+                rows = order[starts[chosen][:, None] + np.arange(length)]
+                stack = obs_descriptors[rows].astype(np.float32)  # (b, L, 128)
+                sums = np.linalg.norm(stack[:, :, None, :] - stack[:, None, :, :], axis=3).sum(2)
+                position[chosen] = starts[chosen] + np.argmin(sums, axis=1)
+        else:
+            for p in tracks.tolist():
+                rows = order[starts[p]:starts[p] + length]
+                position[p] = starts[p] + track_medoid(obs_descriptors[rows], exact_limit)
+    result = np.full(n_points, -1, dtype=np.int64)
+    observed = counts > 0
+    result[observed] = order[position[observed]]
+    return result
 
 
 def distinct_descriptors(stack: np.ndarray, first: int, count: int, min_distance: float) -> list[int]:
