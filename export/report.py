@@ -28,6 +28,7 @@ import os
 import re
 import time
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -69,8 +70,9 @@ class BuildFolder:
     points_xyz: np.ndarray  # (N, 3) SfM points from points.ply; (0, 3) when absent
     notes: list[str] = field(default_factory=list)  # optional files this build lacks
 
-    @property
+    @cached_property
     def registered(self) -> set[str]:
+        """The registered frames' names; worked out once (a set per frame would make the report quadratic)."""
         if self.has_keyframes:
             return set(self.world_from_cam)
         unregistered = {u.get("name") for u in (self.manifest.get("sfm") or {}).get("unregistered", [])}
@@ -236,13 +238,15 @@ def draw_trajectory(axis, positions: list[int], path: np.ndarray) -> None:
     """``path[i]`` is the camera centre of the frame at recording position ``positions[i]`` (ascending)."""
     index_of = {position: i for i, position in enumerate(positions)}
     runs = recording_runs(positions)
-    for k, run in enumerate(runs):
-        xy = path[[index_of[p] for p in run]]
-        axis.plot(xy[:, 0], xy[:, 1], "-", color="black", lw=1.2, label="trajectory" if k == 0 else None)
-        if k + 1 < len(runs):
-            jump = path[[index_of[run[-1]], index_of[runs[k + 1][0]]]]
-            axis.plot(jump[:, 0], jump[:, 1], "--", color=UNREGISTERED_COLOUR, lw=1.2,
-                      label="unregistered gap" if k == 0 else None)
+    # All runs in one line and all gaps in another, broken by NaN: one artist per run is thousands over a long
+    # walk (matplotlib's cost is per artist).
+    gap = np.full((1, 2), np.nan)
+    solid = np.concatenate([part for run in runs for part in (path[[index_of[p] for p in run]], gap)])[:-1]
+    axis.plot(solid[:, 0], solid[:, 1], "-", color="black", lw=1.2, label="trajectory")
+    if len(runs) > 1:
+        jumps = np.concatenate([part for k in range(len(runs) - 1)
+                                for part in (path[[index_of[runs[k][-1]], index_of[runs[k + 1][0]]]], gap)])[:-1]
+        axis.plot(jumps[:, 0], jumps[:, 1], "--", color=UNREGISTERED_COLOUR, lw=1.2, label="unregistered gap")
     axis.plot(*path[0], "o", color=REGISTERED_COLOUR, ms=7, label="start")
     axis.plot(*path[-1], "s", color="black", ms=6, label="end")
 
@@ -317,10 +321,11 @@ def registration_png(build: BuildFolder) -> bytes:
                  if f.get("first") in position_of and f.get("last") in position_of]
     figure = new_figure(10, 1.9 if fragments else 1.3)
     axis = figure.add_subplot(1, 1, 1)
-    for run in recording_runs([position_of[n] for n in names if n in registered]):
-        axis.broken_barh([(run[0] - 0.5, len(run))], (1.1, 0.8), color=REGISTERED_COLOUR)
-    for run in recording_runs([position_of[n] for n in names if n not in registered]):
-        axis.broken_barh([(run[0] - 0.5, len(run))], (1.1, 0.8), color=UNREGISTERED_COLOUR)
+    # One broken_barh per colour with all its runs: one artist per run is thousands over a long walk.
+    for inside, colour in ((True, REGISTERED_COLOUR), (False, UNREGISTERED_COLOUR)):
+        runs = recording_runs([position_of[n] for n in names if (n in registered) == inside])
+        if runs:
+            axis.broken_barh([(run[0] - 0.5, len(run)) for run in runs], (1.1, 0.8), color=colour)
     ticks, labels = [1.5], ["registered"]
     for k, fragment in enumerate(fragments):
         start, stop = position_of[fragment["first"]], position_of[fragment["last"]]
@@ -600,7 +605,8 @@ def fragments_html(sfm: dict) -> str:
 def unregistered_html(build: BuildFolder) -> str:
     """Unregistered frames as runs along the recording, each with its reason and the numbers behind it."""
     details = {u["name"]: u for u in (build.manifest.get("sfm") or {}).get("unregistered", []) if "name" in u}
-    missing = [i for i, n in enumerate(build.frame_names) if n not in build.registered]
+    registered = build.registered
+    missing = [i for i, n in enumerate(build.frame_names) if n not in registered]
     if not missing:
         return "<h3>Unregistered frames</h3>" + ok_html("Every frame registered: no gaps in the map.")
     rows = []
