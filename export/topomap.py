@@ -595,6 +595,15 @@ class MapReader:
         except sqlite3.DatabaseError as error:
             raise MapFormatError(f"{self.path}: damaged or incomplete map file ({error})", "integrity") from error
 
+    def _each_row(self, sql: str, params: tuple = ()) -> Iterator[tuple]:
+        """The rows of ``sql`` fetched one at a time (for blobs too large to hold all at once)."""
+        try:
+            cursor = self._db.execute(sql, params)
+            while (row := cursor.fetchone()) is not None:
+                yield row
+        except sqlite3.DatabaseError as error:
+            raise MapFormatError(f"{self.path}: damaged or incomplete map file ({error})", "integrity") from error
+
     def _check_version(self) -> tuple[dict, tuple[int, int]]:
         user_version = self._rows("PRAGMA user_version")[0][0]
         tables = {name for (name,) in self._rows("SELECT name FROM sqlite_master WHERE type = 'table'")}
@@ -984,9 +993,9 @@ class MapReader:
             if size != (width, height):
                 self._fail(f"patches row patch_id={patch_id}: the PNG is {size[0]}x{size[1]}, the row says "
                            f"{width}x{height}", "patches")
-        for (patch_id,) in self._rows("SELECT patch_id FROM patches ORDER BY patch_id"):
-            png, width, height = self._rows("SELECT png, width, height FROM patches WHERE patch_id = ?",
-                                            (patch_id,))[0]
+        # One query whose rows are fetched one at a time: one PNG in memory, not a query per patch.
+        for patch_id, png, width, height in self._each_row(
+                "SELECT patch_id, png, width, height FROM patches ORDER BY patch_id"):
             problem = png_problem(png, width, height)
             if problem:
                 self._fail(f"patches row patch_id={patch_id}: png {problem}", "patches")
