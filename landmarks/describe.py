@@ -124,14 +124,19 @@ def _edge(kind: str, a: Landmark, b: Landmark, weight: float) -> Edge:
 
 def covisibility_edges(landmarks: list[Landmark], min_keyframes: int = 1) -> list[Edge]:
     """An edge between every two landmarks seen from at least ``min_keyframes`` common keyframes (weight = shared)."""
-    edges = []
-    keyframe_sets = [set(lm.keyframe_ids) for lm in landmarks]
-    for i, a in enumerate(landmarks):
-        for j in range(i + 1, len(landmarks)):
-            shared = len(keyframe_sets[i] & keyframe_sets[j])
-            if shared >= max(1, min_keyframes):
-                edges.append(_edge(EDGE_COVISIBILITY, a, landmarks[j], shared))
-    return edges
+    # Pairs counted through the keyframes (keyframe -> the landmarks it sees), not by comparing every two landmarks:
+    # the work is the pairs that share a keyframe, which a walk's length does not multiply.
+    seen_by: dict[int, list[int]] = {}
+    for i, lm in enumerate(landmarks):
+        for keyframe in set(lm.keyframe_ids):
+            seen_by.setdefault(keyframe, []).append(i)
+    shared: dict[tuple[int, int], int] = {}
+    for members in seen_by.values():
+        for x, i in enumerate(members):
+            for j in members[x + 1:]:
+                shared[(i, j)] = shared.get((i, j), 0) + 1
+    return [_edge(EDGE_COVISIBILITY, landmarks[i], landmarks[j], n) for (i, j), n in sorted(shared.items())
+            if n >= max(1, min_keyframes)]
 
 
 def sightings(frame_indices: list[int], max_gap: int) -> list[tuple[int, int]]:
@@ -160,7 +165,8 @@ def route_edges(landmarks: list[Landmark], frames_seen: dict[int, list[int]], ma
                   for first, last in sightings(frames, max_gap))
     best: dict[tuple[int, int], float] = {}
     for i, (first, _, lid) in enumerate(runs):
-        for next_first, _, next_lid in runs[i + 1:]:
+        for j in range(i + 1, len(runs)):  # indices, not runs[i + 1:]: a copy of the tail per run is quadratic
+            next_first, _, next_lid = runs[j]
             if next_first - first > max_gap:
                 break
             if next_lid == lid:

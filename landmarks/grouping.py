@@ -255,6 +255,14 @@ class Grouping:
     cluster_gaps: dict[tuple[int, int], float] = field(default_factory=dict, repr=False)
 
 
+def points_by_cluster(point_cluster: np.ndarray) -> dict[int, np.ndarray]:
+    """Cluster id -> its point indices (ascending), for every cluster >= 0: one sort, not a scan per cluster."""
+    clustered = np.flatnonzero(point_cluster >= 0)
+    order = clustered[np.argsort(point_cluster[clustered], kind="stable")]
+    ids, first = np.unique(point_cluster[order], return_index=True)
+    return {int(c): part for c, part in zip(ids, np.split(order, first[1:]))}
+
+
 def cluster_gap(xyz: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
     """Shortest distance between two point sets (indices into ``xyz``)."""
     small, large = (a, b) if len(a) <= len(b) else (b, a)
@@ -298,9 +306,7 @@ def group_views(views: list[View], point_cluster: np.ndarray, xyz: np.ndarray, s
     covers unless the joined landmark would exceed ``max_landmark_size``; it then keeps only the clusters it could
     join (the rest of its points are dropped from it, and its box shrinks to what is left).
     """
-    cluster_points: dict[int, np.ndarray] = {}
-    for c in np.unique(point_cluster[point_cluster >= 0]):
-        cluster_points[int(c)] = np.flatnonzero(point_cluster == c)
+    cluster_points = points_by_cluster(point_cluster)
     gaps: dict[tuple[int, int], float] = {}
     max_size = options.max_landmark_size * spacing
 
@@ -379,9 +385,12 @@ def group_views(views: list[View], point_cluster: np.ndarray, xyz: np.ndarray, s
     by_root: dict[int, list[View]] = {}
     for view, c in assigned:
         by_root.setdefault(find(c), []).append(view)
+    clusters_of: dict[int, list[int]] = {}  # root -> its clusters, ascending (one pass, not one per root)
+    for c in sorted(cluster_points):
+        clusters_of.setdefault(find(c), []).append(c)
     groups, dropped_small = [], 0
     for root, root_views in by_root.items():
-        clusters = sorted(c for c in cluster_points if find(c) == root)
+        clusters = clusters_of[root]
         group = Group(clusters=clusters, points=np.sort(root_points[root]),
                       views=sorted(root_views, key=lambda v: (v.keyframe, v.view_id)))
         if len(group.views) < options.min_landmark_views or len(group.keyframes) < options.min_landmark_keyframes:
@@ -470,6 +479,10 @@ def surrounding_points(xyz: np.ndarray, keep: np.ndarray, groups: list[Group], r
         return result
     distance, nearest = cKDTree(xyz[members]).query(xyz[candidates], distance_upper_bound=radius)
     near = np.isfinite(distance)
+    # One sort by owner, then slices: a scan of every candidate per group is quadratic in a long walk.
+    near_candidates, near_owner = candidates[near], owner[nearest[near]]
+    order = np.lexsort((near_candidates, near_owner))
+    bounds = np.searchsorted(near_owner[order], np.arange(len(groups) + 1))
     for k in range(len(groups)):
-        result[k] = np.sort(candidates[near][owner[nearest[near]] == k])
+        result[k] = near_candidates[order[bounds[k]:bounds[k + 1]]]
     return result

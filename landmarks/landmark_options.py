@@ -71,6 +71,9 @@ class LandmarkOptions:
     patch_linkage: Linkage = "complete"
     max_patches: int = 6  # representative patches kept per landmark (largest groups first); 0 = keep one per group
     patch_max_side: int = 128  # stored patch PNGs are downscaled so their longer side is at most this; 0 = full size
+    # Views of one landmark combined at most (evenly spaced along the walk beyond): the combination is quadratic
+    # in them (1,000 views ~2 s, 300 ~0.2 s); a landmark of a short walk has tens. 0 = all.
+    patch_max_views: int = 500
 
     # --- what localization matches ------------------------------------------------------------------------
     # Filtered (non-floor) points this many spacings from a landmark's points join its stored points (nearest
@@ -118,6 +121,7 @@ class LandmarkOptions:
                         "extra_descriptors": self.extra_descriptors,
                         "extra_descriptor_min_distance": self.extra_descriptor_min_distance,
                         "max_landmark_size": self.max_landmark_size, "patch_max_side": self.patch_max_side,
+                        "patch_max_views": self.patch_max_views,
                         "route_max_gap": self.route_max_gap, "covisibility_min_keyframes": self.covisibility_min_keyframes}
         for name, value in non_negative.items():
             if value < 0:

@@ -86,16 +86,28 @@ def combine_patches(histograms: np.ndarray, ncc_vectors: np.ndarray, histogram_m
     alive = np.ones(n, bool)
     # Histogram intersections, row by row (an (n, n, bins) array would not fit for landmarks with many views).
     overlap = np.array([np.minimum(h[None, :], group_hist).sum(1) for h in group_hist])
+    everyone = np.arange(n)
+
+    def scores(rows: np.ndarray) -> np.ndarray:
+        """(len(rows), n): the NCC of every allowed pair (a finite paper distance), -inf for the others."""
+        allowed = (overlap[rows] >= histogram_min) & (group_ncc[rows] >= ncc_min) & alive[None, :]
+        allowed[np.arange(len(rows)), rows] = False
+        return np.where(allowed, group_ncc[rows], -np.inf)
+
+    # Each row's best partner, kept up to date: a merge changes two rows and two columns, so a round costs O(n)
+    # plus the rows whose best was one of the two, not a scan of all n^2 pairs (cubic over the n - 1 merges).
+    # Ties go to the lowest (row, column), as one argmax over the whole matrix would break them.
+    row_scores = scores(everyone)
+    best_column = np.argmax(row_scores, axis=1)
+    best_score = row_scores[everyone, best_column]
+    del row_scores
     merges = 0
     while True:
-        finite = (overlap >= histogram_min) & (group_ncc >= ncc_min) & alive[:, None] & alive[None, :]
-        np.fill_diagonal(finite, False)
-        if not finite.any():
+        # Smallest 1/NCC = largest NCC among the allowed pairs.
+        a = int(np.argmax(best_score))
+        if not best_score[a] > -np.inf:
             break
-        # Smallest 1/NCC = largest NCC among the allowed pairs; ties broken by the lowest indices (deterministic).
-        scores = np.where(finite, group_ncc, -np.inf)
-        a, b = np.unravel_index(int(np.argmax(scores)), scores.shape)
-        a, b = min(a, b), max(a, b)
+        a, b = min(a, int(best_column[a])), max(a, int(best_column[a]))
         size_a, size_b = len(groups[a]), len(groups[b])
         if linkage == "complete":
             merged = np.minimum(group_ncc[a], group_ncc[b])
@@ -116,6 +128,18 @@ def combine_patches(histograms: np.ndarray, ncc_vectors: np.ndarray, histogram_m
         overlap[a, :] = row
         overlap[:, a] = row
         merges += 1
+        best_score[b] = -np.inf
+        column_a = scores(np.array([a]))[0]  # row a = column a (both matrices stay symmetric)
+        stale = alive & ((best_column == a) | (best_column == b))
+        stale[a] = True
+        fresh = alive & ~stale
+        better = fresh & ((column_a > best_score) | ((column_a == best_score) & (a < best_column)))
+        best_score[better], best_column[better] = column_a[better], a
+        rows = np.flatnonzero(stale)
+        if len(rows):
+            recomputed = scores(rows)
+            best_column[rows] = np.argmax(recomputed, axis=1)
+            best_score[rows] = recomputed[np.arange(len(rows)), best_column[rows]]
     kept = [g for g in groups if g]
     kept.sort(key=lambda g: g[0])
     labels = np.empty(n, int)
@@ -158,13 +182,18 @@ def crop(image: np.ndarray, box: tuple[float, float, float, float]) -> np.ndarra
     return image[r0:r1, c0:c1]
 
 
-def png_bytes(bgr: np.ndarray, max_side: int = 0) -> bytes:
-    """The patch as PNG, downscaled so its longer side is at most ``max_side`` (0 = as is)."""
+def downscale(bgr: np.ndarray, max_side: int = 0) -> np.ndarray:
+    """``bgr`` shrunk so its longer side is at most ``max_side`` (0 = as is; a smaller image is returned as is)."""
     if max_side and max(bgr.shape[:2]) > max_side:
         scale = max_side / max(bgr.shape[:2])
         size = (max(1, round(bgr.shape[1] * scale)), max(1, round(bgr.shape[0] * scale)))
         bgr = cv2.resize(bgr, size, interpolation=cv2.INTER_AREA)
-    ok, encoded = cv2.imencode(".png", bgr)
+    return bgr
+
+
+def png_bytes(bgr: np.ndarray, max_side: int = 0) -> bytes:
+    """The patch as PNG, downscaled so its longer side is at most ``max_side`` (0 = as is)."""
+    ok, encoded = cv2.imencode(".png", downscale(bgr, max_side))
     if not ok:
         raise ValueError(f"could not encode a {bgr.shape} patch as PNG")
     return encoded.tobytes()

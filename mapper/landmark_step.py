@@ -38,7 +38,7 @@ from landmarks.grouping import (Group, GroundPlane, Grouping, PointFilter, clust
                                 fit_plane, group_views, orient_towards, surrounding_points, walk_down)
 from landmarks.labeling import Labelling, View, boxes_by_frame, label_views
 from landmarks.landmark_options import LandmarkOptions
-from landmarks.patches import (combine_patches, crop, decode_png, hsv_histogram, ncc_vector, png_bytes,
+from landmarks.patches import (combine_patches, crop, decode_png, downscale, hsv_histogram, ncc_vector, png_bytes,
                                select_representatives)
 from landmarks.types import (EDGE_COVISIBILITY, EDGE_ROUTE, KIND_COMPACT, KIND_GROUND, KIND_PLANAR, Landmark,
                              LandmarkMap, LandmarkPoint, Patch, PointMap)
@@ -51,6 +51,9 @@ TOPDOWN_FILE = "landmarks_topdown.png"
 SUMMARY_FILE = "landmarks_summary.json"
 UNITS = ("metres", "unscaled")
 GALLERY_PATCH_HEIGHT = 72  # pixels of one patch in the gallery
+# Landmarks drawn in the gallery PNG at most (those with the most views): one axes per row makes the figure's cost
+# grow faster than its rows (800 rows: 96 s and a 20 MB PNG); the report's gallery lists every landmark.
+GALLERY_MAX_ROWS = 100
 
 
 @dataclass
@@ -152,7 +155,8 @@ def build_landmarks(point_map: PointMap, traversal: Traversal, detections: list[
                                             options.split_shrink, options.split_min_eps * spacing)
     grouping = group_views(labelling.views, point_cluster, point_map.xyz, point_filter.spacing, options)
 
-    crops = cut_patches(traversal, point_map, grouping.groups, options.patch_ncc_size, progress)
+    crops = cut_patches(traversal, point_map, grouping.groups, options.patch_ncc_size, progress,
+                        max_side=options.patch_max_side)
     surroundings = surrounding_points(point_map.xyz, point_filter.keep, grouping.groups,
                                       options.match_point_radius * spacing)
     records = PointRecords(point_map, options.extra_descriptors)
@@ -179,14 +183,18 @@ def build_landmarks(point_map: PointMap, traversal: Traversal, detections: list[
 class ViewPatch:
     """The patch of one view, as the combination needs it."""
 
-    image: np.ndarray  # BGR crop of the view's box
+    image: np.ndarray  # BGR crop of the view's box, a copy at most the stored size (the frame is not kept alive)
     histogram: np.ndarray  # HSV histogram
     ncc: np.ndarray  # NCC vector (grey, resized, zero mean, unit norm)
 
 
 def cut_patches(traversal: Traversal, point_map: PointMap, groups: list[Group], ncc_size: int,
-                progress: bool = True) -> dict[int, ViewPatch]:
-    """view_id -> its patch, for every view of every group; each frame is read once."""
+                progress: bool = True, max_side: int = 0) -> dict[int, ViewPatch]:
+    """view_id -> its patch, for every view of every group; each frame is read once.
+
+    Each patch's image is kept downscaled to ``max_side`` (what :func:`png_bytes` would store, so the PNG is the
+    same) and copied: a slice would keep its whole frame in memory, 0.6 MB a keyframe over a long walk.
+    """
     frames = {frame.name: frame for frame in traversal.frames}
     views_by_keyframe: dict[int, list[View]] = {}
     for group in groups:
@@ -201,7 +209,8 @@ def cut_patches(traversal: Traversal, point_map: PointMap, groups: list[Group], 
             image = traversal.read(frames[name])
             for view in views:
                 patch = crop(image, view.box)
-                patches[view.view_id] = ViewPatch(patch, hsv_histogram(patch), ncc_vector(patch, ncc_size))
+                patches[view.view_id] = ViewPatch(downscale(patch, max_side).copy(), hsv_histogram(patch),
+                                                  ncc_vector(patch, ncc_size))
             stage.advance()
     return patches
 
@@ -304,8 +313,15 @@ def add_ground(landmark_map: LandmarkMap, records: PointRecords, ground: GroundP
 
 def combine_landmark_patches(landmark_id: int, group: Group, crops: dict[int, ViewPatch], keyframes: list,
                              options: LandmarkOptions, first_patch_id: int) -> list[Patch]:
-    """Paper 3.2 on one landmark's view patches; one Patch per kept group (its medoid, the group's histogram)."""
+    """Paper 3.2 on one landmark's view patches; one Patch per kept group (its medoid, the group's histogram).
+
+    A landmark with more than ``options.patch_max_views`` views combines that many, evenly spaced along the walk
+    (its views are in keyframe order): the combination is quadratic in the views.
+    """
     group_views = [v for v in group.views if v.view_id in crops]
+    if options.patch_max_views and len(group_views) > options.patch_max_views:
+        spaced = np.unique(np.linspace(0, len(group_views) - 1, options.patch_max_views).round().astype(int))
+        group_views = [group_views[i] for i in spaced]
     histograms = np.array([crops[v.view_id].histogram for v in group_views])
     vectors = np.array([crops[v.view_id].ncc for v in group_views])
     combined = combine_patches(histograms, vectors, options.patch_histogram_min, options.patch_ncc_min,
@@ -359,13 +375,20 @@ def summarize(landmark_map: LandmarkMap, point_map: PointMap, point_filter: Poin
 # ----------------------------------------------------------------------------------------- figures
 
 def gallery_png(landmark_map: LandmarkMap) -> bytes:
-    """One row per landmark: its representative patches left to right (largest group first), like Fig. 7."""
+    """One row per landmark: its representative patches left to right (largest group first), like Fig. 7.
+
+    At most ``GALLERY_MAX_ROWS`` landmarks, those with the most views (in id order); the figure says so then.
+    """
     patches_of: dict[int, list[Patch]] = {}
     for patch in landmark_map.patches:
         patches_of.setdefault(patch.landmark_id, []).append(patch)
     unit = "m" if landmark_map.units == "metres" else "u"
+    shown = landmark_map.objects
+    if len(shown) > GALLERY_MAX_ROWS:
+        most_seen = sorted(shown, key=lambda lm: (-lm.num_views, lm.landmark_id))[:GALLERY_MAX_ROWS]
+        shown = sorted(most_seen, key=lambda lm: lm.landmark_id)
     rows, labels = [], []
-    for lm in landmark_map.objects:
+    for lm in shown:
         tiles = []
         for patch in patches_of.get(lm.landmark_id, []):
             image = decode_png(patch.png)
@@ -389,6 +412,9 @@ def gallery_png(landmark_map: LandmarkMap) -> bytes:
         axis.set_axis_off()
         figure.text(0.01, bottom + GALLERY_PATCH_HEIGHT / 100 / figure.get_figheight() + 0.002, label, fontsize=8,
                     va="bottom")
+    if len(shown) < len(landmark_map.objects):
+        figure.text(0.01, 0.1 / figure.get_figheight(), f"{len(shown)} of {len(landmark_map.objects)} landmarks shown "
+                    "(those with the most views); the report's gallery lists them all", fontsize=8, va="bottom")
     return figure_png(figure)
 
 
