@@ -49,6 +49,9 @@ from mapper.sfm.options import (  # noqa: F401
 from mapper.sfm.pose import (  # noqa: F401
     AbsolutePose, FullPointIndex, estimate_absolute_pose, full_point_index, project_to_image,
 )
+from mapper.sfm.register import (  # noqa: F401
+    RegistrationOptions, RegistrationReport, neighbour_keyframes, register_frames,
+)
 from mapper.sfm.records import (  # noqa: F401
     Fragment, InitialisationError, SfmReport, UnregisteredFrame,
 )

@@ -18,20 +18,36 @@ from mapper.sfm.options import SfmOptions
 
 def extract_features(database_path: Path, traversal: Traversal, camera: CameraModel, options: SfmOptions,
                      log_path: Path | None = None, progress: bool = True,
-                     names: list[str] | None = None) -> Stage:
+                     names: list[str] | None = None, append: bool = False) -> Stage:
     """Import the frames (one camera, ids in recording order) and extract SIFT into ``database_path``.
-    ``names``: the frames to import, in recording order (None: every frame of the traversal)."""
-    if database_path.exists():
+    ``names``: the frames to import, in recording order (None: every frame of the traversal). ``append``: add
+    them to an existing database (its one camera, ids after its images': the frames registered after the
+    keyframes' SfM) instead of starting a new one."""
+    names = traversal.names() if names is None else list(names)
+    existing_camera = None
+    if append:
+        db = pycolmap.Database.open(database_path)
+        try:
+            existing_camera = [c.camera_id for c in db.read_all_cameras()]
+            taken = {image.name for image in db.read_all_images()}
+        finally:
+            db.close()
+        if len(existing_camera) != 1 or any(n in taken for n in names):
+            raise ValueError(f"appending to {database_path}: it must hold one camera and none of the frames "
+                             f"(cameras {len(existing_camera)}, frames already there "
+                             f"{sum(n in taken for n in names)})")
+    elif database_path.exists():
         database_path.unlink()
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = camera.model
     if camera.calibrated:
         reader.camera_params = camera.colmap_params_text()
+    if existing_camera:
+        reader.existing_camera_id = existing_camera[0]
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.num_threads = options.num_threads
     extraction.sift.max_num_features = options.max_num_features
     extraction.sift.peak_threshold = options.sift_peak_threshold
-    names = traversal.names() if names is None else list(names)
     with native_log_to(log_path):
         pycolmap.Database.open(database_path).close()
         pycolmap.import_images(database_path, traversal.image_dir, pycolmap.CameraMode.SINGLE, names, reader)
