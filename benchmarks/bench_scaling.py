@@ -24,7 +24,8 @@ measured in the same run ("old"); it is skipped at the sizes where its previous 
   matrix scanned once per merge);
 * ``labeling``: ``landmarks.labeling.label_views`` on F frames;
 * ``mapfile``: ``export.topomap.write_map`` then ``open_map(...).read()`` of a map of F keyframes and F / 10
-  landmarks (the reader checks every rule on opening).
+  landmarks (the reader checks every rule on opening);
+* ``gallery``: ``mapper.landmark_step.gallery_png`` of that map (at most ``GALLERY_MAX_ROWS`` rows drawn).
 
 Asserts nothing beyond old and new giving the same result; deterministic (seed 0).
 """
@@ -55,6 +56,7 @@ from landmarks.landmark_options import LandmarkOptions  # noqa: E402
 from landmarks.types import (EDGE_COVISIBILITY, EDGE_ROUTE, HSV_HISTOGRAM_BINS, KIND_COMPACT, KIND_PLANAR,  # noqa: E402
                              Edge, Keyframe, Landmark, LandmarkMap, LandmarkPoint, LandmarkView, MapCamera, Patch,
                              PointMap)
+from mapper.landmark_step import gallery_png  # noqa: E402
 from mapper.sfm.model import track_medoid, track_medoids  # noqa: E402
 
 DEFAULT_SIZES = (1000, 3000, 10000, 30000)
@@ -573,8 +575,17 @@ def case_mapfile(sizes: list[int], old: bool, budget: float) -> None:
                   f"{path.stat().st_size / 1e6:.1f} MB")
 
 
+def case_gallery(sizes: list[int], old: bool, budget: float) -> None:
+    case = Case("gallery", "frames", budget)
+    for frames in sizes:
+        landmark_map = synthetic_map(frames)
+        png = case.run(frames, "new", gallery_png, landmark_map)
+        print(f"  {'':9s} {'':7s} {'':9s} {len(landmark_map.objects)} landmarks, PNG {len(png) / 1e6:.1f} MB")
+
+
 CASES = {"medoid": case_medoid, "medoids": case_medoids, "report": case_report, "grouping": case_grouping,
-         "edges": case_edges, "patches": case_patches, "labeling": case_labeling, "mapfile": case_mapfile}
+         "edges": case_edges, "patches": case_patches, "labeling": case_labeling, "mapfile": case_mapfile,
+         "gallery": case_gallery}
 
 
 def main() -> None:
