@@ -1,7 +1,7 @@
 """Benchmark of the landmark step (issue 4) on a finished build of hololens-000 (``lmap build ... --align-to``).
 
-Reads BUILD/sparse, BUILD/database.db, BUILD/detections.jsonl and the traversal the manifest names, runs
-``mapper.landmark_step.build_landmarks`` and prints the issue's figures:
+Reads BUILD/sparse, the walk's database.db and detections.jsonl (manifest outputs) and the traversal the
+manifest names, runs ``mapper.landmark_step.build_landmarks`` and prints the issue's figures:
 
 * number of landmarks (planar / compact); median views and median distinct keyframes per landmark; share of
   landmarks seen from keyframes at least 0.5 m apart; landmark points kept against SfM points;
@@ -32,6 +32,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from export.buildfiles import build_output  # noqa: E402
 from landmarks.landmark_options import LandmarkOptions  # noqa: E402
 from landmarks.types import KIND_PLANAR, LandmarkMap, PointMap  # noqa: E402
 from mapper import sfm  # noqa: E402
@@ -69,10 +70,10 @@ def in_range(number: int, span: tuple[int, int]) -> bool:
 
 def load_build(build: Path) -> tuple[PointMap, list[dict], str, Path]:
     manifest = json.loads((build / "manifest.json").read_text())
-    detections = read_detections(build)
+    detections = read_detections(build_output(build, manifest, "detections").parent)  # walks/LABEL/ (or older: OUT/)
     names = [record["frame"] for record in detections]
     reconstruction = sfm.read_model(build / "sparse")
-    point_map = sfm.point_map(reconstruction, build / "database.db", names)
+    point_map = sfm.point_map(reconstruction, build_output(build, manifest, "database"), names)
     units = "metres" if manifest.get("units") == "metres" else "unscaled"
     return point_map, detections, units, Path(manifest["input"]["source"])
 

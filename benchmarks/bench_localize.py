@@ -88,7 +88,8 @@ def main() -> None:
         print(f"\n[{protocol}] map from {n_map} frames ({manifest['counts']['registered_frames']} registered, "
               f"alignment residual {manifest['alignment']['residual_rmse']:.3f} m), {n_queries} queries")
         map_bytes = folder_bytes(out / "map.lmap")
-        full_bytes = folder_bytes(out / "sparse") + folder_bytes(out / "database.db")
+        database = out / manifest.get("outputs", {}).get("database", "database.db")  # walks/LABEL/ (older: OUT/)
+        full_bytes = folder_bytes(out / "sparse") + folder_bytes(database)
         print(f"  map sizes: landmark map {map_bytes / 1e6:.2f} MB, full point map (sparse + database) "
               f"{full_bytes / 1e6:.2f} MB, ratio {100 * map_bytes / full_bytes:.1f} %")
         rows = {}

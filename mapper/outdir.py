@@ -7,7 +7,10 @@ Names beside ``OUT`` (all in OUT's parent folder):
 * ``OUT.partial/`` -- the staging folder. It holds lmap's marker file ``.lmap-out`` from the moment it is
   created (JSON: ``tool``, ``kind`` build|detect, the ``out`` it is for, a random ``build_id``, pid, host,
   created time). A failed or interrupted run leaves it, with its logs; the next run replaces it only when
-  it carries the marker for this OUT's name and OUT's lock is free (an empty folder is replaced too).
+  it carries the marker for this OUT's name and OUT's lock is free (an empty folder is replaced too). A build
+  claimed with ``resume`` keeps an earlier build's staging folder instead (a new marker, ``resumed_from`` the
+  old id): nothing in it is deleted before the new build has taken the step outputs it can reuse
+  (``mapper.steps``); the published OUT is only ever read, until the publish replaces it.
 * ``OUT.lock`` -- an advisory ``flock`` held for the whole run (released by the kernel when the process
   dies); its content names the holder. Born with its content (written to a temporary file, then
   hard-linked into place), never deleted unless it is lmap's and held by the deleting process.
