@@ -600,5 +600,10 @@ def print_summary(out_dir: Path, manifest: dict) -> None:
         lines.append(f"  landmark boxes      {detection['mean_boxes_per_frame']:.2f} per frame, detector "
                      f"{detection['frames_per_second']:.0f} frames/s")
     lines.append("  seconds             " + ", ".join(f"{k} {v:.1f}" for k, v in manifest["seconds"].items()))
+    reused = [s for s in manifest.get("steps", []) if s.get("status") == "reused"]
+    if reused:
+        saved = sum(s.get("seconds_when_run") or 0 for s in reused)
+        lines.append(f"  reused              {', '.join(s['step'] for s in reused)} (their inputs and options unchanged; "
+                     f"{saved:.1f} s when they ran; --fresh runs every step)")
     for line in lines:
         info(line)
