@@ -32,6 +32,7 @@ from functools import cached_property
 from pathlib import Path
 
 import numpy as np
+from matplotlib.collections import PolyCollection
 
 from export.buildfiles import (NotABuildError, build_output, check_manifest,
                                read_detections, read_manifest)
@@ -263,12 +264,15 @@ def draw_landmarks(axis, landmark_map: LandmarkMap, to_plane) -> list[np.ndarray
         floor = to_plane(np.array([xyz_of[i] for i in ground.point_ids if i in xyz_of]))
         axis.scatter(floor[:, 0], floor[:, 1], s=1, color="tan", linewidths=0, alpha=0.6,
                      label=f"ground points kept for localization ({len(floor)})")
+    # All landmarks' points in one scatter and all outlines in one collection: matplotlib's cost is per artist.
+    point_xy, point_colours, colours = [np.zeros((0, 2))], [], []
     for lm in landmark_map.objects:
         colour = kind_hex(lm.kind)
         points = to_plane(np.array([xyz_of[i] for i in lm.point_ids if i in xyz_of]))
-        axis.scatter(points[:, 0], points[:, 1], s=2, color=colour, linewidths=0, alpha=0.5)
+        point_xy.append(points)
+        point_colours += [colour] * len(points)
         outline = box_footprint(lm.center, lm.axes, lm.extent, to_plane)
-        axis.fill(outline[:, 0], outline[:, 1], facecolor=colour, alpha=0.12, edgecolor=colour, lw=1.0)
+        colours.append(colour)
         centre = to_plane(lm.center)[0]
         if lm.normal is not None:  # the side it was seen from
             tip = to_plane(lm.center + lm.normal * 0.5 * max(lm.size, 1e-9))[0] - centre
@@ -276,6 +280,12 @@ def draw_landmarks(axis, landmark_map: LandmarkMap, to_plane) -> list[np.ndarray
                           arrowprops={"arrowstyle": "->", "color": colour, "lw": 1.2})
         axis.text(centre[0], centre[1], str(lm.landmark_id), fontsize=8, ha="center", va="center", weight="bold")
         outlines.append(outline)
+    points_xy = np.concatenate(point_xy)
+    if len(points_xy):
+        axis.scatter(points_xy[:, 0], points_xy[:, 1], s=2, c=point_colours, linewidths=0, alpha=0.5)
+    if outlines:
+        axis.add_collection(PolyCollection(outlines, facecolors=colours, edgecolors=colours, alpha=0.12,
+                                           linewidths=1.0))
     return outlines
 
 

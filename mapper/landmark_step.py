@@ -28,6 +28,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from matplotlib.collections import PolyCollection
 
 from export.figures import figure_png, new_figure
 from export.files import write_bytes_atomic, write_text_atomic
@@ -460,19 +461,28 @@ def topdown_png(landmark_map: LandmarkMap, point_map: PointMap, keep: np.ndarray
         floor = flat(np.array([xyz_of[i] for i in landmark_map.ground.point_ids]))
         axis.scatter(floor[:, 0], floor[:, 1], s=0.6, c="tan", linewidths=0, rasterized=True,
                      label="ground points (stored)")
+    # All landmarks' points in one scatter and all outlines in one collection: matplotlib's cost is per artist
+    # (an artist or two per landmark took 13 ms a landmark, 17 s for 1,000).
+    corners = np.array([[sx, sy, sz] for sx in (-0.5, 0.5) for sy in (-0.5, 0.5) for sz in (-0.5, 0.5)])
+    point_xy, point_colours, outlines, outline_colours = [np.zeros((0, 2))], [], [], []
     for lm in landmark_map.objects:
         colour = kind_hex(lm.kind)
         pts = flat(np.array([xyz_of[i] for i in lm.point_ids]))
-        axis.scatter(pts[:, 0], pts[:, 1], s=1.5, color=colour, linewidths=0, alpha=0.5)
-        corners = np.array([[sx, sy, sz] for sx in (-0.5, 0.5) for sy in (-0.5, 0.5) for sz in (-0.5, 0.5)])
+        point_xy.append(pts)
+        point_colours += [colour] * len(pts)
         footprint = flat(lm.center + (corners * lm.extent) @ lm.axes.T)
-        hull = footprint[_hull_order(footprint)]
-        axis.fill(hull[:, 0], hull[:, 1], facecolor="none", edgecolor=colour, lw=1.0)
+        outlines.append(footprint[_hull_order(footprint)])
+        outline_colours.append(colour)
         c = flat(lm.center)[0]
         if lm.normal is not None:
             arrow = flat(lm.center + lm.normal * 0.5 * max(lm.size, 1e-9))[0] - c
             axis.arrow(c[0], c[1], arrow[0], arrow[1], color=colour, width=0.0, head_width=0.04 * max(lm.size, 1e-9))
         axis.text(c[0], c[1], str(lm.landmark_id), fontsize=7, color="black")
+    points_xy = np.concatenate(point_xy)
+    if len(points_xy):
+        axis.scatter(points_xy[:, 0], points_xy[:, 1], s=1.5, c=point_colours, linewidths=0, alpha=0.5)
+    if outlines:
+        axis.add_collection(PolyCollection(outlines, facecolors="none", edgecolors=outline_colours, linewidths=1.0))
     axis.plot([], [], "s", color=kind_hex(KIND_PLANAR), label="planar (arrow = normal)")
     axis.plot([], [], "s", color=kind_hex(KIND_COMPACT), label="compact")
     axis.legend(loc="upper right", fontsize=8)
