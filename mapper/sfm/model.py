@@ -101,34 +101,67 @@ def point_map(reconstruction: pycolmap.Reconstruction, database_path: Path, name
                     camera=map_camera)
 
 
-MEDOID_EXACT_LIMIT = 256  # a track this long or shorter gets its exact medoid (all pairs: 8 MB of work per chunk)
-MEDOID_CHUNK_BYTES = 16 << 20  # float32 differences computed at once: bounds the medoid's memory at any length
-MEDOID_BATCH_LENGTH = 64  # tracks up to this long are done many at once (one numpy call per batch, not per track)
+MEDOID_EXACT_LIMIT = 256  # a track this long or shorter gets its exact medoid (all pairs)
+MEDOID_CHUNK_BYTES = 16 << 20  # working arrays of the medoid at once: bounds its memory at any track length
 MEDOID_SEED = 0  # the sample a very long track's medoid is scored against: fixed, so maps are repeatable
+# Rows whose fast (Gram matrix) sum is within this share of the smallest are re-scored the plain way (float32
+# differences, as the medoid was always computed): the plain sums' own rounding is ~1e-6, so the row the plain
+# computation picks is always among them, and ties are broken as it breaks them (lowest row).
+MEDOID_RESCORE_SHARE = 1e-4
+
+
+def plain_distance_sums(rows: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """(len(rows),) float32 summed L2 distance of each row to every ``reference`` row, from float32 differences in
+    chunks of ``MEDOID_CHUNK_BYTES`` (bit for bit the row sums of one (n, m, 128) difference array)."""
+    rows, reference = np.asarray(rows, dtype=np.float32), np.asarray(reference, dtype=np.float32)
+    step = max(1, MEDOID_CHUNK_BYTES // (len(reference) * rows.shape[1] * 4))
+    sums = np.empty(len(rows), dtype=np.float32)
+    for start in range(0, len(rows), step):
+        block = rows[start:start + step]
+        sums[start:start + step] = np.linalg.norm(block[:, None, :] - reference[None, :, :], axis=2).sum(1)
+    return sums
+
+
+def batch_medoids(stacks: np.ndarray, references: np.ndarray) -> np.ndarray:
+    """(b,) row of each of the (b, L, d) ``stacks`` whose summed distance to its (b, S, d) ``references`` is smallest,
+    as :func:`plain_distance_sums` would pick it (lowest row on a tie).
+
+    Distances come from the Gram matrix (one batched float32 matrix product: exact for COLMAP's uint8 SIFT, whose
+    squared norms stay below 2^24), then the near-best rows are re-scored the plain way: the plain float32
+    differences cost ~4 passes over b x L x S x d floats; this, one matrix product plus a few rows.
+    """
+    x = np.asarray(stacks, dtype=np.float32)
+    r = np.asarray(references, dtype=np.float32)
+    squared = (x * x).sum(2)[:, :, None] + (r * r).sum(2)[:, None, :] - 2 * np.matmul(x, r.transpose(0, 2, 1))
+    sums = np.sqrt(np.maximum(squared, 0.0)).sum(2, dtype=np.float64)  # (b, L)
+    near = sums <= sums.min(1, keepdims=True) * (1 + MEDOID_RESCORE_SHARE) + 1e-9
+    result = np.argmax(near, axis=1)
+    for t in np.flatnonzero(near.sum(1) > 1).tolist():
+        candidates = np.flatnonzero(near[t])
+        result[t] = candidates[int(np.argmin(plain_distance_sums(stacks[t][candidates], references[t])))]
+    return result
 
 
 def track_medoid(stack: np.ndarray, exact_limit: int = MEDOID_EXACT_LIMIT, seed: int = MEDOID_SEED) -> int:
     """Row of the (L, 128) descriptors ``stack`` whose summed L2 distance to the others is smallest (0 for L <= 2).
 
-    Up to ``exact_limit`` rows it is the exact medoid, computed in row chunks of at most ``MEDOID_CHUNK_BYTES``
-    (the same sums, bit for bit, as one (L, L, 128) array, which is 2 GB at L = 2,000). A longer track scores
-    every row against a seeded sample of ``exact_limit`` of its rows: O(L x exact_limit) time, the medoid of the
-    whole track up to the sample's noise (any row can still win), repeatable for the same input.
+    Up to ``exact_limit`` rows it is the exact medoid: the row one (L, L, 128) array of float32 differences would
+    give (2 GB at L = 2,000), found in bounded memory (:func:`batch_medoids`, rows in chunks). A longer track
+    scores every row against a seeded sample of ``exact_limit`` of its rows: O(L x exact_limit) time, the medoid
+    of the whole track up to the sample's noise (any row can still win), repeatable for the same input.
     """
     length = len(stack)
     if length <= 2:
         return 0
-    stack = np.asarray(stack, dtype=np.float32)
+    stack = np.asarray(stack)
     reference = stack
     if length > exact_limit:
         chosen = np.random.default_rng(seed).choice(length, size=exact_limit, replace=False)
         reference = stack[np.sort(chosen)]
-    rows = max(1, MEDOID_CHUNK_BYTES // (len(reference) * stack.shape[1] * 4))
-    sums = np.empty(length, dtype=np.float32)
-    for start in range(0, length, rows):
-        block = stack[start:start + rows]
-        sums[start:start + rows] = np.linalg.norm(block[:, None, :] - reference[None, :, :], axis=2).sum(1)
-    return int(np.argmin(sums))
+    if length * len(reference) * 8 * 3 <= MEDOID_CHUNK_BYTES:
+        return int(batch_medoids(stack[None], reference[None])[0])
+    # Too long for one pass: the plain sums chunk by chunk (memory bounded by MEDOID_CHUNK_BYTES).
+    return int(np.argmin(plain_distance_sums(stack, reference)))
 
 
 def track_medoids(obs_descriptors: np.ndarray, obs_point: np.ndarray, n_points: int,
@@ -137,8 +170,8 @@ def track_medoids(obs_descriptors: np.ndarray, obs_point: np.ndarray, n_points: 
     (M,) gives each row's point; a track's rows are taken in their order in the arrays): :func:`track_medoid` of
     every track, -1 for a point without observations.
 
-    Short tracks (most of a walk's) are grouped by length and done in batches of bounded memory, so the cost is
-    linear in the observations, not a Python call per point.
+    Tracks are grouped by length and done in batches of bounded memory (:func:`batch_medoids`), so the cost is
+    linear in the observations (times the track length), not a Python call per point.
     """
     obs_point = np.asarray(obs_point, dtype=np.int64)
     order = np.argsort(obs_point, kind="stable")
@@ -147,18 +180,16 @@ def track_medoids(obs_descriptors: np.ndarray, obs_point: np.ndarray, n_points: 
     position = starts.copy()  # tracks of 1 or 2 observations: the first one (as track_medoid)
     for length in np.unique(counts[counts > 2]).tolist():
         tracks = np.flatnonzero(counts == length)
-        if length <= min(MEDOID_BATCH_LENGTH, exact_limit):
-            batch = max(1, MEDOID_CHUNK_BYTES // (length * length * obs_descriptors.shape[1] * 4))
-            for first in range(0, len(tracks), batch):
-                chosen = tracks[first:first + batch]
-                rows = order[starts[chosen][:, None] + np.arange(length)]
-                stack = obs_descriptors[rows].astype(np.float32)  # (b, L, 128)
-                sums = np.linalg.norm(stack[:, :, None, :] - stack[:, None, :, :], axis=3).sum(2)
-                position[chosen] = starts[chosen] + np.argmin(sums, axis=1)
-        else:
+        batch = MEDOID_CHUNK_BYTES // (length * length * 8 * 3)
+        if length > exact_limit or batch < 1:
             for p in tracks.tolist():
                 rows = order[starts[p]:starts[p] + length]
                 position[p] = starts[p] + track_medoid(obs_descriptors[rows], exact_limit)
+            continue
+        for first in range(0, len(tracks), batch):
+            chosen = tracks[first:first + batch]
+            stacks = obs_descriptors[order[starts[chosen][:, None] + np.arange(length)]]  # (b, L, 128)
+            position[chosen] = starts[chosen] + batch_medoids(stacks, stacks)
     result = np.full(n_points, -1, dtype=np.int64)
     observed = counts > 0
     result[observed] = order[position[observed]]
