@@ -401,7 +401,7 @@ def reconstruct_walk(database_path: Path, traversal: Traversal, camera: CameraMo
             merged = merge_fragments(fragments, stats, database_path, options, report)
         report.seconds["merge_fragments"] = time.perf_counter() - start
         # A segmented walk's join is bounded: its segments are adjusted already, the join only settles the seams
-        # and the loops, so fewer rounds and a cap on iterations (docs/sfm.md, "Segments").
+        # and the loops, so each adjustment gets a cap on its iterations (docs/sfm.md, "Segments").
         rounds, max_iterations = ((options.segment_ba_rounds, options.segment_ba_max_iterations) if segmented
                                   else (options.global_ba_rounds, None))
         start = time.perf_counter()
