@@ -39,7 +39,9 @@ from landmarks.options import DetectorOptions
 from mapper import __version__, outdir, sfm
 from mapper.camera import CameraModel, resolve_camera
 from mapper.console import info, warn
-from mapper.detect import read_detections, run_detection
+from mapper.detect import read_detections, read_tracks, run_detection
+from mapper.keyframes import KeyframeOptions, select_keyframes
+from mapper.sfm import RegistrationOptions
 from mapper.landmark_step import build_landmarks
 from mapper.errors import InputError, LmapError
 from export.files import write_text_atomic
@@ -62,6 +64,8 @@ class BuildOptions:
     camera: str | None = None  # "MODEL W H p1,p2,..." in COLMAP's convention
     detector: DetectorOptions = field(default_factory=DetectorOptions)  # the live detector (paper 3.1)
     landmarks: LandmarkOptions = field(default_factory=LandmarkOptions)  # views -> landmarks (paper 3, 3.2)
+    keyframes: KeyframeOptions = field(default_factory=KeyframeOptions)  # which frames SfM maps (the tracker's rule)
+    registration: RegistrationOptions = field(default_factory=RegistrationOptions)  # the other frames, by PnP
     align_to: str | None = None  # pose priors (NAME + 16 numbers, world_from_cam, metres) to Sim3-align to
     align_to_topic: str | None = None  # a bag's Odometry/PoseStamped topic, interpolated per frame, as the priors
     camera_mount: str | None = None  # "X,Y,Z,QX,QY,QZ,QW" base_from_camera for align_to_topic (None: /tf_static)
@@ -161,34 +165,45 @@ def build_into(staging: Path, build_id: str, traversal_path: str | Path, options
     frames = Content(traversal, traversal.fingerprint())  # every frame's name and bytes, hashed once
     camera_input = Content(camera, canonical_json(camera.to_dict()))
 
-    features = runner.run(Step(
+    # The live detector first: its tracker's points choose the keyframes that SfM maps (mapper.keyframes).
+    detection = runner.run(Step(
+        name="detect_landmarks", walk=label, out_dir=walk, run=detection_step, options=(options.detector, run),
+        key=options.detector, inputs={"frames": frames}, outputs=DETECTION_OUTPUTS))
+    keyframes = runner.run(Step(
+        name="keyframes", walk=label, out_dir=walk, run=keyframes_step, options=options.keyframes,
+        inputs={"frames": frames, "tracks": Produced(walk / DETECTION_OUTPUTS[1])}, after=("detect_landmarks",)))
+    keyframe_names = keyframes["selection"]["names"]
+    features = runner.run(Step(  # every frame's SIFT: the keyframes' for SfM, the others' for their registration
         name="features", walk=label, out_dir=walk, run=features_step, options=(options.sfm, run),
         key=sfm_fields(options.sfm, SFM_FEATURE_FIELDS), inputs={"frames": frames, "camera": camera_input},
         outputs=(FEATURES_DB,)))
     matching = runner.run(Step(
         name="matching", walk=label, out_dir=walk, run=matching_step, options=(options.sfm, run),
-        key=sfm_fields(options.sfm, SFM_MATCHING_FIELDS), inputs={"frames": frames}, after=("features",),
-        outputs=(DATABASE,)))
+        key=sfm_fields(options.sfm, SFM_MATCHING_FIELDS), inputs={"frames": frames, "keyframes": keyframe_names},
+        after=("features", "keyframes"), outputs=(DATABASE,)))
     mapping = runner.run(Step(
         name="mapping", walk=label, out_dir=walk, run=mapping_step, options=(options.sfm, run),
-        key=sfm_fields(options.sfm), inputs={"frames": frames, "camera": camera_input,
+        key=sfm_fields(options.sfm), inputs={"frames": frames, "camera": camera_input, "keyframes": keyframe_names,
                                              "match_counts": matching["counts"]},
-        after=("features", "matching"), outputs=(WALK_MODEL,)))
+        after=("features", "matching", "keyframes"), outputs=(WALK_MODEL,)))
     if mapping["sfm"].get("fallback") and runner.entries[-1]["status"] == "reused":
         warn(mapping["sfm"]["fallback"]["message"])  # the weak start is said on every build that uses it
-    detection = runner.run(Step(
-        name="detect_landmarks", walk=label, out_dir=walk, run=detection_step, options=(options.detector, run),
-        key=options.detector, inputs={"frames": frames}, outputs=DETECTION_OUTPUTS))
+    registration = runner.run(Step(
+        name="registration", walk=label, out_dir=walk, run=registration_step,
+        options=(options.sfm, options.registration, run), key=(sfm_fields(options.sfm), options.registration),
+        inputs={"frames": frames, "camera": camera_input, "keyframes": keyframe_names,
+                "model": Produced(walk / WALK_MODEL), "sfm": mapping["sfm"]},
+        after=("features", "keyframes", "mapping"), outputs=(REGISTERED_MODEL,)))
 
-    model_step = "mapping"
+    model_step = "registration"
     alignment = None
     if priors is not None:
         alignment = runner.run(Step(
             name="alignment", out_dir=staging, run=alignment_step, options=priors_source,
-            inputs={"model": Produced(walk / WALK_MODEL), "priors": Content(priors, priors_digest(priors))},
-            after=("mapping",), outputs=("sparse",)))["alignment"]
+            inputs={"model": Produced(walk / REGISTERED_MODEL), "priors": Content(priors, priors_digest(priors))},
+            after=("registration",), outputs=("sparse",)))["alignment"]
         model_step = "alignment"
-    map_model = staging / "sparse" if priors is not None else walk / WALK_MODEL
+    map_model = staging / "sparse" if priors is not None else walk / REGISTERED_MODEL
     units = "metres" if priors is not None else "unscaled"
     landmarks = runner.run(Step(
         name="landmarks_and_map", out_dir=staging, run=landmarks_step,
@@ -207,8 +222,10 @@ def build_into(staging: Path, build_id: str, traversal_path: str | Path, options
     seconds = {s["stage"]: s["seconds"] for s in progress.stages}
     seconds["total"] = time.perf_counter() - started
     walk_folder = (WALKS_DIR / label).as_posix()
-    manifest = make_manifest(traversal, camera, options, frames.digest, mapping["sfm"], alignment, seconds,
+    manifest = make_manifest(traversal, camera, options, frames.digest, registration["sfm"], alignment, seconds,
                              written["registered_names"])
+    manifest["sfm"]["keyframes"] = keyframes["selection"]  # which registered frames SfM mapped, why, how far apart
+    manifest["sfm"]["registration"] = registration["registration"]  # the other frames, registered by PnP
     manifest["build_id"] = build_id  # the same id as the folder's marker: proof that lmap wrote both
     manifest["steps"] = runner.entries  # per step: "ran" or "reused", its fingerprint, seconds
     manifest["walks"] = {label: {"folder": walk_folder, "source": str(traversal.source), "frames": len(traversal.frames),
@@ -235,7 +252,8 @@ def build_into(staging: Path, build_id: str, traversal_path: str | Path, options
 WALKS_DIR = Path("walks")  # OUT/walks/LABEL/: everything that depends on one walk alone (GUIDE.md section 9)
 FEATURES_DB = "features.db"  # COLMAP database after feature extraction (cameras, images, keypoints, descriptors)
 DATABASE = "database.db"  # the same plus matches and verified geometries: matching works on its own copy
-WALK_MODEL = "model"  # the walk's COLMAP model as mapping made it (SfM frame; OUT/sparse is the map frame)
+WALK_MODEL = "model"  # the walk's COLMAP model as mapping made it from the keyframes (SfM frame)
+REGISTERED_MODEL = "registered_model"  # the same with every other frame registered into it (OUT/sparse: map frame)
 DETECTION_OUTPUTS = ("detections.jsonl", "tracks.npz", "detections_contact_sheet.png")
 LANDMARK_OUTPUTS = ("map.lmap", "map.glb", "landmarks_gallery.png", "landmarks_topdown.png", "landmarks_summary.json",
                     "points.pcd")
@@ -339,21 +357,21 @@ def features_step(options: tuple[sfm.SfmOptions, StepContext], inputs: dict, out
 
 
 def matching_step(options: tuple[sfm.SfmOptions, StepContext], inputs: dict, out: Path) -> dict:
-    """Pairs matched and verified into ``database.db``, a copy of ``features.db`` (COLMAP writes its matches
+    """The keyframes' pairs matched and verified into ``database.db``, a copy of ``features.db`` (COLMAP writes its matches
     into the database it reads the features from; the copy keeps features.db as the features step left it)."""
     sfm_options, run = options
     clone_or_copy(out / FEATURES_DB, out / DATABASE)
-    _stage, counts = sfm.match_walk(out / DATABASE, inputs["frames"].names(), sfm_options, out / "work", run.log,
+    _stage, counts = sfm.match_walk(out / DATABASE, inputs["keyframes"], sfm_options, out / "work", run.log,
                                     run.progress)
     shutil.rmtree(out / "work", ignore_errors=True)
     return {"counts": counts, "figures": counts}
 
 
 def mapping_step(options: tuple[sfm.SfmOptions, StepContext], inputs: dict, out: Path) -> dict:
-    """ONE model of the walk into ``model/`` (sfm.reconstruct_walk); the SfM report as the record."""
+    """ONE model of the walk's keyframes into ``model/`` (sfm.reconstruct_walk); the SfM report as the record."""
     sfm_options, run = options
     reconstruction, report = sfm.reconstruct_walk(out / DATABASE, inputs["frames"], inputs["camera"], out,
-                                                  sfm_options, run.log, run.progress)
+                                                  sfm_options, run.log, run.progress, names=inputs["keyframes"])
     report.counts.update(inputs["match_counts"])
     sfm.write_model(reconstruction, out / WALK_MODEL)
     figures = {"registered_frames": report.registered, "fragments": len(report.fragments),
@@ -373,6 +391,44 @@ def detection_step(options: tuple[DetectorOptions, StepContext], inputs: dict, o
                     if k in ("detections", "tracks", "contact_sheet") and v})
     # wall time with decoding in the stage's seconds; the detector alone: detector_seconds
     return {"summary": summary, "figures": {"frames": detection.frames, "boxes": detection.boxes}}
+
+
+def keyframes_step(options: KeyframeOptions, inputs: dict, out: Path) -> dict:
+    """The keyframes SfM maps, chosen from the tracker's points (mapper.keyframes); the selection as the record."""
+    selection = select_keyframes(inputs["frames"].names(), read_tracks(out), options)
+    info(f"keyframes: {selection.describe()}")
+    gaps = selection.gap_distribution()
+    return {"selection": selection.to_dict(),
+            "figures": {"keyframes": len(selection.names), "gaps_min_median_max": f"{gaps['min']}/{gaps['median']:g}/"
+                        f"{gaps['max']}", **{k: v for k, v in selection.reason_counts().items() if v}}}
+
+
+def registration_step(options: tuple[sfm.SfmOptions, RegistrationOptions, StepContext], inputs: dict,
+                      out: Path) -> dict:
+    """Every frame that is not a keyframe registered into the keyframes' model (sfm.register_frames), written as
+    ``registered_model/``; its matches go into a scratch copy of ``features.db`` (outputs of earlier steps never
+    change), removed afterwards. The record: the SfM report over the whole walk and the registration's own."""
+    sfm_options, registration, run = options
+    reconstruction = sfm.read_model(inputs["model"])
+    keyframe_report = inputs["sfm"]
+    report = sfm.SfmReport(**{**keyframe_report, "unregistered": [sfm.UnregisteredFrame(**u)
+                                                                  for u in keyframe_report["unregistered"]]})
+    scratch = out / "registration.db"
+    clone_or_copy(out / FEATURES_DB, scratch)
+    try:
+        result = sfm.register_frames(scratch, reconstruction, inputs["frames"], inputs["camera"], inputs["keyframes"],
+                                     sfm_options, registration, out / "work", run.log, run.progress, report=report)
+    finally:
+        for path in (scratch, scratch.with_name(scratch.name + "-wal"), scratch.with_name(scratch.name + "-shm")):
+            path.unlink(missing_ok=True)
+        shutil.rmtree(out / "work", ignore_errors=True)
+    sfm.write_model(reconstruction, out / REGISTERED_MODEL)
+    if result.unregistered:
+        warn(f"{len(result.unregistered)} of the {result.frames} frames between keyframes could not be registered "
+             f"(first: {result.unregistered[0].name}, {result.unregistered[0].reason}); see the manifest")
+    return {"sfm": report.to_dict(), "registration": result.to_dict(),
+            "figures": {"frames": result.frames, "registered": result.registered,
+                        "pairs_matched": result.pairs_matched, "median_inliers": result.median_inliers}}
 
 
 def alignment_step(source: str, inputs: dict, out: Path) -> dict:
@@ -471,8 +527,8 @@ def align_to_priors(reconstruction, priors: dict[str, np.ndarray], source: str) 
                      residual_max=float(residuals.max()))
 
 
-PIPELINE = ("read_input", "features", "matching", "mapping", "detect_landmarks", "alignment", "landmarks_and_map",
-            "write_outputs")  # the stages of build_into, in order ("alignment" only with --align-to)
+PIPELINE = ("read_input", "detect_landmarks", "keyframes", "features", "matching", "mapping", "registration",
+            "alignment", "landmarks_and_map", "write_outputs")  # the stages of build_into, in order ("alignment" only with --align-to)
 
 
 def report_failed_build(staging: Path, build_id: str, traversal_path: str | Path, options: BuildOptions,
@@ -579,6 +635,12 @@ def print_summary(out_dir: Path, manifest: dict) -> None:
              f"  points              {counts['points']}  (mean track length {sfm_report['mean_track_length']:.1f}, "
              f"reprojection error {sfm_report['mean_reprojection_error_px']:.2f} px)",
              f"  units               {manifest['units']}"]
+    if sfm_report.get("keyframes"):
+        chosen, registration = sfm_report["keyframes"], sfm_report.get("registration") or {}
+        gaps = chosen["gaps"]
+        lines.append(f"  keyframes           {chosen['keyframes']} mapped by SfM (gaps {gaps['min']}/{gaps['median']:g}/"
+                     f"{gaps['max']} frames min/median/max), {registration.get('registered', 0)}/"
+                     f"{registration.get('frames', 0)} others registered by PnP")
     if manifest["alignment"]:
         a = manifest["alignment"]
         lines.append(f"  alignment residual  {a['residual_rmse']:.3f} m RMSE over {a['frames_used']} frames "

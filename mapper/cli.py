@@ -252,12 +252,18 @@ OUT.partial a failed or killed build left or from the finished OUT (it says what
               help="When no pair passes these limits, run plain pycolmap's incremental mapping instead (its own "
                    "initial-pair search, its limits relaxed down to 25 inliers and 4 deg): the map is then built "
                    "on weak geometry, with a warning. Off: stop with the figures of the closest pairs.")
+@click.option("--keyframes/--no-keyframes", "keyframes", default=True, show_default=True,
+              help="SfM on the keyframes the live tracker picks (docs/sfm.md, Keyframes), every other frame registered "
+                   "into their model afterwards. Off: SfM on every frame.")
+@click.option("--max-keyframe-gap", type=click.IntRange(min=1), default=8, show_default=True, metavar="N",
+              help="At most N frames from one keyframe to the next.")
 @click.option("--fresh", is_flag=True,
               help="Reuse nothing of an earlier build of OUT (its OUT.partial is deleted, OUT is replaced at the end).")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @user_errors
 def build(traversal, out_dir, calibration, camera, frame_range, every, max_frames, max_pixels, topic, time_range,
-          align_to, align_to_topic, camera_mount, seed, init_min_inliers, init_min_angle, init_fallback, fresh, quiet):
+          align_to, align_to_topic, camera_mount, seed, init_min_inliers, init_min_angle, init_fallback, keyframes,
+          max_keyframe_gap, fresh, quiet):
     """Reconstruct one recorded walk into one map.
 
     TRAVERSAL is an image folder (frames in natural name order: 2.png before 10.png), a video file, a TUM-style list file
@@ -289,6 +295,7 @@ def build(traversal, out_dir, calibration, camera, frame_range, every, max_frame
                                align_to=align_to, align_to_topic=align_to_topic, camera_mount=camera_mount,
                                progress=not quiet, fresh=fresh)
         options.sfm.retrieval.seed = seed
+        options.keyframes.enabled, options.keyframes.max_gap = keyframes, max_keyframe_gap
         run_build(traversal, Path(out_dir), options, claimed=claim)
 
 

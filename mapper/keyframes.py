@@ -8,7 +8,8 @@ SfM runs on the keyframes only; every other frame is registered afterwards again
 * or when the median pixel displacement of those surviving points since K exceeds ``max_parallax_px`` --
   enough motion for triangulation, before matching across the gap gets hard;
 * or when ``max_gap`` frames have passed since K -- a bound for a still camera or a tracker that keeps its points;
-* the first and the last frame are always keyframes.
+* the first and the last frame are always keyframes;
+* a walk shorter than ``min_walk_frames`` (or ``enabled`` off) is mapped on every frame.
 
 The rule is never "every N-th frame": a still camera gives few keyframes, a fast pan many. The selection says why
 each keyframe was chosen and how the gaps between keyframes are distributed (for the manifest and the report).
@@ -26,7 +27,7 @@ from landmarks.tracker import TrackedPoints
 from mapper.errors import InputError
 
 FIRST, LAST, SURVIVAL, PARALLAX, MAX_GAP = "first", "last", "survival", "parallax", "max_gap"
-EVERY_FRAME = "every_frame"  # keyframe selection turned off
+EVERY_FRAME = "every_frame"  # keyframe selection off, or a walk shorter than min_walk_frames
 REASONS = (FIRST, LAST, SURVIVAL, PARALLAX, MAX_GAP, EVERY_FRAME)
 
 
@@ -38,16 +39,20 @@ class KeyframeOptions:
     enabled: bool = True  # False: every frame is a keyframe (SfM on every frame, nothing to register afterwards)
     # Share of the last keyframe's points still tracked under which a frame becomes a keyframe. The tracker re-runs
     # FAST every 5th frame and keeps ids only for corners found again within 1 px, so survival falls in steps.
-    min_survival: float = 0.3
-    max_parallax_px: float = 40.0  # median displacement (pixels) of the surviving points; 0 or less turns it off
+    min_survival: float = 0.2
+    max_parallax_px: float = 60.0  # median displacement (pixels) of the surviving points; 0 or less turns it off
     max_gap: int = 8  # at most this many frames from one keyframe to the next (1 = every frame)
     min_tracked_points: int = 20  # fewer surviving points than this counts as survival 0 (the tracker lost the view)
+    # Walks shorter than this are mapped on every frame: keyframes save little there, and SfM needs views enough to
+    # grow a fragment (a 16-frame straight corridor gave 3 keyframes, under a fragment's 4 frames). 0 = always select.
+    min_walk_frames: int = 32
 
     def validate(self) -> None:
         problems = [text for ok, text in (
             (0.0 <= self.min_survival <= 1.0, f"min_survival must lie in 0..1, got {self.min_survival}"),
             (self.max_gap >= 1, f"max_gap must be 1 or more, got {self.max_gap}"),
             (self.min_tracked_points >= 0, f"min_tracked_points must be 0 or more, got {self.min_tracked_points}"),
+            (self.min_walk_frames >= 0, f"min_walk_frames must be 0 or more, got {self.min_walk_frames}"),
         ) if not ok]
         if problems:
             raise InputError("keyframe options: " + "; ".join(problems))
@@ -138,11 +143,12 @@ def select_keyframes(names: list[str], tracks: dict[str, TrackedPoints],
         return selection
     selection.choices.append(KeyframeChoice(names[0], 0, [FIRST], None, None, 0))
     last_index = 0
+    every_frame = not options.enabled or len(names) < options.min_walk_frames
     for i in range(1, len(names)):
         reference, current = tracks[names[last_index]], tracks[names[i]]
         gap = i - last_index
         survival, parallax = _survival_and_parallax(reference, current, options.min_tracked_points)
-        if not options.enabled:
+        if every_frame:
             reasons = [EVERY_FRAME]
         else:
             reasons = []

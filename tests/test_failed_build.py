@@ -77,10 +77,11 @@ def test_a_build_that_cannot_start_explains_itself(corridor, tmp_path):
     assert str(partial / "report.html") in message  # the error line says where the explanation is
     manifest = json.loads((partial / "manifest.json").read_text())
     assert manifest["status"] == "failed" and manifest["failure"]["stage"] == "mapping"
-    assert [s["stage"] for s in manifest["stages"]] == ["read_input", "features", "matching", "mapping"]
-    features, matching = manifest["stages"][1]["figures"], manifest["stages"][2]["figures"]
+    assert [s["stage"] for s in manifest["stages"]] == ["read_input", "detect_landmarks", "keyframes", "features",
+                                                       "matching", "mapping"]
+    features, matching = manifest["stages"][3]["figures"], manifest["stages"][4]["figures"]
     assert features["frames"] == FRAMES and features["median_per_frame"] > 300
-    assert matching["verified_pairs"] > 0 and manifest["stages"][3]["failed"]
+    assert matching["verified_pairs"] > 0 and manifest["stages"][5]["failed"]
     diagnosis = manifest["sfm"]["initialisation"]
     assert diagnosis["best_pair"]["pair"] == [best.group(1), best.group(2)]
     assert diagnosis["best_pair"]["inliers"] == int(best.group(3))
@@ -172,7 +173,8 @@ def test_an_unexpected_error_or_an_interrupt_still_leaves_a_report(tmp_path, sam
         running = json.loads((tmp_path / "out.partial" / "manifest.json").read_text())
         assert running["status"] == "running" and running["stages"][-1] == {**running["stages"][-1], "stage": "mapping",
                                                                              "running": True}
-        assert [s["stage"] for s in running["stages"]] == ["read_input", "features", "matching", "mapping"]
+        assert [s["stage"] for s in running["stages"]] == ["read_input", "detect_landmarks", "keyframes", "features",
+                                                          "matching", "mapping"]
         assert run("report", tmp_path / "out.partial").exit_code == 0
         assert 'it was in stage "mapping"' in (tmp_path / "out.partial" / "report.html").read_text()
         raise error
@@ -183,7 +185,8 @@ def test_an_unexpected_error_or_an_interrupt_still_leaves_a_report(tmp_path, sam
     assert raised.value is error and str(error) == str(raised.value)  # re-raised as it was (crash log, Ctrl-C)
     manifest = json.loads((tmp_path / "out.partial" / "manifest.json").read_text())
     assert manifest["failure"]["stage"] == "mapping" and manifest["failure"]["error"] == type(error).__name__
-    assert [s["stage"] for s in manifest["stages"]][:3] == ["read_input", "features", "matching"]
+    assert [s["stage"] for s in manifest["stages"]][:5] == ["read_input", "detect_landmarks", "keyframes", "features",
+                                                           "matching"]
     page = (tmp_path / "out.partial" / "report.html").read_text()
     assert type(error).__name__ in page and ("injected bug" in page or "interrupted" in page)
     assert not (tmp_path / "out").exists()

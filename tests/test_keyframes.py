@@ -11,7 +11,8 @@ from mapper import sfm
 from mapper.camera import from_opencv
 from mapper.detect import read_tracks, run_detection
 from mapper.errors import InputError
-from mapper.keyframes import (FIRST, LAST, MAX_GAP, PARALLAX, SURVIVAL, KeyframeOptions, select_keyframes)
+from mapper.keyframes import (EVERY_FRAME, FIRST, LAST, MAX_GAP, PARALLAX, SURVIVAL, KeyframeOptions,
+                              select_keyframes)
 from mapper.poses import trajectory_error
 from mapper.traversal import open_traversal
 from tests.scenes import write_room_walk
@@ -47,7 +48,7 @@ def walk(num_frames: int, shift_px: float = 0.0, replaced_per_frame: int = 0, nu
 
 def test_a_still_camera_gives_keyframes_only_at_the_maximum_gap():
     names, tracks = walk(50)
-    selection = select_keyframes(names, tracks, KeyframeOptions(max_gap=10))
+    selection = select_keyframes(names, tracks, KeyframeOptions(max_gap=10, min_walk_frames=0))
     assert selection.names == [names[i] for i in (0, 10, 20, 30, 40, 49)]
     assert selection.choices[0].reasons == [FIRST] and selection.choices[-1].reasons == [LAST]
     assert all(c.reasons == [MAX_GAP] for c in selection.choices[1:-1])
@@ -56,7 +57,7 @@ def test_a_still_camera_gives_keyframes_only_at_the_maximum_gap():
 
 
 def test_a_fast_pan_gives_many_keyframes_and_a_slow_one_few():
-    options = KeyframeOptions(max_parallax_px=40.0, min_survival=0.3, max_gap=30)
+    options = KeyframeOptions(max_parallax_px=40.0, min_survival=0.3, max_gap=30, min_walk_frames=0)
     names, fast = walk(60, shift_px=25.0)
     _, slow = walk(60, shift_px=2.0)
     fast_selection = select_keyframes(names, fast, options)
@@ -69,7 +70,7 @@ def test_a_fast_pan_gives_many_keyframes_and_a_slow_one_few():
 
 def test_lost_points_make_a_keyframe_when_survival_drops():
     names, tracks = walk(40, replaced_per_frame=20)  # 10 % of the points lost per frame, no motion
-    selection = select_keyframes(names, tracks, KeyframeOptions(min_survival=0.5, max_gap=100))
+    selection = select_keyframes(names, tracks, KeyframeOptions(min_survival=0.5, max_gap=100, min_walk_frames=0))
     middle = selection.choices[1:-1]
     assert middle and all(c.reasons == [SURVIVAL] and c.survival < 0.5 for c in middle)
     assert all(6 <= g <= 8 for g in selection.gaps[:-1])  # 0.9^7 = 0.48: about every 7th frame
@@ -79,7 +80,7 @@ def test_the_maximum_gap_and_the_first_and_last_frames_hold_whatever_the_motion(
     for shift, replaced in ((0.0, 0), (3.0, 5), (30.0, 40)):
         names, tracks = walk(37, shift_px=shift, replaced_per_frame=replaced)
         for max_gap in (1, 4, 7):
-            selection = select_keyframes(names, tracks, KeyframeOptions(max_gap=max_gap))
+            selection = select_keyframes(names, tracks, KeyframeOptions(max_gap=max_gap, min_walk_frames=0))
             assert selection.names[0] == names[0] and selection.names[-1] == names[-1]
             assert max(selection.gaps) <= max_gap
             assert [c.index for c in selection.choices] == sorted({c.index for c in selection.choices})
@@ -87,6 +88,10 @@ def test_the_maximum_gap_and_the_first_and_last_frames_hold_whatever_the_motion(
     assert select_keyframes(names, tracks, KeyframeOptions(max_gap=1)).names == names
     assert select_keyframes(names, tracks, KeyframeOptions(enabled=False)).names == names
     assert select_keyframes(names[:1], tracks).names == names[:1]
+    names, tracks = walk(31)  # under min_walk_frames (32): every frame, said so
+    short = select_keyframes(names, tracks, KeyframeOptions(max_gap=10))
+    assert short.names == names and short.reason_counts()[EVERY_FRAME] == 30
+    assert len(select_keyframes(names, tracks, KeyframeOptions(max_gap=10, min_walk_frames=31)).names) == 4
 
 
 def test_a_frame_without_tracks_and_bad_options_are_refused():
@@ -102,7 +107,8 @@ def test_a_frame_that_loses_its_view_is_a_keyframe():
     """A frame where no point of the last keyframe survives (a cut, a blur): survival 0, no parallax."""
     names, tracks = walk(10)
     tracks[names[4]] = points(np.arange(1000, 1100), np.zeros((100, 2)))
-    choice = next(c for c in select_keyframes(names, tracks, KeyframeOptions(max_gap=20)).choices if c.index == 4)
+    choice = next(c for c in select_keyframes(names, tracks, KeyframeOptions(max_gap=20, min_walk_frames=0)).choices
+                  if c.index == 4)
     assert choice.reasons == [SURVIVAL] and choice.survival == 0.0 and choice.parallax_px is None
 
 
@@ -115,7 +121,7 @@ def test_keyframes_then_registration_register_every_rendered_frame(tmp_path):
     camera = from_opencv(K, None, traversal.width, traversal.height, source="test")
     run_detection(traversal, tmp_path / "detect", progress=False)
     selection = select_keyframes(traversal.names(), read_tracks(tmp_path / "detect"),
-                                 KeyframeOptions(max_gap=4))
+                                 KeyframeOptions(max_gap=4, min_walk_frames=0))
     keyframes = selection.names
     assert 6 <= len(keyframes) <= 14 and max(selection.gaps) <= 4
     options = sfm.SfmOptions(seed=3)
