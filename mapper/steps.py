@@ -88,10 +88,21 @@ class Step:
 
 
 def canonical_json(value: Any) -> str:
-    """One text per value: dataclasses as dicts, keys sorted, paths and other objects as their str()."""
+    """One text per value: dataclasses as dicts, keys sorted, paths as text. Anything else that JSON cannot hold
+    is an error: its str() (``<object at 0x...>``) would differ on every run, and the step would never be reused."""
+    return json.dumps(value, sort_keys=True, separators=(",", ":"), default=_plain, ensure_ascii=True)
+
+
+def _plain(value: Any) -> Any:
     if is_dataclass(value) and not isinstance(value, type):
-        value = asdict(value)
-    return json.dumps(value, sort_keys=True, separators=(",", ":"), default=str, ensure_ascii=True)
+        return asdict(value)
+    if isinstance(value, os.PathLike):
+        return os.fspath(value)
+    if isinstance(value, (set, frozenset)):
+        return sorted(value)
+    if hasattr(value, "item") and callable(value.item):  # a numpy scalar
+        return value.item()
+    raise TypeError(f"a step's options and inputs must be JSON-able or dataclasses, not {type(value).__name__}")
 
 
 def file_digest(path: Path) -> str:

@@ -15,6 +15,7 @@ import cv2
 import pytest
 from click.testing import CliRunner
 
+from export.buildfiles import build_output
 from export.report import REPORT_FILE, NotABuildError, write_report
 from export.topomap import read_map, write_map
 from mapper.cli import main
@@ -141,8 +142,9 @@ def test_report_says_what_a_build_lacks(small_build, tmp_path):
     """An old build: no map file, no points, no detections, not aligned; the page says so, every figure it has
     still renders."""
     folder = copy_build(small_build, tmp_path / "old")
-    for name in ("map.lmap", "points.ply", "detections.jsonl", "occupancy.pgm", "occupancy.yaml"):
+    for name in ("map.lmap", "points.ply", "occupancy.pgm", "occupancy.yaml"):
         (folder / name).unlink()
+    build_output(folder, json.loads((folder / "manifest.json").read_text()), "detections").unlink()  # walks/LABEL/
 
     def strip(manifest: dict) -> None:
         manifest["alignment"] = None
