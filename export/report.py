@@ -764,7 +764,8 @@ def stages_section(build: BuildFolder) -> str:
     stages = [s for s in build.manifest.get("stages") or [] if isinstance(s, dict)]
     ran = {s.get("stage") for s in stages}
     rows = [[str(s.get("stage", "?")).replace("_", " "),
-             "stopped here" if s.get("failed") else "running" if s.get("running") else "done",
+             "stopped here" if s.get("failed") else "running" if s.get("running") else
+             "reused" if s.get("status") == "reused" else "done",  # reused: an earlier run's output (mapper.steps)
              f"{s['seconds']:.2f}" if isinstance(s.get("seconds"), (int, float)) else "-",
              figures_text(s.get("figures"))] for s in stages]
     rows += [[str(name).replace("_", " "), "not run", "-", "-"] for name in build.manifest.get("planned_stages") or []

@@ -261,7 +261,7 @@ LANDMARK_OUTPUTS = ("map.lmap", "map.glb", "landmarks_gallery.png", "landmarks_t
 # fingerprint: a stale cache is wrong, a missed reuse is only slower. num_threads is how many cores, not what
 # comes out (every frame and every pair is computed alone).
 SFM_FEATURE_FIELDS = {"max_num_features", "sift_peak_threshold"}
-SFM_MATCHING_FIELDS = {"seed", "sequential_overlap", "quadratic_overlap", "retrieval", "min_pair_inliers",
+SFM_MATCHING_FIELDS = {"seed", "pairs_per_frame", "sequential_overlap", "long_links", "retrieval", "min_pair_inliers",
                        "match_block_size"}
 SFM_NOT_OUTPUTS = {"num_threads"}
 SFM_MAPPING_FIELDS = {"mapping_threads", "refine_intrinsics", "init_min_inliers", "init_good_angle_deg",

@@ -45,11 +45,11 @@ def synthetic_scene(tmp_path: Path, frames: int = 12, points: int = 600, with_da
 
 
 def test_sequential_pairs():
-    pairs = sfm.sequential_pairs(40, overlap=3, quadratic=True)
+    pairs = sfm.sequential_pairs(40, overlap=3, long_links=2)
     assert (0, 1) in pairs and (0, 3) in pairs and (0, 4) in pairs  # 4 = 2^2 > overlap
-    assert (0, 5) not in pairs and (0, 8) in pairs and (0, 32) in pairs
+    assert (0, 5) not in pairs and (0, 8) in pairs and (0, 16) not in pairs  # only the first 2 long links
     assert all(i < j for i, j in pairs)
-    assert sfm.sequential_pairs(5, overlap=10, quadratic=False) == [(i, j) for i in range(5) for j in range(i + 1, 5)]
+    assert sfm.sequential_pairs(5, overlap=10, long_links=0) == [(i, j) for i in range(5) for j in range(i + 1, 5)]
 
 
 def make_pair(i, j, inliers, angle, config=sfm.CALIBRATED):

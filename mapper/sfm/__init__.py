@@ -5,8 +5,9 @@ all re-exported here so that callers say ``sfm.extract_features``.
 Steps (each a function taking options, inputs and an output location):
 
 1. :func:`extract_features` — frames imported in recording order (deterministic image ids), SIFT.
-2. :func:`match_walk` — sequential pairs (a window plus quadratic long links) and loop-closure pairs from
-   retrieval (:mod:`mapper.retrieval`), matched and geometrically verified in blocks (one progress bar).
+2. :func:`match_walk` — at most ``pairs_per_frame`` pairs per frame: a sequential window, a few long links and
+   loop-closure pairs from retrieval (:mod:`mapper.retrieval`, bounded memory, non-maximum suppression along
+   time), matched and geometrically verified in blocks (one progress bar).
 3. :func:`reconstruct_walk` — ONE model of the whole walk:
 
    * the initial pair is chosen, not left to COLMAP's "most inliers" rule: on a walk that rule picks the
@@ -36,7 +37,8 @@ from mapper.sfm.mapping import (  # noqa: F401
 )
 from mapper.sfm.segments import plan_segments, run_tasks  # noqa: F401
 from mapper.sfm.matching import (  # noqa: F401
-    PairStat, match_walk, measure_triangulation_angles, read_pair_stats, sequential_pairs,
+    DatabaseDescriptors, PairStat, match_walk, measure_triangulation_angles, pair_budget, read_pair_stats,
+    sequential_pairs,
 )
 from mapper.sfm.model import (  # noqa: F401
     apply_sim3, distinct_descriptors, export_ply, point_map, read_model, registered_keyframes, track_medoid,

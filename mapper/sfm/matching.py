@@ -1,11 +1,12 @@
-"""Step 2, matching: sequential pairs (a window plus quadratic long links) and loop-closure pairs from
-retrieval (:mod:`mapper.retrieval`), matched and geometrically verified in blocks; the verified pairs read back
-with the triangulation angle of the candidates for an initial pair."""
+"""Step 2, matching: a bounded number of pairs per frame (a sequential window, a few long links, loop candidates
+from retrieval, :mod:`mapper.retrieval`), matched and geometrically verified in blocks; the verified pairs read
+back with the triangulation angle of the candidates for an initial pair."""
 
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator
+import time
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -14,35 +15,68 @@ import pycolmap
 
 from mapper.camera import CameraModel
 from mapper.console import Stage, native_log_to
+from mapper.errors import LmapError
 from mapper.retrieval import loop_candidates
-from mapper.sfm.features import read_descriptors
 from mapper.sfm.options import CALIBRATED, UNCALIBRATED, SfmOptions
 
 
 
-def sequential_pairs(num_frames: int, overlap: int, quadratic: bool) -> list[tuple[int, int]]:
-    """Pairs (i, j), i < j, of recording positions: the next ``overlap`` frames, plus i + 2^k beyond."""
+def sequential_pairs(num_frames: int, overlap: int, long_links: int) -> list[tuple[int, int]]:
+    """Pairs (i, j), i < j, of recording positions: the next ``overlap`` frames, plus the first ``long_links``
+    of i + 2^k beyond them (i + 16, i + 32 for a window of 12). At most ``overlap + long_links`` pairs per frame."""
     pairs = set()
     for i in range(num_frames):
         for j in range(i + 1, min(num_frames, i + overlap + 1)):
             pairs.add((i, j))
-        if quadratic:
-            step = 1
-            while i + step < num_frames:
-                if step > overlap:
-                    pairs.add((i, i + step))
-                step *= 2
+        step, links = 1, 0
+        while links < long_links and i + step < num_frames:
+            if step > overlap:
+                pairs.add((i, i + step))
+                links += 1
+            step *= 2
     return sorted(pairs)
+
+
+def pair_budget(options: SfmOptions) -> tuple[int, int]:
+    """(pairs per frame in all, loop candidates per frame): retrieval gets what the window and the long links leave
+    of ``pairs_per_frame``, at most ``retrieval.num_neighbors``."""
+    fixed = options.sequential_overlap + options.long_links
+    if options.sequential_overlap < 1 or options.long_links < 0 or fixed > options.pairs_per_frame:
+        raise LmapError(f"matching budget: pairs_per_frame {options.pairs_per_frame} must hold the sequential window "
+                        f"({options.sequential_overlap}, at least 1) and the long links ({options.long_links}, at "
+                        f"least 0); raise pairs_per_frame or shrink the window")
+    return options.pairs_per_frame, min(options.retrieval.num_neighbors, options.pairs_per_frame - fixed)
+
+
+class DatabaseDescriptors(Sequence):
+    """The frames' SIFT descriptors (uint8, n x 128), read from the database one frame at a time on indexing, so
+    that retrieval never holds the whole walk's descriptors (4096 x 128 bytes a frame: 1.5 GB at 3,000 frames)."""
+
+    def __init__(self, db: pycolmap.Database, names: list[str]):
+        ids = {image.name: image.image_id for image in db.read_all_images()}
+        self._db = db
+        self._ids = [ids[name] for name in names]
+
+    def __len__(self) -> int:
+        return len(self._ids)
+
+    def __getitem__(self, i):
+        return np.asarray(self._db.read_descriptors(self._ids[i]).data)
 
 
 def match_walk(database_path: Path, names: list[str], options: SfmOptions, work_dir: Path,
                log_path: Path | None = None, progress: bool = True) -> tuple[Stage, dict]:
-    """Sequential + loop-closure pairs, matched and verified. Returns the stage and pair counts."""
-    sequential = sequential_pairs(len(names), options.sequential_overlap, options.quadratic_overlap)
-    with native_log_to(log_path):
-        descriptors = read_descriptors(database_path, names)
-    loops = loop_candidates(descriptors, options.retrieval)
+    """Sequential + loop-closure pairs of ``names`` (in recording order), at most ``pairs_per_frame`` per frame,
+    matched and verified. Returns the stage and pair counts."""
+    budget, num_loops = pair_budget(options)
+    sequential = sequential_pairs(len(names), options.sequential_overlap, options.long_links)
+    t0 = time.perf_counter()
+    with native_log_to(log_path), contextlib.closing(pycolmap.Database.open(database_path)) as db:
+        loops = loop_candidates(DatabaseDescriptors(db, names), options.retrieval, num_neighbors=num_loops)
+    retrieval_seconds = time.perf_counter() - t0
     pairs = sorted(set(sequential) | {(i, j) for i, j, _ in loops})
+    if len(pairs) > budget * len(names):  # each frame owns its window, its links and its own candidates
+        raise LmapError(f"internal: {len(pairs)} pairs exceed the budget of {budget} x {len(names)} frames")
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = options.num_threads
     verification = pycolmap.TwoViewGeometryOptions()
@@ -70,7 +104,8 @@ def match_walk(database_path: Path, names: list[str], options: SfmOptions, work_
                          if (position[p.name1], position[p.name2]) in loop_set
                          or (position[p.name2], position[p.name1]) in loop_set)
     counts = {"sequential_pairs": len(sequential), "loop_candidates": len(loops), "pairs_matched": len(pairs),
-              "verified_pairs": len(verified), "verified_loop_pairs": verified_loops}
+              "pair_budget": budget * len(names), "verified_pairs": len(verified),
+              "verified_loop_pairs": verified_loops, "retrieval_seconds": round(retrieval_seconds, 2)}
     return stage, counts
 
 

@@ -30,8 +30,11 @@ class SfmOptions:
     max_num_features: int = 4096  # SIFT features kept per frame (matching cost grows with its square)
     sift_peak_threshold: float = 0.002  # COLMAP's default 0.0067 finds ~500 features on plain office walls; lower = more
     # matching
-    sequential_overlap: int = 12  # each frame is matched with the next N frames
-    quadratic_overlap: bool = True  # also frame i+2^k for 2^k > N (long links; cheap)
+    # The matching budget: at most pairs_per_frame pairs per frame, so matching grows linearly with the walk
+    # (pycolmap verifies ~50 pairs/s here): the window, the long links, and what remains for loop candidates.
+    pairs_per_frame: int = 16  # window + long links + loop candidates per frame (its window and links must fit)
+    sequential_overlap: int = 10  # each frame is matched with the next N frames (of those given: keyframes)
+    long_links: int = 2  # also the first N of frame i + 2^k beyond the window (i+16, i+32); 0 turns them off
     retrieval: RetrievalOptions = field(default_factory=RetrievalOptions)  # loop closure; num_neighbors=0 turns it off
     min_pair_inliers: int = 15  # verified pairs with fewer inlier matches are discarded
     match_block_size: int = 150  # pairs per matching call (granularity of the progress bar)
