@@ -342,6 +342,7 @@ def test_a_published_out_is_untouched_by_a_re_run_that_fails(resumed, walk, monk
     stages = [s["stage"] for s in failed["stages"]]
     assert stages[-1] == "landmarks_and_map" and failed["stages"][-1]["failed"]
     assert {s.get("status") for s in failed["stages"][1:-1]} == {"reused"}  # every step before it, copied from OUT
+    assert ">reused<" in (staging / "report.html").read_text()  # the failed build's page says so too
     monkeypatch.undo()
     shutil.rmtree(staging)
 
