@@ -85,17 +85,18 @@ def test_each_fragment_pairs_correspondences_are_searched_once(tmp_path, monkeyp
 
 
 def test_walk_in_three_segments_joins_into_one_model(tmp_path):
-    """18 frames, segments of 8 sharing 3: three segments mapped in two processes, joined, against the truth."""
-    truth, images, database_path = synthetic_scene(tmp_path, frames=18, points=400, with_database=True)
+    """15 frames, segments of 7 sharing 3: three segments mapped (here; in two processes: the slow test), joined,
+    against the truth."""
+    truth, images, database_path = synthetic_scene(tmp_path, frames=15, points=250, with_database=True)
     traversal = open_traversal(images)
     camera = parse_camera_string(CAMERA)
-    options = sfm.SfmOptions(seed=0, init_min_inliers=50, segment_frames=8, segment_overlap=3, segment_workers=2)
-    assert len(sfm.plan_segments(len(traversal.names()), 8, 3)) == 3
+    options = sfm.SfmOptions(seed=0, init_min_inliers=50, segment_frames=7, segment_overlap=3, segment_workers=1)
+    assert len(sfm.plan_segments(len(traversal.names()), 7, 3)) == 3
     model, report = sfm.reconstruct_walk(database_path, traversal, camera, tmp_path / "out", options,
                                          tmp_path / "log.txt", progress=False)
     assert report.counts["segments"] == 3
     assert sorted({f["segment"] for f in report.fragments}) == [0, 1, 2]
-    assert report.registered == 18 and model.num_reg_images() == 18 and not report.unregistered
+    assert report.registered == 15 and model.num_reg_images() == 15 and not report.unregistered
     assert len(report.bridges) == len(report.fragments) - 1 and all(b["joined_to"] for b in report.bridges)
     error = trajectory_error(sfm.world_from_cam_poses(model), sfm.world_from_cam_poses(truth))
     assert error.rmse < 0.01 * 5.0
