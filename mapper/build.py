@@ -263,12 +263,13 @@ LANDMARK_OUTPUTS = ("map.lmap", "map.glb", "landmarks_gallery.png", "landmarks_t
 SFM_FEATURE_FIELDS = {"max_num_features", "sift_peak_threshold"}
 SFM_MATCHING_FIELDS = {"seed", "pairs_per_frame", "sequential_overlap", "long_links", "retrieval", "min_pair_inliers",
                        "match_block_size"}
-SFM_NOT_OUTPUTS = {"num_threads"}
+SFM_NOT_OUTPUTS = {"num_threads", "segment_workers"}  # segments map the same in one process or several (a test)
 SFM_MAPPING_FIELDS = {"mapping_threads", "refine_intrinsics", "init_min_inliers", "init_good_angle_deg",
                       "init_min_angle_deg", "init_max_forward_motion", "init_fallback", "fallback_min_inliers",
                       "fallback_min_angle_deg", "fallback_max_forward_motion", "abs_pose_min_inliers",
                       "min_fragment_frames", "bridge_margin", "max_fragments", "bridge_min_inliers",
-                      "global_ba_rounds", "max_reprojection_error"}
+                      "global_ba_rounds", "max_reprojection_error", "segment_frames", "segment_overlap",
+                      "segment_ba_rounds", "segment_ba_max_iterations"}
 GENERIC_FOLDER_NAMES = {"images", "image", "frames", "rgb", "color", "colour", "imgs", "img", "cam0", "data"}
 
 
