@@ -37,6 +37,7 @@ bench: setup
 	$(BIN)/python benchmarks/bench_localize.py --data $(DATA)
 	$(BIN)/python benchmarks/bench_bags.py
 	$(BIN)/python benchmarks/bench_init.py --data $(DATA)
+	$(BIN)/python benchmarks/bench_retrieval.py
 	$(BIN)/python benchmarks/bench_scaling.py
 	$(BIN)/python benchmarks/bench_long.py --data $(DATA) --synthetic 300,1000 --no-plain-above 300
 

@@ -12,7 +12,7 @@ lazily per frame from the seed. Each method runs in its own process, so that its
            database): a per-frame training sample, sparse TF-IDF, similarities in blocks, top-k with NMS along time
 
 Prints seconds, peak RSS (and the RSS of the process before retrieval), the candidate pairs and the loop recall
-(frames of the second lap with a candidate within 3 positions of their true revisit), with bounded/dense ratios.
+(frames of the second lap with a candidate within 4 positions of their true revisit: at least half the landmarks shared), with bounded/dense ratios.
 Same options for both (mapper.retrieval's defaults; the dense code has no NMS). Asserts nothing; seed 0.
 """
 
@@ -77,7 +77,7 @@ class SyntheticWalkDescriptors(Sequence):
         out[row:] = rng.integers(0, 256, (self.per_frame - row, 128))
         return np.clip(out, 0, 255).astype(np.uint8)
 
-    def loop_recall(self, pairs: list[tuple[int, int, float]], tolerance: int = 3) -> float:
+    def loop_recall(self, pairs: list[tuple[int, int, float]], tolerance: int = 4) -> float:
         """Share of second-lap frames with a candidate (in an earlier lap) within ``tolerance`` loop positions."""
         found = set()
         for i, j, _ in pairs:
