@@ -405,16 +405,14 @@ def gallery_png(landmark_map: LandmarkMap) -> bytes:
     width = max(r.shape[1] for r in rows)
     row_height_in = (GALLERY_PATCH_HEIGHT + 18) / 100
     figure = new_figure(max(6.0, width / 100 + 0.2), row_height_in * len(rows) + 0.4)
-    # One image of all rows (an 18-pixel strip for each label above its patches), drawn 1:1 in one axes: an axes
-    # per row cost 33 ms each.
+    # One image of all rows (an 18-pixel strip for each label above its patches) placed pixel for pixel: an axes
+    # per row cost 33 ms each, and an axes' resampling of one tall image 300 MB.
     canvas = np.full((len(rows) * (GALLERY_PATCH_HEIGHT + 18), width, 3), 255, np.uint8)
     for i, row in enumerate(rows):
         top = i * (GALLERY_PATCH_HEIGHT + 18) + 18
         canvas[top:top + GALLERY_PATCH_HEIGHT, :row.shape[1]] = row
-    axis = figure.add_axes((0.01, 0.4 / figure.get_figheight(), width / 100 / figure.get_figwidth(),
-                            canvas.shape[0] / 100 / figure.get_figheight()))
-    axis.imshow(cv2.cvtColor(canvas, cv2.COLOR_BGR2RGB), interpolation="nearest")
-    axis.set_axis_off()
+    figure.figimage(cv2.cvtColor(canvas, cv2.COLOR_BGR2RGB), xo=round(0.01 * figure.get_figwidth() * 100), yo=40,
+                    origin="upper")
     for i, label in enumerate(labels):
         bottom = 1 - (i + 1) * row_height_in / (row_height_in * len(rows) + 0.4)
         figure.text(0.01, bottom + GALLERY_PATCH_HEIGHT / 100 / figure.get_figheight() + 0.002, label, fontsize=8,
