@@ -10,7 +10,11 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
+import signal
 import sqlite3
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pycolmap
@@ -384,3 +388,32 @@ def test_one_changed_sift_option_re_runs_sfm_but_not_the_detector(resumed, walk,
     assert {s: status[s] for s in ("features", "matching", "mapping")} == dict.fromkeys(("features", "matching",
                                                                                          "mapping"), "ran")
     assert status["detect_landmarks"] == "reused"
+
+
+@pytest.mark.slow
+def test_a_build_killed_in_the_landmark_step_resumes_from_it(walk, sample_dir, tmp_path):
+    """SIGKILL, not an exception: no failed report, no record of the step it was in, whatever it had half written."""
+    out = tmp_path / "out"
+    args = [sys.executable, "-m", "mapper.cli", "build", str(walk), "--calibration", str(sample_dir / "K.txt"),
+            "--align-to", str(sample_dir / "poses.txt"), "--max-frames", str(FRAMES), "-o", str(out), "--quiet"]
+    process = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                               cwd=Path(__file__).resolve().parents[1])
+    manifest = out.with_name("out.partial") / "manifest.json"
+    deadline = time.time() + 600
+    while time.time() < deadline and process.poll() is None:
+        try:
+            stages = json.loads(manifest.read_text())["stages"]
+        except (OSError, ValueError, KeyError):
+            stages = []
+        if stages and stages[-1]["stage"] == "landmarks_and_map" and stages[-1].get("running"):
+            process.send_signal(signal.SIGKILL)
+            break
+        time.sleep(0.02)
+    assert process.wait() == -signal.SIGKILL, "the build ended before its landmark step could be cut"
+    assert not out.exists()
+    result = CliRunner().invoke(main, args[3:])
+    assert result.exit_code == 0, result.output
+    status = step_status(out)
+    order = list(status)
+    assert {status[s] for s in order[:order.index("landmarks_and_map")]} == {"reused"}
+    assert {status[s] for s in order[order.index("landmarks_and_map"):]} == {"ran"}
