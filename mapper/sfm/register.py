@@ -16,8 +16,9 @@ registered frame with its 2-D/3-D observations:
 Why this and not pycolmap's incremental mapping continued from the keyframe model with the keyframes fixed
 (``IncrementalPipelineOptions.fix_existing_frames``): that registers the same frames but also triangulates,
 runs local and global bundle adjustments and retriangulation for every frame it adds, which is the per-frame
-cost keyframing removes. Measured on hololens-000 (docs/sfm.md, "Keyframes"): PnP registration is a fraction of
-the continued mapping's time, at the same trajectory error. A frame that cannot be registered stays out of the
+cost keyframing removes. Measured on hololens-000 (122 keyframes, the same database, docs/sfm.md "Keyframes"): the
+continued mapping took 53.3 s CPU, the PnP 1.3 s, both registered all 296 frames at the same ATE (0.0455 / 0.0454 m);
+the continued mapping also triangulated new points from the other frames (29,984 against 9,749). A frame that cannot be registered stays out of the
 model and is reported with its figures and a reason (:class:`UnregisteredFrame`), never dropped silently.
 """
 
@@ -94,12 +95,13 @@ def _point3D_ids(image: pycolmap.Image) -> np.ndarray:
     return np.array([p.point3D_id if p.has_point3D() else -1 for p in image.points2D], dtype=np.int64)
 
 
-def _correspondences(frame: str, neighbours: list[str], stats: dict, point_ids: dict[str, np.ndarray],
+def _correspondences(frame: str, neighbours: list[str], pairs: list, point_ids: dict[str, np.ndarray],
                      ) -> tuple[np.ndarray, np.ndarray, int, int]:
     """(keypoint indices of ``frame``, their 3-D point ids): one point per keypoint and one keypoint per point (the
-    first neighbour's match wins, nearest keyframe first); and the verified pairs and most inliers with them."""
+    first neighbour's match wins, nearest keyframe first); and the verified pairs and most inliers with them.
+    ``pairs``: the verified pairs that hold ``frame``."""
     by_name = {}
-    for pair in stats.values():
+    for pair in pairs:
         if pair.name1 == frame and pair.name2 in point_ids:
             by_name[pair.name2] = pair.inliers[:, ::-1]  # (keyframe keypoint, frame keypoint)
         elif pair.name2 == frame and pair.name1 in point_ids:
@@ -164,6 +166,10 @@ def register_frames(database_path: Path, reconstruction: pycolmap.Reconstruction
                     for k in ks}, key=lambda p: (position[p[0]], position[p[1]]))
     _match_pairs(database_path, names, pairs, sfm_options, work_dir, log_path, progress)
     stats = read_pair_stats(database_path)
+    pairs_of: dict[str, list] = {}  # frame -> its verified pairs, indexed once (not a scan of every pair per frame)
+    for pair in stats.values():
+        pairs_of.setdefault(pair.name1, []).append(pair)
+        pairs_of.setdefault(pair.name2, []).append(pair)
     result.pairs_matched = len(pairs)
     result.verified_pairs = sum(1 for p in stats.values() if (p.name1 in keyframe_set) != (p.name2 in keyframe_set))
     result.seconds["matching"] = time.perf_counter() - start
@@ -188,8 +194,8 @@ def register_frames(database_path: Path, reconstruction: pycolmap.Reconstruction
     correspondences, inliers = [], []
     with Stage("registration (PnP)", len(rest), quiet=not progress) as stage:
         for frame in rest:
-            frame_keypoints, frame_points, verified, best = _correspondences(frame, neighbours.get(frame, []), stats,
-                                                                             point_ids)
+            frame_keypoints, frame_points, verified, best = _correspondences(frame, neighbours.get(frame, []),
+                                                                             pairs_of.get(frame, []), point_ids)
             failure = None
             pose = None
             if not registered_keyframes:
