@@ -114,10 +114,10 @@ def test_medoid_of_a_2000_long_track_is_bounded_in_memory_and_right():
     assert peak < 200e6, f"{peak / 1e6:.0f} MB: the medoid must not build the (L, L, 128) array (4 GB here)"
     assert np.abs(stack[medoid].astype(int) - centre).max() <= 8  # one of the common appearance
     assert track_medoid(stack) == medoid  # the sample is seeded: the same map twice
-    sums = np.array([np.linalg.norm(stack.astype(np.float32) - row, axis=1).sum() for row in stack[::10]])
-    true_best = min(np.linalg.norm(stack.astype(np.float32) - stack[i], axis=1).sum() for i in range(2000))
-    chosen = np.linalg.norm(stack.astype(np.float32) - stack[medoid], axis=1).sum()
-    assert chosen <= true_best * 1.01 and chosen < np.median(sums)
+    values = stack.astype(np.float64)
+    squared = (values ** 2).sum(1)
+    sums = np.sqrt(np.maximum(squared[:, None] + squared[None, :] - 2 * values @ values.T, 0)).sum(1)  # all rows
+    assert sums[medoid] <= sums.min() * 1.01 and sums[medoid] < np.median(sums)
 
 
 # ----------------------------------------------------------------------------------------- patches
@@ -188,19 +188,19 @@ def test_edges_equal_the_all_pairs_edges():
 
 def test_cluster_lists_and_surrounding_points_equal_the_scans():
     rng = np.random.default_rng(4)
-    point_cluster = rng.integers(-1, 40, 5000)
+    point_cluster = rng.integers(-1, 40, 2000)
     point_cluster[point_cluster == 17] = -1  # a cluster id that no point has
     lists = points_by_cluster(point_cluster)
     assert sorted(lists) == sorted(set(point_cluster[point_cluster >= 0].tolist()))
     for c, points in lists.items():
         assert np.array_equal(points, np.flatnonzero(point_cluster == c))
-    xyz = rng.random((5000, 3)) * 10
+    xyz = rng.random((2000, 3)) * 5
     groups = [Group(clusters=[c], points=lists[c], views=[]) for c in sorted(lists)[:25]]
-    keep = rng.random(5000) < 0.8
+    keep = rng.random(2000) < 0.8
     got = surrounding_points(xyz, keep, groups, 0.2)
     members = np.concatenate([g.points for g in groups])
     owner = np.concatenate([np.full(len(g.points), k) for k, g in enumerate(groups)])
-    candidates = np.flatnonzero(keep & ~np.isin(np.arange(5000), members))
+    candidates = np.flatnonzero(keep & ~np.isin(np.arange(2000), members))
     distance = np.linalg.norm(xyz[candidates][:, None] - xyz[members][None], axis=2)
     nearest, near = distance.argmin(1), distance.min(1) <= 0.2
     for k in range(len(groups)):
