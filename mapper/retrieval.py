@@ -10,8 +10,8 @@ Memory is bounded by the vocabulary's sample and one block of similarities, not 
 read one frame at a time (``descriptors`` may be any sequence that loads frame i on ``descriptors[i]``), the
 training sample is drawn per frame (never the whole walk concatenated), the TF-IDF histograms are a sparse
 matrix (scipy.sparse, one row per frame) and similarities are computed for a block of query frames at a time
-(never an N x N array). k-means and word prediction run on every core (scikit-learn's OpenMP threads), the
-similarity blocks in BLAS.
+(never an N x N array). Word prediction runs on every core (scikit-learn's OpenMP threads) in large chunks, the
+similarity blocks in BLAS; the small, bounded k-means fit on one.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse
 from sklearn.cluster import MiniBatchKMeans
+from threadpoolctl import threadpool_limits
 
 PREDICT_CHUNK = 65_536  # descriptors given words per call (32 MB as float32)
 
@@ -153,7 +154,11 @@ def word_histograms(descriptors: Sequence[np.ndarray], options: RetrievalOptions
     num_words = min(options.num_words, max(2, len(sample) // 4))
     kmeans = MiniBatchKMeans(n_clusters=num_words, random_state=options.seed, n_init=1, batch_size=4096,
                              max_iter=50)
-    kmeans.fit(sample)
+    # The fit is bounded by the sample, and its ~700 small mini-batch steps each synchronise the threads: on a
+    # loaded 2-core machine two threads took 10x the wall time of one (172 s against 17 s for 512 words). The
+    # heavy part, words for every descriptor of the walk, runs on every core in large chunks below.
+    with threadpool_limits(limits=1, user_api="openmp"):
+        kmeans.fit(sample)
     del sample
     indptr = [0]
     words: list[np.ndarray] = []
