@@ -31,7 +31,8 @@ class SfmOptions:
     sift_peak_threshold: float = 0.002  # COLMAP's default 0.0067 finds ~500 features on plain office walls; lower = more
     # matching
     # The matching budget: at most pairs_per_frame pairs per frame, so matching grows linearly with the walk
-    # (pycolmap verifies ~50 pairs/s here): the window, the long links, and what remains for loop candidates.
+    # (about 20 ms a pair of 4096-feature frames on 2 cores): the window, the long links, and what remains for
+    # loop candidates. On hololens-000's 122 keyframes: 1,791 pairs (the old N log N rule: 5,959 on its 296 frames).
     pairs_per_frame: int = 16  # window + long links + loop candidates per frame (its window and links must fit)
     sequential_overlap: int = 10  # each frame is matched with the next N frames (of those given: keyframes)
     long_links: int = 2  # also the first N of frame i + 2^k beyond the window (i+16, i+32); 0 turns them off
