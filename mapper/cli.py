@@ -255,7 +255,7 @@ OUT.partial a failed or killed build left or from the finished OUT (it says what
 @click.option("--keyframes/--no-keyframes", "keyframes", default=True, show_default=True,
               help="SfM on the keyframes the live tracker picks (docs/sfm.md, Keyframes), every other frame registered "
                    "into their model afterwards. Off: SfM on every frame.")
-@click.option("--max-keyframe-gap", type=click.IntRange(min=1), default=8, show_default=True, metavar="N",
+@click.option("--max-keyframe-gap", type=click.IntRange(min=1), default=3, show_default=True, metavar="N",
               help="At most N frames from one keyframe to the next.")
 @click.option("--fresh", is_flag=True,
               help="Reuse nothing of an earlier build of OUT (its OUT.partial is deleted, OUT is replaced at the end).")

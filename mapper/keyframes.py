@@ -41,7 +41,10 @@ class KeyframeOptions:
     # FAST every 5th frame and keeps ids only for corners found again within 1 px, so survival falls in steps.
     min_survival: float = 0.2
     max_parallax_px: float = 60.0  # median displacement (pixels) of the surviving points; 0 or less turns it off
-    max_gap: int = 8  # at most this many frames from one keyframe to the next (1 = every frame)
+    # At most this many frames from one keyframe to the next (1 = every frame). On a forward drive the tracker's
+    # points barely move near the vanishing point, so the gap is what bounds it: kitti00 ATE 0.647 m at 8, 0.625 m
+    # at 5, 0.580 m at 3 (all frames: 0.51 m); hololens-000 0.045 m at 8, 0.047 m at 3.
+    max_gap: int = 3
     min_tracked_points: int = 20  # fewer surviving points than this counts as survival 0 (the tracker lost the view)
     # Walks shorter than this are mapped on every frame: keyframes save little there, and SfM needs views enough to
     # grow a fragment (a 16-frame straight corridor gave 3 keyframes, under a fragment's 4 frames). 0 = always select.
