@@ -97,7 +97,8 @@ def filter_point_map(point_map: PointMap, options: LandmarkOptions) -> PointFilt
         index = np.flatnonzero(keep)
         ground = find_ground(point_map.xyz[index], walk_down(world_from_cam), world_from_cam[:, :3, 3],
                              options.ground_threshold * spacing, options.ground_max_tilt_deg,
-                             options.ground_min_share, options.plane_iterations, options.plane_seed)
+                             options.ground_min_share, options.plane_iterations, options.plane_seed,
+                             options.ground_max_path_slope_deg)
         if ground is not None:
             on_ground = np.zeros(n, bool)
             on_ground[index[ground.inliers]] = True
@@ -141,8 +142,11 @@ class GroundPlane:
 
 
 def find_ground(xyz: np.ndarray, down: np.ndarray, camera_centres: np.ndarray, threshold: float,
-                max_tilt_deg: float, min_share: float, iterations: int = 500, seed: int = 0) -> GroundPlane | None:
-    """RANSAC over the points below the cameras, keeping only planes within ``max_tilt_deg`` of horizontal.
+                max_tilt_deg: float, min_share: float, iterations: int = 500, seed: int = 0,
+                max_path_slope_deg: float = 90.0) -> GroundPlane | None:
+    """RANSAC over the points below the cameras, keeping only planes within ``max_tilt_deg`` of horizontal and,
+    when the camera path has a main direction (its largest spread over 3x its smallest), within
+    ``max_path_slope_deg`` of parallel to it: a walk's camera keeps its height over the floor.
 
     None when the best such plane holds less than ``min_share`` of those points (no visible ground).
     """
@@ -152,6 +156,8 @@ def find_ground(xyz: np.ndarray, down: np.ndarray, camera_centres: np.ndarray, t
     rng = np.random.default_rng(seed)
     candidates = xyz[below]
     min_cos = np.cos(np.radians(max_tilt_deg))
+    path_direction = _main_direction(camera_centres)
+    max_slope_sin = np.sin(np.radians(max_path_slope_deg)) if path_direction is not None else 1.0
     best_count, best = 0, None
     for _ in range(iterations):
         sample = candidates[rng.choice(len(candidates), 3, replace=False)]
@@ -160,6 +166,8 @@ def find_ground(xyz: np.ndarray, down: np.ndarray, camera_centres: np.ndarray, t
         if length < 1e-12 or abs(normal @ down) / length < min_cos:
             continue
         normal /= length
+        if path_direction is not None and abs(normal @ path_direction) > max_slope_sin:
+            continue
         count = int((np.abs((candidates - sample[0]) @ normal) < threshold).sum())
         if count > best_count:
             best_count, best = count, (normal, sample[0])
@@ -173,6 +181,17 @@ def find_ground(xyz: np.ndarray, down: np.ndarray, camera_centres: np.ndarray, t
         normal = vt[-1]
     normal = -normal if normal @ down > 0 else normal
     return GroundPlane(normal=normal, point=point, inliers=np.abs((xyz - point) @ normal) < threshold)
+
+
+def _main_direction(centres: np.ndarray) -> np.ndarray | None:
+    """Unit direction of the largest spread of camera centres, when it clearly exceeds the smallest (a path that
+    goes somewhere, not a camera turning on the spot)."""
+    if len(centres) < 3:
+        return None
+    centred = centres - centres.mean(0)
+    values, vectors = np.linalg.eigh(centred.T @ centred)  # ascending
+    spread = np.sqrt(np.maximum(values, 0))
+    return vectors[:, 2] if spread[2] > 3 * spread[0] and spread[2] > 0 else None
 
 
 # ----------------------------------------------------------------------------------------- clustering

@@ -29,6 +29,9 @@ class LandmarkOptions:
     remove_ground: bool = True  # drop the floor's points (largest near-horizontal plane below the walk); False = keep
     ground_threshold: float = 1.5  # floor band: points this many spacings from the floor plane are floor (SfM floors bend a little)
     ground_max_tilt_deg: float = 15.0  # the floor's normal is within this of the walk's vertical (from the camera path)
+    # A walk's camera height barely changes along its path: a plane that rises along the path's main direction by
+    # more than this is not the floor (a 32-frame office walk: floor 0.2 degrees, a wrong plane of floor + table 13)
+    ground_max_path_slope_deg: float = 8.0
     ground_min_share: float = 0.1  # no floor unless the plane holds this share of the points below the cameras
 
     # --- labelling (paper step 1) -----------------------------------------------------------------------
