@@ -208,8 +208,9 @@ def read_record(path: Path) -> dict | None:
             and isinstance(record.get("outputs"), list) and isinstance(record.get("record"), dict)):
         return None
     names = [*record["outputs"], *record["files"]]
-    if not all(isinstance(n, str) and n and not Path(n).is_absolute() and ".." not in Path(n).parts for n in names):
-        return None  # a record names only paths inside its step's folder
+    if not all(isinstance(n, str) and "\0" not in n and Path(n).parts and not Path(n).is_absolute()
+               and ".." not in Path(n).parts for n in names):
+        return None  # a record names only paths inside its step's folder, never the folder itself (".")
     if not all(isinstance(e, list) and len(e) in (2, 3) and all(isinstance(v, int) for v in e[:2])
                for e in record["files"].values()):
         return None
