@@ -211,7 +211,9 @@ def build_into(staging: Path, build_id: str, traversal_path: str | Path, options
                                source_sha256=frames.digest), run), key=LandmarksStep(
             landmarks=options.landmarks, units=units, source=str(traversal.source), source_sha256=frames.digest),
         inputs={"frames": frames, "model": Produced(map_model), "database": Produced(walk / DATABASE),
-                "detections": Produced(walk)},
+                "detections": Produced(walk),
+                # the map's keyframe times (a list file's first column): not in the frames' digest (names, bytes)
+                "timestamps": [f.timestamp for f in traversal.frames]},
         after=(model_step, "matching", "detect_landmarks"), outputs=LANDMARK_OUTPUTS))
     written = runner.run(Step(
         name="write_outputs", out_dir=staging, run=write_outputs_step, options=units,
