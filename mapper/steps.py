@@ -413,7 +413,10 @@ class StepRunner:
         earlier = read_record(record_path)
         record_path.unlink(missing_ok=True)
         for name in {*step.outputs, *more, *(earlier["outputs"] if earlier else [])}:
-            remove_path(step.out_dir / name)
+            path = step.out_dir / name
+            if name not in step.outputs and any(p == path or path in p.parents for p in self._outputs):
+                continue  # an earlier step of this run writes it now (sparse/ moves to alignment with priors)
+            remove_path(path)
 
     def _carry(self, step: Step, source: Path, stored: dict, record_path: Path) -> None:
         """Copy a source's outputs of ``step`` into the staging folder, then its record (listing the copies)."""

@@ -27,3 +27,37 @@ def test_a_record_naming_its_folder_a_parent_or_an_absolute_path_removes_nothing
         assert (staging / ".lmap-out").read_text() == "marker"  # "." would have removed the whole folder
         assert (staging / "walks" / "w" / "out.txt").is_file() and (staging / "sum.txt").is_file()
         assert read_record(record_path) is not None
+
+
+def test_an_output_that_moved_to_an_earlier_step_is_not_removed_by_the_later_steps_stale_record(tmp_path):
+    """A build without priors writes sparse/ in its last step; a re-run with priors writes it in the alignment step
+    before: the last step's earlier record (listing sparse/) must not remove the alignment's fresh sparse/."""
+    from mapper.steps import Step, StepRunner
+
+    staging = tmp_path / "staging"
+    staging.mkdir()
+
+    def align(_options, _inputs, out):
+        (out / "sparse").mkdir()
+        (out / "sparse" / "model.txt").write_text("aligned")
+        return {}
+
+    def write(aligned, inputs, out):
+        (out / "keyframes.txt").write_text("k")
+        if not aligned:
+            (out / "sparse").mkdir()
+            (out / "sparse" / "model.txt").write_text("unscaled")
+        return {"model": (out / "sparse" / "model.txt").read_text()}
+
+    for aligned in (False, True):
+        runner = StepRunner(staging, versions={"lmap": "test"})
+        runner.begin()
+        after: tuple[str, ...] = ()
+        if aligned:
+            runner.run(Step(name="alignment", out_dir=staging, run=align, outputs=("sparse",)))
+            after = ("alignment",)
+        record = runner.run(Step(name="write_outputs", out_dir=staging, run=write, options=aligned, after=after,
+                                 outputs=("keyframes.txt",) + (() if aligned else ("sparse",))))
+        runner.finish()
+        assert record["model"] == ("aligned" if aligned else "unscaled")
+    assert (staging / "sparse" / "model.txt").read_text() == "aligned"
