@@ -117,7 +117,8 @@ def walk_down(world_from_cam: np.ndarray) -> np.ndarray:
 
     The mean of the cameras' y axes (OpenCV: y points down in the image) gives the sign; when the camera centres
     span a plane (a walk on one floor), that plane's normal is the direction, since camera pitch (often tilted to
-    the floor) biases the mean y axis but not the plane of the path.
+    the floor) biases the mean y axis but not the plane of the path; on a straight path, the mean y axis without
+    its component along the path (what pitch adds while walking forward).
     """
     mean_y = world_from_cam[:, :3, 1].mean(0)
     down = mean_y / np.linalg.norm(mean_y)
@@ -129,6 +130,11 @@ def walk_down(world_from_cam: np.ndarray) -> np.ndarray:
         if spread[1] > 3 * spread[0] and spread[1] > 0.05 * spread[2]:  # the path spans a plane: its normal is vertical
             normal = vectors[:, 0]
             down = normal if normal @ down >= 0 else -normal
+        elif spread[2] > 3 * spread[1]:  # a straight path: pitch towards the floor tilts y along it, so drop that part
+            along = vectors[:, 2]
+            level = down - (down @ along) * along
+            if np.linalg.norm(level) > 0.5:  # y axes not (nearly) along the path
+                down = level / np.linalg.norm(level)
     return down
 
 

@@ -90,7 +90,9 @@ def open_in_chromium(report: Path, work: Path) -> tuple[dict[str, str], Path]:
 def test_report_renders_in_chromium(small_build, tmp_path):
     data, screenshot = open_in_chromium(small_build / REPORT_FILE, tmp_path)
     landmark_map = read_map(small_build / "map.lmap")
-    figures = 6  # top-down, seconds, detections, registration, map size, occupancy grid; then one <img> per patch
+    # top-down, seconds, detections, registration, map size (+ the occupancy grid when the build found the floor:
+    # 25 frames facing a sideboard may show too little of it); then one <img> per patch
+    figures = 5 + ("occupancy" in json.loads((small_build / "manifest.json").read_text())["outputs"])
     assert int(data["images"]) == figures + len(landmark_map.patches)
     assert json.loads(data["broken"]) == [], "figures that did not render"
     assert json.loads(data["errors"]) == [], "errors while loading the page"
@@ -143,7 +145,7 @@ def test_report_says_what_a_build_lacks(small_build, tmp_path):
     still renders."""
     folder = copy_build(small_build, tmp_path / "old")
     for name in ("map.lmap", "points.ply", "occupancy.pgm", "occupancy.yaml"):
-        (folder / name).unlink()
+        (folder / name).unlink(missing_ok=name.startswith("occupancy"))  # a build without a floor has no grid
     build_output(folder, json.loads((folder / "manifest.json").read_text()), "detections").unlink()  # walks/LABEL/
 
     def strip(manifest: dict) -> None:
