@@ -77,25 +77,10 @@ def match_walk(database_path: Path, names: list[str], options: SfmOptions, work_
     pairs = sorted(set(sequential) | {(i, j) for i, j, _ in loops})
     if len(pairs) > budget * len(names):  # each frame owns its window, its links and its own candidates
         raise LmapError(f"internal: {len(pairs)} pairs exceed the budget of {budget} x {len(names)} frames")
-    matching = pycolmap.FeatureMatchingOptions()
-    matching.num_threads = options.num_threads
-    verification = pycolmap.TwoViewGeometryOptions()
-    verification.min_num_inliers = options.min_pair_inliers
-    verification.ransac.random_seed = options.seed
-    pycolmap.set_random_seed(options.seed)
     work_dir.mkdir(parents=True, exist_ok=True)
     pairs_file = work_dir / "pairs.txt"
-    with Stage("matching", len(pairs), quiet=not progress) as stage, \
-            _pair_file_names(database_path, names) as listed:
-        for start in range(0, len(pairs), options.match_block_size):
-            block = pairs[start:start + options.match_block_size]
-            pairs_file.write_text("".join(f"{listed[i]} {listed[j]}\n" for i, j in block), encoding="utf-8")
-            pairing = pycolmap.ImportedPairingOptions()
-            pairing.match_list_path = str(pairs_file)
-            with native_log_to(log_path):
-                pycolmap.match_image_pairs(database_path, matching_options=matching, pairing_options=pairing,
-                                           verification_options=verification, device=pycolmap.Device.cpu)
-            stage.advance(len(block))
+    stage = match_pairs(database_path, names, [(names[i], names[j]) for i, j in pairs], options, pairs_file,
+                        "matching", log_path, progress)
     pairs_file.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in pairs), encoding="utf-8")
     verified = read_pair_stats(database_path)
     position = {name: i for i, name in enumerate(names)}
@@ -107,6 +92,30 @@ def match_walk(database_path: Path, names: list[str], options: SfmOptions, work_
               "pair_budget": budget * len(names), "verified_pairs": len(verified),
               "verified_loop_pairs": verified_loops, "retrieval_seconds": round(retrieval_seconds, 2)}
     return stage, counts
+
+
+def match_pairs(database_path: Path, names: list[str], pairs: list[tuple[str, str]], options: SfmOptions,
+                pairs_file: Path, label: str, log_path: Path | None = None, progress: bool = True) -> Stage:
+    """Match and verify ``pairs`` of frame names (all in ``names``) in blocks of ``match_block_size``, one progress
+    bar called ``label``; the pairs go to COLMAP through ``pairs_file`` (names with spaces aliased)."""
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = options.num_threads
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.min_num_inliers = options.min_pair_inliers
+    verification.ransac.random_seed = options.seed
+    pycolmap.set_random_seed(options.seed)
+    with Stage(label, len(pairs), quiet=not progress) as stage, _pair_file_names(database_path, names) as listed:
+        alias = dict(zip(names, listed))
+        for start in range(0, len(pairs), options.match_block_size):
+            block = pairs[start:start + options.match_block_size]
+            pairs_file.write_text("".join(f"{alias[a]} {alias[b]}\n" for a, b in block), encoding="utf-8")
+            pairing = pycolmap.ImportedPairingOptions()
+            pairing.match_list_path = str(pairs_file)
+            with native_log_to(log_path):
+                pycolmap.match_image_pairs(database_path, matching_options=matching, pairing_options=pairing,
+                                           verification_options=verification, device=pycolmap.Device.cpu)
+            stage.advance(len(block))
+    return stage
 
 
 def _needs_pair_alias(name: str) -> bool:

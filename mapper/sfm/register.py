@@ -36,7 +36,7 @@ from mapper.camera import CameraModel
 from mapper.console import Stage, native_log_to
 from mapper.traversal import Traversal
 from mapper.sfm.features import extract_features, read_keypoints
-from mapper.sfm.matching import _pair_file_names, read_pair_stats
+from mapper.sfm.matching import match_pairs, read_pair_stats
 from mapper.sfm.options import SfmOptions
 from mapper.sfm.records import SfmReport, UnregisteredFrame
 
@@ -164,7 +164,9 @@ def register_frames(database_path: Path, reconstruction: pycolmap.Reconstruction
     position = {name: i for i, name in enumerate(names)}
     pairs = sorted({tuple(sorted((frame, k), key=position.__getitem__)) for frame, ks in neighbours.items()
                     for k in ks}, key=lambda p: (position[p[0]], position[p[1]]))
-    _match_pairs(database_path, names, pairs, sfm_options, work_dir, log_path, progress)
+    pairs_file = work_dir / "registration_pairs.txt"
+    match_pairs(database_path, names, pairs, sfm_options, pairs_file, "matching (registration)", log_path, progress)
+    pairs_file.unlink(missing_ok=True)
     stats = read_pair_stats(database_path)
     pairs_of: dict[str, list] = {}  # frame -> its verified pairs, indexed once (not a scan of every pair per frame)
     for pair in stats.values():
@@ -236,31 +238,6 @@ def register_frames(database_path: Path, reconstruction: pycolmap.Reconstruction
     result.seconds["pose"] = time.perf_counter() - start
     _update_report(report, reconstruction, names, result)
     return result
-
-
-def _match_pairs(database_path: Path, names: list[str], pairs: list[tuple[str, str]], options: SfmOptions,
-                 work_dir: Path, log_path: Path | None, progress: bool) -> None:
-    """Match and verify the given pairs of frame names (in blocks, one progress bar), as ``match_walk`` does."""
-    matching = pycolmap.FeatureMatchingOptions()
-    matching.num_threads = options.num_threads
-    verification = pycolmap.TwoViewGeometryOptions()
-    verification.min_num_inliers = options.min_pair_inliers
-    verification.ransac.random_seed = options.seed
-    pycolmap.set_random_seed(options.seed)
-    pairs_file = work_dir / "registration_pairs.txt"
-    with Stage("matching (registration)", len(pairs), quiet=not progress) as stage, \
-            _pair_file_names(database_path, names) as listed:
-        alias = dict(zip(names, listed))
-        for start in range(0, len(pairs), options.match_block_size):
-            block = pairs[start:start + options.match_block_size]
-            pairs_file.write_text("".join(f"{alias[a]} {alias[b]}\n" for a, b in block), encoding="utf-8")
-            pairing = pycolmap.ImportedPairingOptions()
-            pairing.match_list_path = str(pairs_file)
-            with native_log_to(log_path):
-                pycolmap.match_image_pairs(database_path, matching_options=matching, pairing_options=pairing,
-                                           verification_options=verification, device=pycolmap.Device.cpu)
-            stage.advance(len(block))
-    pairs_file.unlink(missing_ok=True)
 
 
 def _update_report(report: SfmReport | None, reconstruction: pycolmap.Reconstruction, names: list[str],
