@@ -47,7 +47,7 @@ from mapper.errors import InputError, LmapError
 from export.files import write_text_atomic
 from export.style import format_bytes
 from mapper.poses import common_centres, format_pose_lines, match_priors, read_pose_file, robust_umeyama
-from mapper.steps import Content, Produced, Step, StepRunner, canonical_json, clone_or_copy
+from mapper.steps import Content, Produced, Step, StepRunner, canonical_json, clone_or_copy, remove_path
 from mapper.traversal import Traversal, TraversalOptions, longest_missing_run, open_traversal
 
 DEPENDENCIES = ("pycolmap", "opencv-contrib-python-headless", "open3d", "scikit-learn", "numpy", "scipy",
@@ -205,12 +205,11 @@ def build_into(staging: Path, build_id: str, traversal_path: str | Path, options
         model_step = "alignment"
     map_model = staging / "sparse" if priors is not None else walk / REGISTERED_MODEL
     units = "metres" if priors is not None else "unscaled"
+    landmark_options = LandmarksStep(landmarks=options.landmarks, units=units, source=str(traversal.source),
+                                     source_sha256=frames.digest)
     landmarks = runner.run(Step(
-        name="landmarks_and_map", out_dir=staging, run=landmarks_step,
-        options=(LandmarksStep(landmarks=options.landmarks, units=units, source=str(traversal.source),
-                               source_sha256=frames.digest), run), key=LandmarksStep(
-            landmarks=options.landmarks, units=units, source=str(traversal.source), source_sha256=frames.digest),
-        inputs={"frames": frames, "model": Produced(map_model), "database": Produced(walk / DATABASE),
+        name="landmarks_and_map", out_dir=staging, run=landmarks_step, options=(landmark_options, run),
+        key=landmark_options, inputs={"frames": frames, "model": Produced(map_model), "database": Produced(walk / DATABASE),
                 "detections": Produced(walk),
                 # the map's keyframe times (a list file's first column): not in the frames' digest (names, bytes)
                 "timestamps": [f.timestamp for f in traversal.frames]},
@@ -422,8 +421,7 @@ def registration_step(options: tuple[sfm.SfmOptions, RegistrationOptions, StepCo
         result = sfm.register_frames(scratch, reconstruction, inputs["frames"], inputs["camera"], inputs["keyframes"],
                                      sfm_options, registration, out / "work", run.log, run.progress, report=report)
     finally:
-        for path in (scratch, scratch.with_name(scratch.name + "-wal"), scratch.with_name(scratch.name + "-shm")):
-            path.unlink(missing_ok=True)
+        remove_path(scratch)  # with SQLite's side files
         shutil.rmtree(out / "work", ignore_errors=True)
     sfm.write_model(reconstruction, out / REGISTERED_MODEL)
     if result.unregistered:
