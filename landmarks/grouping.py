@@ -122,11 +122,9 @@ def walk_down(world_from_cam: np.ndarray) -> np.ndarray:
     """
     mean_y = world_from_cam[:, :3, 1].mean(0)
     down = mean_y / np.linalg.norm(mean_y)
-    centres = world_from_cam[:, :3, 3]
-    if len(centres) >= 3:
-        centred = centres - centres.mean(0)
-        values, vectors = np.linalg.eigh(centred.T @ centred)  # ascending
-        spread = np.sqrt(np.maximum(values, 0))
+    axes = path_axes(world_from_cam[:, :3, 3])
+    if axes is not None:
+        spread, vectors = axes
         if spread[1] > 3 * spread[0] and spread[1] > 0.05 * spread[2]:  # the path spans a plane: its normal is vertical
             normal = vectors[:, 0]
             down = normal if normal @ down >= 0 else -normal
@@ -189,14 +187,23 @@ def find_ground(xyz: np.ndarray, down: np.ndarray, camera_centres: np.ndarray, t
     return GroundPlane(normal=normal, point=point, inliers=np.abs((xyz - point) @ normal) < threshold)
 
 
-def _main_direction(centres: np.ndarray) -> np.ndarray | None:
-    """Unit direction of the largest spread of camera centres, when it clearly exceeds the smallest (a path that
-    goes somewhere, not a camera turning on the spot)."""
+def path_axes(centres: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """The principal axes of camera centres: (spread (3,) ascending, the square roots of their scatter matrix's
+    eigenvalues; vectors (3, 3), one axis a column); None for fewer than 3 centres."""
     if len(centres) < 3:
         return None
     centred = centres - centres.mean(0)
     values, vectors = np.linalg.eigh(centred.T @ centred)  # ascending
-    spread = np.sqrt(np.maximum(values, 0))
+    return np.sqrt(np.maximum(values, 0)), vectors
+
+
+def _main_direction(centres: np.ndarray) -> np.ndarray | None:
+    """Unit direction of the largest spread of camera centres, when it clearly exceeds the smallest (a path that
+    goes somewhere, not a camera turning on the spot)."""
+    axes = path_axes(centres)
+    if axes is None:
+        return None
+    spread, vectors = axes
     return vectors[:, 2] if spread[2] > 3 * spread[0] and spread[2] > 0 else None
 
 
