@@ -123,11 +123,16 @@ class Traversal:
         return [frame.name for frame in self.frames]
 
     def fingerprint(self) -> str:
-        """SHA-256 over the frame names, sizes and file contents, to tell inputs apart in manifests."""
+        """SHA-256 over the frame names, sizes and file contents, to tell inputs apart in manifests. Each name and
+        each file's bytes go in behind their length, so that no two different walks give the same stream
+        ("a.png" + b"b..." against "a.pngb" + b"...")."""
         digest = hashlib.sha256()
         for frame in self.frames:
-            digest.update(frame.name.encode())
-            digest.update(self.path(frame).read_bytes())
+            name = frame.name.encode()
+            data = self.path(frame).read_bytes()
+            digest.update(len(name).to_bytes(8, "little") + name)
+            digest.update(len(data).to_bytes(8, "little"))
+            digest.update(data)
         return digest.hexdigest()
 
 

@@ -138,3 +138,17 @@ def test_names_no_pose_file_can_hold_are_skipped(tmp_path):
     warning up front rather than failing the build when keyframes.txt is written at its end."""
     write_frames(tmp_path / "f", 0, names=[" lead.png", "#hash.png", "line\nbreak.png", "a 1.png", "a 2.png"])
     assert open_traversal(tmp_path / "f").names() == ["a 1.png", "a 2.png"]
+
+
+def test_fingerprint_follows_names_and_bytes(tmp_path):
+    write_frames(tmp_path / "a", 3)
+    write_frames(tmp_path / "b", 3)
+    same = open_traversal(tmp_path / "a").fingerprint()
+    assert open_traversal(tmp_path / "b").fingerprint() == same  # a copy is the same walk
+    (tmp_path / "b" / "0002.png").rename(tmp_path / "b" / "0003.png")
+    assert open_traversal(tmp_path / "b").fingerprint() != same  # a renamed frame is not
+    write_frames(tmp_path / "c", 3)
+    image = cv2.imread(str(tmp_path / "c" / "0001.png"))
+    image[0, 0, 0] += 1  # one pixel's value
+    cv2.imwrite(str(tmp_path / "c" / "0001.png"), image)
+    assert open_traversal(tmp_path / "c").fingerprint() != same
