@@ -1,67 +1,268 @@
-"""Benchmark: localization against the landmark map and against the full SfM point map, side by side.
+"""Benchmark of live localization (issue 18): sequences and single images, on one core, and the landmark checks' worth.
 
-    .venv/bin/python benchmarks/bench_localize.py --data ../shared/data [--work /tmp/bench-localize] [--reuse]
+    .venv/bin/python benchmarks/bench_localize.py --data ../shared/data [--work /tmp/lmap-bench-localize] [--reuse]
+        [--protocols return mod5 kitti] [--recheck N] [--core 0] [--json results.json]
 
-Protocols on hololens-000 (the issue's):
-  mod5    map from the frames whose number is not a multiple of 5 (built with --align-to the ground truth),
-          queries = the frames whose number is
-  return  map from frames 3-150, queries 160-206 (the way back along the corridor, facing the other way)
+Builds (`lmap build ... --align-to` the ground truth, both cores, minutes each; with --reuse a finished build in
+--work is used again) come first; then the process pins itself to one core (--core, os.sched_setaffinity) with one
+OpenMP / BLAS / OpenCV thread, and every localization runs in it through the Python API, each map read once.
 
-For each protocol and method (landmarks | full, the plain baseline | full+guided, the baseline with guided
-matching): recall at (0.05 m, 5 deg), (0.10, 5), (0.25, 5), (0.5, 10), median errors, gross errors,
-failures, median ms per query (one core), and the two maps' sizes
-(map.lmap against sparse/ + database.db). Prints figures; asserts nothing. Builds take minutes each; with
---reuse an existing build in --work is used again.
+Protocols:
+  return  hololens-000: map from frames 3-150, queries 160-206 (the way back along the corridor, facing the other way)
+  mod5    hololens-000: map from the frames whose number is not a multiple of 5, queries = those that are
+  kitti   kitti00: the same split as mod5 (validation: no default was chosen on it)
+
+Per protocol, one table of the methods: `sequence` (Localizer.track on the queries in recording order, global
+localization every --recheck frames; return and kitti), `single` (Localizer.localize on each query alone, the
+landmark map's defaults). Columns: localized, within (0.25 m, 5 deg) (count and share of all queries), gross errors
+(localized but off by > 0.5 m or > 10 deg, mapper.evaluate.GROSS_ERROR), median errors, median and p90 ms per
+frame (time_ms: from the decoded image to the result), and for a sequence how many frames were `global` and
+`tracked` (the results' `method`).
+
+Then the ablation (issue 18, deliverable 5), on the same queries, each check added in turn (cumulative):
+  point map            Localizer.from_full_model: every SfM point, accepted on PnP inliers alone, no guided matching
+  + guided matching    the same with guided matching (guided_radius_px 8)
+  landmark points      the landmark map's points and its recognition (votes, min_votes, max_candidate_landmarks),
+                       with none of the four checks below (min_landmarks 0, height_check off, box_vote_weight 1);
+                       the test that seen landmarks lie in front of the camera has no option and stays on
+  + >= 2 landmarks     min_landmarks 2, a lone landmark never enough (single_landmark_min_inliers 10**9)
+  + lone-landmark rule one landmark with >= single_landmark_min_inliers inliers, seen from <= lone_landmark_max_range
+                       x the farthest keyframe that saw it, is enough (the defaults: 20, 1.25)
+  + height check       the camera's height above the map's ground among the keyframes' (height_check)
+  + patch test         matches in a detector box whose patch passes the paper's patch test count box_vote_weight (2)
+                       = the landmark map's defaults (the `single` row above)
+
+--json PATH writes every figure (and the gross errors and failures by query). Prints figures; asserts nothing.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import subprocess
-import sys
-from pathlib import Path
+import os
+
+# One thread for every native library, set before numpy, OpenCV and pycolmap are imported (their pools are made
+# then; only when run, not when a test imports the helpers). The builds run as child processes with the caller's
+# own environment and both cores.
+BUILD_ENVIRONMENT = dict(os.environ)
+if __name__ == "__main__":
+    for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[_variable] = "1"
+
+import argparse  # noqa: E402
+import dataclasses  # noqa: E402
+import json  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 LMAP = [sys.executable, "-m", "mapper.cli"]
-
-
-# (row name, --against, extra flags): the product, the issue's plain point-map baseline, and that baseline with
-# the guided matching the landmark map uses (to show what guided matching alone does to a point map).
-METHODS = [("landmarks", "landmarks", []), ("full", "full", []), ("full+guided", "full", ["--guided"])]
+WITHIN = "0.25m/5deg"  # the issue's recall threshold (a key of mapper.evaluate's recall)
 
 
 def frame_number(name: str) -> int:
     return int(Path(name).stem)
 
 
+@dataclasses.dataclass(frozen=True)
+class Protocol:
+    dataset: str  # folder under --data: images/, K.txt, poses.txt
+    map_frame: object  # frame number -> in the map
+    query_frame: object  # frame number -> a query
+    sequence: bool  # its queries are consecutive frames: run the sequence mode on them
+
+
 PROTOCOLS = {
-    "mod5": (lambda n: n % 5 != 0, lambda n: n % 5 == 0),
-    "return": (lambda n: 3 <= n <= 150, lambda n: 160 <= n <= 206),
+    "return": Protocol("hololens-000", lambda n: 3 <= n <= 150, lambda n: 160 <= n <= 206, True),
+    "mod5": Protocol("hololens-000", lambda n: n % 5 != 0, lambda n: n % 5 == 0, False),
+    "kitti": Protocol("kitti00", lambda n: n % 5 != 0, lambda n: n % 5 == 0, True),
 }
 
+NEVER = 10**9  # an inlier count no lone landmark reaches: the lone-landmark rule off
 
-def link_frames(images: Path, folder: Path, keep) -> int:
+# (row, map, LocalizeOptions fields changed from the defaults): cumulative, the last row is the defaults.
+ABLATION = [
+    ("point map", "full", dict(guided_radius_px=0.0)),
+    ("+ guided matching", "full", {}),
+    ("landmark points", "landmarks", dict(min_landmarks=0, height_check=False, box_vote_weight=1.0)),
+    ("+ >= 2 landmarks", "landmarks", dict(single_landmark_min_inliers=NEVER, height_check=False, box_vote_weight=1.0)),
+    ("+ lone-landmark rule", "landmarks", dict(height_check=False, box_vote_weight=1.0)),
+    ("+ height check", "landmarks", dict(box_vote_weight=1.0)),
+    ("+ patch test", "landmarks", {}),
+]
+
+
+def split_frames(names: list[str], protocol: Protocol) -> tuple[list[str], list[str]]:
+    """(map frames, query frames) of a dataset's image names, in name order."""
+    names = sorted(names)
+    return ([n for n in names if protocol.map_frame(frame_number(n))],
+            [n for n in names if protocol.query_frame(frame_number(n))])
+
+
+def link_frames(images: Path, folder: Path, names: list[str]) -> None:
     folder.mkdir(parents=True, exist_ok=True)
-    count = 0
-    for image in sorted(images.iterdir()):
-        if keep(frame_number(image.name)):
-            link = folder / image.name
-            if not link.exists():
-                link.symlink_to(image.resolve())
-            count += 1
-    return count
+    for name in names:
+        link = folder / name
+        if not link.exists():
+            link.symlink_to((images / name).resolve())
+
+
+def p90(values) -> float:
+    """The 90th percentile (numpy's linear interpolation); nan for no values."""
+    values = [float(v) for v in values]
+    return float(np.percentile(values, 90)) if values else float("nan")
+
+
+def format_table(headers: list[str], rows: list[list]) -> str:
+    """A plain text table: the first column left-aligned, the others right-aligned, floats as given (strings)."""
+    cells = [[str(c) for c in headers]] + [[str(c) for c in row] for row in rows]
+    widths = [max(len(row[i]) for row in cells) for i in range(len(headers))]
+
+    def line(row: list[str]) -> str:
+        return "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(row, widths))).rstrip()
+
+    return "\n".join([line(cells[0]), line(["-" * w for w in widths])] + [line(row) for row in cells[1:]])
 
 
 def folder_bytes(path: Path) -> int:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) if path.is_dir() else path.stat().st_size
 
 
-def lmap(*args) -> str:
-    result = subprocess.run(LMAP + [str(a) for a in args], cwd=ROOT, capture_output=True, text=True)
+def build(root: Path, images: Path, out: Path, reuse: bool) -> float:
+    """``lmap build`` on both cores (the caller's environment and CPU set); its seconds (0 when reused)."""
+    if reuse and (out / "manifest.json").is_file():
+        return 0.0
+    cpus = set(range(os.cpu_count() or 1))
+    start = time.perf_counter()
+    result = subprocess.run(LMAP + ["build", str(images), "--calibration", str(root / "K.txt"), "--align-to",
+                                    str(root / "poses.txt"), "-o", str(out), "--quiet"],
+                            cwd=ROOT, capture_output=True, text=True, env=BUILD_ENVIRONMENT,
+                            preexec_fn=lambda: os.sched_setaffinity(0, cpus))
     if result.returncode != 0:
-        raise SystemExit(f"lmap {' '.join(map(str, args))} failed:\n{result.stderr[-3000:]}")
-    return result.stdout
+        raise SystemExit(f"lmap build {images} -o {out} failed:\n{result.stderr[-3000:]}")
+    return time.perf_counter() - start
+
+
+def summarise(results: list, results_path: Path, ground_truth: Path) -> dict:
+    """mapper.evaluate's figures of one run, plus within (0.25 m, 5 deg) as a count, p90 ms, the frames by method
+    and the gross errors and failures by query."""
+    from mapper.evaluate import GROSS_ERROR, evaluate_localization, rotation_error_deg
+    from mapper.poses import read_pose_file
+
+    records = [r.to_record() for r in results]
+    results_path.write_text("".join(json.dumps(r) + "\n" for r in records))
+    figures = evaluate_localization(results_path, ground_truth).to_dict()
+    truth = read_pose_file(ground_truth)
+    gross, failures = [], []
+    for record in records:
+        if not record["localized"]:
+            failures.append({"image": record["image"], "method": record.get("method"), "reason": record["reason"]})
+            continue
+        pose = np.array(record["world_from_cam"]).reshape(4, 4)
+        t_err = float(np.linalg.norm(pose[:3, 3] - truth[record["image"]][:3, 3]))
+        r_err = rotation_error_deg(pose, truth[record["image"]])
+        if t_err > GROSS_ERROR[0] or r_err > GROSS_ERROR[1]:
+            gross.append({"image": record["image"], "method": record.get("method"), "error_m": round(t_err, 3),
+                          "error_deg": round(r_err, 2)})
+    methods: dict[str, int] = {}
+    for record in records:
+        if "method" in record:
+            methods[str(record["method"])] = methods.get(str(record["method"]), 0) + 1
+    times = [r["time_ms"] for r in records if r.get("time_ms") is not None]
+    figures.update(within=round(figures["recall"][WITHIN] * figures["queries"]), p90_ms=p90(times),
+                   methods=methods, gross=gross, failure_list=failures)
+    return figures
+
+
+def method_rows(runs: dict[str, dict]) -> list[list]:
+    rows = []
+    for method, s in runs.items():
+        rows.append([method, s["queries"], s["localized"], f"{s['within']} ({100 * s['recall'][WITHIN]:.1f} %)",
+                     s["gross_errors"], f"{s['median_translation_m']:.3f}", f"{s['median_rotation_deg']:.2f}",
+                     f"{s['median_ms']:.0f}", f"{s['p90_ms']:.0f}", s["methods"].get("global", "-"),
+                     s["methods"].get("tracked", "-")])
+    return rows
+
+
+METHOD_HEADERS = ["method", "queries", "localized", f"within {WITHIN}", "gross", "med m", "med deg", "med ms",
+                  "p90 ms", "global", "tracked"]
+ABLATION_HEADERS = ["configuration", "localized", f"within {WITHIN}", "gross", "med ms", "p90 ms"]
+
+
+def ablation_rows(ablation: list[dict]) -> list[list]:
+    return [[a["configuration"], a["localized"], f"{a['within']} ({100 * a['recall'][WITHIN]:.1f} %)",
+             a["gross_errors"], f"{a['median_ms']:.0f}", f"{a['p90_ms']:.0f}"] for a in ablation]
+
+
+def read_queries(folder: Path) -> list:
+    from mapper.localize import query_images
+
+    return query_images([str(folder)], folder.parent / "decoded")
+
+
+def run_sequence(localizer, queries: list, recheck: int | None) -> list:
+    """Localizer.track on every query in order (the API of `lmap localize --sequence`)."""
+    from mapper import localize as localize_module
+
+    if not hasattr(localize_module, "localize_sequence"):
+        raise RuntimeError("mapper.localize has no sequence mode yet (localize_sequence)")
+    kwargs = {} if recheck is None else {"recheck": recheck}
+    return localize_module.localize_sequence(localizer, queries, progress=False, **kwargs)
+
+
+def run_protocol(name: str, protocol: Protocol, args, work: Path, out: Path) -> dict:
+    from export.topomap import read_map
+    from mapper.localize import Localizer, LocalizeOptions, localize_queries
+
+    root = args.data / protocol.dataset
+    manifest = json.loads((out / "manifest.json").read_text())
+    queries = read_queries(work / "queries")
+    ground_truth = root / "poses.txt"
+    map_bytes = folder_bytes(out / "map.lmap")
+    database = out / manifest.get("outputs", {}).get("database", "database.db")
+    full_bytes = folder_bytes(out / "sparse") + folder_bytes(database)
+    report = {"dataset": protocol.dataset, "map_frames": len(manifest["input"]["frame_names"]),
+              "registered": manifest["counts"]["registered_frames"],
+              "alignment_residual_m": manifest["alignment"]["residual_rmse"], "queries": len(queries),
+              "map_bytes": map_bytes, "full_bytes": full_bytes, "methods": {}, "ablation": []}
+    print(f"\n[{name}] {protocol.dataset}: map from {report['map_frames']} frames ({report['registered']} registered, "
+          f"alignment residual {report['alignment_residual_m']:.3f} m), {len(queries)} queries; map.lmap "
+          f"{map_bytes / 1e6:.2f} MB, sparse + database {full_bytes / 1e6:.2f} MB", flush=True)
+    landmark_map = read_map(out / "map.lmap")
+    for configuration, against, changes in ABLATION:
+        options = LocalizeOptions(**changes)
+        start = time.perf_counter()
+        localizer = (Localizer.from_full_model(out, options) if against == "full"
+                     else Localizer.from_landmark_map(landmark_map, options))
+        results = localize_queries(localizer, queries, progress=False)
+        slug = configuration.strip("+ ").replace(" ", "-").replace(">=", "ge")
+        summary = summarise(results, work / f"results-ablation-{slug}.jsonl", ground_truth)
+        summary.update(configuration=configuration, map=against, options=changes,
+                       seconds=round(time.perf_counter() - start, 1))
+        report["ablation"].append(summary)
+        print(f"  {configuration}: {summary['localized']}/{summary['queries']} localized, within {summary['within']}, "
+              f"gross {summary['gross_errors']} ({summary['seconds']:.0f} s)", flush=True)
+    report["methods"]["single"] = report["ablation"][-1]  # the landmark map's defaults
+    if protocol.sequence and not args.no_sequence:
+        localizer = Localizer.from_landmark_map(landmark_map, LocalizeOptions())
+        try:
+            results = run_sequence(localizer, queries, args.recheck)
+        except RuntimeError as error:
+            report["methods"]["sequence"] = {"missing": str(error)}
+            print(f"  sequence: not run ({error})", flush=True)
+        else:
+            report["methods"]["sequence"] = summarise(results, work / "results-sequence.jsonl", ground_truth)
+    runs = {m: s for m, s in report["methods"].items() if "missing" not in s}
+    print(f"\n[{name}] methods (one core)\n" + format_table(METHOD_HEADERS, method_rows(runs)))
+    print(f"\n[{name}] ablation, each check added in turn\n" + format_table(ABLATION_HEADERS,
+                                                                          ablation_rows(report["ablation"])))
+    for method, s in runs.items():
+        for gross in s["gross"]:
+            print(f"  gross error ({method}): {gross['image']} off by {gross['error_m']} m, {gross['error_deg']} deg")
+    return report
 
 
 def main() -> None:
@@ -69,46 +270,48 @@ def main() -> None:
     parser.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
     parser.add_argument("--work", type=Path, default=Path("/tmp/lmap-bench-localize"))
     parser.add_argument("--reuse", action="store_true", help="reuse finished builds in --work")
-    parser.add_argument("--protocols", nargs="*", default=list(PROTOCOLS))
+    parser.add_argument("--protocols", nargs="*", default=list(PROTOCOLS), choices=list(PROTOCOLS))
+    parser.add_argument("--recheck", type=int, default=None,
+                        help="sequence mode: global localization every N frames (default: the localizer's)")
+    parser.add_argument("--no-sequence", action="store_true", help="single images only")
+    parser.add_argument("--core", type=int, default=0, help="the one core the localization runs on")
+    parser.add_argument("--json", type=Path, default=None, help="write every figure to this JSON file")
     args = parser.parse_args()
-    root = args.data / "hololens-000"
-    if not (root / "images").is_dir():
-        print(f"skipped: {root} not found (the shared data)")
-        return
-    for protocol in args.protocols:
-        map_keep, query_keep = PROTOCOLS[protocol]
-        work = args.work / protocol
-        n_map = link_frames(root / "images", work / "map_images", map_keep)
-        n_queries = link_frames(root / "images", work / "queries", query_keep)
-        out = work / "build"
-        if not (args.reuse and (out / "manifest.json").is_file()):
-            lmap("build", work / "map_images", "--calibration", root / "K.txt", "--align-to", root / "poses.txt",
-                 "-o", out, "--quiet")
-        manifest = json.loads((out / "manifest.json").read_text())
-        print(f"\n[{protocol}] map from {n_map} frames ({manifest['counts']['registered_frames']} registered, "
-              f"alignment residual {manifest['alignment']['residual_rmse']:.3f} m), {n_queries} queries")
-        map_bytes = folder_bytes(out / "map.lmap")
-        database = out / manifest.get("outputs", {}).get("database", "database.db")  # walks/LABEL/ (older: OUT/)
-        full_bytes = folder_bytes(out / "sparse") + folder_bytes(database)
-        print(f"  map sizes: landmark map {map_bytes / 1e6:.2f} MB, full point map (sparse + database) "
-              f"{full_bytes / 1e6:.2f} MB, ratio {100 * map_bytes / full_bytes:.1f} %")
-        rows = {}
-        for method, against, extra in METHODS:
-            results = work / f"results-{method}.jsonl"
-            lmap("localize", out / "map.lmap", work / "queries", "-o", results, "--against", against, *extra,
-                 "--quiet")
-            rows[method] = json.loads(lmap("evaluate", results, "--gt", root / "poses.txt", "--json"))
-        print(f"  {'method':<12} {'localized':>9} {'fail':>5} {'gross':>5} {'med m':>7} {'med deg':>7} "
-              + " ".join(f"{k:>12}" for k in rows["full"]["recall"]) + f" {'ms':>6}")
-        for method, r in rows.items():
-            print(f"  {method:<12} {r['localized']:>9} {r['failures']:>5} {r['gross_errors']:>5} "
-                  f"{r['median_translation_m']:>7.3f} {r['median_rotation_deg']:>7.2f} "
-                  + " ".join(f"{100 * v:>11.1f}%" for v in r["recall"].values()) + f" {r['median_ms']:>6.0f}")
-        key = "0.25m/5deg"
-        print(f"  recall at {key}: landmarks {100 * rows['landmarks']['recall'][key]:.1f} % vs full "
-              f"{100 * rows['full']['recall'][key]:.1f} % "
-              f"({100 * (rows['landmarks']['recall'][key] - rows['full']['recall'][key]):+.1f} points) at "
-              f"{100 * map_bytes / full_bytes:.1f} % of the size")
+    started = time.perf_counter()
+    load_before = os.getloadavg()
+    prepared = {}
+    for name in args.protocols:
+        protocol = PROTOCOLS[name]
+        root = args.data / protocol.dataset
+        if not (root / "images").is_dir():
+            print(f"[{name}] skipped: {root} not found (the shared data)")
+            continue
+        map_names, query_names = split_frames([p.name for p in (root / "images").iterdir()], protocol)
+        work = args.work / name
+        link_frames(root / "images", work / "map_images", map_names)
+        link_frames(root / "images", work / "queries", query_names)
+        seconds = build(root, work / "map_images", work / "build", args.reuse)
+        print(f"[{name}] build: {'reused' if not seconds else f'{seconds:.0f} s'} ({work / 'build'})", flush=True)
+        prepared[name] = (protocol, work)
+
+    import cv2
+
+    os.sched_setaffinity(0, {args.core})
+    cv2.setNumThreads(1)
+    print(f"\nlocalization on core {sorted(os.sched_getaffinity(0))}, cv2 threads {cv2.getNumThreads()}, "
+          f"OMP_NUM_THREADS={os.environ['OMP_NUM_THREADS']}; load average before "
+          + " ".join(f"{v:.2f}" for v in load_before), flush=True)
+    report = {"command": [sys.executable] + sys.argv, "core": args.core, "recheck": args.recheck,
+              "load_average_before": load_before, "protocols": {}}
+    for name, (protocol, work) in prepared.items():
+        report["protocols"][name] = run_protocol(name, protocol, args, work, work / "build")
+    report["load_average_after"] = os.getloadavg()
+    report["seconds"] = round(time.perf_counter() - started, 1)
+    print(f"\ntotal {report['seconds']:.0f} s; load average after "
+          + " ".join(f"{v:.2f}" for v in report["load_average_after"]))
+    if args.json:
+        args.json.write_text(json.dumps(report, indent=1, default=float))
+        print(f"figures: {args.json}")
 
 
 if __name__ == "__main__":
