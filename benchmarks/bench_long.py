@@ -47,7 +47,7 @@ import sys
 import tempfile
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -79,7 +79,11 @@ class Run:
     models: int = 0
     registered: int = 0  # frames in the (largest) model
     ate: float = float("nan")
-    stages: dict = field(default_factory=dict)  # lmap: manifest seconds per stage
+    stages: dict = field(default_factory=dict)  # lmap: seconds per step (the manifest's "steps" entries)
+    sfm_seconds: dict = field(default_factory=dict)  # lmap: the manifest's sfm.seconds (mapping's parts)
+    keyframes: int = 0  # lmap: frames SfM mapped
+    segments: int = 1  # lmap: segments mapped on their own, then joined
+    unbridged: int = 0  # lmap: fragments left out of the model
     error: str = ""
 
 
@@ -179,7 +183,18 @@ def run_lmap(dataset: Dataset, work: Path, repo: Path, seed: int, fresh_flag: bo
     run.registered, run.ate = figures["registered"], figures["ate_rmse_m"]
     manifest = json.loads((out / "manifest.json").read_text())
     run.models = int(manifest.get("counts", {}).get("fragments", 1) or 1)
-    run.stages = manifest.get("seconds", {})
+    for entry in manifest.get("steps", []):  # one per step and walk, in order
+        run.stages[entry["step"]] = run.stages.get(entry["step"], 0.0) + float(entry["seconds"])
+    sfm = manifest.get("sfm") or {}
+    run.sfm_seconds = {k: v for k, v in (sfm.get("seconds") or {}).items() if isinstance(v, (int, float))}
+    counts = sfm.get("counts") or {}
+    if isinstance(counts.get("retrieval_seconds"), (int, float)):
+        run.sfm_seconds["retrieval"] = counts["retrieval_seconds"]
+    for part, seconds in ((counts.get("registration") or {}).get("seconds") or {}).items():
+        run.sfm_seconds[f"registration_{part}"] = seconds
+    run.keyframes = int((sfm.get("keyframes") or {}).get("keyframes") or sfm.get("num_frames") or dataset.frames)
+    run.segments = int(counts.get("segments") or 1)
+    run.unbridged = sum(1 for b in sfm.get("bridges") or [] if b.get("joined_to") is None)
     return run
 
 
@@ -305,23 +320,56 @@ def summary(results: list[tuple[Dataset, dict[str, Run]]]) -> list[str]:
     for dataset, runs in results:
         groups.setdefault(dataset.group, []).append((dataset, runs))
     for group, members in groups.items():
-        if len(members) < 2:
-            continue
         members.sort(key=lambda m: m[0].frames)
         for method in ("lmap", "plain"):
             sized = [(d, r[method]) for d, r in members if method in r and not r[method].error]
-            if len(sized) < 2:
+            if len(sized) >= 2 or (method == "lmap" and sized):
+                lines += growth_table(group, method, sized)
+    return lines
+
+
+def growth_table(group: str, method: str, sized: list[tuple[Dataset, Run]]) -> list[str]:
+    """Issue 13's cost growth for one group of sizes: s/frame and peak RSS per size against the smallest, ATE as a
+    share of the path; for lmap the steps' (and mapping's parts') seconds per frame; the targets' verdicts."""
+    base_d, base = sized[0]
+    base_spf = base.seconds / base_d.frames
+    lines = ["", f"growth, {group}, {method} (x: against {base_d.frames} frames; RSS: largest process / whole tree)",
+             f"{'frames':>6} {'SfM fr':>6} {'segs':>4} {'wall s':>8} {'s/frame':>8} {'x':>6} {'RSS MB':>7} {'x':>6}"
+             f" {'tree MB':>7} {'x':>6} {'models':>6} {'lost':>4} {'in map':>6} {'ATE m':>7} {'ATE %':>6}"]
+    for d, r in sized:
+        spf = r.seconds / d.frames
+        share = 100 * r.ate / d.path_length if d.path_length else float("nan")
+        lines.append(f"{d.frames:>6} {r.keyframes or d.frames:>6} {r.segments:>4} {r.seconds:>8.0f} {spf:>8.3f}"
+                     f" {spf / base_spf:>6.2f} {r.peak_rss / 2**20:>7.0f} {r.peak_rss / max(base.peak_rss, 1):>6.2f}"
+                     f" {r.tree_rss / 2**20:>7.0f} {r.tree_rss / max(base.tree_rss, 1):>6.2f} {r.models:>6}"
+                     f" {r.unbridged:>4} {r.registered:>6} {r.ate:>7.3f} {share:>6.2f}")
+    if method == "lmap":
+        for title, attribute in (("step", "stages"), ("sfm part", "sfm_seconds")):
+            names = list(dict.fromkeys(k for _, r in sized for k in getattr(r, attribute)))
+            if not names:
                 continue
-            base_d, base = sized[0]
-            base_spf = base.seconds / base_d.frames
-            parts = [f"{d.frames}: {r.seconds / d.frames:.2f} s/frame (x{r.seconds / d.frames / base_spf:.2f}), "
-                     f"{r.peak_rss / 2**20:.0f} MB" for d, r in sized]
-            lines.append(f"growth {group} {method}: " + "; ".join(parts))
-    for dataset, runs in results:
-        lmap = runs.get("lmap")
-        if lmap and lmap.stages and not lmap.error:
-            lines.append(f"{dataset.label} lmap stages: " + ", ".join(f"{k} {v:.0f}" for k, v in lmap.stages.items()
-                                                                      if isinstance(v, (int, float))))
+            lines.append(f"{title + ' s/frame':<26}" + "".join(f" {d.frames:>14}" for d, _ in sized))
+            for name in names:
+                cells = []
+                base_value = getattr(base, attribute).get(name)
+                for d, r in sized:
+                    value = getattr(r, attribute).get(name)
+                    if value is None:
+                        cells.append(f" {'-':>14}")
+                        continue
+                    ratio = (value / d.frames) / (base_value / base_d.frames) if base_value else float("nan")
+                    cells.append(f" {value / d.frames:>7.3f} x{ratio:<5.2f}"[:15].rjust(15))
+                lines.append(f"{name:<26}" + "".join(cells))
+    if len(sized) >= 2:
+        top_d, top = sized[-1]
+        ratio = (top.seconds / top_d.frames) / base_spf
+        share = 100 * top.ate / top_d.path_length if top_d.path_length else float("nan")
+        one_model = top.unbridged == 0 and top.registered >= 0.95 * top_d.frames
+        lines.append(f"targets at {top_d.frames} frames: s/frame x{ratio:.2f} of {base_d.frames} frames' "
+                     f"(<= 1.3: {'met' if ratio <= 1.3 else 'NOT met'}); peak RSS {top.tree_rss / 2**30:.2f} GB "
+                     f"(<= 4: {'met' if top.tree_rss <= 4 * 2**30 else 'NOT met'}); one model of "
+                     f"{top.registered}/{top_d.frames} frames ({'yes' if one_model else 'NO'}), ATE {share:.2f} % of the "
+                     f"{top_d.path_length:.0f} m path (< 0.5: {'met' if share < 0.5 else 'NOT met'})")
     return lines
 
 
@@ -341,6 +389,7 @@ def main() -> None:
     parser.add_argument("--repo", type=Path, default=ROOT, help="the checkout whose lmap runs (this venv's Python)")
     parser.add_argument("--walks", type=Path, help="keep (and reuse) the rendered synthetic walks here")
     parser.add_argument("--keep", action="store_true", help="keep the work folder (outputs and logs)")
+    parser.add_argument("--json", type=Path, help="also write every figure (per dataset and method) to this file")
     args = parser.parse_args()
     methods = [m for m in args.methods.split(",") if m]
     repo = args.repo.resolve()
@@ -372,6 +421,9 @@ def main() -> None:
             shutil.rmtree(folder / "plain" / "plain-work", ignore_errors=True)  # its database: the big part
     finally:
         print("\n".join(summary(results)), flush=True)
+        if args.json:
+            args.json.write_text(json.dumps([{"dataset": asdict(d), "runs": {m: asdict(r) for m, r in runs.items()}}
+                                             for d, runs in results], indent=1, default=str) + "\n")
         print(f"load average at the end {os.getloadavg()[0]:.1f} (timings on a shared machine vary with it)")
         if args.keep:
             print(f"kept {work}")

@@ -13,10 +13,24 @@ always one simple closed loop, with U-turns at the partitions' ends and 90 degre
 the outer walls. Every wall face, floor cell and ceiling cell has its own procedural texture (1/f^alpha colour
 noise, posters and frames with their own noise and gradients, text-like glyph strokes, plank floors): natural
 image statistics, no copyrighted photo, and no two places alike, so SIFT matches and retrieval can tell them
-apart. The camera walks the loop twice along its centre line, swaying sideways, looking around (yaw) and down
-(pitch), with hand-held jitter; the second lap runs half a step behind the first's frames with other phases of
-sway and gaze, so it revisits the first lap's places from close but different viewpoints: a map must close the
-loop (match lap 2 against lap 1) to stay one consistent model.
+apart. Except where a real building is hard too: runs of 2-4 cells (``plain_share`` 15 % of the loop) have
+plain painted walls (a skirting board, a switch: a few dozen SIFT features on a wall), and runs of
+``repeat_share`` 10 % one wallpaper panel tiled over every wall of the run (lockers, panelling: the same
+features again and again, within a wall and from wall to wall).
+
+The walk: two laps along the loop, swaying sideways, looking around (yaw) and down (pitch), with hand-held
+jitter, quick glances to one side (``glance_deg`` 30 degrees and back over 2.5 m, about every 10 m) and a pace
+that varies +-30 % (steps of 0.07-0.13 m). Lap 2 has its own phases of all of that, runs ``lap_offset`` 0.3 m
+to the side of lap 1's line and 6 cm lower, so it revisits lap 1's places from near but different
+viewpoints: a map must close the loop (match lap 2 against lap 1) to stay one consistent model.
+
+The camera (``FrameLook``, per frame): lap 2 is under dimmer, warmer light (``lap_gain`` 0.7, a colour cast);
+auto exposure makes up half of the loss with a longer shutter, so lap 2 blurs more, and half with gain, so it
+is noisier; it also hunts, +-12 % brightness along the path. Motion blur is the image motion (a few points
+2.5 m ahead, between the frame's neighbours of the same lap) over the shutter time (``exposure_time`` 0.2 of
+the frame interval): a few pixels walking straight, 10-18 px in turns and glances. Then vignetting, read noise
+and signal-dependent shot noise per colour channel (seeded per frame), JPEG at quality 88. The poses are exact
+(the blur is centred on them); only the images are degraded.
 
 Scaling (chosen so that per-frame difficulty is the same at 300, 1,000 and 3,000 frames): the step between
 frames is fixed (``step``, 0.10 m; hololens-000 has ~0.08 m) and so are the motion's amplitudes and wavelengths
@@ -79,9 +93,24 @@ class WalkOptions:
     pitch_wavelength: float = 7.0
     jitter_deg: float = 0.3  # hand-held rotation noise per frame (seeded)
     jitter_m: float = 0.005  # hand-held position noise per frame
-    noise_sigma: float = 2.0  # sensor noise (grey levels), seeded per frame
+    lap_offset: float = 0.30  # metres between the two laps' centre lines (lap 1 right of the middle, lap 2 left)
+    lap_eye_drop: float = 0.06  # lap 2's camera this much lower (another way of holding it)
+    pace_swing: float = 0.3  # walking speed varies +-30 % along a lap (steps of 0.07-0.13 m), other phase per lap
+    pace_wavelength: float = 12.0  # metres of path per pace period
+    glance_every: float = 10.0  # metres of path between quick looks to one side, on average (seeded)
+    glance_deg: float = 30.0  # a glance's largest yaw (0.6-1x of it, either side): ~4 degrees per frame at its peak
+    glance_length: float = 2.5  # metres of path a glance takes, there and back
+    plain_share: float = 0.15  # share of loop cells whose walls are plain paint (runs of 2-4 cells): few features
+    repeat_share: float = 0.10  # share of loop cells whose walls repeat one wallpaper panel (runs of 2-4 cells)
+    exposure_time: float = 0.2  # shutter open for this share of the frame interval at full light: motion blur
+    lap_gain: tuple[float, float] = (1.0, 0.7)  # scene brightness per lap: lap 2 under dimmer, warmer light ...
+    lap_cast: tuple[tuple[float, float, float], ...] = ((1.0, 1.0, 1.0), (0.86, 0.96, 1.06))  # ... (BGR gains)
+    exposure_swing: float = 0.12  # auto exposure hunting: +-12 % brightness along the path
+    exposure_wavelength: float = 9.0  # metres of path per exposure period
+    noise_sigma: float = 2.0  # read noise (grey levels) at full light, raised as the gain drops (seeded per frame)
+    shot_noise: float = 0.06  # signal-dependent noise: variance in grey levels per grey level of signal
     vignetting: float = 0.25  # brightness lost at the image corners
-    jpeg_quality: int = 92
+    jpeg_quality: int = 88  # a phone's or a headset's video frames: visible block artefacts on flat walls
     max_distance: float = 30.0  # tiles farther than this are not drawn (never visible at this size of rooms)
     cache_tiles: int = 1500  # texture tiles kept in memory; others are regenerated from their own seed
 
@@ -90,9 +119,10 @@ class WalkOptions:
 class Tile:
     face: int  # the face (wall side, floor or ceiling cell) the tile cuts its texture from
     part: tuple[int, int]  # which quarter of the face
-    kind: str  # "wall", "floor", "ceiling"
+    kind: str  # "wall", "plain" (plain paint), "repeat" (one wallpaper panel repeated), "floor", "ceiling"
     corners: np.ndarray  # (4, 3) world: origin, +u, +u+v, +v (texture pixel (0, 0) at the origin)
     normal: np.ndarray  # the side it is seen from
+    texture: int = -1  # the texture's id (its seed and cache key): the face's own, or a repeated panel's
 
 
 @dataclass
@@ -101,6 +131,7 @@ class Site:
     cell_size: float  # metres (the corridor width)
     tiles: list[Tile] = field(default_factory=list)
     nodes: int = 0  # nodes of the partition tree
+    styles: list[str] = field(default_factory=list)  # per loop cell: its walls' "wall", "plain" or "repeat"
 
 
 # ---------------------------------------------------------------- the plan
@@ -213,8 +244,25 @@ def plan_site(num_frames: int, options: WalkOptions, seed: int) -> Site:
     # step grows instead of the corridor shrinking to a doll's house.
     scale = max(target / length, 0.85)
     site = Site(cells=cells, cell_size=options.corridor * scale, nodes=num_nodes)
+    site.styles = wall_styles(len(cells), options, np.random.default_rng(np.random.SeedSequence([seed, 5])))
     site.tiles = site_tiles(site, options)
     return site
+
+
+def wall_styles(num_cells: int, options: WalkOptions, rng: np.random.Generator) -> list[str]:
+    """Per loop cell, its walls' style: runs of 2-4 cells of plain paint or of one repeated wallpaper panel
+    (about ``plain_share`` and ``repeat_share`` of the cells), the rest posters and notices."""
+    mean_run = 3.0
+    rates = np.array([options.plain_share, options.repeat_share]) / mean_run
+    rates = rates / max(1.0 - (mean_run - 1) * rates.sum(), 0.05)  # a run's start per cell left ordinary
+    styles: list[str] = []
+    while len(styles) < num_cells:
+        draw = rng.random()
+        if draw < rates[0] + rates[1]:
+            styles += ["plain" if draw < rates[0] else "repeat"] * int(rng.integers(2, 5))
+        else:
+            styles.append("wall")
+    return styles[:num_cells]
 
 
 def site_tiles(site: Site, options: WalkOptions) -> list[Tile]:
@@ -226,16 +274,24 @@ def site_tiles(site: Site, options: WalkOptions) -> list[Tile]:
     tiles: list[Tile] = []
     face = 0
     down = np.array([0.0, 1.0, 0.0])
+    styles = site.styles or ["wall"] * n
+    panels = 0  # one repeated panel per run of "repeat" cells
     for i, (x, z) in enumerate(site.cells):
         centre = np.array([(x + 0.5) * c, 0.0, (z + 0.5) * c])
         neighbours = {site.cells[i - 1], site.cells[(i + 1) % n]}
+        if styles[i] == "repeat" and (i == 0 or styles[i - 1] != "repeat"):
+            panels += 1
         for dx, dz in DIRECTIONS:
             if (x + dx, z + dz) in neighbours:
                 continue
             facing = np.array([dx, 0.0, dz], float)
             right = np.array([dz, 0.0, -dx], float)  # the viewer's right when facing the wall from the cell
             origin = centre + facing * c / 2 - right * c / 2 + down * top
-            tiles += quarter(face, "wall", origin, right * c, down * (bottom - top), -facing)
+            face_tiles = quarter(face, styles[i], origin, right * c, down * (bottom - top), -facing)
+            if styles[i] == "repeat":  # every wall of the run: the same texture (ids past any face's)
+                for tile in face_tiles:
+                    tile.texture = 10_000_000 + panels
+            tiles += face_tiles
             face += 1
         corner = np.array([x * c, 0.0, z * c])
         tiles += quarter(face, "floor", corner + down * bottom, np.array([c, 0, 0.0]), np.array([0, 0, c]), -down)
@@ -251,29 +307,63 @@ def quarter(face: int, kind: str, origin, u, v, normal) -> list[Tile]:
         for b in range(2):
             o = origin + u * a / 2 + v * b / 2
             corners = np.array([o, o + u / 2, o + u / 2 + v / 2, o + v / 2])
-            tiles.append(Tile(face=face, part=(a, b), kind=kind, corners=corners, normal=np.asarray(normal, float)))
+            tiles.append(Tile(face=face, part=(a, b), kind=kind, corners=corners, normal=np.asarray(normal, float),
+                              texture=face))
     return tiles
 
 
 # ---------------------------------------------------------------- the walk
 
 
+def walk_samples(site: Site, num_frames: int, options: WalkOptions, seed: int) -> list[tuple[int, float]]:
+    """(lap, metres along the loop) of every frame: lap 1 then lap 2, each a whole lap at a varying pace (its
+    own phase), lap 2 starting half a step behind lap 1's first frame."""
+    total = unit_loop_length(site.cells) * site.cell_size
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 6]))
+    pace_phases = rng.uniform(0, 2 * math.pi, 2)
+    periods = max(1, round(total / options.pace_wavelength))  # whole periods per lap: a lap is exactly a lap
+    lap_frames = [num_frames - num_frames // 2, num_frames // 2]
+    samples = []
+    for lap, count in enumerate(lap_frames):
+        for i in range(count):
+            u = (i + 0.5 * lap) / lap_frames[0]
+            # s(u) = total (u + a sin(2 pi k u + phase) / (2 pi k)): speed 1 + a cos(...), never backwards
+            wave = 2 * math.pi * periods
+            s = total * (u + options.pace_swing * (math.sin(wave * u + pace_phases[lap]) - math.sin(pace_phases[lap]))
+                         / wave)
+            samples.append((lap, s))
+    return samples
+
+
+def glances(total: float, options: WalkOptions, rng: np.random.Generator) -> list[tuple[float, float]]:
+    """Quick looks to one side along a lap: (metres where one starts, largest yaw in radians)."""
+    events, s = [], float(rng.exponential(options.glance_every))
+    while s < total - options.glance_length:
+        events.append((s, math.radians(options.glance_deg) * rng.uniform(0.6, 1.0) * rng.choice([-1.0, 1.0])))
+        s += options.glance_length + float(rng.exponential(options.glance_every))
+    return events
+
+
 def walk_poses(site: Site, num_frames: int, options: WalkOptions, seed: int) -> list[np.ndarray]:
-    """world_from_cam of every frame: lap 1 then lap 2 (half a step behind lap 1's frames, other phases)."""
+    """world_from_cam of every frame: lap 1 then lap 2, each at its own pace, sway, gaze and glances, lap 2's
+    centre line ``lap_offset`` to the side of lap 1's and a little lower: it revisits lap 1's places from near
+    but different viewpoints."""
     pieces = path_pieces(site.cells)
     lengths = np.array([piece_length(p) for p in pieces]) * site.cell_size
     starts = np.concatenate([[0.0], np.cumsum(lengths)])
     total = starts[-1]
     rng = np.random.default_rng(np.random.SeedSequence([seed, 2]))
     phases = rng.uniform(0, 2 * math.pi, (2, 4))
-    lap_frames = [num_frames - num_frames // 2, num_frames // 2]
-    step = total / lap_frames[0]
+    lap_glances = [glances(total, options, np.random.default_rng(np.random.SeedSequence([seed, 7, lap])))
+                   for lap in range(2)]
     poses = []
-    for lap, count in enumerate(lap_frames):
-        for i in range(count):
-            s = (i + 0.5 * lap) * step
-            point, tangent = point_on_loop(pieces, starts, site.cell_size, s % total)
-            poses.append(camera_pose(point, tangent, s, phases[lap], options, rng))
+    for lap, s in walk_samples(site, num_frames, options, seed):
+        point, tangent = point_on_loop(pieces, starts, site.cell_size, s % total)
+        offset = options.lap_offset * (lap - 0.5)  # metres to the walker's left
+        glance = sum(peak * math.sin(math.pi * (s - start) / options.glance_length) ** 2
+                     for start, peak in lap_glances[lap] if start <= s < start + options.glance_length)
+        poses.append(camera_pose(point, tangent, s, phases[lap], options, rng, offset=offset, extra_yaw=glance,
+                                 drop=options.lap_eye_drop * lap))
     return poses
 
 
@@ -294,12 +384,14 @@ def point_on_loop(pieces, starts, cell_size, s):
     return point * cell_size, tangent / np.linalg.norm(tangent)
 
 
-def camera_pose(point, tangent, s, phases, options: WalkOptions, rng) -> np.ndarray:
+def camera_pose(point, tangent, s, phases, options: WalkOptions, rng, offset: float = 0.0, extra_yaw: float = 0.0,
+                drop: float = 0.0) -> np.ndarray:
     heading = math.atan2(tangent[0], tangent[1])  # yaw of the walking direction (0 = +z)
     left = np.array([-tangent[1], tangent[0]])
     sway = options.sway * math.sin(2 * math.pi * s / options.sway_wavelength + phases[0])
-    x, z = point + left * sway
-    yaw = heading + math.radians(options.yaw_deg) * math.sin(2 * math.pi * s / options.yaw_wavelength + phases[1])
+    x, z = point + left * (sway + offset)
+    yaw = (heading + extra_yaw
+           + math.radians(options.yaw_deg) * math.sin(2 * math.pi * s / options.yaw_wavelength + phases[1]))
     pitch = math.radians(options.pitch_deg + options.pitch_swing_deg
                          * math.sin(2 * math.pi * s / options.pitch_wavelength + phases[2]))
     roll = math.radians(1.5) * math.sin(2 * math.pi * s / 3.3 + phases[3])
@@ -307,7 +399,8 @@ def camera_pose(point, tangent, s, phases, options: WalkOptions, rng) -> np.ndar
     rotation = rot_y(yaw + jitter[0]) @ rot_x(-(pitch + jitter[1])) @ rot_z(roll + jitter[2])
     world_from_cam = np.eye(4)
     world_from_cam[:3, :3] = rotation
-    world_from_cam[:3, 3] = np.array([x, 0.03 * math.sin(2 * math.pi * s / 1.4), z]) + rng.normal(0, options.jitter_m, 3)
+    bob = 0.03 * math.sin(2 * math.pi * s / 1.4) + drop  # a walker's bob; y points down
+    world_from_cam[:3, 3] = np.array([x, bob, z]) + rng.normal(0, options.jitter_m, 3)
     return world_from_cam
 
 
@@ -427,6 +520,36 @@ def wall_texture(rng: np.random.Generator, shape: tuple[int, int]) -> np.ndarray
     return finish(image)
 
 
+def plain_texture(rng: np.random.Generator, shape: tuple[int, int]) -> np.ndarray:
+    """Plain paint: a faint 1/f roughness and a light gradient, a skirting board, now and then a switch or a
+    sign: the low-texture stretch where trackers and SIFT starve (the floor and ceiling still show)."""
+    h, w = shape
+    image = colour_field(rng, shape, random_colour(rng, 120, 225, 0.2), rng.uniform(1.5, 3.5))
+    ramp = np.linspace(-1, 1, w)[None, :] * rng.uniform(-20, 20) + np.linspace(-1, 1, h)[:, None] * rng.uniform(-12, 12)
+    image += ramp[..., None]
+    skirting = int(rng.uniform(0.04, 0.07) * h)
+    image[h - skirting:] = np.array(random_colour(rng, 40, 200, 0.2), np.float32)
+    if rng.random() < 0.3:
+        x0, y0 = int(rng.integers(0, max(w - w // 12, 1))), int(rng.uniform(0.35, 0.55) * h)
+        cv2.rectangle(image, (x0, y0), (x0 + w // 24, y0 + h // 20), random_colour(rng, 150, 250, 0.1), -1)
+    return finish(image)
+
+
+def repeat_texture(rng: np.random.Generator, shape: tuple[int, int]) -> np.ndarray:
+    """Wallpaper: one panel (a pattern with a frame and a motif) tiled 4 x 2; every wall of the run gets this
+    same texture, so those walls look alike to SIFT and to retrieval (perceptual aliasing)."""
+    h, w = shape
+    ph, pw = h // 2, w // 4
+    panel = colour_field(rng, (ph, pw), random_colour(rng, 90, 200), rng.uniform(10, 20))
+    cv2.rectangle(panel, (3, 3), (pw - 4, ph - 4), random_colour(rng, 0, 120), int(rng.integers(2, 5)))
+    for _ in range(3):
+        centre = (int(rng.integers(pw // 4, 3 * pw // 4)), int(rng.integers(ph // 4, 3 * ph // 4)))
+        axes = (int(rng.integers(4, pw // 5)), int(rng.integers(4, ph // 5)))
+        cv2.ellipse(panel, centre, axes, float(rng.uniform(0, 180)), 0, 360, random_colour(rng), -1, cv2.LINE_AA)
+    image = np.tile(panel, (h // ph + 1, w // pw + 1, 1))[:h, :w]
+    return finish(image)
+
+
 def floor_texture(rng: np.random.Generator, shape: tuple[int, int]) -> np.ndarray:
     """Planks with grain (anisotropic 1/f noise), each plank its own tone; now and then a rug."""
     h, w = shape
@@ -489,15 +612,16 @@ class Renderer:
 
     def face_texture(self, tile: Tile) -> list[list[np.ndarray]]:
         """The 2x2 parts of the tile's face, each a mip pyramid (level 0 = texels_per_metre)."""
-        if tile.face in self.cache:
-            self.cache.move_to_end(tile.face)
-            return self.cache[tile.face]
+        if tile.texture in self.cache:
+            self.cache.move_to_end(tile.texture)
+            return self.cache[tile.texture]
         u = np.linalg.norm(tile.corners[1] - tile.corners[0]) * 2
         v = np.linalg.norm(tile.corners[3] - tile.corners[0]) * 2
         density = self.options.texels_per_metre
         shape = (2 * round(v * density / 2), 2 * round(u * density / 2))
-        rng = np.random.default_rng(np.random.SeedSequence([self.seed, 3, tile.face]))
-        make = {"wall": wall_texture, "floor": floor_texture, "ceiling": ceiling_texture}[tile.kind]
+        rng = np.random.default_rng(np.random.SeedSequence([self.seed, 3, tile.texture]))
+        make = {"wall": wall_texture, "plain": plain_texture, "repeat": repeat_texture, "floor": floor_texture,
+                "ceiling": ceiling_texture}[tile.kind]
         texture = make(rng, shape)
         h2, w2 = shape[0] // 2, shape[1] // 2
         parts = []
@@ -509,7 +633,7 @@ class Renderer:
                     level = cv2.pyrDown(level)
                     pyramid.append(level)
                 parts.append(pyramid)
-        self.cache[tile.face] = parts
+        self.cache[tile.texture] = parts
         while len(self.cache) > max(self.options.cache_tiles // 4, 8):
             self.cache.popitem(last=False)
         return parts
@@ -581,12 +705,90 @@ class Renderer:
         self.coverage = float((inverse_depth > 0).mean())  # 1.0: no pixel left undrawn (the site is closed)
         return image
 
-    def frame(self, world_from_cam: np.ndarray, index: int) -> np.ndarray:
-        """The rendered view with vignetting and sensor noise (seeded by the frame's index), as uint8 BGR."""
-        image = self.render(world_from_cam) * self.shade
+    def frame(self, world_from_cam: np.ndarray, index: int, look: FrameLook | None = None) -> np.ndarray:
+        """The rendered view as the camera records it, as uint8 BGR: motion blur over the exposure, vignetting,
+        the frame's brightness and colour cast, read and shot noise (seeded by the frame's index)."""
+        look = look or FrameLook()
+        image = self.render(world_from_cam)
+        kernel = blur_kernel(look.blur)
+        if kernel is not None:
+            image = cv2.filter2D(image, -1, kernel, borderType=cv2.BORDER_REFLECT)
+        image *= self.shade
+        image *= np.float32(look.gain) * np.array(look.cast, np.float32)
         rng = np.random.default_rng(np.random.SeedSequence([self.seed, 4, index]))
-        image += rng.normal(0, self.options.noise_sigma, image.shape[:2])[..., None].astype(np.float32)
+        variance = look.read_noise ** 2 + self.options.shot_noise * np.maximum(image, 0)
+        image += rng.standard_normal(image.shape, dtype=np.float32) * np.sqrt(variance)
         return np.clip(image, 0, 255).astype(np.uint8)
+
+
+@dataclass
+class FrameLook:
+    """How the camera saw one frame (everything but the geometry, which the pose file holds exactly)."""
+    gain: float = 1.0  # brightness: the lap's light times the auto exposure's hunting
+    cast: tuple[float, float, float] = (1.0, 1.0, 1.0)  # BGR gains of the light's colour
+    blur: tuple[float, float] = (0.0, 0.0)  # pixels the image moves while the shutter is open (centred on the pose)
+    read_noise: float = 2.0  # grey levels
+
+
+def blur_kernel(blur) -> np.ndarray | None:
+    """A line kernel along ``blur`` (pixels), centred: the mean of the image over the exposure; None under 0.5 px."""
+    length = math.hypot(*blur)
+    if length < 0.5:
+        return None
+    half = int(math.ceil(length / 2)) + 1
+    kernel = np.zeros((2 * half + 1, 2 * half + 1), np.float32)
+    for t in np.linspace(-0.5, 0.5, max(int(math.ceil(2 * length)), 2)):
+        x, y = half + t * blur[0], half + t * blur[1]
+        x0, y0 = int(math.floor(x)), int(math.floor(y))
+        fx, fy = x - x0, y - y0
+        kernel[y0, x0] += (1 - fx) * (1 - fy)
+        kernel[y0, x0 + 1] += fx * (1 - fy)
+        kernel[y0 + 1, x0] += (1 - fx) * fy
+        kernel[y0 + 1, x0 + 1] += fx * fy
+    return kernel / kernel.sum()
+
+
+def frame_looks(site: Site, poses: list[np.ndarray], samples: list[tuple[int, float]], K: np.ndarray,
+                options: WalkOptions, seed: int) -> list[FrameLook]:
+    """Per frame: the lap's light (lap 2 dimmer and warmer), auto exposure compensating half of it with a longer
+    shutter (more blur) and the rest with gain (more noise), hunting +-exposure_swing along the path; the blur
+    is the image motion of a few points 2.5 m ahead between the frame's neighbours of the same lap, times the
+    shutter's share of the frame interval."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 8]))
+    phases = rng.uniform(0, 2 * math.pi, 2)
+    K_inv = np.linalg.inv(K)
+    w, h = options.width, options.height
+    pixels = np.array([[w / 2, h / 2, 1], [w / 4, h / 4, 1], [3 * w / 4, h / 4, 1], [w / 4, 3 * h / 4, 1],
+                       [3 * w / 4, 3 * h / 4, 1]])
+    rays = (pixels @ K_inv.T) * 2.5  # camera frame, 2.5 m deep
+
+    def motion(a: int, b: int) -> np.ndarray:  # mean pixel motion from frame a to frame b
+        world = rays @ poses[a][:3, :3].T + poses[a][:3, 3]
+        cam_b = np.linalg.inv(poses[b])
+        in_b = world @ cam_b[:3, :3].T + cam_b[:3, 3]
+        projected = in_b @ K.T
+        return (projected[:, :2] / projected[:, 2:3] - pixels[:, :2]).mean(axis=0)
+
+    # a short walk (under ~280 frames) has longer steps than ``step``: its frames are further apart in time, not
+    # taken with a longer shutter, so its blur is that of the nominal frame interval
+    walk_step = unit_loop_length(site.cells) * site.cell_size / (len(samples) - len(samples) // 2)
+    interval = min(1.0, options.step / walk_step)
+    looks = []
+    for i, (lap, s) in enumerate(samples):
+        light = options.lap_gain[lap]
+        same_lap = [j for j in (i - 1, i + 1) if 0 <= j < len(samples) and samples[j][0] == lap]
+        if len(same_lap) == 2:
+            flow = (motion(i, same_lap[1]) - motion(i, same_lap[0])) / 2
+        elif same_lap:
+            flow = motion(i, same_lap[0]) * (1 if same_lap[0] > i else -1)
+        else:
+            flow = np.zeros(2)
+        shutter = options.exposure_time / math.sqrt(light) * interval
+        hunting = 1 + options.exposure_swing * math.sin(2 * math.pi * s / options.exposure_wavelength + phases[lap])
+        looks.append(FrameLook(gain=math.sqrt(light) * hunting, cast=options.lap_cast[lap],
+                               blur=tuple(float(v) for v in flow * shutter),
+                               read_noise=options.noise_sigma / math.sqrt(light)))
+    return looks
 
 
 def clip_near(polygon: np.ndarray, near: float) -> np.ndarray:
@@ -618,6 +820,9 @@ class SyntheticWalk:
     corridor: float  # metres (the fitted cell size)
     partitions: int  # nodes of the partition tree
     seconds: float  # rendering and writing
+    looks: list = field(default_factory=list)  # FrameLook per frame: brightness, colour, blur, noise
+    laps: list = field(default_factory=list)  # 0 or 1 per frame
+    styles: list = field(default_factory=list)  # per loop cell: "wall", "plain", "repeat"
     images: Path = field(init=False)
 
     def __post_init__(self):
@@ -637,12 +842,14 @@ def write_synthetic_walk(root: str | Path, num_frames: int, seed: int = 0,
     site = plan_site(num_frames, options, seed)
     renderer = Renderer(site, options, seed)
     poses_list = walk_poses(site, num_frames, options, seed)
+    samples = walk_samples(site, num_frames, options, seed)
+    looks = frame_looks(site, poses_list, samples, renderer.K, options, seed)
     digits = max(5, len(str(num_frames - 1)))
     names, poses = [], {}
     encode = [cv2.IMWRITE_JPEG_QUALITY, options.jpeg_quality]
     for index, world_from_cam in enumerate(poses_list):
         name = f"{index:0{digits}d}.jpg"
-        ok, data = cv2.imencode(".jpg", renderer.frame(world_from_cam, index), encode)
+        ok, data = cv2.imencode(".jpg", renderer.frame(world_from_cam, index, looks[index]), encode)
         if not ok:
             raise OSError(f"JPEG encoding failed for {name}")
         (images / name).write_bytes(data.tobytes())
@@ -652,7 +859,8 @@ def write_synthetic_walk(root: str | Path, num_frames: int, seed: int = 0,
     (root / "poses.txt").write_text(format_pose_lines(poses, names))
     loop_length = unit_loop_length(site.cells) * site.cell_size
     return SyntheticWalk(root=root, names=names, K=renderer.K, poses=poses, loop_length=loop_length,
-                         corridor=site.cell_size, partitions=site.nodes, seconds=time.perf_counter() - start)
+                         corridor=site.cell_size, partitions=site.nodes, seconds=time.perf_counter() - start,
+                         looks=looks, laps=[lap for lap, _ in samples], styles=site.styles)
 
 
 def main() -> None:

@@ -4,6 +4,7 @@ loop, textured 540x360 frames in the project's pose format."""
 from __future__ import annotations
 
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -12,7 +13,8 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
-from synth_walk import Renderer, WalkOptions, plan_site, walk_poses, write_synthetic_walk  # noqa: E402
+from synth_walk import (Renderer, WalkOptions, frame_looks, plain_texture, plan_site, repeat_texture,  # noqa: E402
+                        walk_poses, walk_samples, wall_texture, write_synthetic_walk)
 
 from mapper.poses import read_pose_file  # noqa: E402
 
@@ -52,7 +54,7 @@ def test_frames_are_textured_540x360(walk):
         image = cv2.imread(str(walk.images / name), cv2.IMREAD_GRAYSCALE)
         assert image.shape == (360, 540)
         counts.append(len(sift.detect(image, None)))
-    assert min(counts) > 400, counts
+    assert np.median(counts) > 400 and min(counts) > 50, counts
 
 
 def test_every_pixel_is_drawn_along_the_walk():
@@ -65,7 +67,7 @@ def test_every_pixel_is_drawn_along_the_walk():
         assert renderer.coverage > 0.999
 
 
-def test_two_laps_of_one_closed_loop_at_a_constant_step():
+def test_two_laps_of_one_closed_loop_on_two_paths_at_a_varying_pace():
     options = WalkOptions()
     for frames in (300, 1000):
         site = plan_site(frames, options, seed=0)
@@ -74,16 +76,79 @@ def test_two_laps_of_one_closed_loop_at_a_constant_step():
         lap1, lap2 = centres[:frames // 2], centres[frames // 2:]
         steps = np.linalg.norm(np.diff(lap1, axis=0), axis=1)
         assert np.median(steps) == pytest.approx(options.step, rel=0.15)
+        assert np.percentile(steps, 90) / np.percentile(steps, 10) > 1.4  # the pace varies
         # lap 1 ends where it began (a loop, not a line) ...
         assert np.linalg.norm(lap1[-1] - lap1[0]) < 3 * options.step
         assert np.ptp(lap1[:, [0, 2]], axis=0).min() > 2.0
-        # ... and every frame of lap 2 is close to a frame of lap 1, looking the same way within 40 degrees
+        # ... every frame of lap 2 is near a frame of lap 1, mostly looking the same way ...
         distances = np.linalg.norm(lap2[:, None] - lap1[None], axis=2)
         nearest = distances.argmin(axis=1)
-        assert distances.min(axis=1).max() < 0.6
+        assert distances.min(axis=1).max() < 0.9
         forward1 = np.array([poses[i][:3, 2] for i in nearest])
         forward2 = np.array([p[:3, 2] for p in poses[frames // 2:]])
         angles = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", forward1, forward2), -1, 1)))
-        assert np.median(angles) < 20 and angles.max() < 45
+        assert np.median(angles) < 25 and np.percentile(angles, 90) < 50
+        # ... but not on lap 1's path: its centre line is lap_offset to the side, and the camera lower
+        assert np.median(distances.min(axis=1)) > 0.12
+        assert np.mean(lap2[:, 1]) - np.mean(lap1[:, 1]) == pytest.approx(options.lap_eye_drop, abs=0.01)
+        # quick looks to the side: the yaw about the walking direction reaches well past the gaze's own swing
+        headings = np.degrees(np.arctan2(forward2[:, 0], forward2[:, 2]))
+        turn = np.degrees(np.abs(np.diff(np.unwrap(np.radians(headings)))))
+        assert turn.max() > 3.0
         # the whole walk stays inside the corridor (walls are corridor / 2 from the centre line)
-        assert site.cell_size / 2 - options.sway > 0.5
+        assert site.cell_size / 2 - options.sway - options.lap_offset / 2 > 0.4
+
+
+def test_lap_2_under_dimmer_warmer_light(walk):
+    laps = np.array(walk.laps)
+    images = np.array([cv2.imread(str(walk.images / name)).astype(float) for name in walk.names])
+    brightness = images.mean(axis=(1, 2, 3))
+    assert brightness[laps == 1].mean() < 0.9 * brightness[laps == 0].mean()
+    red_over_blue = images[..., 2].mean(axis=(1, 2)) / images[..., 0].mean(axis=(1, 2))
+    assert red_over_blue[laps == 1].mean() > 1.1 * red_over_blue[laps == 0].mean()
+
+
+def test_motion_blur_along_the_image_motion():
+    """The blur is the image motion over the shutter time: a few pixels on most frames, more in turns and
+    glances; a blurred frame has less fine detail than the same frame rendered sharp, across the motion."""
+    options = WalkOptions()
+    site = plan_site(300, options, seed=0)
+    poses = walk_poses(site, 300, options, seed=0)
+    renderer = Renderer(site, options, seed=0)
+    looks = frame_looks(site, poses, walk_samples(site, 300, options, seed=0), renderer.K, options, seed=0)
+    lengths = np.array([np.hypot(*look.blur) for look in looks])
+    assert 1.5 < np.median(lengths) < 10 and lengths.max() > 10
+    index = int(lengths.argmax())
+    look = looks[index]
+    sharp = renderer.frame(poses[index], index, replace(look, blur=(0.0, 0.0))).astype(np.float32)
+    blurred = renderer.frame(poses[index], index, look).astype(np.float32)
+    across = np.array([-look.blur[1], look.blur[0]]) / lengths[index]
+    along = np.array(look.blur) / lengths[index]
+
+    def detail(image, direction):  # mean absolute derivative along a direction (smoothed against the noise)
+        grey = cv2.GaussianBlur(image.mean(axis=2), (0, 0), 1.0)
+        return np.abs(cv2.Sobel(grey, cv2.CV_32F, 1, 0) * direction[0] + cv2.Sobel(grey, cv2.CV_32F, 0, 1)
+                      * direction[1]).mean()
+
+    assert detail(blurred, along) < 0.6 * detail(sharp, along)
+    assert detail(blurred, along) < detail(blurred, across)
+
+
+def test_plain_and_repeated_walls():
+    options = WalkOptions()
+    site = plan_site(3000, options, seed=0)
+    styles = np.array(site.styles)
+    assert 0.08 < np.mean(styles == "plain") < 0.25 and 0.05 < np.mean(styles == "repeat") < 0.18
+    # a run of repeated walls shares one texture; every other face has its own
+    repeated = [t for t in site.tiles if t.kind == "repeat"]
+    assert len({t.texture for t in repeated}) < len({t.face for t in repeated}) / 3
+    others = [t for t in site.tiles if t.kind != "repeat"]
+    assert all(t.texture == t.face for t in others)
+    sift = cv2.SIFT_create()
+    shape = (640, 540)
+    rng = np.random.default_rng(0)
+    plain = [len(sift.detect(plain_texture(rng, shape), None)) for _ in range(3)]
+    walls = [len(sift.detect(wall_texture(rng, shape), None)) for _ in range(3)]
+    assert max(plain) < 0.2 * min(walls), (plain, walls)
+    panel = repeat_texture(rng, shape).astype(np.float32)
+    assert np.abs(panel[:, :135] - panel[:, 135:270]).mean() < 1.0  # the panel is tiled
