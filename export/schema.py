@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 FORMAT_NAME = "landmark-map"
 SCHEMA_MAJOR = 1
-SCHEMA_MINOR = 2
+SCHEMA_MINOR = 3
 SCHEMA_VERSION = f"{SCHEMA_MAJOR}.{SCHEMA_MINOR}"
 MAP_SUFFIX = ".lmap"
 
@@ -136,8 +136,9 @@ UNIT_TOLERANCE = 1e-6  # |length - 1| of a unit vector; per element |R^T R - I| 
 HISTOGRAM_SUM_TOLERANCE = 1e-3  # |sum - 1| of an HSV histogram (256 float32)
 GROUND_KIND = "ground"
 KINDS_WITH_NORMAL = ("planar", GROUND_KIND)  # landmark kinds that must have a normal
-ONE_WORD_TEXT = (("cameras", "model"), ("landmarks", "kind"), ("landmarks", "colour_name"), ("landmark_edges", "kind"))
-NON_EMPTY_TEXT = (("keyframes", "name"), *ONE_WORD_TEXT)
+ONE_WORD_TEXT = (("cameras", "model"), ("landmarks", "kind"), ("landmarks", "colour_name"), ("landmark_edges", "kind"),
+                 ("build_options", "section"), ("build_options", "name"))
+NON_EMPTY_TEXT = (("keyframes", "name"), ("build_options", "value"), *ONE_WORD_TEXT)
 NULLABLE = (("keyframes", "timestamp"), ("landmarks", "normal_x"), ("landmarks", "normal_y"), ("landmarks", "normal_z"))
 COLOUR_COLUMNS = (("landmark_points", "red"), ("landmark_points", "green"), ("landmark_points", "blue"))
 UNBOUNDED_REALS = (("keyframes", "timestamp"),)  # REALs that the magnitudes rule leaves alone (finite only)
@@ -146,7 +147,8 @@ NON_NEGATIVE = (("landmarks", "extent_x"), ("landmarks", "extent_y"), ("landmark
 UNIT_VECTORS = (("landmarks", ("normal_x", "normal_y", "normal_z")),
                 ("landmark_views", ("bearing_x", "bearing_y", "bearing_z")))
 BOXES = ("landmark_views", "patches")  # tables with box_x0, box_y0, box_x1, box_y1
-UNIQUE = (("keyframes", ("name",)), ("landmark_edges", ("kind", "landmark_a", "landmark_b")))
+UNIQUE = (("keyframes", ("name",)), ("landmark_edges", ("kind", "landmark_a", "landmark_b")),
+          ("build_options", ("section", "name")))
 
 # Every rule a map file obeys, in the order ``lmap validate`` checks them; the first broken one is reported as
 # "... (rule: NAME)". docs/map-format.md lists the same rules with the same words (tests/test_mapfuzz.py checks).
@@ -166,9 +168,10 @@ RULES: tuple[tuple[str, str], ...] = (
     ("types", "every value has its column's type (INTEGER: an integer; REAL: a real or an integer; TEXT: text; "
               "BLOB: a blob), and NULL is only in `keyframes.timestamp` and `landmarks.normal_*` (SQLite stores NaN "
               "as NULL, so a NaN elsewhere is refused here)"),
-    ("text", "all text is valid UTF-8; outside `meta` it has no control characters, `keyframes.name` is not empty, "
-             "and `cameras.model`, `landmarks.kind`, `landmarks.colour_name` and `landmark_edges.kind` are one "
-             "word (not empty, no spaces)"),
+    ("text", "all text is valid UTF-8; outside `meta` it has no control characters, `keyframes.name` and "
+             "`build_options.value` are not empty, and `cameras.model`, `landmarks.kind`, `landmarks.colour_name`, "
+             "`landmark_edges.kind`, `build_options.section` and `build_options.name` are one word (not empty, no "
+             "spaces)"),
     ("blobs", "every blob has its exact size (Blob layouts below; `cameras.params` 8 bytes per parameter of the "
               "model)"),
     ("finite", "no REAL value and no element of a float blob is NaN or infinite"),
@@ -194,19 +197,23 @@ RULES: tuple[tuple[str, str], ...] = (
                 "are whole with correct CRCs, its only critical chunks IHDR, PLTE, IDAT and IEND (last), and its "
                 "image data inflates to exactly height x (1 + 3 x width) bytes with valid row filters (inflated "
                 "in bounded steps, never past that size)"),
-    ("unique", "keyframe names are unique, and so is (`kind`, `landmark_a`, `landmark_b`) in `landmark_edges`"),
+    ("unique", "keyframe names are unique, and so is (`kind`, `landmark_a`, `landmark_b`) in `landmark_edges` and "
+               "(`section`, `name`) in `build_options`"),
     ("references", "every reference resolves (the arrows in the tables below) and no edge joins a landmark to "
                    "itself"),
     ("ground", "at most one landmark is of kind `ground`, and no view, patch or edge refers to it"),
+    ("options", "every `build_options.value` is JSON text of at most 1000 characters holding one finite number, "
+                "`true`, `false` or a string; an option of the Build options table has its type there and lies in "
+                "its range (an unknown section or name is allowed)"),
 )
 RULE_NAMES = tuple(name for name, _ in RULES)
 
 # Tables in dependency order (a table only references tables before it).
 TABLES = ("meta", "cameras", "keyframes", "landmarks", "landmark_points", "point_descriptors", "landmark_views",
-          "patches", "landmark_edges")
+          "patches", "landmark_edges", "build_options")
 
 # The minor version that added a table; a file of an older minor does not have it (and is still valid).
-TABLE_SINCE_MINOR: dict[str, int] = {"point_descriptors": 1}
+TABLE_SINCE_MINOR: dict[str, int] = {"point_descriptors": 1, "build_options": 3}
 
 
 def tables_of_version(minor: int) -> tuple[str, ...]:
@@ -328,6 +335,14 @@ CREATE TABLE landmark_edges (
 );
 CREATE INDEX landmark_edges_by_a ON landmark_edges (landmark_a);
 CREATE INDEX landmark_edges_by_b ON landmark_edges (landmark_b);
+
+CREATE TABLE build_options (
+    option_id INTEGER PRIMARY KEY,
+    section   TEXT NOT NULL,
+    name      TEXT NOT NULL,
+    value     TEXT NOT NULL,
+    UNIQUE (section, name)
+);
 """
 
 PRIMARY_KEYS: dict[str, str] = {
@@ -340,6 +355,7 @@ PRIMARY_KEYS: dict[str, str] = {
     "landmark_views": "view_id",
     "patches": "patch_id",
     "landmark_edges": "edge_id",
+    "build_options": "option_id",
 }
 
 
@@ -365,3 +381,97 @@ REFERENCES: tuple[Reference, ...] = (
     Reference("landmark_edges", "landmark_a", "landmarks", "landmark_id"),
     Reference("landmark_edges", "landmark_b", "landmarks", "landmark_id"),
 )
+
+
+# ------------------------------------------------------------------------------------ build options (since 1.3)
+# The options a map was built with that a reader must repeat to use it (the localizer's query detector, its SIFT
+# and its patch test), one row per option: section, the option's name in lmap's options dataclass, JSON value.
+BUILD_OPTION_SECTIONS = ("detector", "features", "patches")
+BUILD_OPTION_VALUE_MAX_CHARS = 1000  # a value is one number, boolean or short word
+
+
+@dataclass(frozen=True)
+class OptionSpec:
+    """A build option lmap knows (rule ``options``): its JSON type and range. ``kind``: ``int`` (a JSON integer),
+    ``float`` (any JSON number), ``bool`` (true or false) or ``word`` (a string among ``choices``)."""
+
+    section: str
+    name: str
+    kind: str
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False  # the value must be > low (not >=)
+    high_open: bool = False  # the value must be < high (not <=)
+    odd: bool = False  # an odd integer
+    choices: tuple[str, ...] = ()
+
+    def problem(self, value) -> str | None:
+        """What is wrong with ``value`` (a parsed JSON scalar) for this option, or None."""
+        is_number = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if self.kind == "bool":
+            return None if isinstance(value, bool) else "is not true or false"
+        if self.kind == "word":
+            if value not in self.choices:
+                return f"is not one of {', '.join(self.choices)}"
+            return None
+        if not is_number or (self.kind == "int" and not isinstance(value, int)):
+            return "is not an integer" if self.kind == "int" else "is not a number"
+        if self.low is not None and (value < self.low or (self.low_open and value == self.low)):
+            return f"is below {'or at ' if self.low_open else ''}{self.low:g}"
+        if self.high is not None and (value > self.high or (self.high_open and value == self.high)):
+            return f"is above {'or at ' if self.high_open else ''}{self.high:g}"
+        if self.odd and value % 2 != 1:
+            return "is not odd"
+        return None
+
+    def range_text(self) -> str:
+        """The allowed values, as docs/map-format.md's Build options table writes them."""
+        if self.kind == "bool":
+            return "true, false"
+        if self.kind == "word":
+            return ", ".join(f"`{c}`" for c in self.choices)
+        low = "" if self.low is None else f"{'>' if self.low_open else '>='} {self.low:g}"
+        high = "" if self.high is None else f"{'<' if self.high_open else '<='} {self.high:g}"
+        return " and ".join(p for p in (low, high) if p) + (", odd" if self.odd else "")
+
+
+def _detector(name: str, kind: str, low=None, high=None, **kwargs) -> OptionSpec:
+    return OptionSpec("detector", name, kind, low, high, **kwargs)
+
+
+# The bounds are the options' own checks (DetectorOptions.validate, LandmarkOptions.validate, what pycolmap's SIFT
+# accepts) closed by an upper bound far above any useful value, so that a hostile map cannot make the localizer's
+# detector or SIFT allocate without limit. tests/test_map_options.py checks them against the dataclasses.
+BUILD_OPTIONS: tuple[OptionSpec, ...] = (
+    _detector("detection_interval", "int", 1, 1000),
+    _detector("pyramid_min_size", "int", 8, 256),
+    _detector("pyramid_sigma", "float", 0, 10),
+    _detector("fast_type", "word", choices=("10_16", "9_16", "7_12", "5_8")),
+    _detector("fast_threshold", "int", 0, 255),
+    _detector("fast_nonmax_suppression", "bool"),
+    _detector("lk_window", "int", 3, 63, odd=True),
+    _detector("lk_max_iterations", "int", 1, 100),
+    _detector("lk_epsilon", "float", 0, 100),
+    _detector("lk_weights", "word", choices=("uniform", "log")),
+    _detector("lk_min_eigen_threshold", "float", 0, 1),
+    _detector("lk_refine_to_level0", "bool"),
+    _detector("inherit_track_ids", "bool"),
+    _detector("track_id_match_radius", "float", 0, 100),
+    _detector("saliency_downscale", "int", 1, 100),
+    _detector("saliency_scale_offset", "int", 0, 16),
+    _detector("normalise_outliers", "int", 0, 1000),
+    _detector("saliency_threshold", "float", 0, 1, high_open=True),
+    _detector("cluster_join_distance", "float", 0, 1000, low_open=True),
+    _detector("cluster_distance", "word", choices=("nearest_member", "centre")),
+    _detector("cluster_merge", "bool"),
+    _detector("min_cluster_cells", "int", 0, 1_000_000),
+    _detector("box_shrink", "float", 0, 1, high_open=True),
+    _detector("min_box_size", "float", 0, 100_000),
+    OptionSpec("features", "max_num_features", "int", 1, 100_000),
+    OptionSpec("features", "sift_peak_threshold", "float", 0, 1, low_open=True),
+    OptionSpec("patches", "patch_histogram_min", "float", 0, 1),
+    OptionSpec("patches", "patch_ncc_min", "float", 0, 1, low_open=True),
+    OptionSpec("patches", "patch_ncc_size", "int", 4, 256),
+    OptionSpec("patches", "patch_linkage", "word", choices=("complete", "average", "single")),
+)
+BUILD_OPTION_SPECS: dict[tuple[str, str], OptionSpec] = {(o.section, o.name): o for o in BUILD_OPTIONS}

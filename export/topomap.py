@@ -12,6 +12,7 @@ The format is defined in ``export.schema`` and documented in ``docs/map-format.m
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import re
@@ -20,7 +21,7 @@ import tempfile
 import zlib
 from collections import Counter, defaultdict
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from functools import lru_cache
 from importlib import metadata
 from pathlib import Path
@@ -69,6 +70,7 @@ class MapSummary:
     landmarks_by_kind: dict[str, int]
     edges_by_kind: dict[str, int]
     bytes_by_table: dict[str, int] | None  # pages per table incl. its indexes; None without SQLite's dbstat
+    option_sections: list[str] = field(default_factory=list)  # build option sections recorded (schema 1.3+)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -85,6 +87,7 @@ class MapSummary:
             f"  points     {self.n_points} (with SIFT descriptors)",
             f"  patches    {self.n_patches} (PNG)",
             f"  edges      {self.n_edges} ({edges})",
+            f"  options    {', '.join(self.option_sections) or 'none recorded'} (what the map was built with)",
         ]
         if self.bytes_by_table:
             parts = ", ".join(f"{t} {format_bytes(n)}" for t, n in self.bytes_by_table.items())
@@ -252,6 +255,9 @@ def _table_rows(landmark_map: LandmarkMap, meta: dict[str, str]) -> Iterator[tup
     axes_of = {lm.landmark_id: np.asarray(lm.axes, dtype=np.float64).reshape(3, 3) for lm in landmark_map.landmarks}
     yield "landmark_edges", (_edge_row(edge_id, e, axes_of[e.landmark_a])
                              for edge_id, e in enumerate(landmark_map.edges))
+    yield "build_options", ((None, section, name, json.dumps(value, allow_nan=False))
+                            for section, options in sorted(landmark_map.build_options.items())
+                            for name, value in sorted(options.items()))
     yield "meta", iter(sorted(meta.items()))
 
 
@@ -300,6 +306,7 @@ def _check_map(landmark_map: LandmarkMap) -> None:
             raise ValueError(f"duplicate {what}: {sorted(duplicates)[:10]}")
         return set(ids)
 
+    _check_build_options(landmark_map.build_options)
     camera_ids = unique([c.camera_id for c in landmark_map.cameras], "camera ids")
     for camera in landmark_map.cameras:
         expected = schema.COLMAP_MODEL_NUM_PARAMS.get(camera.model)
@@ -348,6 +355,21 @@ def _check_map(landmark_map: LandmarkMap) -> None:
             raise ValueError(f"{edge.kind} edge {edge.landmark_a}-{edge.landmark_b}: landmark not in the map")
         if edge.landmark_a == edge.landmark_b:
             raise ValueError(f"{edge.kind} edge {edge.landmark_a}-{edge.landmark_b}: an edge joins two landmarks")
+
+
+def _check_build_options(build_options: dict) -> None:
+    """Sections and names one word, values JSON scalars (the file's rule ``options`` checks the known ones)."""
+    if not isinstance(build_options, dict):
+        raise ValueError(f"build_options must be a dict of sections, got {type(build_options).__name__}")
+    for section, options in build_options.items():
+        if not isinstance(options, dict):
+            raise ValueError(f"build_options[{section!r}] must be a dict of option name -> value")
+        for name in (section, *options):
+            if not isinstance(name, str) or not name or any(ch.isspace() or ord(ch) < 32 for ch in name):
+                raise ValueError(f"build option section or name {name!r}: one word")
+        for name, value in options.items():
+            if not isinstance(value, (bool, int, float, str)) or (isinstance(value, float) and not math.isfinite(value)):
+                raise ValueError(f"build option {section}.{name} = {value!r}: a finite number, a boolean or a string")
 
 
 @lru_cache(maxsize=1)
@@ -655,7 +677,8 @@ class MapReader:
             n_edges=self.count("landmark_edges"),
             landmarks_by_kind=dict(self._rows("SELECT kind, COUNT(*) FROM landmarks GROUP BY kind ORDER BY kind")),
             edges_by_kind=dict(self._rows("SELECT kind, COUNT(*) FROM landmark_edges GROUP BY kind ORDER BY kind")),
-            bytes_by_table=self._bytes_by_table())
+            bytes_by_table=self._bytes_by_table(),
+            option_sections=sorted(self.build_options()) if "build_options" in self.tables else [])
 
     def _bytes_by_table(self) -> dict[str, int] | None:
         try:
@@ -775,10 +798,21 @@ class MapReader:
                     "SELECT kind, landmark_a, landmark_b, weight, offset_x, offset_y, offset_z, distance "
                     "FROM landmark_edges ORDER BY edge_id")]
 
+    def build_options(self) -> dict[str, dict[str, bool | int | float | str]]:
+        """section -> {option name: value}: the options the map was built with (schema 1.3+; {} in an older file,
+        or when the producer recorded none). The values were checked by the rule ``options``."""
+        if "build_options" not in self.tables:
+            return {}
+        recorded: dict[str, dict] = {}
+        for section, name, value in self._rows("SELECT section, name, value FROM build_options ORDER BY option_id"):
+            recorded.setdefault(section, {})[name] = _option_value(value)[0]
+        return recorded
+
     def read(self) -> LandmarkMap:
         return LandmarkMap(units=self.units, cameras=self.cameras(), keyframes=self.keyframes(),
                            landmarks=self.landmarks(), points=self.points(), views=self.views(),
-                           patches=self.patches(), edges=self.edges(), meta=self.producer_meta)
+                           patches=self.patches(), edges=self.edges(), meta=self.producer_meta,
+                           build_options=self.build_options())
 
     # -- validation
     def check(self) -> None:
@@ -800,7 +834,7 @@ class MapReader:
         in_python = {"text": self._rule_text, "finite": self._rule_finite, "magnitudes": self._rule_magnitudes,
                      "camera": self._rule_camera, "poses": self._rule_poses, "axes": self._rule_axes,
                      "histograms": self._rule_histograms, "patches": self._rule_patches, "unique": self._rule_unique,
-                     "references": self._rule_references, "ground": self._rule_ground}
+                     "references": self._rule_references, "ground": self._rule_ground, "options": self._rule_options}
         for rule in schema.RULE_NAMES[schema.RULE_NAMES.index("types"):]:
             for index, check in enumerate(checks):
                 if check.rule == rule and first_bad.get(index) is not None:
@@ -1002,6 +1036,8 @@ class MapReader:
 
     def _rule_unique(self) -> None:
         for table, columns in schema.UNIQUE:
+            if table not in self.tables:
+                continue
             key = schema.PRIMARY_KEYS[table]
             listed = ", ".join(columns)
             bad = self._rows(f"SELECT {listed}, MIN({key}), MAX({key}) FROM {table} GROUP BY {listed} "
@@ -1042,6 +1078,42 @@ class MapReader:
             if bad:
                 self._fail(f"{table} row {key}={bad[0][0]}: {column} {grounds[0]} is the ground landmark, which "
                            "has no views, patches or edges", "ground")
+
+
+    def _rule_options(self) -> None:
+        if "build_options" not in self.tables:
+            return
+        for option_id, section, name, value in self._rows(
+                "SELECT option_id, section, name, value FROM build_options ORDER BY option_id"):
+            parsed, problem = _option_value(value)
+            spec = schema.BUILD_OPTION_SPECS.get((section, name))
+            if problem is None and spec is not None:
+                problem = spec.problem(parsed)
+                problem = None if problem is None else f"{_show(value)} {problem} (allowed: {spec.kind} " \
+                                                       f"{spec.range_text()})"
+            if problem is not None:
+                self._fail(f"build_options row option_id={option_id}: {section}.{name} = {problem}", "options")
+
+
+def _option_value(text: str) -> tuple[bool | int | float | str | None, str | None]:
+    """(the value, None) of a build option's JSON text, or (None, what is wrong with it)."""
+    if len(text) > schema.BUILD_OPTION_VALUE_MAX_CHARS:
+        return None, f"a text of {len(text)} characters (at most {schema.BUILD_OPTION_VALUE_MAX_CHARS})"
+
+    def refuse_constant(word: str):
+        raise ValueError(f"{word} is not a finite number")
+
+    try:
+        value = json.loads(text, parse_constant=refuse_constant)
+    except (ValueError, RecursionError) as error:  # JSONDecodeError is a ValueError; so is a 5000-digit integer
+        return None, f"{_show(text)} is not JSON text ({str(error).splitlines()[0][:80]})"
+    if isinstance(value, float) and not math.isfinite(value):
+        return None, f"{_show(text)} is not a finite number"
+    if not isinstance(value, (bool, int, float, str)):
+        return None, f"{_show(text)} is not one number, true, false or a string"
+    if isinstance(value, (int, float)) and not isinstance(value, bool) and abs(value) > schema.MAGNITUDE_MAX:
+        return None, f"{_show(text)} is beyond +-{schema.MAGNITUDE_MAX:g}"
+    return value, None
 
 
 @dataclass(frozen=True)

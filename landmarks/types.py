@@ -144,6 +144,9 @@ class LandmarkMap:
     patches: list[Patch]
     edges: list[Edge]
     meta: dict[str, str] = field(default_factory=dict)  # tool version, source, build options, ...
+    # The options the map was built with that a reader must repeat (map file 1.3+): section ("detector", "features",
+    # "patches") -> {option name: JSON scalar}; {} when not recorded (an older map).
+    build_options: dict[str, dict] = field(default_factory=dict)
 
     @property
     def objects(self) -> list[Landmark]:

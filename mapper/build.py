@@ -206,7 +206,9 @@ def build_into(staging: Path, build_id: str, traversal_path: str | Path, options
     map_model = staging / "sparse" if priors is not None else walk / REGISTERED_MODEL
     units = "metres" if priors is not None else "unscaled"
     landmark_options = LandmarksStep(landmarks=options.landmarks, units=units, source=str(traversal.source),
-                                     source_sha256=frames.digest)
+                                     source_sha256=frames.digest, detector=options.detector,
+                                     sift={"max_num_features": options.sfm.max_num_features,
+                                           "sift_peak_threshold": options.sfm.sift_peak_threshold})
     landmarks = runner.run(Step(
         name="landmarks_and_map", out_dir=staging, run=landmarks_step, options=(landmark_options, run),
         key=landmark_options, inputs={"frames": frames, "model": Produced(map_model), "database": Produced(walk / DATABASE),
@@ -318,6 +320,8 @@ class LandmarksStep:
     units: str  # "metres" (aligned to metric priors) or "unscaled"
     source: str  # the input, as the map file's meta says
     source_sha256: str  # the frames' fingerprint, as the map file's meta says
+    detector: DetectorOptions = field(default_factory=DetectorOptions)  # recorded in the map for the localizer
+    sift: dict = field(default_factory=dict)  # the SIFT options the map's descriptors had, recorded in the map
 
 
 def read_input(traversal_path: str | Path, options: BuildOptions, walk: Path, progress: BuildProgress):
@@ -459,7 +463,8 @@ def landmarks_step(options: tuple[LandmarksStep, StepContext], inputs: dict, out
                               extra_descriptors_per_point=options.landmarks.extra_descriptors,
                               extra_min_distance=options.landmarks.extra_descriptor_min_distance)
     landmark_map, summary = build_landmarks(point_map, traversal, read_detections(inputs["detections"]),
-                                            options.landmarks, out, options.units, run.progress)
+                                            options.landmarks, out, options.units, run.progress,
+                                            detector_options=options.detector, sift_options=options.sift)
     landmark_map.meta.update({"tool_version": __version__, "source": options.source,
                               "source_sha256": options.source_sha256, "built_unix": f"{time.time():.0f}"})
     map_summary = write_map(landmark_map, out / "map.lmap", tool_version=__version__)

@@ -39,6 +39,7 @@ from landmarks.grouping import (Group, GroundPlane, Grouping, PointFilter, clust
                                 fit_plane, group_views, orient_towards, surrounding_points, walk_down)
 from landmarks.labeling import Labelling, View, boxes_by_frame, label_views
 from landmarks.landmark_options import LandmarkOptions
+from landmarks.options import DetectorOptions
 from landmarks.patches import (combine_patches, crop, decode_png, downscale, hsv_histogram, ncc_vector, png_bytes,
                                select_representatives)
 from landmarks.types import (EDGE_COVISIBILITY, EDGE_ROUTE, KIND_COMPACT, KIND_GROUND, KIND_PLANAR, Landmark,
@@ -125,12 +126,15 @@ class LandmarkSummary:
 
 def build_landmarks(point_map: PointMap, traversal: Traversal, detections: list[dict],
                     options: LandmarkOptions | None = None, out_dir: str | os.PathLike | None = None,
-                    units: str = "unscaled", progress: bool = True) -> tuple[LandmarkMap, LandmarkSummary]:
+                    units: str = "unscaled", progress: bool = True, detector_options: DetectorOptions | None = None,
+                    sift_options: dict | None = None) -> tuple[LandmarkMap, LandmarkSummary]:
     """Landmarks of one walk: (the landmark map, its summary); writes the gallery, top-down plot and summary.
 
     ``detections``: the records of ``detections.jsonl`` (``mapper.detect.read_detections``), frames named as in
     ``point_map.keyframes``. ``units``: "metres" for a map aligned to metric priors, else "unscaled".
-    ``out_dir`` None writes nothing.
+    ``out_dir`` None writes nothing. ``detector_options`` (the detector that made ``detections``) and
+    ``sift_options`` (``max_num_features``, ``sift_peak_threshold`` of the map's SIFT) are recorded in the map with
+    the patch test's options, for the localizer to repeat (:func:`recorded_build_options`); None records none.
     """
     started = time.perf_counter()
     options = options or LandmarkOptions()
@@ -165,6 +169,7 @@ def build_landmarks(point_map: PointMap, traversal: Traversal, detections: list[
                                    surroundings)
     if options.store_ground and point_filter.ground is not None:
         add_ground(landmark_map, records, point_filter.ground, options)
+    landmark_map.build_options = recorded_build_options(options, detector_options, sift_options)
     summary = summarize(landmark_map, point_map, point_filter, labelling, grouping, options, units,
                         patches_in=len(crops), seconds=time.perf_counter() - started)
     if out_dir is not None:
@@ -265,6 +270,21 @@ def describe_groups(point_map: PointMap, grouping: Grouping, crops: dict[int, Vi
             "landmark_point_spacing": f"{spacing:.6g}"}
     return LandmarkMap(units=units, cameras=[point_map.camera], keyframes=list(keyframes), landmarks=landmarks,
                        points=points, views=views, patches=patches, edges=edges, meta=meta)
+
+
+# The patch test's options (paper 3.2) that the localizer repeats on its query boxes; the map records them.
+RECORDED_PATCH_OPTIONS = ("patch_histogram_min", "patch_ncc_min", "patch_ncc_size", "patch_linkage")
+
+
+def recorded_build_options(options: LandmarkOptions, detector_options: DetectorOptions | None,
+                           sift_options: dict | None) -> dict[str, dict]:
+    """The map file's ``build_options``: section -> {option: value} (docs/map-format.md, Build options)."""
+    recorded = {"patches": {name: getattr(options, name) for name in RECORDED_PATCH_OPTIONS}}
+    if detector_options is not None:
+        recorded["detector"] = detector_options.to_dict()
+    if sift_options is not None:
+        recorded["features"] = dict(sift_options)
+    return recorded
 
 
 class PointRecords:

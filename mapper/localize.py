@@ -215,9 +215,18 @@ class Localizer:
 
     @classmethod
     def from_landmark_map(cls, landmark_map: LandmarkMap, options: LocalizeOptions | None = None,
-                          camera: MapCamera | None = None) -> "Localizer":
+                          camera: MapCamera | None = None, *, detector_options: DetectorOptions | None = None,
+                          map_options: bool = True) -> "Localizer":
+        """The query detector, SIFT and patch test repeat the options the map was built with (its
+        ``build_options``; mapper.map_options): ``detector_options``, or an ``options`` field set to other than its
+        default, overrides them; ``map_options=False`` takes the options as given. A map that records none (before
+        schema 1.3) falls back to the defaults with one warning line."""
+        from mapper.map_options import query_options_from_map
+
         if not landmark_map.points:
             raise InputError("the map holds no landmark points: rebuild it, or localize --against full")
+        options, detector_options = query_options_from_map(landmark_map.build_options, options or LocalizeOptions(),
+                                                           detector_options, map_options)
         xyz = np.array([p.xyz for p in landmark_map.points])
         # Every stored descriptor of a point (its representative and the extra viewpoints) points to it.
         descriptors = np.concatenate([np.vstack([p.descriptor[None], p.extra_descriptors]) for p in landmark_map.points]
@@ -228,14 +237,17 @@ class Localizer:
                    keyframes=landmark_map.keyframes, camera=camera or landmark_map.cameras[0], options=options,
                    kind="landmarks", landmark_range=landmark_ranges(landmark_map),
                    ground=GroundReference.from_landmark_map(landmark_map), units=landmark_map.units,
-                   landmark_patches=landmark_patch_vectors(landmark_map, (options or LocalizeOptions()).patch_ncc_size))
+                   landmark_patches=landmark_patch_vectors(landmark_map, options.patch_ncc_size),
+                   detector_options=detector_options)
 
     @classmethod
     def from_map(cls, map_path: str | Path, options: LocalizeOptions | None = None,
-                 camera: MapCamera | None = None) -> "Localizer":
+                 camera: MapCamera | None = None, *, detector_options: DetectorOptions | None = None,
+                 map_options: bool = True) -> "Localizer":
         from export.topomap import read_map
 
-        return cls.from_landmark_map(read_map(map_path), options, camera)
+        return cls.from_landmark_map(read_map(map_path), options, camera, detector_options=detector_options,
+                                     map_options=map_options)
 
     @classmethod
     def from_full_model(cls, build_dir: str | Path, options: LocalizeOptions | None = None,

@@ -427,7 +427,8 @@ def out_of_range(base: BaseMap, table: str, column: str, declared: str, row: int
             out.append(("second ground", update_sql(table, "kind = 'ground'", other, key), "ground"))
             out.append(("a new kind word", update_sql(table, "kind = 'tree'", base.landmark_of_kind("compact"), key),
                         "accept"))
-        if name in ("landmarks.kind", "landmarks.colour_name", "landmark_edges.kind"):
+        if name in ("landmarks.kind", "landmarks.colour_name", "landmark_edges.kind", "build_options.section",
+                    "build_options.name"):
             out.append(("two words", "big red", "text"))
         if name == "keyframes.name":
             out.append(("with spaces", "frame 0001 left.jpg", "accept"))
@@ -517,7 +518,9 @@ def nan_inf(table: str, column: str, declared: str, null_expect: str):
     if declared == "INTEGER":
         return [("NaN (stored as NULL)", nan, null_expect), ("+inf", float("inf"), "types")]
     if declared == "TEXT":
-        return [("the word NaN", "NaN", "accept" if name != "cameras.model" else "camera")]
+        # a build option's value is JSON text, and NaN is not JSON (Python's json reads it unless told not to)
+        expect = {"cameras.model": "camera", "build_options.value": "options"}.get(name, "accept")
+        return [("the word NaN", "NaN", expect)]
     sizes = {"cameras.params": 4, "keyframes.world_from_cam": 16, "landmarks.axes": 9}
     if name in sizes:
         n = sizes[name]
@@ -616,6 +619,67 @@ def structural_variants(base: BaseMap) -> list[Variant]:
                                                     "landmark_points", "landmarks", "keyframes", "cameras")],
         "accept", "control")
     add("no landmark points", ["DELETE FROM point_descriptors", "DELETE FROM landmark_points"], "accept", "control")
+    return out
+
+
+def options_variants() -> list[Variant]:
+    """Hostile values in the table build_options (schema 1.3): what a reader takes into its detector and SIFT."""
+    out = []
+
+    def add(label, damage, expect, category="out-of-range"):
+        out.append(Variant(name=f"build_options.value:{category}:{label}", category=category,
+                           target="build_options.value", damage=damage, expect=expect))
+
+    def set_option(section: str, name: str, value: str) -> Callable[[Path], None]:
+        def damage(path: Path) -> None:
+            relax_schema(path)
+            execute(path, ("UPDATE build_options SET value = ? WHERE section = ? AND name = ?", (value, section, name)))
+        return damage
+
+    for label, text in (("not JSON", "{"), ("a JSON list", "[1, 2]"), ("a JSON object", '{"a": 1}'), ("null", "null"),
+                        ("Infinity", "Infinity"), ("-Infinity", "-Infinity"), ("1e999 (inf as a float)", "1e999"),
+                        ("a 5000-digit integer", "9" * 5000), ("nested 400 deep", "[" * 400 + "]" * 400),
+                        ("a 2000-character string", '"' + "x" * 2000 + '"'), ("1e300", "1e300"),
+                        ("an integer beyond 1e9", str(10**12))):
+        add(label, set_option("detector", "min_cluster_cells", text), "options")
+    for section, name, text, expect in (
+            ("detector", "fast_threshold", "300", "options"), ("detector", "fast_threshold", '"30"', "options"),
+            ("detector", "fast_threshold", "30.5", "options"), ("detector", "fast_threshold", "true", "options"),
+            ("detector", "fast_threshold", "-1", "options"), ("detector", "fast_threshold", "31", "accept"),
+            ("detector", "lk_window", "4", "options"), ("detector", "lk_window", "1001", "options"),
+            ("detector", "fast_type", '"12_16"', "options"), ("detector", "fast_type", "10", "options"),
+            ("detector", "saliency_threshold", "1", "options"), ("detector", "saliency_threshold", "0", "accept"),
+            ("detector", "pyramid_min_size", "100000", "options"), ("detector", "cluster_merge", "1", "options"),
+            ("detector", "pyramid_sigma", "1", "accept"),  # an integer where a float is recorded
+            ("features", "sift_peak_threshold", "0", "options"), ("features", "max_num_features", "0", "options"),
+            ("features", "max_num_features", "100000000", "options"), ("features", "max_num_features", "64", "accept"),
+            ("patches", "patch_ncc_size", "1", "options"), ("patches", "patch_ncc_min", "0", "options"),
+            ("patches", "patch_linkage", '"ward"', "options")):
+        add(f"{section}.{name} = {text}", set_option(section, name, text), expect)
+    # what a reader must tolerate: names and sections it does not know, and options or sections a map lacks
+    add("an unknown option", lambda path: execute(
+        path, "INSERT INTO build_options (section, name, value) VALUES ('detector', 'new_option', '1')"), "accept",
+        "control")
+    add("an unknown section", lambda path: execute(
+        path, "INSERT INTO build_options (section, name, value) VALUES ('planner', 'speed', '\"fast\"')"), "accept",
+        "control")
+    add("the detector section deleted", lambda path: execute(path, "DELETE FROM build_options WHERE section = "
+                                                                   "'detector'"), "accept", "control")
+    add("every option deleted", lambda path: execute(path, "DELETE FROM build_options"), "accept", "control")
+    add("table dropped", lambda path: execute(path, "DROP TABLE build_options"), "tables", "control")
+
+    def older_minor(path: Path) -> None:  # a 1.2 file: no table, and none expected
+        execute(path, "DROP TABLE build_options", "UPDATE meta SET value = '1.2' WHERE key = 'schema_version'",
+                "PRAGMA user_version = 1002")
+    add("a 1.2 file without the table", older_minor, "accept", "control")
+
+    def every_detector_option_at_its_top(path: Path) -> None:
+        for spec in schema.BUILD_OPTIONS:
+            if spec.section == "detector" and spec.kind in ("int", "float"):
+                top = spec.high - (1e-6 if spec.high_open else 0)
+                top = int(top) - (1 if spec.odd and int(top) % 2 == 0 else 0) if spec.kind == "int" else top
+                set_option("detector", spec.name, json.dumps(top))(path)
+    add("every detector number at the top of its range", every_detector_option_at_its_top, "accept", "extreme")
     return out
 
 
@@ -750,7 +814,8 @@ def file_variants(base_map: Path, rng: random.Random) -> list[Variant]:
 def make_variants(base_map: Path, seed: int = 0) -> list[Variant]:
     rng = random.Random(seed)
     base = BaseMap.read(base_map)
-    variants = file_variants(base_map, rng) + sql_variants(base, rng) + png_variants(base) + extreme_variants(base)
+    variants = (file_variants(base_map, rng) + sql_variants(base, rng) + png_variants(base) + extreme_variants(base)
+                + options_variants())
     names = Counter(v.name for v in variants)
     for v in variants:  # unique names (two out-of-range labels may coincide)
         if names[v.name] > 1:

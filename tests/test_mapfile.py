@@ -213,8 +213,8 @@ def test_an_unknown_major_version_is_refused(map_path):
 
 
 def test_versions_that_disagree_are_an_error(map_path):
-    execute(map_path, "PRAGMA user_version = 1003")
-    with pytest.raises(MapFormatError, match="disagrees with PRAGMA user_version 1003"):
+    execute(map_path, "PRAGMA user_version = 1009")
+    with pytest.raises(MapFormatError, match="disagrees with PRAGMA user_version 1009"):
         open_map(map_path)
 
 
