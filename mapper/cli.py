@@ -499,6 +499,9 @@ def evaluate_map(out_dir, ground_truth, as_json):
     click.echo(json.dumps(result.to_dict(), indent=2) if as_json else result.format())
 
 
+LOCALIZE_LOG_SIGNATURE = b"# lmap localize: pycolmap's log"  # first bytes of RESULTS.pycolmap.log
+
+
 @main.command(context_settings=CONTEXT, epilog="""\b
 Examples:
   lmap localize out/site/map.lmap queries/ -o results.jsonl
@@ -510,7 +513,9 @@ Examples:
 \b
 One JSON line per query: image, localized, world_from_cam (16 numbers, row-major, map frame) or
 null, landmarks (ids recognised), nearest_keyframe, inliers, time_ms, reason (when not localized).
-A query that cannot be localized says why; it never gets a guessed pose.
+A query that cannot be localized says why; it never gets a guessed pose. pycolmap's own log lines
+go to RESULTS.pycolmap.log beside the results file (results.jsonl: results.pycolmap.log), not the
+console.
 """)
 @click.argument("map_path", metavar="MAP", type=click.Path(exists=True, dir_okay=False))
 @click.argument("queries", nargs=-1, required=True, type=click.Path(exists=True))
@@ -549,10 +554,13 @@ def localize(map_path, queries, results_path, calibration, camera, against, guid
     import tempfile
 
     from export.files import check_overwritable, write_text_atomic
+    from mapper.console import console, native_log_to
     from mapper.localize import (RESULTS_SIGNATURE, Localizer, LocalizeOptions, format_results_summary,
                                  localize_queries, query_images)
 
     check_overwritable(results_path, RESULTS_SIGNATURE, "a results file")  # before the work, not after it
+    log_path = Path(results_path).with_suffix(".pycolmap.log")
+    check_overwritable(log_path, LOCALIZE_LOG_SIGNATURE, "a localize log")
     map_file = Path(map_path)
     if guided is None:
         guided = against == "landmarks"
@@ -562,20 +570,26 @@ def localize(map_path, queries, results_path, calibration, camera, against, guid
     options = LocalizeOptions(height_offset=height_offset, height_check=not no_height_check)
     if not guided:
         options.guided_radius_px = 0.0
-    if against == "full":
-        from export.topomap import validate_map
+    # Native code's stderr (pycolmap's glog, Ceres) goes to the log from here on; lmap's own lines (progress,
+    # warnings) keep the terminal through mapper.console's descriptor, taken before fd 2 moves.
+    console()
+    log_path.parent.mkdir(parents=True, exist_ok=True)  # as the results file's writer does
+    log_path.write_bytes(LOCALIZE_LOG_SIGNATURE + f" ({map_file} -> {results_path})\n".encode(errors="replace"))
+    with native_log_to(log_path):
+        if against == "full":
+            from export.topomap import validate_map
 
-        validate_map(map_file)  # the baseline reads the build's model beside the map, but only beside a valid map
-        localizer = Localizer.from_full_model(map_file.parent, options)
-    else:
-        localizer = Localizer.from_map(map_file, options)
-    if calibration or camera:
-        from mapper.camera import query_camera
+            validate_map(map_file)  # the baseline reads the build's model beside the map, but only beside a valid map
+            localizer = Localizer.from_full_model(map_file.parent, options)
+        else:
+            localizer = Localizer.from_map(map_file, options)
+        if calibration or camera:
+            from mapper.camera import query_camera
 
-        localizer.set_camera(query_camera(calibration, camera, localizer.camera.width, localizer.camera.height))
-    with tempfile.TemporaryDirectory(prefix="lmap-queries-") as frames_dir:
-        results = localize_queries(localizer, query_images(list(queries), Path(frames_dir), max_pixels, topic),
-                                   progress=not quiet, max_pixels=max_pixels)
+            localizer.set_camera(query_camera(calibration, camera, localizer.camera.width, localizer.camera.height))
+        with tempfile.TemporaryDirectory(prefix="lmap-queries-") as frames_dir:
+            results = localize_queries(localizer, query_images(list(queries), Path(frames_dir), max_pixels, topic),
+                                       progress=not quiet, max_pixels=max_pixels)
     write_text_atomic(Path(results_path), "".join(json.dumps(r.to_record()) + "\n" for r in results))
     click.echo(format_results_summary(results))
 
@@ -595,7 +609,9 @@ Examples:
 @user_errors
 def evaluate(results_path, ground_truth, map_path, as_json):
     """Localization errors against ground truth: medians, recall at (0.05 m, 5 deg), (0.10 m, 5 deg),
-    (0.25 m, 5 deg), (0.5 m, 10 deg), gross errors and failures (counted as failures)."""
+    (0.25 m, 5 deg), (0.5 m, 10 deg), gross errors and failures (counted as failures), then each gross error
+    by query with its error (m, deg) and each failure with its reason (--json: gross_error_queries,
+    failed_queries)."""
     from mapper.evaluate import evaluate_localization, map_keyframe_poses
 
     keyframes = map_keyframe_poses(Path(map_path)) if map_path else None

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from export.buildfiles import MANIFEST_FILE, read_manifest
@@ -80,6 +80,11 @@ class LocalizationEvaluation:
     recall: dict  # "0.25m/5deg" -> share of ALL queries within both thresholds
     median_ms: float
     aligned_with_map_keyframes: bool
+    # Each gross error, in query order: image, translation_m, rotation_deg, and what the result said of it (inliers,
+    # landmarks, and its method when the results file says how it was obtained: "global", "tracked").
+    gross_error_queries: list[dict] = field(default_factory=list)
+    # Each failure, in query order: image, the localizer's reason (no error: a failure has no pose), method if said.
+    failed_queries: list[dict] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -92,6 +97,22 @@ class LocalizationEvaluation:
                  f"median error            {self.median_translation_m:.3f} m, {self.median_rotation_deg:.2f} deg",
                  "recall                  " + ", ".join(f"{k} {100 * v:.1f} %" for k, v in self.recall.items()),
                  f"median time             {self.median_ms:.0f} ms per query"]
+        if self.gross_error_queries:
+            lines.append(f"gross errors by query ({len(self.gross_error_queries)}):")
+            width = max(len(_one_line(q["image"], 200)) for q in self.gross_error_queries)
+            for query in self.gross_error_queries:
+                said = [f"{query['inliers']} inliers" if query.get("inliers") is not None else "",
+                        f"landmarks {', '.join(map(str, query['landmarks']))}" if query.get("landmarks") else "",
+                        str(query["method"]) if query.get("method") else ""]
+                said_text = "; ".join(p for p in said if p)
+                lines.append(f"  {_one_line(query['image'], 200):<{width}}  {query['translation_m']:8.3f} m  "
+                             f"{query['rotation_deg']:7.2f} deg" + (f"  ({said_text})" if said_text else ""))
+        if self.failed_queries:
+            lines.append(f"failures by query ({len(self.failed_queries)}):")
+            width = max(len(_one_line(q["image"], 200)) for q in self.failed_queries)
+            for query in self.failed_queries:
+                method = f"{query['method']}: " if query.get("method") else ""
+                lines.append(f"  {_one_line(query['image'], 200):<{width}}  {method}{query['reason']}")
         return "\n".join(lines)
 
 
@@ -170,11 +191,15 @@ def evaluate_localization(results_path: Path, ground_truth: Path,
                       np.array([reference[n][:3, 3] for n in common]))
     translation, rotation, times = [], [], []
     within = {f"{m:g}m/{d:g}deg": 0 for m, d in RECALL_THRESHOLDS}
-    gross = 0
+    gross_queries, failed_queries = [], []
     for record in records:
         if record.get("time_ms") is not None:
             times.append(float(record["time_ms"]))
         if not record["localized"]:
+            reason = record.get("reason")
+            failed_queries.append({"image": record["image"],
+                                   "reason": _one_line(reason) if isinstance(reason, str) and reason.strip()
+                                   else "no reason given in the results file", **_method_of(record)})
             continue
         pose = np.array(record["world_from_cam"], dtype=float).reshape(4, 4)
         if sim is not None:
@@ -186,14 +211,40 @@ def evaluate_localization(results_path: Path, ground_truth: Path,
         rotation.append(r_err)
         for (metres, degrees), key in zip(RECALL_THRESHOLDS, within):
             within[key] += int(t_err <= metres and r_err <= degrees)
-        gross += int(t_err > GROSS_ERROR[0] or r_err > GROSS_ERROR[1])
+        if t_err > GROSS_ERROR[0] or r_err > GROSS_ERROR[1]:
+            gross_queries.append({"image": record["image"], "translation_m": t_err, "rotation_deg": r_err,
+                                  **_what_the_result_said(record)})
     n = len(records)
     return LocalizationEvaluation(
-        queries=n, localized=len(translation), failures=n - len(translation), gross_errors=gross,
+        queries=n, localized=len(translation), failures=n - len(translation), gross_errors=len(gross_queries),
+        gross_error_queries=gross_queries, failed_queries=failed_queries,
         median_translation_m=float(np.median(translation)) if translation else float("nan"),
         median_rotation_deg=float(np.median(rotation)) if rotation else float("nan"),
         recall={k: v / n for k, v in within.items()}, median_ms=float(np.median(times)) if times else float("nan"),
         aligned_with_map_keyframes=sim is not None)
+
+
+def _one_line(text: str, limit: int = 300) -> str:
+    """A reason as one printable line (a results file is input: it may hold anything)."""
+    flat = " ".join("".join(ch if ch.isprintable() else " " for ch in text).split())
+    return flat if len(flat) <= limit else flat[:limit - 3] + "..."
+
+
+def _what_the_result_said(record: dict) -> dict:
+    """The figures of a localized result that help to see why it went wrong: inliers, landmarks, method (optional
+    fields; what is missing or not of its type is left out)."""
+    said = {}
+    if isinstance(record.get("inliers"), int) and not isinstance(record["inliers"], bool):
+        said["inliers"] = record["inliers"]
+    landmarks = record.get("landmarks")
+    if isinstance(landmarks, list) and all(isinstance(i, int) and not isinstance(i, bool) for i in landmarks):
+        said["landmarks"] = landmarks[:50]
+    return {**said, **_method_of(record)}
+
+
+def _method_of(record: dict) -> dict:
+    """{"method": how the result was obtained} when the results file says ("global", "tracked"), else {}."""
+    return {"method": _one_line(record["method"], 60)} if isinstance(record.get("method"), str) else {}
 
 
 def map_keyframe_poses(map_path: Path) -> dict:

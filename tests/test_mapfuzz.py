@@ -182,3 +182,49 @@ def test_an_empty_map_is_valid_and_exports_everywhere(tmp_path):
     scene = trimesh.load(tmp_path / "empty.glb")
     assert isinstance(scene, trimesh.Scene) and scene.is_empty
     assert json.loads((tmp_path / "empty.json").read_text())["landmarks"] == []
+
+
+# ------------------------------------------------------- the same real build: its recorded options and localize's log
+
+GLOG_LINE = re.compile(r"^[IWEF]\d{8} \d\d:\d\d:\d\d|DenseQRSolver|Ceres Solver|pycolmap", re.M)
+
+
+def test_the_build_records_the_options_it_was_built_with(base_build):
+    from landmarks.landmark_options import LandmarkOptions
+    from landmarks.options import DetectorOptions
+    from mapper.landmark_step import recorded_build_options
+    from mapper.sfm.options import SfmOptions
+
+    sfm_defaults = SfmOptions()
+    expected = recorded_build_options(LandmarkOptions(), DetectorOptions(), {
+        "max_num_features": sfm_defaults.max_num_features, "sift_peak_threshold": sfm_defaults.sift_peak_threshold})
+    assert read_map(base_build / "map.lmap").build_options == expected
+    assert validate_map(base_build / "map.lmap").option_sections == ["detector", "features", "patches"]
+
+
+def test_localize_keeps_pycolmaps_log_off_the_console(base_build, tmp_path):
+    """glog at its most verbose (GLOG_v=3: Ceres' solver reports, ~90 lines a query): none on stderr, all in
+    RESULTS.pycolmap.log; a log file that lmap did not write is never replaced."""
+    import os
+    import subprocess
+    import sys
+
+    lmap = str(Path(sys.executable).with_name("lmap"))
+    results = tmp_path / "out" / "results.jsonl"
+    command = [lmap, "localize", str(base_build / "map.lmap"), str(mapfuzz.SAMPLE / "images" / mapfuzz.QUERY_NAME),
+               "-o", str(results), "--quiet"]
+    run = subprocess.run(command, capture_output=True, text=True, env={**os.environ, "GLOG_v": "3"}, timeout=300)
+    assert run.returncode == 0, run.stderr
+    assert not GLOG_LINE.search(run.stderr), run.stderr[:2000]
+    assert "warning" not in run.stderr  # the map records its options
+    assert json.loads(results.read_text())["localized"]
+    log = tmp_path / "out" / "results.pycolmap.log"
+    text = log.read_text()
+    assert text.startswith("# lmap localize: pycolmap's log") and len(GLOG_LINE.findall(text)) >= 10, text[:500]
+    log.write_text("my notes\n")  # no longer lmap's: refused before any work, the results file left as it was
+    before = results.read_bytes()
+    refused = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    lines = [line for line in refused.stderr.splitlines() if line.strip()]
+    assert refused.returncode == 1 and len(lines) == 1 and "results.pycolmap.log exists and is not a localize log" \
+        in lines[0], refused.stderr
+    assert log.read_text() == "my notes\n" and results.read_bytes() == before
