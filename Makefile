@@ -34,7 +34,7 @@ test-all: setup
 bench: setup
 	$(BIN)/python benchmarks/bench_detect.py
 	$(BIN)/python benchmarks/bench_mapper.py --data $(DATA)
-	$(BIN)/python benchmarks/bench_localize.py --data $(DATA)
+	$(BIN)/python benchmarks/bench_localize.py --data $(DATA) --json out/bench/localize.json
 	$(BIN)/python benchmarks/bench_bags.py
 	$(BIN)/python benchmarks/bench_init.py --data $(DATA)
 	$(BIN)/python benchmarks/bench_retrieval.py

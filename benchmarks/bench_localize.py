@@ -146,9 +146,25 @@ def build(root: Path, images: Path, out: Path, reuse: bool) -> float:
     return time.perf_counter() - start
 
 
-def summarise(results: list, results_path: Path, ground_truth: Path) -> dict:
-    """mapper.evaluate's figures of one run, plus within (0.25 m, 5 deg) as a count, p90 ms, the frames by method
-    and the gross errors and failures by query."""
+def localize_each(step, queries: list) -> tuple[list, list[float]]:
+    """``step(image, name)`` on every query in order: the results and each one's CPU ms (process time: what a frame
+    costs on one core whatever else the machine runs; its time_ms is the wall clock)."""
+    import cv2
+
+    results, cpu_ms = [], []
+    for name, path in queries:
+        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if image is None:
+            raise SystemExit(f"cannot read the query {path}")
+        start = time.process_time()
+        results.append(step(image, name))
+        cpu_ms.append(1000.0 * (time.process_time() - start))
+    return results, cpu_ms
+
+
+def summarise(results: list, cpu_ms: list[float], results_path: Path, ground_truth: Path) -> dict:
+    """mapper.evaluate's figures of one run, plus within (0.25 m, 5 deg) as a count, p90 ms, median and p90 CPU ms,
+    the frames by method and the gross errors and failures by query."""
     from mapper.evaluate import GROSS_ERROR, evaluate_localization, rotation_error_deg
     from mapper.poses import read_pose_file
 
@@ -173,7 +189,7 @@ def summarise(results: list, results_path: Path, ground_truth: Path) -> dict:
             methods[str(record["method"])] = methods.get(str(record["method"]), 0) + 1
     times = [r["time_ms"] for r in records if r.get("time_ms") is not None]
     figures.update(within=round(figures["recall"][WITHIN] * figures["queries"]), p90_ms=p90(times),
-                   methods=methods, gross=gross, failure_list=failures)
+                   median_cpu_ms=float(np.median(cpu_ms)), p90_cpu_ms=p90(cpu_ms), methods=methods, gross=gross, failure_list=failures)
     return figures
 
 
@@ -182,19 +198,23 @@ def method_rows(runs: dict[str, dict]) -> list[list]:
     for method, s in runs.items():
         rows.append([method, s["queries"], s["localized"], f"{s['within']} ({100 * s['recall'][WITHIN]:.1f} %)",
                      s["gross_errors"], f"{s['median_translation_m']:.3f}", f"{s['median_rotation_deg']:.2f}",
-                     f"{s['median_ms']:.0f}", f"{s['p90_ms']:.0f}", s["methods"].get("global", "-"),
+                     f"{s['median_ms']:.0f}", f"{s['p90_ms']:.0f}", f"{s['median_cpu_ms']:.0f}",
+                     f"{s['p90_cpu_ms']:.0f}", s["methods"].get("global", "-"),
                      s["methods"].get("tracked", "-")])
     return rows
 
 
+# ms: wall clock per frame (the results' time_ms); cpu: its process time (the same on an idle machine)
 METHOD_HEADERS = ["method", "queries", "localized", f"within {WITHIN}", "gross", "med m", "med deg", "med ms",
-                  "p90 ms", "global", "tracked"]
-ABLATION_HEADERS = ["configuration", "localized", f"within {WITHIN}", "gross", "med ms", "p90 ms"]
+                  "p90 ms", "med cpu", "p90 cpu", "global", "tracked"]
+ABLATION_HEADERS = ["configuration", "localized", f"within {WITHIN}", "gross", "med ms", "p90 ms", "med cpu",
+                    "p90 cpu"]
 
 
 def ablation_rows(ablation: list[dict]) -> list[list]:
     return [[a["configuration"], a["localized"], f"{a['within']} ({100 * a['recall'][WITHIN]:.1f} %)",
-             a["gross_errors"], f"{a['median_ms']:.0f}", f"{a['p90_ms']:.0f}"] for a in ablation]
+             a["gross_errors"], f"{a['median_ms']:.0f}", f"{a['p90_ms']:.0f}", f"{a['median_cpu_ms']:.0f}",
+             f"{a['p90_cpu_ms']:.0f}"] for a in ablation]
 
 
 def read_queries(folder: Path) -> list:
@@ -203,19 +223,19 @@ def read_queries(folder: Path) -> list:
     return query_images([str(folder)], folder.parent / "decoded")
 
 
-def run_sequence(localizer, queries: list, recheck: int | None) -> list:
-    """Localizer.track on every query in order (the API of `lmap localize --sequence`)."""
-    from mapper import localize as localize_module
-
-    if not hasattr(localize_module, "localize_sequence"):
-        raise RuntimeError("mapper.localize has no sequence mode yet (localize_sequence)")
-    kwargs = {} if recheck is None else {"recheck": recheck}
-    return localize_module.localize_sequence(localizer, queries, progress=False, **kwargs)
+def run_sequence(localizer, queries: list, recheck: int | None) -> tuple[list, list[float]]:
+    """The queries as one stream in recording order (`lmap localize --sequence`: mapper.sequence.SequenceTracker)."""
+    try:
+        from mapper.sequence import SequenceOptions, SequenceTracker
+    except ImportError as error:
+        raise RuntimeError(f"no sequence mode in this checkout ({error})") from None
+    tracker = SequenceTracker(localizer, SequenceOptions() if recheck is None else SequenceOptions(recheck=recheck))
+    return localize_each(tracker.track, queries)
 
 
 def run_protocol(name: str, protocol: Protocol, args, work: Path, out: Path) -> dict:
     from export.topomap import read_map
-    from mapper.localize import Localizer, LocalizeOptions, localize_queries
+    from mapper.localize import Localizer, LocalizeOptions
 
     root = args.data / protocol.dataset
     manifest = json.loads((out / "manifest.json").read_text())
@@ -232,14 +252,14 @@ def run_protocol(name: str, protocol: Protocol, args, work: Path, out: Path) -> 
           f"alignment residual {report['alignment_residual_m']:.3f} m), {len(queries)} queries; map.lmap "
           f"{map_bytes / 1e6:.2f} MB, sparse + database {full_bytes / 1e6:.2f} MB", flush=True)
     landmark_map = read_map(out / "map.lmap")
-    for configuration, against, changes in ABLATION:
+    for configuration, against, changes in (ABLATION[-1:] if args.no_ablation else ABLATION):
         options = LocalizeOptions(**changes)
         start = time.perf_counter()
         localizer = (Localizer.from_full_model(out, options) if against == "full"
                      else Localizer.from_landmark_map(landmark_map, options))
-        results = localize_queries(localizer, queries, progress=False)
+        results, cpu_ms = localize_each(localizer.localize, queries)
         slug = configuration.strip("+ ").replace(" ", "-").replace(">=", "ge")
-        summary = summarise(results, work / f"results-ablation-{slug}.jsonl", ground_truth)
+        summary = summarise(results, cpu_ms, work / f"results-ablation-{slug}.jsonl", ground_truth)
         summary.update(configuration=configuration, map=against, options=changes,
                        seconds=round(time.perf_counter() - start, 1))
         report["ablation"].append(summary)
@@ -249,12 +269,18 @@ def run_protocol(name: str, protocol: Protocol, args, work: Path, out: Path) -> 
     if protocol.sequence and not args.no_sequence:
         localizer = Localizer.from_landmark_map(landmark_map, LocalizeOptions())
         try:
-            results = run_sequence(localizer, queries, args.recheck)
+            start = time.perf_counter()
+            results, cpu_ms = run_sequence(localizer, queries, args.recheck)
         except RuntimeError as error:
             report["methods"]["sequence"] = {"missing": str(error)}
             print(f"  sequence: not run ({error})", flush=True)
         else:
-            report["methods"]["sequence"] = summarise(results, work / "results-sequence.jsonl", ground_truth)
+            summary = summarise(results, cpu_ms, work / "results-sequence.jsonl", ground_truth)
+            summary.update(recheck=args.recheck, seconds=round(time.perf_counter() - start, 1))
+            report["methods"] = {"sequence": summary, **report["methods"]}
+            print(f"  sequence: {summary['localized']}/{summary['queries']} localized, within {summary['within']}, "
+                  f"gross {summary['gross_errors']}, frames by method {summary['methods']} "
+                  f"({summary['seconds']:.0f} s)", flush=True)
     runs = {m: s for m, s in report["methods"].items() if "missing" not in s}
     print(f"\n[{name}] methods (one core)\n" + format_table(METHOD_HEADERS, method_rows(runs)))
     print(f"\n[{name}] ablation, each check added in turn\n" + format_table(ABLATION_HEADERS,
@@ -274,6 +300,7 @@ def main() -> None:
     parser.add_argument("--recheck", type=int, default=None,
                         help="sequence mode: global localization every N frames (default: the localizer's)")
     parser.add_argument("--no-sequence", action="store_true", help="single images only")
+    parser.add_argument("--no-ablation", action="store_true", help="only the defaults of the ablation (single)")
     parser.add_argument("--core", type=int, default=0, help="the one core the localization runs on")
     parser.add_argument("--json", type=Path, default=None, help="write every figure to this JSON file")
     args = parser.parse_args()
@@ -310,6 +337,7 @@ def main() -> None:
     print(f"\ntotal {report['seconds']:.0f} s; load average after "
           + " ".join(f"{v:.2f}" for v in report["load_average_after"]))
     if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report, indent=1, default=float))
         print(f"figures: {args.json}")
 
