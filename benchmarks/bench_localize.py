@@ -223,14 +223,15 @@ def read_queries(folder: Path) -> list:
     return query_images([str(folder)], folder.parent / "decoded")
 
 
-def run_sequence(localizer, queries: list, recheck: int | None) -> tuple[list, list[float]]:
-    """The queries as one stream in recording order (`lmap localize --sequence`: mapper.sequence.SequenceTracker)."""
+def run_sequence(localizer, queries: list, recheck: int | None) -> tuple[list, list[float], int]:
+    """The queries as one stream in recording order (`lmap localize --sequence`: mapper.sequence.SequenceTracker):
+    the results, CPU ms and the recheck interval used."""
     try:
         from mapper.sequence import SequenceOptions, SequenceTracker
     except ImportError as error:
         raise RuntimeError(f"no sequence mode in this checkout ({error})") from None
     tracker = SequenceTracker(localizer, SequenceOptions() if recheck is None else SequenceOptions(recheck=recheck))
-    return localize_each(tracker.track, queries)
+    return (*localize_each(tracker.track, queries), tracker.options.recheck)
 
 
 def run_protocol(name: str, protocol: Protocol, args, work: Path, out: Path) -> dict:
@@ -270,25 +271,47 @@ def run_protocol(name: str, protocol: Protocol, args, work: Path, out: Path) -> 
         localizer = Localizer.from_landmark_map(landmark_map, LocalizeOptions())
         try:
             start = time.perf_counter()
-            results, cpu_ms = run_sequence(localizer, queries, args.recheck)
+            results, cpu_ms, recheck = run_sequence(localizer, queries, args.recheck)
         except RuntimeError as error:
             report["methods"]["sequence"] = {"missing": str(error)}
             print(f"  sequence: not run ({error})", flush=True)
         else:
             summary = summarise(results, cpu_ms, work / "results-sequence.jsonl", ground_truth)
-            summary.update(recheck=args.recheck, seconds=round(time.perf_counter() - start, 1))
+            summary.update(recheck=recheck, seconds=round(time.perf_counter() - start, 1))
             report["methods"] = {"sequence": summary, **report["methods"]}
-            print(f"  sequence: {summary['localized']}/{summary['queries']} localized, within {summary['within']}, "
+            print(f"  sequence (recheck {recheck}): {summary['localized']}/{summary['queries']} localized, within {summary['within']}, "
                   f"gross {summary['gross_errors']}, frames by method {summary['methods']} "
                   f"({summary['seconds']:.0f} s)", flush=True)
     runs = {m: s for m, s in report["methods"].items() if "missing" not in s}
     print(f"\n[{name}] methods (one core)\n" + format_table(METHOD_HEADERS, method_rows(runs)))
     print(f"\n[{name}] ablation, each check added in turn\n" + format_table(ABLATION_HEADERS,
                                                                           ablation_rows(report["ablation"])))
-    for method, s in runs.items():
+    labelled = list(runs.items()) + [(a["configuration"], a) for a in report["ablation"][:-1]]
+    for method, s in labelled:
         for gross in s["gross"]:
             print(f"  gross error ({method}): {gross['image']} off by {gross['error_m']} m, {gross['error_deg']} deg")
     return report
+
+
+# Issue 18's "Must show": (protocol, method, least share within (0.25 m, 5 deg), most median ms per frame).
+TARGETS = [("return", "sequence", 0.70, 30.0), ("mod5", "single", 0.98, 60.0)]
+
+
+def target_lines(protocols: dict) -> list[str]:
+    """Each of the issue's targets against the figures: recall, zero gross errors, median ms (wall and CPU)."""
+    lines = []
+    for protocol, method, recall, ms in TARGETS:
+        s = protocols.get(protocol, {}).get("methods", {}).get(method)
+        if s is None or "missing" in s:
+            lines.append(f"{protocol} {method}: not measured")
+            continue
+        got = s["recall"][WITHIN]
+        lines.append(f"{protocol} {method}: within {100 * got:.1f} % (>= {100 * recall:.0f} %: "
+                     f"{'yes' if got >= recall else 'no'}), gross {s['gross_errors']} (0: "
+                     f"{'yes' if s['gross_errors'] == 0 else 'no'}), median {s['median_ms']:.0f} ms wall / "
+                     f"{s['median_cpu_ms']:.0f} ms CPU (<= {ms:.0f}: {'yes' if s['median_ms'] <= ms else 'no'} / "
+                     f"{'yes' if s['median_cpu_ms'] <= ms else 'no'}), p90 {s['p90_ms']:.0f} / {s['p90_cpu_ms']:.0f} ms")
+    return lines
 
 
 def main() -> None:
@@ -332,6 +355,7 @@ def main() -> None:
               "load_average_before": load_before, "protocols": {}}
     for name, (protocol, work) in prepared.items():
         report["protocols"][name] = run_protocol(name, protocol, args, work, work / "build")
+    print("\nissue 18 targets\n" + "\n".join(f"  {line}" for line in target_lines(report["protocols"])))
     report["load_average_after"] = os.getloadavg()
     report["seconds"] = round(time.perf_counter() - started, 1)
     print(f"\ntotal {report['seconds']:.0f} s; load average after "

@@ -57,3 +57,12 @@ def test_ablation_is_cumulative_and_ends_with_the_defaults():
                o.box_vote_weight > 1) for o in landmark_rows]
     on = [sum(c[i] for i in (0, 2, 3)) + (c[0] and c[1]) for c in checks]  # the lone rule only with min_landmarks
     assert on == sorted(on) and on[0] == 0 and on[-1] == 4 and len(set(on)) == len(on)
+
+
+def test_targets_say_which_figure_misses():
+    run = {"recall": {bench.WITHIN: 0.75}, "gross_errors": 1, "median_ms": 80.0, "median_cpu_ms": 25.0,
+           "p90_ms": 120.0, "p90_cpu_ms": 40.0}
+    lines = bench.target_lines({"return": {"methods": {"sequence": run}}})
+    assert lines[0] == ("return sequence: within 75.0 % (>= 70 %: yes), gross 1 (0: no), median 80 ms wall / "
+                        "25 ms CPU (<= 30: no / yes), p90 120 / 40 ms")
+    assert lines[1] == "mod5 single: not measured"
