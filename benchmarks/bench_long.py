@@ -74,12 +74,14 @@ class Dataset:
 class Run:
     method: str
     seconds: float = float("nan")
+    cpu: float = float("nan")  # CPU seconds (user + system) of the whole process tree
     peak_rss: int = 0  # bytes, largest single process (wait4)
     tree_rss: int = 0  # bytes, peak of the summed RSS of the process tree (sampled)
     models: int = 0
     registered: int = 0  # frames in the (largest) model
     ate: float = float("nan")
     stages: dict = field(default_factory=dict)  # lmap: seconds per step (the manifest's "steps" entries)
+    stage_cpu: dict = field(default_factory=dict)  # lmap: CPU seconds per step (the entries' cpu_seconds)
     sfm_seconds: dict = field(default_factory=dict)  # lmap: the manifest's sfm.seconds (mapping's parts)
     keyframes: int = 0  # lmap: frames SfM mapped
     segments: int = 1  # lmap: segments mapped on their own, then joined
@@ -116,9 +118,10 @@ def process_tree_rss(root_pid: int) -> int:
 
 
 def run_measured(command: list[str], log: Path, env: dict | None = None, cwd: Path | None = None
-                 ) -> tuple[float, int, int, int]:
+                 ) -> tuple[float, int, int, int, float]:
     """Run ``command`` (output into ``log``): (wall seconds, peak RSS of its largest process, peak summed RSS of
-    its process tree, exit code)."""
+    its process tree, exit code, CPU seconds (user + system) of its whole tree: the figure a loaded machine
+    changes least)."""
     with open(log, "ab") as out:
         start = time.perf_counter()
         process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, env=env, cwd=cwd)
@@ -136,7 +139,8 @@ def run_measured(command: list[str], log: Path, env: dict | None = None, cwd: Pa
         done.set()
         sampler.join()
         process.returncode = os.waitstatus_to_exitcode(status)
-    return seconds, usage.ru_maxrss * 1024, max(peak[0], usage.ru_maxrss * 1024), process.returncode
+    return (seconds, usage.ru_maxrss * 1024, max(peak[0], usage.ru_maxrss * 1024), process.returncode,
+            usage.ru_utime + usage.ru_stime)
 
 
 def child_env(repo: Path, cache: Path) -> dict:
@@ -170,7 +174,7 @@ def run_lmap(dataset: Dataset, work: Path, repo: Path, seed: int, fresh_flag: bo
     command = lmap_command("build", dataset.images, "--calibration", dataset.calibration, "--align-to",
                            dataset.poses, "-o", out, "--quiet", "--seed", seed, *(["--fresh"] if fresh_flag else []))
     run = Run(method="lmap")
-    run.seconds, run.peak_rss, run.tree_rss, code = run_measured(command, log, env, repo)
+    run.seconds, run.peak_rss, run.tree_rss, code, run.cpu = run_measured(command, log, env, repo)
     if code != 0:
         run.error = f"exit {code}: {last_line(log)}"
         return run
@@ -185,6 +189,8 @@ def run_lmap(dataset: Dataset, work: Path, repo: Path, seed: int, fresh_flag: bo
     run.models = int(manifest.get("counts", {}).get("fragments", 1) or 1)
     for entry in manifest.get("steps", []):  # one per step and walk, in order
         run.stages[entry["step"]] = run.stages.get(entry["step"], 0.0) + float(entry["seconds"])
+        if isinstance(entry.get("cpu_seconds"), (int, float)):
+            run.stage_cpu[entry["step"]] = run.stage_cpu.get(entry["step"], 0.0) + float(entry["cpu_seconds"])
     sfm = manifest.get("sfm") or {}
     run.sfm_seconds = {k: v for k, v in (sfm.get("seconds") or {}).items() if isinstance(v, (int, float))}
     counts = sfm.get("counts") or {}
@@ -206,7 +212,8 @@ def run_plain(dataset: Dataset, work: Path, repo: Path) -> Run:
     command = [sys.executable, str(Path(__file__).resolve()), "_plain", str(dataset.images), str(dataset.calibration),
                str(dataset.poses), str(work), str(result)]
     run = Run(method="plain")
-    run.seconds, run.peak_rss, run.tree_rss, code = run_measured(command, log, child_env(repo, work / "cache"), repo)
+    run.seconds, run.peak_rss, run.tree_rss, code, run.cpu = run_measured(command, log, child_env(repo, work / "cache"),
+                                                                          repo)
     if code != 0 or not result.exists():
         run.error = f"exit {code}: {last_line(log)}"
         return run
@@ -297,11 +304,11 @@ def format_row(dataset: Dataset, run: Run) -> str:
         return f"{dataset.label:<18} {dataset.frames:>5} {run.method:<6} {run.seconds:8.0f} s  FAILED {run.error}"
     share = 100 * run.ate / dataset.path_length if dataset.path_length else float("nan")
     return (f"{dataset.label:<18} {dataset.frames:>5} {run.method:<6} {run.seconds:8.0f} {run.seconds / dataset.frames:7.2f}"
-            f" {run.peak_rss / 2**20:8.0f} {run.tree_rss / 2**20:8.0f} {run.models:>6} {run.registered:>6}"
+            f" {run.cpu / dataset.frames:7.2f} {run.peak_rss / 2**20:8.0f} {run.tree_rss / 2**20:8.0f} {run.models:>6} {run.registered:>6}"
             f" {run.ate:8.3f} {share:7.2f}")
 
 
-HEADER = (f"{'dataset':<18} {'frames':>5} {'method':<6} {'wall s':>8} {'s/frame':>7} {'RSS MB':>8} {'tree MB':>8}"
+HEADER = (f"{'dataset':<18} {'frames':>5} {'method':<6} {'wall s':>8} {'s/frame':>7} {'CPU s/f':>7} {'RSS MB':>8} {'tree MB':>8}"
           f" {'models':>6} {'in map':>6} {'ATE m':>8} {'ATE %':>7}")
 
 
@@ -333,18 +340,21 @@ def growth_table(group: str, method: str, sized: list[tuple[Dataset, Run]]) -> l
     share of the path; for lmap the steps' (and mapping's parts') seconds per frame; the targets' verdicts."""
     base_d, base = sized[0]
     base_spf = base.seconds / base_d.frames
+    base_cpf = base.cpu / base_d.frames
     lines = ["", f"growth, {group}, {method} (x: against {base_d.frames} frames; RSS: largest process / whole tree)",
-             f"{'frames':>6} {'SfM fr':>6} {'segs':>4} {'wall s':>8} {'s/frame':>8} {'x':>6} {'RSS MB':>7} {'x':>6}"
+             f"{'frames':>6} {'SfM fr':>6} {'segs':>4} {'wall s':>8} {'s/frame':>8} {'x':>6} {'CPU s/f':>8} {'x':>6}"
+             f" {'RSS MB':>7} {'x':>6}"
              f" {'tree MB':>7} {'x':>6} {'models':>6} {'lost':>4} {'in map':>6} {'ATE m':>7} {'ATE %':>6}"]
     for d, r in sized:
         spf = r.seconds / d.frames
         share = 100 * r.ate / d.path_length if d.path_length else float("nan")
+        cpf = r.cpu / d.frames
         lines.append(f"{d.frames:>6} {r.keyframes or d.frames:>6} {r.segments:>4} {r.seconds:>8.0f} {spf:>8.3f}"
-                     f" {spf / base_spf:>6.2f} {r.peak_rss / 2**20:>7.0f} {r.peak_rss / max(base.peak_rss, 1):>6.2f}"
+                     f" {spf / base_spf:>6.2f} {cpf:>8.3f} {cpf / base_cpf:>6.2f} {r.peak_rss / 2**20:>7.0f} {r.peak_rss / max(base.peak_rss, 1):>6.2f}"
                      f" {r.tree_rss / 2**20:>7.0f} {r.tree_rss / max(base.tree_rss, 1):>6.2f} {r.models:>6}"
                      f" {r.unbridged:>4} {r.registered:>6} {r.ate:>7.3f} {share:>6.2f}")
     if method == "lmap":
-        for title, attribute in (("step", "stages"), ("sfm part", "sfm_seconds")):
+        for title, attribute in (("step", "stages"), ("step CPU", "stage_cpu"), ("sfm part", "sfm_seconds")):
             names = list(dict.fromkeys(k for _, r in sized for k in getattr(r, attribute)))
             if not names:
                 continue
@@ -363,10 +373,11 @@ def growth_table(group: str, method: str, sized: list[tuple[Dataset, Run]]) -> l
     if len(sized) >= 2:
         top_d, top = sized[-1]
         ratio = (top.seconds / top_d.frames) / base_spf
+        cpu_ratio = (top.cpu / top_d.frames) / base_cpf
         share = 100 * top.ate / top_d.path_length if top_d.path_length else float("nan")
         one_model = top.unbridged == 0 and top.registered >= 0.95 * top_d.frames
         lines.append(f"targets at {top_d.frames} frames: s/frame x{ratio:.2f} of {base_d.frames} frames' "
-                     f"(<= 1.3: {'met' if ratio <= 1.3 else 'NOT met'}); peak RSS {top.tree_rss / 2**30:.2f} GB "
+                     f"(<= 1.3: {'met' if ratio <= 1.3 else 'NOT met'}; CPU s/frame x{cpu_ratio:.2f}); peak RSS {top.tree_rss / 2**30:.2f} GB "
                      f"(<= 4: {'met' if top.tree_rss <= 4 * 2**30 else 'NOT met'}); one model of "
                      f"{top.registered}/{top_d.frames} frames ({'yes' if one_model else 'NO'}), ATE {share:.2f} % of the "
                      f"{top_d.path_length:.0f} m path (< 0.5: {'met' if share < 0.5 else 'NOT met'})")

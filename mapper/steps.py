@@ -245,6 +245,13 @@ def remove_path(path: Path) -> None:
         shutil.rmtree(path)
 
 
+def cpu_seconds() -> float:
+    """User + system CPU seconds of this process and of its finished child processes (segment workers): a step's
+    cost that a loaded machine changes far less than its wall seconds."""
+    times = os.times()
+    return times.user + times.system + times.children_user + times.children_system
+
+
 class StepRunner:
     """Runs a build's steps in the staging folder, reusing what matches (module docstring).
 
@@ -346,7 +353,7 @@ class StepRunner:
         record_path = step.out_dir / RECORD_DIR / f"{step.name}.json"
         if self.progress is not None:
             self.progress.start(step.name)
-        started = time.perf_counter()
+        started, cpu_started = time.perf_counter(), cpu_seconds()
         found = None if self.fresh else self._find(step, fingerprint)
         if found is not None:
             source, stored = found
@@ -371,7 +378,7 @@ class StepRunner:
         self._records.add(record_path)
         self._outputs.update(step.out_dir / name for name in stored["files"])
         entry = {"step": step.name, "walk": step.walk, "status": status, "fingerprint": fingerprint,
-                 "seconds": round(seconds, 3)}
+                 "seconds": round(seconds, 3), "cpu_seconds": round(cpu_seconds() - cpu_started, 3)}
         if status == "reused":
             entry["seconds_when_run"] = stored.get("seconds")
             entry["reused_from"] = "OUT.partial" if where == self.staging else "OUT"
@@ -385,11 +392,11 @@ class StepRunner:
         figures); timed and recorded like a step, entry status "ran" without a fingerprint."""
         if self.progress is not None:
             self.progress.start(name)
-        started = time.perf_counter()
+        started, cpu_started = time.perf_counter(), cpu_seconds()
         value, figures = work()
         seconds = time.perf_counter() - started
         self.entries.append({"step": name, "walk": walk, "status": "ran", "fingerprint": None,
-                             "seconds": round(seconds, 3)})
+                             "seconds": round(seconds, 3), "cpu_seconds": round(cpu_seconds() - cpu_started, 3)})
         if self.progress is not None:
             self.progress.finish(name, seconds, **figures)
         return value
