@@ -510,10 +510,12 @@ Examples:
   lmap localize out/site/map.lmap queries/ -o results-full-guided.jsonl --against full --guided
   lmap localize out/site/map.lmap robot/ --calibration robot_cam.yaml --height-offset -1.1 -o results.jsonl
   lmap localize out/site/map.lmap run.bag --topic /cam/image_raw/compressed -o results.jsonl
+  lmap localize out/site/map.lmap walk/ --sequence -o results.jsonl
 \b
 One JSON line per query: image, localized, world_from_cam (16 numbers, row-major, map frame) or
-null, landmarks (ids recognised), nearest_keyframe, inliers, time_ms, reason (when not localized).
-A query that cannot be localized says why; it never gets a guessed pose. pycolmap's own log lines
+null, landmarks (ids recognised), nearest_keyframe, inliers, time_ms, reason (when not localized);
+with --sequence also method (global, tracked), tracking_lost (why tracking was dropped) and
+tracked_points. A query that cannot be localized says why; it never gets a guessed pose. pycolmap's own log lines
 go to RESULTS.pycolmap.log beside the results file (results.jsonl: results.pycolmap.log), not the
 console.
 """)
@@ -542,10 +544,19 @@ console.
                    "decoding it (a small file can declare a huge image).")
 @click.option("--topic", default=None, metavar="NAME",
               help="The image topic of the ROS bags among QUERIES; needed only when a bag holds several.")
+@click.option("--sequence", is_flag=True,
+              help="QUERIES are one stream in recording order: after a localized frame the next is tracked (LK, "
+                   "the pose predicted, the map's points matched near their projections, every inlier verified in "
+                   "its frame, the same checks); the single-image path runs only at the start, when tracking is "
+                   "lost and every --recheck frames. Each result says its method (global, tracked) and why "
+                   "tracking was dropped (tracking_lost).")
+@click.option("--recheck", type=click.IntRange(min=0), default=None, metavar="N",
+              help="With --sequence: localize with the single-image path every N frames even while tracking "
+                   "holds (0: only when tracking is lost). [default: 30]")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @user_errors
 def localize(map_path, queries, results_path, calibration, camera, against, guided, height_offset, no_height_check,
-             max_pixels, topic, quiet):
+             max_pixels, topic, sequence, recheck, quiet):
     """Localize query images against a prebuilt map.
 
     QUERIES are image files, image folders, videos or ROS bags (frames named SEC.NANOSEC). The camera defaults to the map's; give
@@ -558,6 +569,8 @@ def localize(map_path, queries, results_path, calibration, camera, against, guid
     from mapper.localize import (RESULTS_SIGNATURE, Localizer, LocalizeOptions, format_results_summary,
                                  localize_queries, query_images)
 
+    if recheck is not None and not sequence:
+        raise click.UsageError("--recheck applies to --sequence only (single images are all localized globally)")
     check_overwritable(results_path, RESULTS_SIGNATURE, "a results file")  # before the work, not after it
     log_path = Path(results_path).with_suffix(".pycolmap.log")
     check_overwritable(log_path, LOCALIZE_LOG_SIGNATURE, "a localize log")
@@ -587,9 +600,13 @@ def localize(map_path, queries, results_path, calibration, camera, against, guid
             from mapper.camera import query_camera
 
             localizer.set_camera(query_camera(calibration, camera, localizer.camera.width, localizer.camera.height))
+        if sequence:
+            from mapper.sequence import SequenceOptions
+
+            localizer.start_sequence(SequenceOptions() if recheck is None else SequenceOptions(recheck=recheck))
         with tempfile.TemporaryDirectory(prefix="lmap-queries-") as frames_dir:
             results = localize_queries(localizer, query_images(list(queries), Path(frames_dir), max_pixels, topic),
-                                       progress=not quiet, max_pixels=max_pixels)
+                                       progress=not quiet, max_pixels=max_pixels, sequence=sequence)
     write_text_atomic(Path(results_path), "".join(json.dumps(r.to_record()) + "\n" for r in results))
     click.echo(format_results_summary(results))
 

@@ -59,8 +59,16 @@ class LocalizeOptions:
     """Localization. Every threshold is in pixels or counts, so it works on metric and unscaled maps."""
 
     ratio: float = 0.8  # Lowe's ratio test on the two nearest map descriptors (1.0 turns it off)
+    # Nearest map descriptors: "ivf" (faiss inverted lists: the map's descriptors in k-means cells, a query
+    # descriptor compared with those of the ivf_probes nearest cells) or "flann" (OpenCV's randomized kd-trees,
+    # flann_checks leaves). On hololens-000 mod5 (11,663 descriptors) ivf with 8 probes found the exact nearest
+    # neighbour for 94 % of the query descriptors in 9.5 ms a query, flann with 64 checks for 65 % in 19.5 ms.
+    matcher: str = "ivf"
+    ivf_probes: int = 8  # cells searched per query descriptor (more = slower, more exact)
+    ivf_cell_size: int = 100  # map descriptors per k-means cell (the cell count is the descriptor count / this)
     flann_checks: int = 64  # FLANN kd-tree leaves visited per query descriptor (more = slower, more exact)
     max_features: int = 4096  # SIFT features per query
+    query_scale: float = 1.0  # SIFT runs on the query resized by this factor (keypoints in the full image's pixels)
     sift_peak_threshold: float = 0.002  # SIFT contrast threshold for queries (the map used the same)
     pnp_max_error_px: float = 8.0  # RANSAC inlier threshold of the PnP
     min_inliers: int = 20  # PnP inliers needed to accept a pose
@@ -195,9 +203,7 @@ class Localizer:
         self._point_rows = np.argsort(self.descriptor_point, kind="stable")
         self._point_row_count = np.bincount(self.descriptor_point, minlength=len(self.point_xyz))
         self._point_row_start = np.cumsum(self._point_row_count) - self._point_row_count
-        self._matcher = cv2.FlannBasedMatcher(dict(algorithm=1, trees=4), dict(checks=self.options.flann_checks))
-        self._matcher.add([self._descriptors.astype(np.float32)])
-        self._matcher.train()
+        self._matcher = DescriptorIndex(self._descriptors, self.options)
         multiple = len(self.descriptor_point) > len(np.unique(self.descriptor_point))
         self._neighbours = 6 if multiple else 2  # enough to find another point's descriptor behind a track
         self._features = sfm.QueryFeatureExtractor(max_num_features=self.options.max_features,
@@ -274,6 +280,20 @@ class Localizer:
         result.time_ms = 1000.0 * (time.perf_counter() - start)
         return result
 
+    def track(self, image: np.ndarray, name: str = "") -> LocalizationResult:
+        """Localize the next frame of a stream, in recording order (mapper.sequence): tracked from the frames before
+        it, the single-image path only at the start, when tracking is lost and every ``recheck`` frames. The result
+        also says its ``method`` and why tracking was dropped; ``start_sequence`` begins a new stream."""
+        if getattr(self, "_sequence", None) is None:
+            self.start_sequence()
+        return self._sequence.track(image, name)
+
+    def start_sequence(self, options=None) -> None:
+        """Begin a new stream for :meth:`track` (``options``: a mapper.sequence.SequenceOptions)."""
+        from mapper.sequence import SequenceTracker
+
+        self._sequence = SequenceTracker(self, options)
+
     def _fail(self, name: str, reason: str, **figures) -> LocalizationResult:
         return LocalizationResult(image=name, localized=False, world_from_cam=None, reason=reason, **figures)
 
@@ -287,27 +307,10 @@ class Localizer:
                                     f"{self.camera.height}: give the query camera's calibration")
         if float(gray.std()) < o.min_image_std:
             return self._fail(name, f"blank image (grey-level std {gray.std():.1f})")
-        keypoints, descriptors = self._features.extract(gray)
+        keypoints, descriptors = self.query_features(gray)
         if len(keypoints) < o.min_inliers:
             return self._fail(name, f"too few features ({len(keypoints)} < {o.min_inliers})")
-        # Ratio test against the nearest descriptor of ANOTHER point: several descriptors of one point
-        # (its track) must not veto each other.
-        knn = self._matcher.knnMatch(descriptors.astype(np.float32), k=self._neighbours)
-        query_idx, point_idx = [], []
-        for neighbours in knn:
-            if not neighbours:
-                continue
-            best = neighbours[0]
-            best_point = self.descriptor_point[best.trainIdx]
-            second = next((n.distance for n in neighbours[1:] if self.descriptor_point[n.trainIdx] != best_point), None)
-            if second is None or best.distance < o.ratio * second:
-                query_idx.append(best.queryIdx)
-                point_idx.append(best_point)
-        query_idx_a = np.asarray(query_idx, dtype=np.int64)
-        point_idx_a = np.asarray(point_idx, dtype=np.int64)
-        # One match per map point (the first, i.e. the best-ranked query feature keeps it).
-        _, unique = np.unique(point_idx_a, return_index=True)
-        query_idx_a, point_idx_a = query_idx_a[np.sort(unique)], point_idx_a[np.sort(unique)]
+        query_idx_a, point_idx_a = self._match(descriptors)
         guided = o.guided_radius_px > 0
         needed = min(o.min_inliers, o.guided_seed_inliers) if guided else o.min_inliers  # for a first pose
         if len(query_idx_a) < needed:
@@ -328,6 +331,37 @@ class Localizer:
             if not result.localized:
                 result.reason = f"after guided matching: {result.reason}"
         return result
+
+    def query_features(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """SIFT of a grey query (on the image resized by ``query_scale``): keypoints (n, 2) in the full image's
+        OpenCV pixels, descriptors (n, 128) uint8."""
+        scale = self.options.query_scale
+        if scale == 1.0:
+            return self._features.extract(gray)
+        height, width = gray.shape
+        small = cv2.resize(gray, (max(1, round(width * scale)), max(1, round(height * scale))),
+                           interpolation=cv2.INTER_AREA)
+        keypoints, descriptors = self._features.extract(small)
+        # Pixel centres: x_small + 0.5 = (x + 0.5) * small_width / width (OpenCV's resize geometry).
+        factors = np.array([small.shape[1] / width, small.shape[0] / height])
+        return (keypoints + 0.5) / factors - 0.5, descriptors
+
+    def _match(self, descriptors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(query feature, map point) matches: the nearest map descriptor, kept when the ratio test passes against
+        the nearest descriptor of ANOTHER point (several descriptors of one point, its track, must not veto each
+        other); one match per map point, the first query feature's."""
+        distances, rows = self._matcher.search(descriptors, self._neighbours)
+        found = rows >= 0
+        owners = np.where(found, self.descriptor_point[np.maximum(rows, 0)], -1)
+        best_point = owners[:, 0]
+        other = found & (owners != best_point[:, None])
+        second = np.where(other, distances, np.inf).min(axis=1)
+        keep = found[:, 0] & (distances[:, 0] < self.options.ratio * second)  # no other point: second is inf
+        query_idx = np.flatnonzero(keep)
+        point_idx = best_point[query_idx]
+        _, unique = np.unique(point_idx, return_index=True)
+        unique = np.sort(unique)
+        return query_idx[unique].astype(np.int64), point_idx[unique].astype(np.int64)
 
     def _judge(self, name: str, keypoints: np.ndarray, query_idx: np.ndarray, point_idx: np.ndarray
                ) -> tuple[LocalizationResult, "sfm.AbsolutePose | None"]:
@@ -479,6 +513,43 @@ class Localizer:
         return self.keyframes[int(np.argmin(distances))].name
 
 
+class DescriptorIndex:
+    """The map's descriptors for nearest-neighbour search (``LocalizeOptions.matcher``): faiss inverted lists or
+    OpenCV's FLANN kd-trees. ``search`` gives L2 distances and rows (n, k) nearest first, row -1 where none."""
+
+    def __init__(self, descriptors: np.ndarray, options: LocalizeOptions) -> None:
+        self.kind = options.matcher
+        data = np.ascontiguousarray(descriptors, dtype=np.float32)
+        if self.kind == "ivf":
+            import faiss
+
+            cells = max(1, min(len(data) // max(1, options.ivf_cell_size), len(data) // 39))  # faiss: >= 39 a cell
+            quantizer = faiss.IndexFlatL2(data.shape[1])
+            self._index = faiss.IndexIVFFlat(quantizer, data.shape[1], cells)
+            self._index.cp.seed = options.seed  # the same map gives the same cells
+            self._index.train(data)
+            self._index.add(data)
+            self._index.nprobe = max(1, min(options.ivf_probes, cells))
+            self._quantizer = quantizer  # faiss holds the quantizer by pointer: keep it alive with the index
+        elif self.kind == "flann":
+            self._index = cv2.FlannBasedMatcher(dict(algorithm=1, trees=4), dict(checks=options.flann_checks))
+            self._index.add([data])
+            self._index.train()
+        else:
+            raise InputError(f"matcher {self.kind!r}: use 'ivf' or 'flann'")
+
+    def search(self, descriptors: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        queries = np.ascontiguousarray(descriptors, dtype=np.float32)
+        if self.kind == "ivf":
+            squared, rows = self._index.search(queries, k)
+            return np.sqrt(np.maximum(squared, 0)), rows.astype(np.int64)
+        distances, rows = np.full((len(queries), k), np.inf), np.full((len(queries), k), -1, dtype=np.int64)
+        for i, neighbours in enumerate(self._index.knnMatch(queries, k=k)):
+            for j, match in enumerate(neighbours):
+                distances[i, j], rows[i, j] = match.distance, match.trainIdx
+        return distances, rows
+
+
 def check_height_options(options: LocalizeOptions, units: str | None) -> None:
     """Refuse a height offset that cannot mean anything: not a finite number, or given for a map whose ``units``
     are not metres (an unscaled map's heights are in SfM units). ``units`` None (not known) skips the second test."""
@@ -555,9 +626,10 @@ def query_images(sources: list[str], frames_dir: Path, max_pixels: int | None = 
 
 
 def localize_queries(localizer: Localizer, queries: list[tuple[str, Path]], progress: bool = True,
-                     max_pixels: int | None = MAX_IMAGE_PIXELS) -> list[LocalizationResult]:
+                     max_pixels: int | None = MAX_IMAGE_PIXELS, sequence: bool = False) -> list[LocalizationResult]:
     """Localize every query in order; an unreadable or unusable query fails alone, with its reason. Each
-    query's header is read first: one cut short or above ``max_pixels`` is never decoded."""
+    query's header is read first: one cut short or above ``max_pixels`` is never decoded. ``sequence``: the
+    queries are one stream in recording order (``Localizer.track``; ``start_sequence`` sets its options)."""
     from mapper.console import Stage
     from mapper.inputs import ImageFileError, ImageTooLargeError, read_image_header
 
@@ -577,7 +649,7 @@ def localize_queries(localizer: Localizer, queries: list[tuple[str, Path]], prog
                 results.append(LocalizationResult(image=name, localized=False, world_from_cam=None,
                                                   reason=f"cannot read {path} as an image"))
             else:
-                results.append(localizer.localize(image, name))
+                results.append(localizer.track(image, name) if sequence else localizer.localize(image, name))
             stage.advance()
     return results
 

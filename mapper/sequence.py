@@ -1,0 +1,389 @@
+"""Localization of a stream of frames in recording order (``lmap localize --sequence``, ``Localizer.track``).
+
+A robot's frames follow each other; after a localized frame the next one is found near where the last one was,
+at a small part of a single image's cost:
+
+1. the previous frame's verified matches (map point, pixel, SIFT scale and orientation) are tracked into this
+   frame by the paper's pyramidal Lucas-Kanade (``landmarks.lk``);
+2. the pose is predicted: PnP on those tracks when they agree (they are not verified yet: only a prior), else
+   constant velocity from the last two localized frames, else the last pose;
+3. the map's points are projected with the prediction and each is matched to this frame's features near its
+   projection only (descriptor distance, ratio test among the nearby features). The features are SIFT descriptors
+   computed IN THIS FRAME: at the tracked points first (OpenCV's SIFT at given keypoints, converted to the map's
+   RootSIFT uint8 form); when those find too few matches, also at SIFT keypoints detected around the projections
+   on the half-resolution frame (octave 0 and up of the full frame, a quarter of its cost);
+4. PnP and the single-image acceptance checks (``Localizer._judge``: inliers, inlier ratio, landmarks, the
+   lone-landmark rule, the height check) judge the matches. Every inlier is a map point whose descriptor matched
+   a descriptor computed in this frame; nothing is inherited from the previous frame.
+
+Global localization (``Localizer.localize``, the single-image path) runs on the first frame, on a frame whose
+tracking failed (the same frame, at once), on the frame after a failure, and every ``recheck`` frames. A frame
+without enough verified map matches is not localized: no pose is carried forward. Each result says how it was
+obtained (``method``: ``global`` or ``tracked``) and, when tracking was dropped, why (``tracking_lost``).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from landmarks.lk import LKSettings, track_level_opencv
+from landmarks.pyramid import build_pyramid, pyramid_levels
+from mapper import sfm
+from mapper.errors import InputError
+from mapper.localize import LocalizationResult, Localizer
+
+
+@dataclass(kw_only=True)
+class SequenceOptions:
+    """Sequence mode. Pixel thresholds are for the frame's own resolution."""
+
+    # Global localization every this many frames even while tracking holds (0: never; only when lost): a check of
+    # the tracked poses against the single-image path at the cost of one single-image localization in N.
+    recheck: int = 30
+    # Lucas-Kanade window (pixels of each pyramid level). hololens-000 moves 50-60 px between frames: the
+    # detector's 7 (and 11) left half the points tracked to the wrong place, 21 brings 85 % within 4 px.
+    lk_window: int = 21
+    lk_max_iterations: int = 10  # per level; the detector's 4 leave large motions unconverged on the finest level
+    lk_epsilon: float = 0.03  # stop iterating a point when its update is shorter than this (pixels of the level)
+    pyramid_min_size: int = 16  # pyramid levels as the detector's (4 at 540x360)
+    prior_min_tracks: int = 8  # tracked points needed to take the prior pose from a PnP on them
+    prior_min_ratio: float = 0.5  # ... and the share of them that PnP must keep (else constant velocity)
+    search_radius_px: float = 10.0  # a map point is matched to features this close to its predicted projection
+    search_neighbours: int = 6  # features looked at around each projected point
+    max_distance: float = 250.0  # L2 between uint8 RootSIFT descriptors (norm 512), as guided matching's
+    ratio: float = 0.85  # best / second-best descriptor distance among the features near a projection
+    # Features at tracked points alone are enough when they match this many map points; below, SIFT keypoints
+    # are also detected around the projections (the map points tracking has not picked up yet).
+    min_tracked_matches: int = 60
+    detect_mask_radius_px: int = 16  # detection looks this far around each projected map point
+    max_tracked_points: int = 400  # matches carried to the next frame (the best by descriptor distance)
+
+    def validate(self) -> None:
+        checks = [(self.recheck >= 0, "recheck must be 0 (never) or more"),
+                  (self.lk_window >= 3 and self.lk_window % 2 == 1, "lk_window must be odd and 3 or more"),
+                  (self.search_radius_px > 0, "search_radius_px must be positive"),
+                  (0 < self.ratio <= 1, "ratio must be in (0, 1]")]
+        for ok, message in checks:
+            if not ok:
+                raise InputError(f"sequence options: {message}")
+
+
+@dataclass
+class SequenceResult(LocalizationResult):
+    """A frame of a sequence: how its pose was obtained and, when tracking was dropped on it, why."""
+
+    method: str = "global"  # "global" (the single-image path) or "tracked"
+    tracking_lost: str | None = None  # why tracking was dropped on this frame (None: it held, or there was none)
+    tracked_points: int = 0  # previous matches tracked into this frame by LK (tracked frames)
+
+    def to_record(self) -> dict:
+        record = super().to_record()
+        record.update(method=self.method, tracking_lost=self.tracking_lost, tracked_points=int(self.tracked_points))
+        return record
+
+    @classmethod
+    def of(cls, result: LocalizationResult, **fields) -> "SequenceResult":
+        return cls(image=result.image, localized=result.localized, world_from_cam=result.world_from_cam,
+                   landmarks=result.landmarks, nearest_keyframe=result.nearest_keyframe, inliers=result.inliers,
+                   matches=result.matches, time_ms=result.time_ms, reason=result.reason, **fields)
+
+
+@dataclass
+class _Track:
+    """What a localized frame hands to the next: its image pyramid, pose and verified matches."""
+
+    index: int  # frame number in the stream
+    pyramid: list[np.ndarray]
+    cam_from_world: np.ndarray  # (3, 4)
+    previous_cam_from_world: np.ndarray | None  # the localized frame before it, when it was index - 1
+    xy: np.ndarray  # (n, 2) float32 OpenCV pixels of the verified matches
+    size: np.ndarray  # (n,) SIFT keypoint diameters (OpenCV's KeyPoint.size)
+    angle: np.ndarray  # (n,) SIFT orientations, degrees (OpenCV's KeyPoint.angle)
+    point: np.ndarray  # (n,) map point index
+
+
+def _homogeneous(cam_from_world: np.ndarray) -> np.ndarray:
+    return np.vstack([cam_from_world, [0.0, 0.0, 0.0, 1.0]])
+
+
+class FrameSift:
+    """SIFT descriptors of one frame at given keypoints (OpenCV), in the map's form (pycolmap: RootSIFT as uint8)."""
+
+    def __init__(self, contrast_threshold: float = 0.04) -> None:
+        self._sift = cv2.SIFT_create(contrastThreshold=contrast_threshold)
+
+    @staticmethod
+    def _keypoints(xy: np.ndarray, size: np.ndarray, angle: np.ndarray) -> list:
+        # The octave a keypoint of this size was found on (OpenCV: size = 3.2 x 2^(octave + layer / 3)): the
+        # descriptor is sampled on that octave's image, as detection would, instead of a large window on the frame.
+        level = np.log2(np.maximum(size, 3.2) / 3.2)
+        octave = np.clip(np.floor(level), 0, 4).astype(int)
+        layer = np.clip(np.rint(3 * (level - octave)), 0, 3).astype(int)
+        return [cv2.KeyPoint(float(x), float(y), float(s), float(a), 0, int(o + (la << 8)))
+                for (x, y), s, a, o, la in zip(xy, size, angle, octave, layer)]
+
+    def describe(self, gray: np.ndarray, xy: np.ndarray, size: np.ndarray, angle: np.ndarray) -> np.ndarray:
+        """(n, 128) uint8 descriptors at the keypoints, the n given."""
+        if not len(xy):
+            return np.zeros((0, 128), np.uint8)
+        _, descriptors = self._sift.compute(gray, self._keypoints(xy, size, angle))
+        root = np.sqrt(descriptors / np.maximum(descriptors.sum(axis=1, keepdims=True), 1e-9))  # L1 then sqrt
+        return np.minimum(np.rint(512.0 * root), 255).astype(np.uint8)
+
+    def detect(self, gray: np.ndarray, mask: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """SIFT keypoints of the frame at octave 0 and up: OpenCV's detector (which doubles its input) on the frame
+        halved. (xy (n, 2) full-frame pixels, size (n,), angle (n,))."""
+        half = cv2.resize(gray, (gray.shape[1] // 2, gray.shape[0] // 2), interpolation=cv2.INTER_AREA)
+        half_mask = None if mask is None else cv2.resize(mask, (half.shape[1], half.shape[0]),
+                                                         interpolation=cv2.INTER_NEAREST)
+        keypoints = self._sift.detect(half, half_mask)
+        if not keypoints:
+            return np.zeros((0, 2)), np.zeros(0), np.zeros(0)
+        xy = np.array([k.pt for k in keypoints], dtype=np.float64) * 2.0 + 0.5  # half pixel i covers 2i, 2i + 1
+        return (xy, np.array([2.0 * k.size for k in keypoints]), np.array([k.angle for k in keypoints]))
+
+
+class SequenceTracker:
+    """Feed the frames of one stream in recording order to :meth:`track` (one tracker per stream)."""
+
+    def __init__(self, localizer: Localizer, options: SequenceOptions | None = None) -> None:
+        self.localizer = localizer
+        self.options = options or SequenceOptions()
+        self.options.validate()
+        o = self.options
+        self._lk = LKSettings(window=o.lk_window, max_iterations=o.lk_max_iterations, epsilon=o.lk_epsilon)
+        # OpenCV's contrast threshold is 2 x layers (3) x a DoG peak threshold like pycolmap's (the map's queries').
+        self._sift = FrameSift(contrast_threshold=6.0 * localizer.options.sift_peak_threshold)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the stream: the next frame is localized globally."""
+        self._index = -1
+        self._track: _Track | None = None
+        self._since_global = 0
+        self._levels: int | None = None
+
+    # ------------------------------------------------------------------------------------------------ frames
+
+    def track(self, image: np.ndarray, name: str = "") -> SequenceResult:
+        """Localize the next frame of the stream; ``time_ms`` covers all of it, from the decoded image on."""
+        start = time.perf_counter()
+        self._index += 1
+        result = self._frame(image, name)
+        result.time_ms = 1000.0 * (time.perf_counter() - start)
+        return result
+
+    def _frame(self, image: np.ndarray, name: str) -> SequenceResult:
+        o = self.options
+        gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        camera = self.localizer.camera
+        if gray.shape != (camera.height, camera.width):
+            self._track = None
+            return SequenceResult.of(self.localizer.localize(image, name), method="global")
+        pyramid = build_pyramid(gray, self._pyramid_levels(gray), 0.6)
+        lost = None
+        if self._track is not None and o.recheck and self._since_global >= o.recheck:
+            lost = f"recheck: global localization every {o.recheck} frames"
+        elif self._track is not None:
+            tracked, state = self._tracked(gray, pyramid, name)
+            if tracked.localized:
+                self._track = state
+                self._since_global += 1
+                return tracked
+            lost = tracked.reason
+        result = SequenceResult.of(self.localizer.localize(image, name), method="global", tracking_lost=lost)
+        previous = self._track.cam_from_world if self._track is not None and self._track.index == self._index - 1 \
+            else None
+        self._since_global = 0
+        self._track = self._seed(gray, pyramid, result, previous) if result.localized else None
+        return result
+
+    def _pyramid_levels(self, gray: np.ndarray) -> int:
+        if self._levels is None:
+            self._levels = pyramid_levels(gray.shape[1], gray.shape[0], self.options.pyramid_min_size)
+        return self._levels
+
+    # ------------------------------------------------------------------------------------------------ steps
+
+    def _seed(self, gray: np.ndarray, pyramid: list[np.ndarray], result: LocalizationResult,
+              previous: np.ndarray | None) -> _Track | None:
+        """The verified matches of a globally localized frame: map points matched near their projection with its
+        pose (what the next frame tracks)."""
+        cam_from_world = np.linalg.inv(result.world_from_cam)[:3]
+        xy, size, angle, point = self._match_near(gray, cam_from_world, None, detect_always=True)
+        if not len(point):
+            return None
+        error = np.linalg.norm(self._project(self.localizer.point_xyz[point], cam_from_world) - xy, axis=1)
+        keep = np.flatnonzero(error <= self.localizer.options.pnp_max_error_px)[:self.options.max_tracked_points]
+        return _Track(index=self._index, pyramid=pyramid, cam_from_world=cam_from_world,
+                      previous_cam_from_world=previous, xy=xy[keep].astype(np.float32), size=size[keep],
+                      angle=angle[keep], point=point[keep])
+
+    def _tracked(self, gray: np.ndarray, pyramid: list[np.ndarray], name: str) -> tuple[SequenceResult, _Track]:
+        o, localizer, last = self.options, self.localizer, self._track
+        predicted = self._predicted()
+        guess = self._project(localizer.point_xyz[last.point], predicted)
+        guess = np.where(guess > -1e5, guess, last.xy).astype(np.float32)
+        xy, found = self._lk_track(last.pyramid, pyramid, last.xy, guess)
+        tracks = {"xy": xy[found].astype(np.float64), "size": last.size[found], "angle": last.angle[found],
+                  "point": last.point[found]}
+        cam_from_world = self._prior(tracks, predicted)
+        # A tracked keypoint's scale follows its point's depth.
+        depth_before = self._depth(localizer.point_xyz[tracks["point"]], last.cam_from_world)
+        depth_now = self._depth(localizer.point_xyz[tracks["point"]], cam_from_world)
+        ok = depth_now > 1e-6
+        scale = np.where(ok, depth_before / np.where(ok, depth_now, 1.0), 1.0)
+        tracks["size"] = tracks["size"] * np.clip(scale, 0.5, 2.0)
+        xy_m, size_m, angle_m, point_m = self._match_near(gray, cam_from_world, tracks)
+        figures = {"method": "tracked", "tracked_points": int(found.sum())}
+        if len(point_m) < localizer.options.min_inliers:
+            failed = SequenceResult(image=name, localized=False, world_from_cam=None, matches=len(point_m),
+                                    reason=f"tracking: too few verified map matches ({len(point_m)} < "
+                                           f"{localizer.options.min_inliers})", **figures)
+            return failed, last
+        query_idx = np.arange(len(point_m))
+        judged, pose = localizer._judge(name, xy_m, query_idx, point_m)
+        result = SequenceResult.of(judged, **figures)
+        if not judged.localized:
+            result.reason = f"tracking: {judged.reason}"
+            return result, last
+        inliers = np.flatnonzero(pose.inliers)[:o.max_tracked_points]  # the matches come best first
+        state = _Track(index=self._index, pyramid=pyramid, cam_from_world=pose.cam_from_world,
+                       previous_cam_from_world=last.cam_from_world, xy=xy_m[inliers].astype(np.float32),
+                       size=size_m[inliers], angle=angle_m[inliers], point=point_m[inliers])
+        return result, state
+
+    def _lk_track(self, prev_pyramid: list[np.ndarray], next_pyramid: list[np.ndarray], xy: np.ndarray,
+                  guess: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The paper's top-down pyramidal LK (landmarks.lk, each level by track_level_opencv), started from
+        ``guess`` (where the predicted pose puts the points) instead of no motion: (new xy, found)."""
+        flow = (guess - xy).astype(np.float32)
+        found = np.zeros(len(xy), bool)
+        for level in range(len(prev_pyramid) - 1, -1, -1):
+            scale = float(2 ** level)
+            new_xy, ok = track_level_opencv(prev_pyramid[level], next_pyramid[level], (xy / scale).astype(np.float32),
+                                            ((xy + flow) / scale).astype(np.float32), self._lk)
+            flow[ok] = new_xy[ok] * scale - xy[ok]
+            found = ok
+        new_xy = xy + flow
+        height, width = next_pyramid[0].shape
+        inside = (new_xy[:, 0] >= 0) & (new_xy[:, 0] <= width - 1) & (new_xy[:, 1] >= 0) & (new_xy[:, 1] <= height - 1)
+        return new_xy, found & inside
+
+    def _predicted(self) -> np.ndarray:
+        """cam_from_world by constant velocity (the last frame-to-frame motion again), else the last pose."""
+        last = self._track
+        if last.previous_cam_from_world is None:
+            return last.cam_from_world
+        motion = _homogeneous(last.cam_from_world) @ np.linalg.inv(_homogeneous(last.previous_cam_from_world))
+        return (motion @ _homogeneous(last.cam_from_world))[:3]
+
+    def _prior(self, tracks: dict, predicted: np.ndarray) -> np.ndarray:
+        """The pose to search around: PnP on the tracked points when enough of them agree, else ``predicted``."""
+        o = self.options
+        if len(tracks["point"]) >= o.prior_min_tracks:
+            pose = sfm.estimate_absolute_pose(tracks["xy"], self.localizer.point_xyz[tracks["point"]],
+                                              self.localizer.camera, self.localizer.options.pnp_max_error_px,
+                                              self.localizer.options.seed)
+            if pose is not None and pose.num_inliers >= max(o.prior_min_tracks,
+                                                            o.prior_min_ratio * len(tracks["point"])):
+                return pose.cam_from_world
+        return predicted
+
+    def _depth(self, xyz: np.ndarray, cam_from_world: np.ndarray) -> np.ndarray:
+        return xyz @ cam_from_world[2, :3] + cam_from_world[2, 3]
+
+    def _project(self, xyz: np.ndarray, cam_from_world: np.ndarray) -> np.ndarray:
+        points_cam = xyz @ cam_from_world[:, :3].T + cam_from_world[:, 3]
+        out = np.full((len(xyz), 2), -1e6)
+        front = points_cam[:, 2] > 1e-6
+        out[front] = sfm.project_to_image(points_cam[front], self.localizer.camera)
+        return out
+
+    def _visible(self, cam_from_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Map points in front of the camera that project into the frame: (index, pixel)."""
+        camera = self.localizer.camera
+        xy = self._project(self.localizer.point_xyz, cam_from_world)
+        inside = (xy[:, 0] >= 0) & (xy[:, 0] <= camera.width - 1) & (xy[:, 1] >= 0) & (xy[:, 1] <= camera.height - 1)
+        index = np.flatnonzero(inside & (self.localizer._point_row_count > 0))
+        return index, xy[index]
+
+    def _match_near(self, gray: np.ndarray, cam_from_world: np.ndarray, tracks: dict | None,
+                    detect_always: bool = False):
+        """Map points matched to descriptors computed in this frame near their projection with ``cam_from_world``:
+        first the tracked keypoints, then (when they match too few) keypoints detected around the projections.
+        (xy, size, angle, map point) per match."""
+        o = self.options
+        visible, projected = self._visible(cam_from_world)
+        empty = (np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0, np.int64))
+        if not len(visible):
+            return empty
+        if tracks is not None and len(tracks["point"]):
+            xy, size, angle = tracks["xy"], tracks["size"], tracks["angle"]
+        else:
+            xy, size, angle = np.zeros((0, 2)), np.zeros(0), np.zeros(0)
+        descriptors = self._sift.describe(gray, xy, size, angle)
+        matches = self._guided(xy, descriptors, visible, projected)
+        if detect_always or len(matches[0]) < o.min_tracked_matches:
+            mask = np.zeros(gray.shape, np.uint8)
+            for x, y in np.rint(projected).astype(int):
+                cv2.circle(mask, (int(x), int(y)), o.detect_mask_radius_px, 255, -1)
+            new_xy, new_size, new_angle = self._sift.detect(gray, mask)
+            if len(xy) and len(new_xy):  # a detected keypoint on a tracked one is the same feature
+                distance, _ = cKDTree(xy).query(new_xy, k=1)
+                fresh = distance > 2.0
+                new_xy, new_size, new_angle = new_xy[fresh], new_size[fresh], new_angle[fresh]
+            xy = np.vstack([xy, new_xy])
+            size, angle = np.concatenate([size, new_size]), np.concatenate([angle, new_angle])
+            descriptors = np.vstack([descriptors, self._sift.describe(gray, new_xy, new_size, new_angle)])
+            matches = self._guided(xy, descriptors, visible, projected)
+        feature, point, distance = matches
+        order = np.argsort(distance, kind="stable")  # best first
+        feature, point = feature[order], point[order]
+        return xy[feature], size[feature], angle[feature], point
+
+    def _guided(self, xy: np.ndarray, descriptors: np.ndarray, visible: np.ndarray, projected: np.ndarray):
+        """One-to-one matches (feature, map point, descriptor distance) of features within search_radius_px of a
+        point's projection: the smallest distance over the point's stored descriptors, under max_distance and
+        ratio x that of the nearest other feature (features at one spot, SIFT's several orientations, are one)."""
+        o, loc = self.options, self.localizer
+        none = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
+        if not len(xy):
+            return none
+        k = min(o.search_neighbours, len(xy))
+        gap, near = cKDTree(xy).query(projected, k=k, distance_upper_bound=o.search_radius_px)
+        near, gap = near.reshape(len(visible), k), gap.reshape(len(visible), k)
+        valid = near < len(xy)
+        pair_point, pair_feature = np.repeat(visible, k)[valid.ravel()], near[valid]
+        if not len(pair_point):
+            return none
+        rows_per_pair = loc._point_row_count[pair_point]
+        starts = np.repeat(loc._point_row_start[pair_point], rows_per_pair)
+        rows = loc._point_rows[starts + np.arange(int(rows_per_pair.sum())) - np.repeat(
+            np.cumsum(rows_per_pair) - rows_per_pair, rows_per_pair)]
+        row_distance = np.linalg.norm(loc._descriptors[rows].astype(np.float32)
+                                      - descriptors[np.repeat(pair_feature, rows_per_pair)].astype(np.float32), axis=1)
+        distance = np.full(near.shape, np.inf)
+        distance[valid] = np.minimum.reduceat(row_distance, np.cumsum(rows_per_pair) - rows_per_pair)
+        order = np.argsort(distance, axis=1)
+        best_col = order[:, 0]
+        rows_all = np.arange(len(visible))
+        best = distance[rows_all, best_col]
+        best_feature = near[rows_all, best_col]
+        # The second best: the nearest other feature that is not at the best one's spot.
+        safe_near = np.where(valid, near, 0)
+        spot = np.linalg.norm(xy[safe_near] - xy[np.where(best < np.inf, best_feature, 0)][:, None], axis=2)
+        other = np.where(valid & (spot > 2.0), distance, np.inf)
+        second = other.min(axis=1)
+        good = (best < o.max_distance) & (best < o.ratio * second)
+        point, feature, best = visible[good], best_feature[good], best[good]
+        by_distance = np.argsort(best, kind="stable")
+        point, feature, best = point[by_distance], feature[by_distance], best[by_distance]
+        _, first = np.unique(feature, return_index=True)  # one point per feature: the closest descriptor
+        first = np.sort(first)
+        return feature[first], point[first], best[first]
