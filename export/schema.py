@@ -417,9 +417,9 @@ class OptionSpec:
         if not is_number or (self.kind == "int" and not isinstance(value, int)):
             return "is not an integer" if self.kind == "int" else "is not a number"
         if self.low is not None and (value < self.low or (self.low_open and value == self.low)):
-            return f"is below {'or at ' if self.low_open else ''}{self.low:g}"
+            return f"is below {'or at ' if self.low_open else ''}{_number_text(self.low)}"
         if self.high is not None and (value > self.high or (self.high_open and value == self.high)):
-            return f"is above {'or at ' if self.high_open else ''}{self.high:g}"
+            return f"is above {'or at ' if self.high_open else ''}{_number_text(self.high)}"
         if self.odd and value % 2 != 1:
             return "is not odd"
         return None
@@ -430,9 +430,14 @@ class OptionSpec:
             return "true, false"
         if self.kind == "word":
             return ", ".join(f"`{c}`" for c in self.choices)
-        low = "" if self.low is None else f"{'>' if self.low_open else '>='} {self.low:g}"
-        high = "" if self.high is None else f"{'<' if self.high_open else '<='} {self.high:g}"
+        low = "" if self.low is None else f"{'>' if self.low_open else '>='} {_number_text(self.low)}"
+        high = "" if self.high is None else f"{'<' if self.high_open else '<='} {_number_text(self.high)}"
         return " and ".join(p for p in (low, high) if p) + (", odd" if self.odd else "")
+
+
+def _number_text(value: float) -> str:
+    """1000000 as 1000000 (not 1e+06), 0.5 as 0.5."""
+    return str(int(value)) if float(value).is_integer() else f"{value:g}"
 
 
 def _detector(name: str, kind: str, low=None, high=None, **kwargs) -> OptionSpec:
