@@ -57,3 +57,6 @@ from mapper.sfm.register import (  # noqa: F401
 from mapper.sfm.records import (  # noqa: F401
     Fragment, InitialisationError, SfmReport, UnregisteredFrame,
 )
+from mapper.sfm.triangulate import (  # noqa: F401
+    TriangulationReport, triangulate_registered,
+)

@@ -37,19 +37,31 @@ class AbsolutePose:
         return np.linalg.inv(pose)
 
 
-def estimate_absolute_pose(points2D: np.ndarray, points3D: np.ndarray, camera: MapCamera,
-                           max_error_px: float = 8.0, seed: int = 0) -> AbsolutePose | None:
-    """LO-RANSAC PnP + non-linear refinement (pycolmap); 2-D points in OpenCV pixels. None: no pose."""
+def estimate_absolute_pose(points2D: np.ndarray, points3D: np.ndarray, camera: MapCamera | pycolmap.Camera,
+                           max_error_px: float = 8.0, seed: int = 0,
+                           min_inlier_ratio: float | None = None) -> AbsolutePose | None:
+    """LO-RANSAC PnP + non-linear refinement of the pose alone (pycolmap; intrinsics fixed); 2-D points in OpenCV
+    pixels. ``camera``: the map's (a ``MapCamera``) or a model's own ``pycolmap.Camera``; ``min_inlier_ratio``: the
+    share of correspondences RANSAC expects to be inliers (None: pycolmap's 0.1). None: no pose. The one PnP of the
+    package: localization and the registration of the frames between keyframes both call it."""
     if len(points2D) < 4:
         return None
-    colmap_camera = pycolmap.Camera(model=camera.model, width=camera.width, height=camera.height,
-                                    params=list(camera.params))
+    if isinstance(camera, pycolmap.Camera):
+        colmap_camera = camera
+    else:
+        colmap_camera = pycolmap.Camera(model=camera.model, width=camera.width, height=camera.height,
+                                        params=list(camera.params))
     estimation = pycolmap.AbsolutePoseEstimationOptions()
     estimation.ransac.max_error = max_error_px
     estimation.ransac.random_seed = seed
+    if min_inlier_ratio is not None:
+        estimation.ransac.min_inlier_ratio = min_inlier_ratio
+    refinement = pycolmap.AbsolutePoseRefinementOptions()
+    refinement.refine_focal_length = False
+    refinement.refine_extra_params = False
     result = pycolmap.estimate_and_refine_absolute_pose(np.asarray(points2D, dtype=np.float64) + 0.5,
                                                         np.asarray(points3D, dtype=np.float64), colmap_camera,
-                                                        estimation)
+                                                        estimation, refinement)
     if result is None:
         return None
     return AbsolutePose(cam_from_world=np.asarray(result["cam_from_world"].matrix()),

@@ -33,12 +33,14 @@ import numpy as np
 import pycolmap
 
 from mapper.camera import CameraModel
-from mapper.console import Stage, native_log_to
+from mapper.console import Stage
 from mapper.traversal import Traversal
-from mapper.sfm.features import extract_features, read_keypoints
-from mapper.sfm.matching import match_pairs, read_pair_stats
+from mapper.sfm.features import extract_features
+from mapper.sfm.matching import match_pairs
 from mapper.sfm.options import SfmOptions
+from mapper.sfm.pose import estimate_absolute_pose
 from mapper.sfm.records import SfmReport, UnregisteredFrame
+from mapper.sfm.triangulate import triangulate_registered
 
 
 @dataclass(kw_only=True)
@@ -51,20 +53,28 @@ class RegistrationOptions:
     max_error_px: float = 4.0  # PnP inlier threshold, pixels (COLMAP's mapper: 12); the keyframes' points are BA-refined
     min_inliers: int = 25  # PnP inliers a frame needs (as SfmOptions.abs_pose_min_inliers)
     min_inlier_ratio: float = 0.2  # and this share of its 2-D/3-D correspondences (COLMAP's mapper: 0.25)
+    # New points from the registered frames' matches (poses fixed): without them a keyframe walk kept a quarter of an
+    # every-frame build's points and lost a third of its landmarks (hololens-000).
+    triangulate: bool = True
+    min_angle_deg: float = 1.5  # triangulation angle a new or extended point needs (COLMAP's mapper filter: 1.5)
+    ba_iterations: int = 0  # Ceres iterations of the new points' own adjustment, poses fixed (0: none)
 
 
 @dataclass
 class RegistrationReport:
     """What registration did: for the manifest, the console and the report."""
 
-    frames: int = 0  # frames offered (the walk's frames that are not keyframes)
+    frames: int = 0  # frames offered: the walk's frames the keyframes' model lacks (with retried keyframes)
     registered: int = 0
+    retried_keyframes: int = 0  # keyframes incremental SfM did not map, offered here again
+    recovered_keyframes: list[str] = field(default_factory=list)  # those of them registered now
     unregistered: list[UnregisteredFrame] = field(default_factory=list)
     pairs_matched: int = 0
     verified_pairs: int = 0
     median_correspondences: float = 0.0  # 2-D/3-D correspondences per registered frame
     median_inliers: float = 0.0  # PnP inliers per registered frame
-    seconds: dict = field(default_factory=dict)  # "features", "matching", "pose"
+    triangulation: dict = field(default_factory=dict)  # triangulate.TriangulationReport of the registered frames
+    seconds: dict = field(default_factory=dict)  # "features", "matching", "database", "pose", "triangulation"
 
     def to_dict(self) -> dict:
         data = asdict(self)
@@ -90,41 +100,29 @@ def neighbour_keyframes(names: list[str], keyframes: list[str], count: int) -> d
     return neighbours
 
 
-def _point3D_ids(image: pycolmap.Image) -> np.ndarray:
-    """Per keypoint of a registered image, the id of its 3-D point (-1: none)."""
-    return np.array([p.point3D_id if p.has_point3D() else -1 for p in image.points2D], dtype=np.int64)
-
-
-def _correspondences(frame: str, neighbours: list[str], pairs: list, point_ids: dict[str, np.ndarray],
-                     ) -> tuple[np.ndarray, np.ndarray, int, int]:
-    """(keypoint indices of ``frame``, their 3-D point ids): one point per keypoint and one keypoint per point (the
-    first neighbour's match wins, nearest keyframe first); and the verified pairs and most inliers with them.
-    ``pairs``: the verified pairs that hold ``frame``."""
-    by_name = {}
-    for pair in pairs:
-        if pair.name1 == frame and pair.name2 in point_ids:
-            by_name[pair.name2] = pair.inliers[:, ::-1]  # (keyframe keypoint, frame keypoint)
-        elif pair.name2 == frame and pair.name1 in point_ids:
-            by_name[pair.name1] = pair.inliers
+def _correspondences(neighbours: list[str], matches: dict[str, np.ndarray], point_ids: dict[int, np.ndarray],
+                     keyframe_ids: dict[str, int]) -> tuple[np.ndarray, np.ndarray]:
+    """(keypoint indices of a frame, their 3-D point ids): one point per keypoint and one keypoint per point (the
+    first neighbour's match wins, nearest keyframe first). ``matches``: per neighbouring keyframe, its verified
+    inlier matches with the frame as (keyframe keypoint, frame keypoint)."""
     keypoints, points = [], []
     for keyframe in neighbours:
-        if keyframe not in by_name:
+        if keyframe not in matches:
             continue
-        matches = by_name[keyframe]
-        ids = point_ids[keyframe][matches[:, 0]]
+        pairs = matches[keyframe].astype(np.int64)
+        ids = point_ids[keyframe_ids[keyframe]][pairs[:, 0]]
         seen = ids >= 0
-        keypoints.append(matches[seen, 1])
+        keypoints.append(pairs[seen, 1])
         points.append(ids[seen])
-    best = max((len(m) for m in by_name.values()), default=0)
     if not keypoints:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64), len(by_name), best
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
     keypoint_a, point_a = np.concatenate(keypoints), np.concatenate(points)
     _, first_keypoint = np.unique(keypoint_a, return_index=True)
     keep = np.sort(first_keypoint)
     keypoint_a, point_a = keypoint_a[keep], point_a[keep]
     _, first_point = np.unique(point_a, return_index=True)
     keep = np.sort(first_point)
-    return keypoint_a[keep].astype(np.int64), point_a[keep], len(by_name), best
+    return keypoint_a[keep], point_a[keep]
 
 
 def register_frames(database_path: Path, reconstruction: pycolmap.Reconstruction, traversal: Traversal,
@@ -132,15 +130,17 @@ def register_frames(database_path: Path, reconstruction: pycolmap.Reconstruction
                     options: RegistrationOptions | None = None, work_dir: Path | None = None,
                     log_path: Path | None = None, progress: bool = True,
                     report: SfmReport | None = None) -> RegistrationReport:
-    """Register every frame of ``traversal`` that is not in ``keyframes`` into ``reconstruction`` (the keyframes'
-    model, changed in place), as the module says. ``report``: the keyframes' SfM report, updated to cover the walk
-    (registered frames, unregistered ones with their reasons, point and track figures)."""
+    """Register every frame of ``traversal`` that the keyframes' model ``reconstruction`` lacks (the frames between
+    keyframes and the keyframes SfM could not map) into it (changed in place), then triangulate their matches, as
+    the module says. ``report``: the keyframes' SfM report, updated to cover the walk (registered frames,
+    unregistered ones with their reasons, point and track figures)."""
     options = options or RegistrationOptions()
     names = traversal.names()
     keyframe_set = set(keyframes)
-    rest = [n for n in names if n not in keyframe_set]
-    result = RegistrationReport(frames=len(rest))
-    if not rest:
+    images = {image.name: image for image in reconstruction.images.values() if image.has_pose}
+    targets = [n for n in names if n not in images]  # in recording order
+    result = RegistrationReport(frames=len(targets), retried_keyframes=sum(1 for n in targets if n in keyframe_set))
+    if not targets:
         _update_report(report, reconstruction, names, result)
         return result
     work_dir = work_dir or database_path.parent / "work"
@@ -151,14 +151,13 @@ def register_frames(database_path: Path, reconstruction: pycolmap.Reconstruction
         in_database = {image.name for image in db.read_all_images()}
     finally:
         db.close()
-    missing = [n for n in rest if n not in in_database]  # a build's features step already extracted every frame
+    missing = [n for n in names if n not in in_database]  # a build's features step already extracted every frame
     if missing:
         extract_features(database_path, traversal, camera, sfm_options, log_path, progress, names=missing,
                          append=True)
     result.seconds["features"] = time.perf_counter() - start
 
     start = time.perf_counter()
-    images = {image.name: image for image in reconstruction.images.values() if image.has_pose}
     registered_keyframes = [k for k in keyframes if k in images]
     neighbours = neighbour_keyframes(names, registered_keyframes, options.neighbours) if registered_keyframes else {}
     position = {name: i for i, name in enumerate(names)}
@@ -167,37 +166,31 @@ def register_frames(database_path: Path, reconstruction: pycolmap.Reconstruction
     pairs_file = work_dir / "registration_pairs.txt"
     match_pairs(database_path, names, pairs, sfm_options, pairs_file, "matching (registration)", log_path, progress)
     pairs_file.unlink(missing_ok=True)
-    stats = read_pair_stats(database_path)
-    pairs_of: dict[str, list] = {}  # frame -> its verified pairs, indexed once (not a scan of every pair per frame)
-    for pair in stats.values():
-        pairs_of.setdefault(pair.name1, []).append(pair)
-        pairs_of.setdefault(pair.name2, []).append(pair)
     result.pairs_matched = len(pairs)
-    result.verified_pairs = sum(1 for p in stats.values() if (p.name1 in keyframe_set) != (p.name2 in keyframe_set))
     result.seconds["matching"] = time.perf_counter() - start
 
     start = time.perf_counter()
-    point_ids = {k: _point3D_ids(images[k]) for k in registered_keyframes}
+    # One read of the database after matching: keypoints and verified matches of the whole walk, for the PnP
+    # correspondences here and the triangulation after it.
+    cache, image_ids, keypoints = _read_walk(database_path, names, targets, sfm_options.min_pair_inliers)
+    graph = cache.correspondence_graph
+    result.verified_pairs = sum(1 for frame, ks in neighbours.items() for k in ks
+                                if graph.num_matches_between_images(image_ids[frame], image_ids[k]) > 0)
+    result.seconds["database"] = time.perf_counter() - start
+
+    start = time.perf_counter()
+    point_ids = _point_ids(reconstruction, {images[k].image_id for k in registered_keyframes})
     model_camera = next(iter(reconstruction.cameras.values()))
-    estimation = pycolmap.AbsolutePoseEstimationOptions()
-    estimation.ransac.max_error = options.max_error_px
-    estimation.ransac.min_inlier_ratio = options.min_inlier_ratio
-    estimation.ransac.random_seed = sfm_options.seed
-    refinement = pycolmap.AbsolutePoseRefinementOptions()
-    refinement.refine_focal_length = False
-    refinement.refine_extra_params = False
-    db = pycolmap.Database.open(database_path)
-    try:
-        db_images = {image.name: image for image in db.read_all_images()}
-    finally:
-        db.close()
-    with native_log_to(log_path):
-        keypoints = dict(zip(rest, read_keypoints(database_path, rest)))  # COLMAP pixels
-    correspondences, inliers = [], []
-    with Stage("registration (PnP)", len(rest), quiet=not progress) as stage:
-        for frame in rest:
-            frame_keypoints, frame_points, verified, best = _correspondences(frame, neighbours.get(frame, []),
-                                                                             pairs_of.get(frame, []), point_ids)
+    correspondences, inliers, added = [], [], []
+    with Stage("registration (PnP)", len(targets), quiet=not progress) as stage:
+        for frame in targets:
+            frame_id = image_ids[frame]
+            matches = {k: graph.extract_matches_between_images(images[k].image_id, frame_id)
+                       for k in neighbours.get(frame, []) if graph.num_matches_between_images(images[k].image_id,
+                                                                                            frame_id) > 0}
+            frame_keypoints, frame_points = _correspondences(neighbours.get(frame, []), matches, point_ids,
+                                                             {k: images[k].image_id for k in registered_keyframes})
+            verified, best = len(matches), max((len(m) for m in matches.values()), default=0)
             failure = None
             pose = None
             if not registered_keyframes:
@@ -210,10 +203,11 @@ def register_frames(database_path: Path, reconstruction: pycolmap.Reconstruction
                 failure = (f"{len(frame_points)} of its keypoints match a 3-D point of its neighbouring keyframes "
                            f"(needs {options.min_inliers})")
             else:
-                xy = keypoints[frame][frame_keypoints].astype(np.float64)
                 xyz = np.array([reconstruction.points3D[int(p)].xyz for p in frame_points])
-                pose = pycolmap.estimate_and_refine_absolute_pose(xy, xyz, model_camera, estimation, refinement)
-                count = 0 if pose is None else int(np.sum(pose["inlier_mask"]))
+                # OpenCV pixels for the shared PnP (it adds COLMAP's half pixel back: exact in float64).
+                pose = estimate_absolute_pose(keypoints[frame][frame_keypoints] - 0.5, xyz, model_camera,
+                                              options.max_error_px, sfm_options.seed, options.min_inlier_ratio)
+                count = 0 if pose is None else pose.num_inliers
                 if count < options.min_inliers:
                     failure = (f"pose estimation: {count} PnP inliers of {len(frame_points)} 2-D/3-D "
                                f"correspondences (needs {options.min_inliers})")
@@ -221,23 +215,73 @@ def register_frames(database_path: Path, reconstruction: pycolmap.Reconstruction
                 result.unregistered.append(UnregisteredFrame(frame, len(keypoints[frame]), verified, best, failure))
                 stage.advance()
                 continue
-            mask = np.asarray(pose["inlier_mask"], dtype=bool)
-            image = pycolmap.Image(name=frame, keypoints=keypoints[frame].astype(np.float64),
-                                   camera_id=model_camera.camera_id, image_id=db_images[frame].image_id)
-            reconstruction.add_image_with_trivial_frame(image, pose["cam_from_world"])
-            image_id = db_images[frame].image_id
-            for keypoint, point in zip(frame_keypoints[mask], frame_points[mask]):
-                reconstruction.add_observation(int(point), pycolmap.TrackElement(image_id, int(keypoint)))
+            _add_frame(reconstruction, frame, frame_id, keypoints[frame], model_camera,
+                       pycolmap.Rigid3d(pose.cam_from_world))
+            for keypoint, point in zip(frame_keypoints[pose.inliers], frame_points[pose.inliers]):
+                reconstruction.add_observation(int(point), pycolmap.TrackElement(frame_id, int(keypoint)))
             correspondences.append(len(frame_points))
-            inliers.append(int(mask.sum()))
+            inliers.append(pose.num_inliers)
+            added.append(frame_id)
+            if frame in keyframe_set:
+                result.recovered_keyframes.append(frame)
             stage.advance()
     reconstruction.update_point_3d_errors()
     result.registered = len(inliers)
     result.median_correspondences = float(np.median(correspondences)) if correspondences else 0.0
     result.median_inliers = float(np.median(inliers)) if inliers else 0.0
     result.seconds["pose"] = time.perf_counter() - start
+
+    if options.triangulate and added:
+        start = time.perf_counter()
+        triangulation = triangulate_registered(reconstruction, cache, added, max_error_px=options.max_error_px,
+                                               min_angle_deg=options.min_angle_deg,
+                                               ba_iterations=options.ba_iterations, seed=sfm_options.seed,
+                                               log_path=log_path)
+        result.triangulation = asdict(triangulation)
+        result.seconds["triangulation"] = time.perf_counter() - start
     _update_report(report, reconstruction, names, result)
     return result
+
+
+def _read_walk(database_path: Path, names: list[str], targets: list[str], min_num_matches: int,
+               ) -> tuple[pycolmap.DatabaseCache, dict[str, int], dict[str, np.ndarray]]:
+    """The walk's correspondence cache (every frame's keypoints and verified matches), its image ids by name and the
+    targets' keypoints (n x 2, COLMAP pixels), from one opening of the database."""
+    cache_options = pycolmap.DatabaseCacheOptions()
+    cache_options.min_num_matches = min_num_matches
+    cache_options.image_names = set(names)
+    db = pycolmap.Database.open(database_path)
+    try:
+        cache = pycolmap.DatabaseCache.create(db, cache_options)
+        # Ids from the database, not DatabaseCache.find_image_with_name: pycolmap 4.2.1 frees its result twice.
+        image_ids = {image.name: image.image_id for image in db.read_all_images()}
+        keypoints = {name: np.asarray(db.read_keypoints(image_ids[name]))[:, :2].astype(np.float64)
+                     for name in targets}
+    finally:
+        db.close()
+    return cache, image_ids, keypoints
+
+
+def _point_ids(reconstruction: pycolmap.Reconstruction, image_ids: set[int]) -> dict[int, np.ndarray]:
+    """Per image of ``image_ids``: the 3-D point id behind each keypoint (-1: none), from the tracks."""
+    ids = {image_id: np.full(reconstruction.images[image_id].num_points2D(), -1, np.int64) for image_id in image_ids}
+    for point_id, point in reconstruction.points3D.items():
+        for element in point.track.elements:
+            if element.image_id in ids:
+                ids[element.image_id][element.point2D_idx] = point_id
+    return ids
+
+
+def _add_frame(reconstruction: pycolmap.Reconstruction, name: str, image_id: int, keypoints: np.ndarray,
+               camera: pycolmap.Camera, cam_from_world: pycolmap.Rigid3d) -> None:
+    """The frame into the model with its pose: a new image, or a keyframe the model holds without a pose."""
+    if image_id in reconstruction.images:
+        frame = reconstruction.frames[reconstruction.images[image_id].frame_id]
+        frame.set_cam_from_world(camera.camera_id, cam_from_world)
+        reconstruction.register_frame(frame.frame_id)
+        return
+    image = pycolmap.Image(name=name, keypoints=keypoints, camera_id=camera.camera_id, image_id=image_id)
+    reconstruction.add_image_with_trivial_frame(image, cam_from_world)
 
 
 def _update_report(report: SfmReport | None, reconstruction: pycolmap.Reconstruction, names: list[str],
@@ -246,9 +290,14 @@ def _update_report(report: SfmReport | None, reconstruction: pycolmap.Reconstruc
     if report is None:
         return
     report.num_frames = len(names)
-    report.registered = sum(1 for image in reconstruction.images.values() if image.has_pose)
+    registered = {image.name for image in reconstruction.images.values() if image.has_pose}
+    report.registered = len(registered)
     order = {n: i for i, n in enumerate(names)}
-    report.unregistered = sorted(report.unregistered + result.unregistered, key=lambda u: order.get(u.name, -1))
+    # A keyframe SfM left out is listed once: with SfM's reason if PnP failed too, not at all if PnP registered it.
+    listed = {u.name for u in report.unregistered}
+    unregistered = report.unregistered + [u for u in result.unregistered if u.name not in listed]
+    report.unregistered = sorted((u for u in unregistered if u.name not in registered),
+                                 key=lambda u: order.get(u.name, -1))
     report.num_points = reconstruction.num_points3D()
     report.mean_reprojection_error_px = float(reconstruction.compute_mean_reprojection_error())
     report.mean_track_length = float(reconstruction.compute_mean_track_length()) if report.num_points else 0.0
