@@ -192,8 +192,8 @@ def build_into(staging: Path, build_id: str, traversal_path: str | Path, options
         name="registration", walk=label, out_dir=walk, run=registration_step,
         options=(options.sfm, options.registration, run), key=(sfm_fields(options.sfm), options.registration),
         inputs={"frames": frames, "camera": camera_input, "keyframes": keyframe_names,
-                "model": Produced(walk / WALK_MODEL), "sfm": mapping["sfm"]},
-        after=("features", "keyframes", "mapping"), outputs=(REGISTERED_MODEL,)))
+                "model": Produced(walk / WALK_MODEL), "database": Produced(walk / DATABASE), "sfm": mapping["sfm"]},
+        after=("features", "keyframes", "matching", "mapping"), outputs=(REGISTERED_MODEL,)))
 
     model_step = "registration"
     alignment = None
@@ -411,16 +411,17 @@ def keyframes_step(options: KeyframeOptions, inputs: dict, out: Path) -> dict:
 
 def registration_step(options: tuple[sfm.SfmOptions, RegistrationOptions, StepContext], inputs: dict,
                       out: Path) -> dict:
-    """Every frame that is not a keyframe registered into the keyframes' model (sfm.register_frames), written as
-    ``registered_model/``; its matches go into a scratch copy of ``features.db`` (outputs of earlier steps never
-    change), removed afterwards. The record: the SfM report over the whole walk and the registration's own."""
+    """Every frame the keyframes' model lacks (the others, and keyframes SfM left out) registered into it and its
+    matches triangulated (sfm.register_frames), written as ``registered_model/``; its matches go into a scratch copy
+    of ``database.db`` (the keyframes' own matches extend the new tracks; outputs of earlier steps never change),
+    removed afterwards. The record: the SfM report over the whole walk and the registration's own."""
     sfm_options, registration, run = options
     reconstruction = sfm.read_model(inputs["model"])
     keyframe_report = inputs["sfm"]
     report = sfm.SfmReport(**{**keyframe_report, "unregistered": [sfm.UnregisteredFrame(**u)
                                                                   for u in keyframe_report["unregistered"]]})
     scratch = out / "registration.db"
-    clone_or_copy(out / FEATURES_DB, scratch)
+    clone_or_copy(inputs["database"], scratch)
     try:
         result = sfm.register_frames(scratch, reconstruction, inputs["frames"], inputs["camera"], inputs["keyframes"],
                                      sfm_options, registration, out / "work", run.log, run.progress, report=report)
