@@ -14,7 +14,10 @@ Protocols:
 
 Per protocol, one table of the methods: `sequence` (Localizer.track on the queries in recording order, global
 localization every --recheck frames; return and kitti), `single` (Localizer.localize on each query alone, the
-landmark map's defaults). Columns: localized, within (0.25 m, 5 deg) (count and share of all queries), gross errors
+landmark map's defaults). On the command line (WORK/PROTOCOL/ holds build/ and queries/):
+    taskset -c 0 lmap localize WORK/return/build/map.lmap WORK/return/queries --sequence [--recheck N] -o seq.jsonl
+    taskset -c 0 lmap localize WORK/return/build/map.lmap WORK/return/queries -o single.jsonl
+    lmap evaluate seq.jsonl --gt ../shared/data/hololens-000/poses.txt Columns: localized, within (0.25 m, 5 deg) (count and share of all queries), gross errors
 (localized but off by > 0.5 m or > 10 deg, mapper.evaluate.GROSS_ERROR), median errors, median and p90 ms per
 frame (time_ms: from the decoded image to the result), and for a sequence how many frames were `global` and
 `tracked` (the results' `method`).
@@ -224,14 +227,13 @@ def read_queries(folder: Path) -> list:
 
 
 def run_sequence(localizer, queries: list, recheck: int | None) -> tuple[list, list[float], int]:
-    """The queries as one stream in recording order (`lmap localize --sequence`: mapper.sequence.SequenceTracker):
-    the results, CPU ms and the recheck interval used."""
-    try:
-        from mapper.sequence import SequenceOptions, SequenceTracker
-    except ImportError as error:
-        raise RuntimeError(f"no sequence mode in this checkout ({error})") from None
-    tracker = SequenceTracker(localizer, SequenceOptions() if recheck is None else SequenceOptions(recheck=recheck))
-    return (*localize_each(tracker.track, queries), tracker.options.recheck)
+    """The queries as one stream in recording order (`lmap localize --sequence`: Localizer.track): the results, CPU
+    ms and the recheck interval used."""
+    from mapper.sequence import SequenceOptions
+
+    options = SequenceOptions() if recheck is None else SequenceOptions(recheck=recheck)
+    localizer.start_sequence(options)
+    return (*localize_each(localizer.track, queries), options.recheck)
 
 
 def run_protocol(name: str, protocol: Protocol, args, work: Path, out: Path) -> dict:
@@ -269,20 +271,15 @@ def run_protocol(name: str, protocol: Protocol, args, work: Path, out: Path) -> 
     report["methods"]["single"] = report["ablation"][-1]  # the landmark map's defaults
     if protocol.sequence and not args.no_sequence:
         localizer = Localizer.from_landmark_map(landmark_map, LocalizeOptions())
-        try:
-            start = time.perf_counter()
-            results, cpu_ms, recheck = run_sequence(localizer, queries, args.recheck)
-        except RuntimeError as error:
-            report["methods"]["sequence"] = {"missing": str(error)}
-            print(f"  sequence: not run ({error})", flush=True)
-        else:
-            summary = summarise(results, cpu_ms, work / "results-sequence.jsonl", ground_truth)
-            summary.update(recheck=recheck, seconds=round(time.perf_counter() - start, 1))
-            report["methods"] = {"sequence": summary, **report["methods"]}
-            print(f"  sequence (recheck {recheck}): {summary['localized']}/{summary['queries']} localized, within {summary['within']}, "
-                  f"gross {summary['gross_errors']}, frames by method {summary['methods']} "
-                  f"({summary['seconds']:.0f} s)", flush=True)
-    runs = {m: s for m, s in report["methods"].items() if "missing" not in s}
+        start = time.perf_counter()
+        results, cpu_ms, recheck = run_sequence(localizer, queries, args.recheck)
+        summary = summarise(results, cpu_ms, work / "results-sequence.jsonl", ground_truth)
+        summary.update(recheck=recheck, seconds=round(time.perf_counter() - start, 1))
+        report["methods"] = {"sequence": summary, **report["methods"]}
+        print(f"  sequence (recheck {recheck}): {summary['localized']}/{summary['queries']} localized, within "
+              f"{summary['within']}, gross {summary['gross_errors']}, frames by method {summary['methods']} "
+              f"({summary['seconds']:.0f} s)", flush=True)
+    runs = report["methods"]
     print(f"\n[{name}] methods (one core)\n" + format_table(METHOD_HEADERS, method_rows(runs)))
     print(f"\n[{name}] ablation, each check added in turn\n" + format_table(ABLATION_HEADERS,
                                                                           ablation_rows(report["ablation"])))
@@ -302,7 +299,7 @@ def target_lines(protocols: dict) -> list[str]:
     lines = []
     for protocol, method, recall, ms in TARGETS:
         s = protocols.get(protocol, {}).get("methods", {}).get(method)
-        if s is None or "missing" in s:
+        if s is None:
             lines.append(f"{protocol} {method}: not measured")
             continue
         got = s["recall"][WITHIN]
