@@ -81,9 +81,10 @@ class LocalizationEvaluation:
     median_ms: float
     aligned_with_map_keyframes: bool
     # Each gross error, in query order: image, translation_m, rotation_deg, and what the result said of it (inliers,
-    # landmarks, and its method when the results file says how it was obtained: "global", "tracked").
+    # landmarks; for a sequence its method, "global" or "tracked", and tracking_lost: why tracking was dropped).
     gross_error_queries: list[dict] = field(default_factory=list)
-    # Each failure, in query order: image, the localizer's reason (no error: a failure has no pose), method if said.
+    # Each failure, in query order: image, the localizer's reason (no error: a failure has no pose), and for a
+    # sequence its method and tracking_lost.
     failed_queries: list[dict] = field(default_factory=list)
 
     def to_dict(self) -> dict:
@@ -103,7 +104,8 @@ class LocalizationEvaluation:
             for query in self.gross_error_queries:
                 said = [f"{query['inliers']} inliers" if query.get("inliers") is not None else "",
                         f"landmarks {', '.join(map(str, query['landmarks']))}" if query.get("landmarks") else "",
-                        str(query["method"]) if query.get("method") else ""]
+                        str(query["method"]) if query.get("method") else "",
+                        f"tracking lost: {query['tracking_lost']}" if query.get("tracking_lost") else ""]
                 said_text = "; ".join(p for p in said if p)
                 lines.append(f"  {_one_line(query['image'], 200):<{width}}  {query['translation_m']:8.3f} m  "
                              f"{query['rotation_deg']:7.2f} deg" + (f"  ({said_text})" if said_text else ""))
@@ -112,7 +114,8 @@ class LocalizationEvaluation:
             width = max(len(_one_line(q["image"], 200)) for q in self.failed_queries)
             for query in self.failed_queries:
                 method = f"{query['method']}: " if query.get("method") else ""
-                lines.append(f"  {_one_line(query['image'], 200):<{width}}  {method}{query['reason']}")
+                lost = f" (tracking lost: {query['tracking_lost']})" if query.get("tracking_lost") else ""
+                lines.append(f"  {_one_line(query['image'], 200):<{width}}  {method}{query['reason']}{lost}")
         return "\n".join(lines)
 
 
@@ -243,8 +246,9 @@ def _what_the_result_said(record: dict) -> dict:
 
 
 def _method_of(record: dict) -> dict:
-    """{"method": how the result was obtained} when the results file says ("global", "tracked"), else {}."""
-    return {"method": _one_line(record["method"], 60)} if isinstance(record.get("method"), str) else {}
+    """How a sequence's result was obtained (``method``: "global", "tracked") and why tracking was dropped on that
+    frame (``tracking_lost``), when the results file says; {} for single images."""
+    return {key: _one_line(record[key], 200) for key in ("method", "tracking_lost") if isinstance(record.get(key), str)}
 
 
 def map_keyframe_poses(map_path: Path) -> dict:

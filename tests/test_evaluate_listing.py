@@ -40,7 +40,7 @@ def files(tmp_path):
                localized("b.jpg", pose(1.0 + 1.2), method="tracked"),  # 1.2 m off: gross
                failed("c.jpg", "too few PnP inliers (12 < 20)"),
                localized("d.jpg", pose(3.0, yaw_deg=25.0)),  # 25 deg off: gross
-               failed("e.jpg", None, method="tracked"),  # a results file without a reason
+               failed("e.jpg", None, method="global", tracking_lost="12 tracked points (< 20)"),  # no reason
                localized("f.jpg", pose(5.1))]  # 0.1 m: not gross
     records[2]["reason"] += "\nsecond line\x1b[31m"  # a results file is input: its text is shown on one line
     (tmp_path / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
@@ -58,7 +58,8 @@ def test_gross_errors_and_failures_are_listed_by_query(files):
     assert "method" not in turned
     assert evaluation.failed_queries == [
         {"image": "c.jpg", "reason": "too few PnP inliers (12 < 20) second line [31m"},
-        {"image": "e.jpg", "reason": "no reason given in the results file", "method": "tracked"}]
+        {"image": "e.jpg", "reason": "no reason given in the results file", "method": "global",
+         "tracking_lost": "12 tracked points (< 20)"}]
 
 
 def test_the_cli_prints_them_in_text_and_json(files):
@@ -72,7 +73,8 @@ def test_the_cli_prints_them_in_text_and_json(files):
     assert lines[start + 2].split()[:5] == ["d.jpg", "0.000", "m", "25.00", "deg"]
     assert lines[start + 3] == "failures by query (2):"
     assert lines[start + 4].split(None, 1) == ["c.jpg", "too few PnP inliers (12 < 20) second line [31m"]
-    assert lines[start + 5].split(None, 1) == ["e.jpg", "tracked: no reason given in the results file"]
+    assert lines[start + 5].split(None, 1) == [
+        "e.jpg", "global: no reason given in the results file (tracking lost: 12 tracked points (< 20))"]
     assert len(lines) == start + 6
     as_json = runner.invoke(main, ["evaluate", str(files / "results.jsonl"), "--gt", str(files / "gt.txt"), "--json"])
     figures = json.loads(as_json.output)
