@@ -51,15 +51,16 @@ class SequenceOptions:
     lk_max_iterations: int = 10  # per level; the detector's 4 leave large motions unconverged on the finest level
     lk_epsilon: float = 0.03  # stop iterating a point when its update is shorter than this (pixels of the level)
     pyramid_min_size: int = 16  # pyramid levels as the detector's (4 at 540x360)
-    prior_min_tracks: int = 8  # tracked points needed to take the prior pose from a PnP on them
-    prior_min_ratio: float = 0.5  # ... and the share of them that PnP must keep (else constant velocity)
+    prior_min_tracks: int = 8  # PnP inliers among the tracked points to search around their pose first
     search_radius_px: float = 10.0  # a map point is matched to features this close to its predicted projection
     search_neighbours: int = 6  # features looked at around each projected point
     max_distance: float = 250.0  # L2 between uint8 RootSIFT descriptors (norm 512), as guided matching's
     ratio: float = 0.85  # best / second-best descriptor distance among the features near a projection
-    # Features at tracked points alone are enough when they match this many map points; below, SIFT keypoints
-    # are also detected around the projections (the map points tracking has not picked up yet).
-    min_tracked_matches: int = 60
+    # SIFT keypoints are also detected around the projections (the map points tracking has not picked up yet)
+    # when fewer points than detect_below_tracks were tracked, or when the tracked ones match fewer map points
+    # than detect_below_matches. Detection is most of a tracked frame's cost.
+    detect_below_tracks: int = 60
+    detect_below_matches: int = 30
     detect_mask_radius_px: int = 16  # detection looks this far around each projected map point
     max_tracked_points: int = 400  # matches carried to the next frame (the best by descriptor distance)
 
@@ -135,12 +136,11 @@ class FrameSift:
         root = np.sqrt(descriptors / np.maximum(descriptors.sum(axis=1, keepdims=True), 1e-9))  # L1 then sqrt
         return np.minimum(np.rint(512.0 * root), 255).astype(np.uint8)
 
-    def detect(self, gray: np.ndarray, mask: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def detect(self, gray: np.ndarray, half_mask: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """SIFT keypoints of the frame at octave 0 and up: OpenCV's detector (which doubles its input) on the frame
-        halved. (xy (n, 2) full-frame pixels, size (n,), angle (n,))."""
+        halved, where ``half_mask`` (the halved frame's size) is set. (xy (n, 2) full-frame pixels, size (n,),
+        angle (n,))."""
         half = cv2.resize(gray, (gray.shape[1] // 2, gray.shape[0] // 2), interpolation=cv2.INTER_AREA)
-        half_mask = None if mask is None else cv2.resize(mask, (half.shape[1], half.shape[0]),
-                                                         interpolation=cv2.INTER_NEAREST)
         keypoints = self._sift.detect(half, half_mask)
         if not keypoints:
             return np.zeros((0, 2)), np.zeros(0), np.zeros(0)
@@ -165,7 +165,7 @@ class SequenceTracker:
         """Forget the stream: the next frame is localized globally."""
         self._index = -1
         self._track: _Track | None = None
-        self._since_global = 0
+        self._last_global = 0  # the stream's frame number of the last global localization
         self._levels: int | None = None
 
     # ------------------------------------------------------------------------------------------------ frames
@@ -187,19 +187,18 @@ class SequenceTracker:
             return SequenceResult.of(self.localizer.localize(image, name), method="global")
         pyramid = build_pyramid(gray, self._pyramid_levels(gray), 0.6)
         lost = None
-        if self._track is not None and o.recheck and self._since_global >= o.recheck:
+        if self._track is not None and o.recheck and self._index - self._last_global >= o.recheck:
             lost = f"recheck: global localization every {o.recheck} frames"
         elif self._track is not None:
             tracked, state = self._tracked(gray, pyramid, name)
             if tracked.localized:
                 self._track = state
-                self._since_global += 1
                 return tracked
             lost = tracked.reason
         result = SequenceResult.of(self.localizer.localize(image, name), method="global", tracking_lost=lost)
         previous = self._track.cam_from_world if self._track is not None and self._track.index == self._index - 1 \
             else None
-        self._since_global = 0
+        self._last_global = self._index
         self._track = self._seed(gray, pyramid, result, previous) if result.localized else None
         return result
 
@@ -225,33 +224,43 @@ class SequenceTracker:
                       angle=angle[keep], point=point[keep])
 
     def _tracked(self, gray: np.ndarray, pyramid: list[np.ndarray], name: str) -> tuple[SequenceResult, _Track]:
-        o, localizer, last = self.options, self.localizer, self._track
+        localizer, last = self.localizer, self._track
         predicted = self._predicted()
         guess = self._project(localizer.point_xyz[last.point], predicted)
         guess = np.where(guess > -1e5, guess, last.xy).astype(np.float32)
         xy, found = self._lk_track(last.pyramid, pyramid, last.xy, guess)
         tracks = {"xy": xy[found].astype(np.float64), "size": last.size[found], "angle": last.angle[found],
                   "point": last.point[found]}
-        cam_from_world = self._prior(tracks, predicted)
+        figures = {"method": "tracked", "tracked_points": int(found.sum())}
+        result = None
+        # The pose from the tracks first (they follow this frame's image), the motion model when it finds nothing.
+        for cam_from_world in self._priors(tracks, predicted):
+            attempt, state = self._attempt(gray, pyramid, name, tracks, cam_from_world, figures)
+            if attempt.localized:
+                return attempt, state
+            result = result or attempt
+        return result, last
+
+    def _attempt(self, gray: np.ndarray, pyramid: list[np.ndarray], name: str, tracks: dict,
+                 cam_from_world: np.ndarray, figures: dict) -> tuple[SequenceResult, _Track | None]:
+        """Match near the projections with ``cam_from_world``, PnP and the single-image checks."""
+        o, localizer, last = self.options, self.localizer, self._track
         # A tracked keypoint's scale follows its point's depth.
         depth_before = self._depth(localizer.point_xyz[tracks["point"]], last.cam_from_world)
         depth_now = self._depth(localizer.point_xyz[tracks["point"]], cam_from_world)
         ok = depth_now > 1e-6
         scale = np.where(ok, depth_before / np.where(ok, depth_now, 1.0), 1.0)
-        tracks["size"] = tracks["size"] * np.clip(scale, 0.5, 2.0)
+        tracks = dict(tracks, size=tracks["size"] * np.clip(scale, 0.5, 2.0))
         xy_m, size_m, angle_m, point_m = self._match_near(gray, cam_from_world, tracks)
-        figures = {"method": "tracked", "tracked_points": int(found.sum())}
         if len(point_m) < localizer.options.min_inliers:
-            failed = SequenceResult(image=name, localized=False, world_from_cam=None, matches=len(point_m),
-                                    reason=f"tracking: too few verified map matches ({len(point_m)} < "
-                                           f"{localizer.options.min_inliers})", **figures)
-            return failed, last
-        query_idx = np.arange(len(point_m))
-        judged, pose = localizer._judge(name, xy_m, query_idx, point_m)
+            return SequenceResult(image=name, localized=False, world_from_cam=None, matches=len(point_m),
+                                  reason=f"tracking: too few verified map matches ({len(point_m)} < "
+                                         f"{localizer.options.min_inliers})", **figures), None
+        judged, pose = localizer._judge(name, xy_m, np.arange(len(point_m)), point_m)
         result = SequenceResult.of(judged, **figures)
         if not judged.localized:
             result.reason = f"tracking: {judged.reason}"
-            return result, last
+            return result, None
         inliers = np.flatnonzero(pose.inliers)[:o.max_tracked_points]  # the matches come best first
         state = _Track(index=self._index, pyramid=pyramid, cam_from_world=pose.cam_from_world,
                        previous_cam_from_world=last.cam_from_world, xy=xy_m[inliers].astype(np.float32),
@@ -283,17 +292,17 @@ class SequenceTracker:
         motion = _homogeneous(last.cam_from_world) @ np.linalg.inv(_homogeneous(last.previous_cam_from_world))
         return (motion @ _homogeneous(last.cam_from_world))[:3]
 
-    def _prior(self, tracks: dict, predicted: np.ndarray) -> np.ndarray:
-        """The pose to search around: PnP on the tracked points when enough of them agree, else ``predicted``."""
-        o = self.options
+    def _priors(self, tracks: dict, predicted: np.ndarray) -> list[np.ndarray]:
+        """The poses to search around, in turn: PnP on the tracked points when enough of them agree (they are not
+        verified: a prior only), then ``predicted``."""
+        o, loc = self.options, self.localizer
+        priors = []
         if len(tracks["point"]) >= o.prior_min_tracks:
-            pose = sfm.estimate_absolute_pose(tracks["xy"], self.localizer.point_xyz[tracks["point"]],
-                                              self.localizer.camera, self.localizer.options.pnp_max_error_px,
-                                              self.localizer.options.seed)
-            if pose is not None and pose.num_inliers >= max(o.prior_min_tracks,
-                                                            o.prior_min_ratio * len(tracks["point"])):
-                return pose.cam_from_world
-        return predicted
+            pose = sfm.estimate_absolute_pose(tracks["xy"], loc.point_xyz[tracks["point"]], loc.camera,
+                                              loc.options.pnp_max_error_px, loc.options.seed)
+            if pose is not None and pose.num_inliers >= o.prior_min_tracks:
+                priors.append(pose.cam_from_world)
+        return priors + [predicted]
 
     def _depth(self, xyz: np.ndarray, cam_from_world: np.ndarray) -> np.ndarray:
         return xyz @ cam_from_world[2, :3] + cam_from_world[2, 3]
@@ -316,36 +325,47 @@ class SequenceTracker:
     def _match_near(self, gray: np.ndarray, cam_from_world: np.ndarray, tracks: dict | None,
                     detect_always: bool = False):
         """Map points matched to descriptors computed in this frame near their projection with ``cam_from_world``:
-        first the tracked keypoints, then (when they match too few) keypoints detected around the projections.
-        (xy, size, angle, map point) per match."""
+        at the tracked keypoints, and at keypoints detected around the projections when the tracks are fewer than
+        ``detect_below_tracks`` or match fewer than ``detect_below_matches`` points. (xy, size, angle, map point)
+        per match, best first."""
         o = self.options
         visible, projected = self._visible(cam_from_world)
-        empty = (np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0, np.int64))
         if not len(visible):
-            return empty
-        if tracks is not None and len(tracks["point"]):
+            return np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0, np.int64)
+        if tracks is not None:
             xy, size, angle = tracks["xy"], tracks["size"], tracks["angle"]
         else:
             xy, size, angle = np.zeros((0, 2)), np.zeros(0), np.zeros(0)
-        descriptors = self._sift.describe(gray, xy, size, angle)
-        matches = self._guided(xy, descriptors, visible, projected)
-        if detect_always or len(matches[0]) < o.min_tracked_matches:
-            mask = np.zeros(gray.shape, np.uint8)
-            for x, y in np.rint(projected).astype(int):
-                cv2.circle(mask, (int(x), int(y)), o.detect_mask_radius_px, 255, -1)
-            new_xy, new_size, new_angle = self._sift.detect(gray, mask)
-            if len(xy) and len(new_xy):  # a detected keypoint on a tracked one is the same feature
-                distance, _ = cKDTree(xy).query(new_xy, k=1)
-                fresh = distance > 2.0
-                new_xy, new_size, new_angle = new_xy[fresh], new_size[fresh], new_angle[fresh]
-            xy = np.vstack([xy, new_xy])
-            size, angle = np.concatenate([size, new_size]), np.concatenate([angle, new_angle])
-            descriptors = np.vstack([descriptors, self._sift.describe(gray, new_xy, new_size, new_angle)])
-            matches = self._guided(xy, descriptors, visible, projected)
-        feature, point, distance = matches
+        detect = detect_always or len(xy) < o.detect_below_tracks
+        descriptors = np.zeros((0, 128), np.uint8)
+        while True:
+            if detect:
+                new_xy, new_size, new_angle = self._detect_near(gray, projected, xy)
+                xy, size, angle = np.vstack([xy, new_xy]), np.concatenate([size, new_size]), \
+                    np.concatenate([angle, new_angle])
+            # One descriptor pass over the keypoints not described yet (OpenCV builds its pyramid per call).
+            done = len(descriptors)
+            descriptors = np.vstack([descriptors, self._sift.describe(gray, xy[done:], size[done:], angle[done:])])
+            feature, point, distance = self._guided(xy, descriptors, visible, projected)
+            if detect or len(point) >= o.detect_below_matches:
+                break
+            detect = True
         order = np.argsort(distance, kind="stable")  # best first
         feature, point = feature[order], point[order]
         return xy[feature], size[feature], angle[feature], point
+
+    def _detect_near(self, gray: np.ndarray, projected: np.ndarray, known_xy: np.ndarray):
+        """SIFT keypoints within detect_mask_radius_px of a projected map point, but not on a known keypoint."""
+        radius = max(1, self.options.detect_mask_radius_px // 2)  # the mask is made on the halved frame
+        half = np.zeros((gray.shape[0] // 2, gray.shape[1] // 2), np.uint8)
+        cells = np.clip(np.rint(projected / 2).astype(int), 0, [half.shape[1] - 1, half.shape[0] - 1])
+        half[cells[:, 1], cells[:, 0]] = 255
+        half = cv2.dilate(half, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1)))
+        xy, size, angle = self._sift.detect(gray, half)
+        if len(known_xy) and len(xy):  # a detected keypoint on a tracked one is the same feature
+            fresh = cKDTree(known_xy).query(xy, k=1)[0] > 2.0
+            xy, size, angle = xy[fresh], size[fresh], angle[fresh]
+        return xy, size, angle
 
     def _guided(self, xy: np.ndarray, descriptors: np.ndarray, visible: np.ndarray, projected: np.ndarray):
         """One-to-one matches (feature, map point, descriptor distance) of features within search_radius_px of a
