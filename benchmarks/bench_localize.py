@@ -64,6 +64,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 LMAP = [sys.executable, "-m", "mapper.cli"]
 WITHIN = "0.25m/5deg"  # the issue's recall threshold (a key of mapper.evaluate's recall)
+LOOSE = "0.5m/10deg"  # the loosest (kitti00's maps are aligned to its ground truth within ~0.5 m)
 
 
 def frame_number(name: str) -> int:
@@ -200,7 +201,7 @@ def method_rows(runs: dict[str, dict]) -> list[list]:
     rows = []
     for method, s in runs.items():
         rows.append([method, s["queries"], s["localized"], f"{s['within']} ({100 * s['recall'][WITHIN]:.1f} %)",
-                     s["gross_errors"], f"{s['median_translation_m']:.3f}", f"{s['median_rotation_deg']:.2f}",
+                     f"{100 * s['recall'][LOOSE]:.1f} %", s["gross_errors"], f"{s['median_translation_m']:.3f}", f"{s['median_rotation_deg']:.2f}",
                      f"{s['median_ms']:.0f}", f"{s['p90_ms']:.0f}", f"{s['median_cpu_ms']:.0f}",
                      f"{s['p90_cpu_ms']:.0f}", s["methods"].get("global", "-"),
                      s["methods"].get("tracked", "-")])
@@ -208,7 +209,7 @@ def method_rows(runs: dict[str, dict]) -> list[list]:
 
 
 # ms: wall clock per frame (the results' time_ms); cpu: its process time (the same on an idle machine)
-METHOD_HEADERS = ["method", "queries", "localized", f"within {WITHIN}", "gross", "med m", "med deg", "med ms",
+METHOD_HEADERS = ["method", "queries", "localized", f"within {WITHIN}", LOOSE, "gross", "med m", "med deg", "med ms",
                   "p90 ms", "med cpu", "p90 cpu", "global", "tracked"]
 ABLATION_HEADERS = ["configuration", "localized", f"within {WITHIN}", "gross", "med ms", "p90 ms", "med cpu",
                     "p90 cpu"]
@@ -311,6 +312,18 @@ def target_lines(protocols: dict) -> list[str]:
     return lines
 
 
+def code_version() -> str | None:
+    """The checkout's commit, "+dirty" when its tracked files have uncommitted edits (None: not a git checkout)."""
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                                check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return commit + ("+dirty" if dirty else "")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
@@ -345,10 +358,10 @@ def main() -> None:
 
     os.sched_setaffinity(0, {args.core})
     cv2.setNumThreads(1)
-    print(f"\nlocalization on core {sorted(os.sched_getaffinity(0))}, cv2 threads {cv2.getNumThreads()}, "
+    print(f"\ncode {code_version() or 'not a git checkout'}; localization on core {sorted(os.sched_getaffinity(0))}, cv2 threads {cv2.getNumThreads()}, "
           f"OMP_NUM_THREADS={os.environ['OMP_NUM_THREADS']}; load average before "
           + " ".join(f"{v:.2f}" for v in load_before), flush=True)
-    report = {"command": [sys.executable] + sys.argv, "core": args.core, "recheck": args.recheck,
+    report = {"command": [sys.executable] + sys.argv, "code": code_version(), "core": args.core, "recheck": args.recheck,
               "load_average_before": load_before, "protocols": {}}
     for name, (protocol, work) in prepared.items():
         report["protocols"][name] = run_protocol(name, protocol, args, work, work / "build")
