@@ -6,7 +6,8 @@
 Landmark-guided (default):
 
 1. the robot's live detector runs on the query (its landmark boxes, paper 3.1);
-2. query SIFT features are matched (FLANN, ratio test) to the points of the map's landmarks;
+2. query SIFT features (on the image shrunk by ``query_scales[0]``, coarse to fine: a finer pass only for a query the
+   coarser could not localize) are matched (faiss inverted lists, ratio test) to the points of the map's landmarks;
 3. landmarks are recognised by their votes: matches that land on a landmark's points, counted twice when the
    query keypoint lies inside one of the detector's boxes whose patch resembles the landmark's stored patches
    (HSV-histogram intersection + NCC, paper 3.2: the same object found again by the same detector);
@@ -59,16 +60,21 @@ class LocalizeOptions:
     """Localization. Every threshold is in pixels or counts, so it works on metric and unscaled maps."""
 
     ratio: float = 0.8  # Lowe's ratio test on the two nearest map descriptors (1.0 turns it off)
-    # Nearest map descriptors: "ivf" (faiss inverted lists: the map's descriptors in k-means cells, a query
-    # descriptor compared with those of the ivf_probes nearest cells) or "flann" (OpenCV's randomized kd-trees,
-    # flann_checks leaves). On hololens-000 mod5 (11,663 descriptors) ivf with 8 probes found the exact nearest
-    # neighbour for 94 % of the query descriptors in 9.5 ms a query, flann with 64 checks for 65 % in 19.5 ms.
+    # Nearest map descriptors: "ivf" (faiss inverted lists: the map's descriptors in sqrt(count) k-means cells, a
+    # query descriptor compared with those of the ivf_probes nearest cells) or "flann" (OpenCV's randomized
+    # kd-trees, flann_checks leaves). On hololens-000 mod5 (11,663 descriptors, one core) ivf with 8 of 128 cells
+    # found the exact nearest neighbour of 94 % of the query descriptors in 9.5 ms a query, flann with 64 checks
+    # of 65 % in 19.5 ms (its kd-trees are poor in 128 dimensions); 16 probes: 98 % in 20 ms.
     matcher: str = "ivf"
     ivf_probes: int = 8  # cells searched per query descriptor (more = slower, more exact)
-    ivf_cell_size: int = 100  # map descriptors per k-means cell (the cell count is the descriptor count / this)
     flann_checks: int = 64  # FLANN kd-tree leaves visited per query descriptor (more = slower, more exact)
     max_features: int = 4096  # SIFT features per query
-    query_scale: float = 1.0  # SIFT runs on the query resized by this factor (keypoints in the full image's pixels)
+    # SIFT passes, coarse to fine: the query resized by each factor in turn until one pass localizes it (SIFT's
+    # cost goes with the pixels: 540x360 at 0.6 costs 26 ms of one core, at 1.0 62 ms). hololens-000 mod5: 53 of 60
+    # localized at 0.6 (median error 5.9 cm, as at 1.0), 2 more at 1.0, the same 55 as 1.0 alone; median 41 ms
+    # against 94. A last pass at 2.0 (the map's own upsampled octave) localized 58 of 60, but a query that fails
+    # everywhere then costs ~400 ms (hololens-000 return: median 329 ms): not the default for a live robot.
+    query_scales: tuple[float, ...] = (0.6, 1.0)
     sift_peak_threshold: float = 0.002  # SIFT contrast threshold for queries (the map used the same)
     pnp_max_error_px: float = 8.0  # RANSAC inlier threshold of the PnP
     min_inliers: int = 20  # PnP inliers needed to accept a pose
@@ -307,7 +313,20 @@ class Localizer:
                                     f"{self.camera.height}: give the query camera's calibration")
         if float(gray.std()) < o.min_image_std:
             return self._fail(name, f"blank image (grey-level std {gray.std():.1f})")
-        keypoints, descriptors = self.query_features(gray)
+        boxes = _QueryBoxes(self, gray, colour)  # the detector runs once, whatever the number of passes
+        result = None
+        # Coarse to fine: a pass on SIFT of a smaller image (most queries end here), a finer one only for a query
+        # the coarser could not localize. Every pass is judged by the same checks.
+        for scale in o.query_scales:
+            result = self._localize_features(name, boxes, *self.query_features(gray, scale))
+            if result.localized:
+                break
+        return result
+
+    def _localize_features(self, name: str, boxes: "_QueryBoxes", keypoints: np.ndarray,
+                           descriptors: np.ndarray) -> LocalizationResult:
+        """Matching, recognition, PnP and the checks on one set of query features (keypoints in full-image pixels)."""
+        o = self.options
         if len(keypoints) < o.min_inliers:
             return self._fail(name, f"too few features ({len(keypoints)} < {o.min_inliers})")
         query_idx_a, point_idx_a = self._match(descriptors)
@@ -317,7 +336,7 @@ class Localizer:
             return self._fail(name, f"too few matches with the map ({len(query_idx_a)} < {needed})",
                               matches=len(query_idx_a))
         if self.point_landmark is not None:
-            keep, candidates = self._recognise(gray, colour, keypoints[query_idx_a], self.point_landmark[point_idx_a])
+            keep, candidates = self._recognise(boxes, keypoints[query_idx_a], self.point_landmark[point_idx_a])
             query_idx_a, point_idx_a = query_idx_a[keep], point_idx_a[keep]
             if len(query_idx_a) < needed:
                 return self._fail(name, f"too few matches on recognised landmarks ({len(query_idx_a)} on "
@@ -332,15 +351,14 @@ class Localizer:
                 result.reason = f"after guided matching: {result.reason}"
         return result
 
-    def query_features(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """SIFT of a grey query (on the image resized by ``query_scale``): keypoints (n, 2) in the full image's
-        OpenCV pixels, descriptors (n, 128) uint8."""
-        scale = self.options.query_scale
+    def query_features(self, gray: np.ndarray, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        """SIFT of a grey query on the image resized by ``scale``: keypoints (n, 2) in the full image's OpenCV
+        pixels, descriptors (n, 128) uint8."""
         if scale == 1.0:
             return self._features.extract(gray)
         height, width = gray.shape
         small = cv2.resize(gray, (max(1, round(width * scale)), max(1, round(height * scale))),
-                           interpolation=cv2.INTER_AREA)
+                           interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
         keypoints, descriptors = self._features.extract(small)
         # Pixel centres: x_small + 0.5 = (x + 0.5) * small_width / width (OpenCV's resize geometry).
         factors = np.array([small.shape[1] / width, small.shape[0] / height])
@@ -444,19 +462,17 @@ class Localizer:
         return (np.concatenate([new_feature, query_idx[old]]).astype(np.int64),
                 np.concatenate([new_point, point_idx[old]]).astype(np.int64))
 
-    def _recognise(self, gray: np.ndarray, colour: np.ndarray | None, query_xy: np.ndarray,
-                   match_landmark: np.ndarray):
+    def _recognise(self, boxes: "_QueryBoxes", query_xy: np.ndarray, match_landmark: np.ndarray):
         """Votes per landmark (box-weighted); keep the matches of the best ``max_candidate_landmarks``.
 
         A match counts ``box_vote_weight`` when its keypoint lies in a detector box whose patch resembles the
         landmark it votes for (the same object found again by the same detector, and it looks the same)."""
         o = self.options
-        detector = LandmarkDetector(self._detector_options)
         weights = np.ones(len(query_xy))
-        for box in detector.process(gray).boxes:
+        for number, box in enumerate(boxes.boxes()):
             in_box = inside(query_xy, box)
-            if colour is not None and in_box.any():
-                in_box &= np.isin(match_landmark, self._landmarks_resembling(crop(colour, box)))
+            if boxes.colour is not None and in_box.any():
+                in_box &= np.isin(match_landmark, boxes.resembling(number))
             weights[in_box] = o.box_vote_weight
         ids, inverse = np.unique(match_landmark, return_inverse=True)
         votes = np.bincount(inverse, weights=weights)
@@ -513,6 +529,26 @@ class Localizer:
         return self.keyframes[int(np.argmin(distances))].name
 
 
+class _QueryBoxes:
+    """The live detector's boxes on one query and, per box, the landmarks whose stored patches it resembles (the
+    patch test): each computed once, when first asked, however many feature passes ask."""
+
+    def __init__(self, localizer: Localizer, gray: np.ndarray, colour: np.ndarray | None) -> None:
+        self.localizer, self.gray, self.colour = localizer, gray, colour
+        self._boxes: list | None = None
+        self._resembling: dict[int, list[int]] = {}
+
+    def boxes(self) -> list:
+        if self._boxes is None:
+            self._boxes = list(LandmarkDetector(self.localizer._detector_options).process(self.gray).boxes)
+        return self._boxes
+
+    def resembling(self, number: int) -> list[int]:
+        if number not in self._resembling:
+            self._resembling[number] = self.localizer._landmarks_resembling(crop(self.colour, self.boxes()[number]))
+        return self._resembling[number]
+
+
 class DescriptorIndex:
     """The map's descriptors for nearest-neighbour search (``LocalizeOptions.matcher``): faiss inverted lists or
     OpenCV's FLANN kd-trees. ``search`` gives L2 distances and rows (n, k) nearest first, row -1 where none."""
@@ -523,10 +559,11 @@ class DescriptorIndex:
         if self.kind == "ivf":
             import faiss
 
-            cells = max(1, min(len(data) // max(1, options.ivf_cell_size), len(data) // 39))  # faiss: >= 39 a cell
+            cells = max(1, min(math.isqrt(len(data)), len(data) // 39))  # faiss wants >= 39 training points a cell
             quantizer = faiss.IndexFlatL2(data.shape[1])
             self._index = faiss.IndexIVFFlat(quantizer, data.shape[1], cells)
             self._index.cp.seed = options.seed  # the same map gives the same cells
+            self._index.cp.max_points_per_centroid = 64  # k-means on a sample: a point map's 10**5+ rows in ~1 s
             self._index.train(data)
             self._index.add(data)
             self._index.nprobe = max(1, min(options.ivf_probes, cells))
