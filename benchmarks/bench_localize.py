@@ -188,12 +188,16 @@ def summarise(results: list, cpu_ms: list[float], results_path: Path, ground_tru
             gross.append({"image": record["image"], "method": record.get("method"), "error_m": round(t_err, 3),
                           "error_deg": round(r_err, 2)})
     methods: dict[str, int] = {}
+    dropped: dict[str, int] = {}  # why tracking was dropped (a sequence's tracking_lost, up to its first figure)
     for record in records:
         if "method" in record:
             methods[str(record["method"])] = methods.get(str(record["method"]), 0) + 1
+        if record.get("tracking_lost"):
+            why = str(record["tracking_lost"]).split("(")[0].strip()
+            dropped[why] = dropped.get(why, 0) + 1
     times = [r["time_ms"] for r in records if r.get("time_ms") is not None]
     figures.update(within=round(figures["recall"][WITHIN] * figures["queries"]), p90_ms=p90(times),
-                   median_cpu_ms=float(np.median(cpu_ms)), p90_cpu_ms=p90(cpu_ms), methods=methods, gross=gross, failure_list=failures)
+                   median_cpu_ms=float(np.median(cpu_ms)), p90_cpu_ms=p90(cpu_ms), methods=methods, tracking_dropped=dropped, gross=gross, failure_list=failures)
     return figures
 
 
@@ -278,8 +282,8 @@ def run_protocol(name: str, protocol: Protocol, args, work: Path, out: Path) -> 
         summary.update(recheck=recheck, seconds=round(time.perf_counter() - start, 1))
         report["methods"] = {"sequence": summary, **report["methods"]}
         print(f"  sequence (recheck {recheck}): {summary['localized']}/{summary['queries']} localized, within "
-              f"{summary['within']}, gross {summary['gross_errors']}, frames by method {summary['methods']} "
-              f"({summary['seconds']:.0f} s)", flush=True)
+              f"{summary['within']}, gross {summary['gross_errors']}, frames by method {summary['methods']}, "
+              f"tracking dropped {summary['tracking_dropped']} ({summary['seconds']:.0f} s)", flush=True)
     runs = report["methods"]
     print(f"\n[{name}] methods (one core)\n" + format_table(METHOD_HEADERS, method_rows(runs)))
     print(f"\n[{name}] ablation, each check added in turn\n" + format_table(ABLATION_HEADERS,
