@@ -559,14 +559,17 @@ class DescriptorIndex:
         if self.kind == "ivf":
             import faiss
 
-            cells = max(1, min(math.isqrt(len(data)), len(data) // 39))  # faiss wants >= 39 training points a cell
+            cells = min(math.isqrt(len(data)), len(data) // 39)  # faiss wants >= 39 training points a cell
             quantizer = faiss.IndexFlatL2(data.shape[1])
-            self._index = faiss.IndexIVFFlat(quantizer, data.shape[1], cells)
-            self._index.cp.seed = options.seed  # the same map gives the same cells
-            self._index.cp.max_points_per_centroid = 64  # k-means on a sample: a point map's 10**5+ rows in ~1 s
-            self._index.train(data)
+            if cells < 2:  # a map this small is searched exhaustively
+                self._index = quantizer
+            else:
+                self._index = faiss.IndexIVFFlat(quantizer, data.shape[1], cells)
+                self._index.cp.seed = options.seed  # the same map gives the same cells
+                self._index.cp.max_points_per_centroid = 64  # k-means on a sample: a point map's 10**5+ rows in ~1 s
+                self._index.train(data)
+                self._index.nprobe = max(1, min(options.ivf_probes, cells))
             self._index.add(data)
-            self._index.nprobe = max(1, min(options.ivf_probes, cells))
             self._quantizer = quantizer  # faiss holds the quantizer by pointer: keep it alive with the index
         elif self.kind == "flann":
             self._index = cv2.FlannBasedMatcher(dict(algorithm=1, trees=4), dict(checks=options.flann_checks))

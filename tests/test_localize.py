@@ -174,7 +174,8 @@ def look_alike_scene(seed: int = 0):
                           descriptor_point=np.arange(len(xyz)), point_landmark=None, keyframes=[], camera=camera)
     query_xy = sfm.project_to_image(points_cam, camera) + rng.normal(0, 0.3, (200, 2))
     query_descriptors = np.clip(descriptors.astype(int) + rng.integers(-3, 4, (200, 128)), 0, 255).astype(np.uint8)
-    localizer._features.extract = lambda gray: (query_xy, query_descriptors)
+    # The same features at every SIFT pass (query_scales), in the full image's pixels as query_features gives.
+    localizer.query_features = lambda gray, scale=1.0: (query_xy, query_descriptors)
     image = rng.integers(0, 256, (360, 540), dtype=np.uint8)
     return localizer, image, world_from_cam
 
