@@ -173,9 +173,10 @@ def build_into(staging: Path, build_id: str, traversal_path: str | Path, options
         name="keyframes", walk=label, out_dir=walk, run=keyframes_step, options=options.keyframes,
         inputs={"frames": frames, "tracks": Produced(walk / DETECTION_OUTPUTS[1])}, after=("detect_landmarks",)))
     keyframe_names = keyframes["selection"]["names"]
-    features = runner.run(Step(  # every frame's SIFT: the keyframes' for SfM, the others' for their registration
+    features = runner.run(Step(  # every frame's SIFT: the keyframes' for SfM, the others' (cheaper) for registration
         name="features", walk=label, out_dir=walk, run=features_step, options=(options.sfm, run),
-        key=sfm_fields(options.sfm, SFM_FEATURE_FIELDS), inputs={"frames": frames, "camera": camera_input},
+        key=sfm_fields(options.sfm, SFM_FEATURE_FIELDS),
+        inputs={"frames": frames, "camera": camera_input, "keyframes": keyframe_names}, after=("keyframes",),
         outputs=(FEATURES_DB,)))
     matching = runner.run(Step(
         name="matching", walk=label, out_dir=walk, run=matching_step, options=(options.sfm, run),
@@ -263,7 +264,8 @@ LANDMARK_OUTPUTS = ("map.lmap", "map.glb", "landmarks_gallery.png", "landmarks_t
 # Which SfmOptions decide which step's outputs. A field in none of these sets (a new one) enters every step's
 # fingerprint: a stale cache is wrong, a missed reuse is only slower. num_threads is how many cores, not what
 # comes out (every frame and every pair is computed alone).
-SFM_FEATURE_FIELDS = {"max_num_features", "sift_peak_threshold"}
+SFM_FEATURE_FIELDS = {"max_num_features", "sift_peak_threshold", "frame_first_octave", "frame_max_num_features",
+                      "frame_min_features"}
 SFM_MATCHING_FIELDS = {"seed", "pairs_per_frame", "sequential_overlap", "long_links", "retrieval", "min_pair_inliers",
                        "match_block_size"}
 SFM_NOT_OUTPUTS = {"num_threads", "segment_workers"}  # segments map the same in one process or several (a test)
@@ -353,13 +355,19 @@ def read_input(traversal_path: str | Path, options: BuildOptions, walk: Path, pr
 
 
 def features_step(options: tuple[sfm.SfmOptions, StepContext], inputs: dict, out: Path) -> dict:
-    """SIFT of every frame into ``features.db``."""
+    """SIFT of every frame into ``features.db``: the keyframes' for SfM, the other frames' (only registered by PnP)
+    with the cheaper options (``SfmOptions.frame_first_octave``)."""
     sfm_options, run = options
     database = out / FEATURES_DB
-    sfm.extract_features(database, inputs["frames"], inputs["camera"], sfm_options, run.log, run.progress)
-    counts = sfm.feature_counts(database, inputs["frames"].names())
+    keyframes = set(inputs["keyframes"])
+    sfm.extract_features(database, inputs["frames"], inputs["camera"], sfm_options, run.log, run.progress,
+                         keyframes=keyframes)
+    names = inputs["frames"].names()
+    counts = sfm.feature_counts(database, names)
+    keyframe_counts = [c for n, c in zip(names, counts) if n in keyframes]
     return {"figures": {"frames": len(counts), "features": int(sum(counts)),
-                        "median_per_frame": int(np.median(counts)) if counts else 0}}
+                        "median_per_frame": int(np.median(counts)) if counts else 0,
+                        "median_per_keyframe": int(np.median(keyframe_counts)) if keyframe_counts else 0}}
 
 
 def matching_step(options: tuple[sfm.SfmOptions, StepContext], inputs: dict, out: Path) -> dict:

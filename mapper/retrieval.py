@@ -157,9 +157,13 @@ def word_histograms(descriptors: Sequence[np.ndarray], options: RetrievalOptions
     # The fit is bounded by the sample, and its ~700 small mini-batch steps each synchronise the threads: on a
     # loaded 2-core machine two threads took 10x the wall time of one (172 s against 17 s for 512 words). The
     # heavy part, words for every descriptor of the walk, runs on every core in large chunks below.
+    # The sample in float64: scikit-learn's k-means++ seeding computes float32 distances through a chunked
+    # upcasting path, 90 % of the fit's time (hololens-000's 134 keyframes: 35 s CPU for the whole retrieval);
+    # float64 goes straight to BLAS (the fit 6 s). Same seeding, same words up to rounding.
     with threadpool_limits(limits=1, user_api="openmp"):
-        kmeans.fit(sample)
+        kmeans.fit(sample.astype(np.float64))
     del sample
+    kmeans.cluster_centers_ = kmeans.cluster_centers_.astype(np.float32)  # predict on the float32 descriptors
     indptr = [0]
     words: list[np.ndarray] = []
     term_frequency: list[np.ndarray] = []

@@ -3,7 +3,10 @@ database; the database's descriptors and keypoints read back; SIFT on a single q
 
 from __future__ import annotations
 
+import contextlib
 import os
+import sqlite3
+from collections.abc import Collection
 from pathlib import Path
 
 import numpy as np
@@ -18,11 +21,14 @@ from mapper.sfm.options import SfmOptions
 
 def extract_features(database_path: Path, traversal: Traversal, camera: CameraModel, options: SfmOptions,
                      log_path: Path | None = None, progress: bool = True,
-                     names: list[str] | None = None, append: bool = False) -> Stage:
+                     names: list[str] | None = None, append: bool = False,
+                     keyframes: Collection[str] | None = None) -> Stage:
     """Import the frames (one camera, ids in recording order) and extract SIFT into ``database_path``.
     ``names``: the frames to import, in recording order (None: every frame of the traversal). ``append``: add
     them to an existing database (its one camera, ids after its images': the frames registered after the
-    keyframes' SfM) instead of starting a new one."""
+    keyframes' SfM) instead of starting a new one. ``keyframes``: the frames SfM maps; the others (registered by
+    PnP only) get the cheaper SIFT of ``frame_first_octave`` / ``frame_max_num_features``. None: every frame is
+    extracted as a keyframe."""
     names = traversal.names() if names is None else list(names)
     existing_camera = None
     if append:
@@ -44,22 +50,57 @@ def extract_features(database_path: Path, traversal: Traversal, camera: CameraMo
         reader.camera_params = camera.colmap_params_text()
     if existing_camera:
         reader.existing_camera_id = existing_camera[0]
-    extraction = pycolmap.FeatureExtractionOptions()
-    extraction.num_threads = options.num_threads
-    extraction.sift.max_num_features = options.max_num_features
-    extraction.sift.peak_threshold = options.sift_peak_threshold
     with native_log_to(log_path):
         pycolmap.Database.open(database_path).close()
         pycolmap.import_images(database_path, traversal.image_dir, pycolmap.CameraMode.SINGLE, names, reader)
+    mapped = set(names if keyframes is None else keyframes)
+    groups = [([n for n in names if n in mapped], sift_extraction(options, keyframe=True)),
+              ([n for n in names if n not in mapped], sift_extraction(options, keyframe=False))]
     chunk = 16
     with Stage("features (SIFT)", len(names), quiet=not progress) as stage:
-        for start in range(0, len(names), chunk):
+        for group, extraction in groups:
+            for start in range(0, len(group), chunk):
+                with native_log_to(log_path):
+                    pycolmap.extract_features(database_path, traversal.image_dir,
+                                              image_names=group[start:start + chunk],
+                                              camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+                                              extraction_options=extraction, device=pycolmap.Device.cpu)
+                stage.advance(len(group[start:start + chunk]))
+        # A frame that gave too few features without the upsampled octave (blur, a plain wall) is extracted again
+        # as a keyframe: the registration needs features to match (hololens-000: 6 of 162 under 200; one at 85).
+        sparse = [n for n, count in zip(groups[1][0], feature_counts(database_path, groups[1][0]))
+                  if count < options.frame_min_features]
+        if sparse and (options.frame_first_octave != -1 or options.frame_max_num_features < options.max_num_features):
+            _forget_features(database_path, sparse)
             with native_log_to(log_path):
-                pycolmap.extract_features(database_path, traversal.image_dir, image_names=names[start:start + chunk],
+                pycolmap.extract_features(database_path, traversal.image_dir, image_names=sparse,
                                           camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
-                                          extraction_options=extraction, device=pycolmap.Device.cpu)
-            stage.advance(len(names[start:start + chunk]))
+                                          extraction_options=groups[0][1], device=pycolmap.Device.cpu)
     return stage
+
+
+def _forget_features(database_path: Path, names: list[str]) -> None:
+    """Remove the keypoints and descriptors of ``names`` from the database (pycolmap has no call for one image's),
+    so that COLMAP's extraction, which skips an image that has them, extracts those frames again."""
+    db = pycolmap.Database.open(database_path)
+    try:
+        ids = [(image.image_id,) for image in db.read_all_images() if image.name in set(names)]
+    finally:
+        db.close()
+    with contextlib.closing(sqlite3.connect(database_path)) as connection, connection:
+        connection.executemany("DELETE FROM keypoints WHERE image_id = ?", ids)
+        connection.executemany("DELETE FROM descriptors WHERE image_id = ?", ids)
+
+
+def sift_extraction(options: SfmOptions, keyframe: bool = True) -> pycolmap.FeatureExtractionOptions:
+    """pycolmap's SIFT options for a keyframe (SfM) or for a frame that is only registered by PnP afterwards."""
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads = options.num_threads
+    extraction.sift.peak_threshold = options.sift_peak_threshold
+    extraction.sift.max_num_features = options.max_num_features if keyframe else options.frame_max_num_features
+    if not keyframe:
+        extraction.sift.first_octave = options.frame_first_octave
+    return extraction
 
 
 def read_descriptors(database_path: Path, names: list[str]) -> list[np.ndarray]:
