@@ -553,10 +553,14 @@ console.
 @click.option("--recheck", type=click.IntRange(min=0), default=None, metavar="N",
               help="With --sequence: localize with the single-image path every N frames even while tracking "
                    "holds (0: only when tracking is lost). [default: 30]")
+@click.option("--query-scales", "query_scales", default=None, metavar="S1,S2,...",
+              help="SIFT passes, coarse to fine: the query resized by each factor in turn until one localizes it "
+                   "(0.6,1.0,2.0 adds the map's upsampled octave: more queries localized, ~400 ms for one that "
+                   "fails every pass). [default: 0.6,1.0]")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @user_errors
 def localize(map_path, queries, results_path, calibration, camera, against, guided, height_offset, no_height_check,
-             max_pixels, topic, sequence, recheck, quiet):
+             max_pixels, topic, sequence, recheck, query_scales, quiet):
     """Localize query images against a prebuilt map.
 
     QUERIES are image files, image folders, videos or ROS bags (frames named SEC.NANOSEC). The camera defaults to the map's; give
@@ -581,6 +585,12 @@ def localize(map_path, queries, results_path, calibration, camera, against, guid
         raise click.UsageError("--height-offset and --no-height-check apply to the landmark map's height check; "
                                "--against full has none (its point map holds no ground)")
     options = LocalizeOptions(height_offset=height_offset, height_check=not no_height_check)
+    if query_scales is not None:
+        try:
+            options.query_scales = tuple(float(v) for v in query_scales.split(","))
+        except ValueError:
+            raise click.BadParameter(f"{query_scales!r}: give factors separated by commas, e.g. 0.6,1.0",
+                                     param_hint="--query-scales") from None
     if not guided:
         options.guided_radius_px = 0.0
     # Native code's stderr (pycolmap's glog, Ceres) goes to the log from here on; lmap's own lines (progress,

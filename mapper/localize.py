@@ -189,6 +189,10 @@ class Localizer:
                  landmark_patches: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
                  units: str | None = None) -> None:
         self.options = options or LocalizeOptions()
+        scales = self.options.query_scales
+        if not scales or not all(math.isfinite(v) and 0.05 <= v <= 4 for v in scales):
+            raise InputError(f"query scales {', '.join(map(str, scales)) or '(none)'}: give one or more factors "
+                             "between 0.05 and 4 (the query image resized for SIFT), e.g. 0.6,1.0")
         check_height_options(self.options, units)  # units: the map's ("metres", "unscaled"); None = not known
         self.kind = kind
         self.camera = camera

@@ -306,3 +306,15 @@ def test_a_height_offset_on_an_unscaled_map_is_refused(sample_map, sample_dir, t
     full = run("localize", sample_map / "out" / "map.lmap", query, "-o", tmp_path / "r.jsonl", "--against", "full",
                "--height-offset", "-1.1")
     assert full.exit_code == 2 and "--against full has none" in full.output
+
+
+def test_query_scales_from_the_command_line(sample_map, sample_dir, tmp_path):
+    query, results_path = sample_dir / "images" / HELD_OUT[2], tmp_path / "results.jsonl"
+    result = run("localize", sample_map / "out" / "map.lmap", query, "-o", results_path, "--query-scales", "1.0",
+                 "--quiet")
+    assert result.exit_code == 0, result.output
+    assert json.loads(results_path.read_text())["localized"]
+    bad = run("localize", sample_map / "out" / "map.lmap", query, "-o", results_path, "--query-scales", "0.6,x")
+    assert bad.exit_code == 2 and "--query-scales" in bad.output
+    out_of_range = run("localize", sample_map / "out" / "map.lmap", query, "-o", results_path, "--query-scales", "0")
+    assert out_of_range.exit_code == 1 and "error: query scales 0.0: give one or more factors" in out_of_range.output
