@@ -45,16 +45,25 @@ class SequenceOptions:
     # Global localization every this many frames even while tracking holds (0: never; only when lost): a check of
     # the tracked poses against the single-image path at the cost of one single-image localization in N.
     recheck: int = 30
-    # Lucas-Kanade window (pixels of each pyramid level). hololens-000 moves 50-60 px between frames: the
-    # detector's 7 (and 11) left half the points tracked to the wrong place, 21 brings 85 % within 4 px.
+    # Lucas-Kanade window (pixels of each pyramid level), chosen on hololens-000 mod5 as a stream (5 frames apart,
+    # 50-200 px of motion): of 611 points tracked over 5 pairs, 86 (window 11), 105 (15), 110 (21), 92 (31) landed
+    # within 4 px of where the next frame's pose projects them.
     lk_window: int = 21
     lk_max_iterations: int = 10  # per level; the detector's 4 leave large motions unconverged on the finest level
     lk_epsilon: float = 0.03  # stop iterating a point when its update is shorter than this (pixels of the level)
     pyramid_min_size: int = 16  # pyramid levels as the detector's (4 at 540x360)
     prior_min_tracks: int = 8  # PnP inliers among the tracked points to search around their pose first
     search_radius_px: float = 10.0  # a map point is matched to features this close to its predicted projection
+    # After the first PnP, the map points are matched again around its pose within this radius and the checks judge
+    # the new matches (kept when they pass): what a poor prior missed or took wrongly. Skipped when the pose moved
+    # the matched points by less than a third of it from the prior (the same matches again). 0 turns it off.
+    refine_radius_px: float = 6.0
     search_neighbours: int = 6  # features looked at around each projected point
-    max_distance: float = 250.0  # L2 between uint8 RootSIFT descriptors (norm 512), as guided matching's
+    # L2 between uint8 RootSIFT descriptors (norm 512) under which a feature near a projection matches. A prior
+    # off by 10 degrees (mod5 as a stream, 5 frames apart) found 22-27 look-alikes under the single-image guided
+    # matching's 250 that PnP took as a pose 11 degrees off; at 200 no tracked frame of mod5 was off by more than
+    # (0.25 m, 5 deg) (3 at 250, 0 at 180 and 200), the rendered streams kept every frame.
+    max_distance: float = 200.0
     ratio: float = 0.85  # best / second-best descriptor distance among the features near a projection
     # SIFT keypoints are also detected around the projections (the map points tracking has not picked up yet)
     # when fewer points than detect_below_tracks were tracked, or when the tracked ones match fewer map points
@@ -62,7 +71,10 @@ class SequenceOptions:
     detect_below_tracks: int = 60
     detect_below_matches: int = 30
     detect_mask_radius_px: int = 16  # detection looks this far around each projected map point
-    max_tracked_points: int = 400  # matches carried to the next frame (the best by descriptor distance)
+    # Matches carried to the next frame (the best by descriptor distance). LK, descriptors and PnP grow with them:
+    # 400 -> 150 took a tracked frame from 25-32 to 18-20 ms (CPU, loaded machine) on the rendered stream and from
+    # 34-42 to 31-32 ms on mod5, with the same poses.
+    max_tracked_points: int = 150
 
     def validate(self) -> None:
         checks = [(self.recheck >= 0, "recheck must be 0 (never) or more"),
@@ -106,6 +118,21 @@ class _Track:
     size: np.ndarray  # (n,) SIFT keypoint diameters (OpenCV's KeyPoint.size)
     angle: np.ndarray  # (n,) SIFT orientations, degrees (OpenCV's KeyPoint.angle)
     point: np.ndarray  # (n,) map point index
+
+
+@dataclass
+class _Features:
+    """Keypoints of one frame (OpenCV pixels, SIFT size and angle) and the descriptors computed so far (the first
+    rows: the rest are still to be described)."""
+
+    xy: np.ndarray
+    size: np.ndarray
+    angle: np.ndarray
+    descriptors: np.ndarray
+
+    def add(self, xy: np.ndarray, size: np.ndarray, angle: np.ndarray) -> None:
+        self.xy = np.vstack([self.xy, xy])
+        self.size, self.angle = np.concatenate([self.size, size]), np.concatenate([self.angle, angle])
 
 
 def _homogeneous(cam_from_world: np.ndarray) -> np.ndarray:
@@ -214,14 +241,16 @@ class SequenceTracker:
         """The verified matches of a globally localized frame: map points matched near their projection with its
         pose (what the next frame tracks)."""
         cam_from_world = np.linalg.inv(result.world_from_cam)[:3]
-        xy, size, angle, point = self._match_near(gray, cam_from_world, None, detect_always=True)
+        features, feature, point = self._match_near(gray, cam_from_world, None, detect_always=True)
         if not len(point):
             return None
+        xy = features.xy[feature]
         error = np.linalg.norm(self._project(self.localizer.point_xyz[point], cam_from_world) - xy, axis=1)
         keep = np.flatnonzero(error <= self.localizer.options.pnp_max_error_px)[:self.options.max_tracked_points]
+        kept = feature[keep]
         return _Track(index=self._index, pyramid=pyramid, cam_from_world=cam_from_world,
-                      previous_cam_from_world=previous, xy=xy[keep].astype(np.float32), size=size[keep],
-                      angle=angle[keep], point=point[keep])
+                      previous_cam_from_world=previous, xy=xy[keep].astype(np.float32), size=features.size[kept],
+                      angle=features.angle[kept], point=point[keep])
 
     def _tracked(self, gray: np.ndarray, pyramid: list[np.ndarray], name: str) -> tuple[SequenceResult, _Track]:
         localizer, last = self.localizer, self._track
@@ -243,7 +272,8 @@ class SequenceTracker:
 
     def _attempt(self, gray: np.ndarray, pyramid: list[np.ndarray], name: str, tracks: dict,
                  cam_from_world: np.ndarray, figures: dict) -> tuple[SequenceResult, _Track | None]:
-        """Match near the projections with ``cam_from_world``, PnP and the single-image checks."""
+        """Match near the projections with ``cam_from_world``, PnP and the single-image checks; then once more
+        around the pose found (matches a poor prior missed or took wrongly), kept when the checks pass."""
         o, localizer, last = self.options, self.localizer, self._track
         # A tracked keypoint's scale follows its point's depth.
         depth_before = self._depth(localizer.point_xyz[tracks["point"]], last.cam_from_world)
@@ -251,20 +281,29 @@ class SequenceTracker:
         ok = depth_now > 1e-6
         scale = np.where(ok, depth_before / np.where(ok, depth_now, 1.0), 1.0)
         tracks = dict(tracks, size=tracks["size"] * np.clip(scale, 0.5, 2.0))
-        xy_m, size_m, angle_m, point_m = self._match_near(gray, cam_from_world, tracks)
-        if len(point_m) < localizer.options.min_inliers:
-            return SequenceResult(image=name, localized=False, world_from_cam=None, matches=len(point_m),
-                                  reason=f"tracking: too few verified map matches ({len(point_m)} < "
+        features, feature, point = self._match_near(gray, cam_from_world, tracks)
+        if len(point) < localizer.options.min_inliers:
+            return SequenceResult(image=name, localized=False, world_from_cam=None, matches=len(point),
+                                  reason=f"tracking: too few verified map matches ({len(point)} < "
                                          f"{localizer.options.min_inliers})", **figures), None
-        judged, pose = localizer._judge(name, xy_m, np.arange(len(point_m)), point_m)
+        judged, pose = localizer._judge(name, features.xy, feature, point)
+        if pose is not None and o.refine_radius_px > 0 and self._moved_px(cam_from_world, pose.cam_from_world,
+                                                                          point) > o.refine_radius_px / 3:
+            visible, projected = self._visible(pose.cam_from_world)
+            refined_feature, refined_point, _ = self._guided(features, visible, projected, o.refine_radius_px)
+            if len(refined_point) >= localizer.options.min_inliers:
+                again, refined = localizer._judge(name, features.xy, refined_feature, refined_point)
+                if again.localized:
+                    judged, pose, feature, point = again, refined, refined_feature, refined_point
         result = SequenceResult.of(judged, **figures)
         if not judged.localized:
             result.reason = f"tracking: {judged.reason}"
             return result, None
         inliers = np.flatnonzero(pose.inliers)[:o.max_tracked_points]  # the matches come best first
+        kept = feature[inliers]
         state = _Track(index=self._index, pyramid=pyramid, cam_from_world=pose.cam_from_world,
-                       previous_cam_from_world=last.cam_from_world, xy=xy_m[inliers].astype(np.float32),
-                       size=size_m[inliers], angle=angle_m[inliers], point=point_m[inliers])
+                       previous_cam_from_world=last.cam_from_world, xy=features.xy[kept].astype(np.float32),
+                       size=features.size[kept], angle=features.angle[kept], point=point[inliers])
         return result, state
 
     def _lk_track(self, prev_pyramid: list[np.ndarray], next_pyramid: list[np.ndarray], xy: np.ndarray,
@@ -304,6 +343,12 @@ class SequenceTracker:
                 priors.append(pose.cam_from_world)
         return priors + [predicted]
 
+    def _moved_px(self, before: np.ndarray, after: np.ndarray, point: np.ndarray) -> float:
+        """Median image motion of the matched map points between two poses (pixels): how far the pose found is
+        from the one searched around."""
+        xyz = self.localizer.point_xyz[point]
+        return float(np.median(np.linalg.norm(self._project(xyz, after) - self._project(xyz, before), axis=1)))
+
     def _depth(self, xyz: np.ndarray, cam_from_world: np.ndarray) -> np.ndarray:
         return xyz @ cam_from_world[2, :3] + cam_from_world[2, 3]
 
@@ -323,36 +368,33 @@ class SequenceTracker:
         return index, xy[index]
 
     def _match_near(self, gray: np.ndarray, cam_from_world: np.ndarray, tracks: dict | None,
-                    detect_always: bool = False):
+                    detect_always: bool = False) -> tuple["_Features", np.ndarray, np.ndarray]:
         """Map points matched to descriptors computed in this frame near their projection with ``cam_from_world``:
         at the tracked keypoints, and at keypoints detected around the projections when the tracks are fewer than
-        ``detect_below_tracks`` or match fewer than ``detect_below_matches`` points. (xy, size, angle, map point)
-        per match, best first."""
+        ``detect_below_tracks`` or match fewer than ``detect_below_matches`` points. The features, and per match
+        (best first) its feature and map point."""
         o = self.options
         visible, projected = self._visible(cam_from_world)
-        if not len(visible):
-            return np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0, np.int64)
         if tracks is not None:
-            xy, size, angle = tracks["xy"], tracks["size"], tracks["angle"]
+            features = _Features(tracks["xy"], tracks["size"], tracks["angle"], np.zeros((0, 128), np.uint8))
         else:
-            xy, size, angle = np.zeros((0, 2)), np.zeros(0), np.zeros(0)
-        detect = detect_always or len(xy) < o.detect_below_tracks
-        descriptors = np.zeros((0, 128), np.uint8)
+            features = _Features(np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros((0, 128), np.uint8))
+        if not len(visible):
+            return features, np.zeros(0, np.int64), np.zeros(0, np.int64)
+        detect = detect_always or len(features.xy) < o.detect_below_tracks
         while True:
             if detect:
-                new_xy, new_size, new_angle = self._detect_near(gray, projected, xy)
-                xy, size, angle = np.vstack([xy, new_xy]), np.concatenate([size, new_size]), \
-                    np.concatenate([angle, new_angle])
+                features.add(*self._detect_near(gray, projected, features.xy))
             # One descriptor pass over the keypoints not described yet (OpenCV builds its pyramid per call).
-            done = len(descriptors)
-            descriptors = np.vstack([descriptors, self._sift.describe(gray, xy[done:], size[done:], angle[done:])])
-            feature, point, distance = self._guided(xy, descriptors, visible, projected)
+            done = len(features.descriptors)
+            features.descriptors = np.vstack([features.descriptors, self._sift.describe(
+                gray, features.xy[done:], features.size[done:], features.angle[done:])])
+            feature, point, distance = self._guided(features, visible, projected, o.search_radius_px)
             if detect or len(point) >= o.detect_below_matches:
                 break
             detect = True
         order = np.argsort(distance, kind="stable")  # best first
-        feature, point = feature[order], point[order]
-        return xy[feature], size[feature], angle[feature], point
+        return features, feature[order], point[order]
 
     def _detect_near(self, gray: np.ndarray, projected: np.ndarray, known_xy: np.ndarray):
         """SIFT keypoints within detect_mask_radius_px of a projected map point, but not on a known keypoint."""
@@ -367,17 +409,18 @@ class SequenceTracker:
             xy, size, angle = xy[fresh], size[fresh], angle[fresh]
         return xy, size, angle
 
-    def _guided(self, xy: np.ndarray, descriptors: np.ndarray, visible: np.ndarray, projected: np.ndarray):
-        """One-to-one matches (feature, map point, descriptor distance) of features within search_radius_px of a
+    def _guided(self, features: "_Features", visible: np.ndarray, projected: np.ndarray, radius: float):
+        """One-to-one matches (feature, map point, descriptor distance) of features within ``radius`` of a
         point's projection: the smallest distance over the point's stored descriptors, under max_distance and
         ratio x that of the nearest other feature (features at one spot, SIFT's several orientations, are one)."""
         o, loc = self.options, self.localizer
+        xy, descriptors = features.xy, features.descriptors
         none = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
-        if not len(xy):
+        if not len(xy) or not len(visible):
             return none
         k = min(o.search_neighbours, len(xy))
-        gap, near = cKDTree(xy).query(projected, k=k, distance_upper_bound=o.search_radius_px)
-        near, gap = near.reshape(len(visible), k), gap.reshape(len(visible), k)
+        _, near = cKDTree(xy).query(projected, k=k, distance_upper_bound=radius)
+        near = near.reshape(len(visible), k)
         valid = near < len(xy)
         pair_point, pair_feature = np.repeat(visible, k)[valid.ravel()], near[valid]
         if not len(pair_point):
