@@ -140,8 +140,10 @@ def test_keyframes_then_registration_register_every_rendered_frame(tmp_path):
     poses = sfm.world_from_cam_poses(model)
     assert sorted(poses) == traversal.names()
     assert trajectory_error(poses, truth).rmse < 0.02  # metres, over a 2.8 m walk
-    # The registered frames hold observations of the keyframes' points (what the landmark labelling projects).
-    assert model.num_points3D() == keyframe_points
+    # The registered frames hold observations of the keyframes' points (what the landmark labelling projects), and
+    # their own matches add points (triangulated with the poses fixed).
+    assert model.num_points3D() > keyframe_points
+    assert registration.triangulation["points_after"] == model.num_points3D()
     point_map = sfm.point_map(model, database, traversal.names())
     assert len(point_map.keyframes) == 24
     observed = np.bincount(point_map.obs_frame, minlength=24)

@@ -53,11 +53,19 @@ class RegistrationOptions:
     max_error_px: float = 4.0  # PnP inlier threshold, pixels (COLMAP's mapper: 12); the keyframes' points are BA-refined
     min_inliers: int = 25  # PnP inliers a frame needs (as SfmOptions.abs_pose_min_inliers)
     min_inlier_ratio: float = 0.2  # and this share of its 2-D/3-D correspondences (COLMAP's mapper: 0.25)
-    # New points from the registered frames' matches (poses fixed): without them a keyframe walk kept a quarter of an
-    # every-frame build's points and lost a third of its landmarks (hololens-000).
+    # New points from the registered frames' matches (poses fixed): without them a keyframe walk kept a third of an
+    # every-frame build's points and lost landmarks (hololens-000: 12,290 against 39,340 points, 17 against 24).
     triangulate: bool = True
     min_angle_deg: float = 1.5  # triangulation angle a new or extended point needs (COLMAP's mapper filter: 1.5)
-    ba_iterations: int = 0  # Ceres iterations of the new points' own adjustment, poses fixed (0: none)
+    # Match chains followed to find a keypoint's other views (COLMAP's mapper: 1); 2 goes through the keyframes' own
+    # matches: hololens-000 31,905 -> 34,582 points, 21 -> 22 landmarks, for 0.3 s CPU and no more matching.
+    transitivity: int = 2
+    # Pairs of each frame with the next this many other frames to register (0: keyframes only): 3-view tracks between
+    # keyframes; hololens-000: 161 more pairs (+25 % of the registration's matching), 22 -> 25 landmarks.
+    frame_pairs: int = 1
+    # Ceres iterations of the changed points' own adjustment, poses fixed (0: none). Off: on hololens-000, 10 lowered
+    # the mean reprojection error 0.60 -> 0.57 px for 1 s CPU but gave 23 landmarks instead of 25.
+    ba_iterations: int = 0
 
 
 @dataclass
@@ -74,13 +82,26 @@ class RegistrationReport:
     median_correspondences: float = 0.0  # 2-D/3-D correspondences per registered frame
     median_inliers: float = 0.0  # PnP inliers per registered frame
     triangulation: dict = field(default_factory=dict)  # triangulate.TriangulationReport of the registered frames
-    seconds: dict = field(default_factory=dict)  # "features", "matching", "database", "pose", "triangulation"
+    seconds: dict = field(default_factory=dict)  # wall: "features", "matching", "database", "pose", "triangulation"
+    cpu_seconds: dict = field(default_factory=dict)  # the same parts' CPU seconds (on a shared machine, the cost)
 
     def to_dict(self) -> dict:
         data = asdict(self)
         data["unregistered"] = [asdict(u) for u in self.unregistered]
         data["seconds"] = {k: round(v, 3) for k, v in self.seconds.items()}
+        data["cpu_seconds"] = {k: round(v, 3) for k, v in self.cpu_seconds.items()}
         return data
+
+
+def _clock() -> tuple[float, float]:
+    return time.perf_counter(), time.process_time()
+
+
+def _lap(result: RegistrationReport, part: str, start: tuple[float, float]) -> None:
+    """The wall and CPU seconds (every thread of the process: the matching's and Ceres') since ``start``."""
+    wall, cpu = _clock()
+    result.seconds[part] = wall - start[0]
+    result.cpu_seconds[part] = cpu - start[1]
 
 
 def neighbour_keyframes(names: list[str], keyframes: list[str], count: int) -> dict[str, list[str]]:
@@ -145,7 +166,7 @@ def register_frames(database_path: Path, reconstruction: pycolmap.Reconstruction
         return result
     work_dir = work_dir or database_path.parent / "work"
     work_dir.mkdir(parents=True, exist_ok=True)
-    start = time.perf_counter()
+    start = _clock()
     db = pycolmap.Database.open(database_path)
     try:
         in_database = {image.name for image in db.read_all_images()}
@@ -155,30 +176,30 @@ def register_frames(database_path: Path, reconstruction: pycolmap.Reconstruction
     if missing:
         extract_features(database_path, traversal, camera, sfm_options, log_path, progress, names=missing,
                          append=True)
-    result.seconds["features"] = time.perf_counter() - start
+    _lap(result, "features", start)
 
-    start = time.perf_counter()
+    start = _clock()
     registered_keyframes = [k for k in keyframes if k in images]
     neighbours = neighbour_keyframes(names, registered_keyframes, options.neighbours) if registered_keyframes else {}
     position = {name: i for i, name in enumerate(names)}
-    pairs = sorted({tuple(sorted((frame, k), key=position.__getitem__)) for frame, ks in neighbours.items()
-                    for k in ks}, key=lambda p: (position[p[0]], position[p[1]]))
+    chosen = {tuple(sorted((frame, k), key=position.__getitem__)) for frame, ks in neighbours.items() for k in ks}
+    chosen |= {(a, b) for i, a in enumerate(targets) for b in targets[i + 1:i + 1 + options.frame_pairs]}
+    pairs = sorted(chosen, key=lambda p: (position[p[0]], position[p[1]]))
     pairs_file = work_dir / "registration_pairs.txt"
     match_pairs(database_path, names, pairs, sfm_options, pairs_file, "matching (registration)", log_path, progress)
     pairs_file.unlink(missing_ok=True)
     result.pairs_matched = len(pairs)
-    result.seconds["matching"] = time.perf_counter() - start
+    _lap(result, "matching", start)
 
-    start = time.perf_counter()
+    start = _clock()
     # One read of the database after matching: keypoints and verified matches of the whole walk, for the PnP
     # correspondences here and the triangulation after it.
     cache, image_ids, keypoints = _read_walk(database_path, names, targets, sfm_options.min_pair_inliers)
     graph = cache.correspondence_graph
-    result.verified_pairs = sum(1 for frame, ks in neighbours.items() for k in ks
-                                if graph.num_matches_between_images(image_ids[frame], image_ids[k]) > 0)
-    result.seconds["database"] = time.perf_counter() - start
+    result.verified_pairs = sum(1 for a, b in pairs if graph.num_matches_between_images(image_ids[a], image_ids[b]))
+    _lap(result, "database", start)
 
-    start = time.perf_counter()
+    start = _clock()
     point_ids = _point_ids(reconstruction, {images[k].image_id for k in registered_keyframes})
     model_camera = next(iter(reconstruction.cameras.values()))
     correspondences, inliers, added = [], [], []
@@ -229,16 +250,17 @@ def register_frames(database_path: Path, reconstruction: pycolmap.Reconstruction
     result.registered = len(inliers)
     result.median_correspondences = float(np.median(correspondences)) if correspondences else 0.0
     result.median_inliers = float(np.median(inliers)) if inliers else 0.0
-    result.seconds["pose"] = time.perf_counter() - start
+    _lap(result, "pose", start)
 
     if options.triangulate and added:
-        start = time.perf_counter()
+        start = _clock()
         triangulation = triangulate_registered(reconstruction, cache, added, max_error_px=options.max_error_px,
                                                min_angle_deg=options.min_angle_deg,
-                                               ba_iterations=options.ba_iterations, seed=sfm_options.seed,
+                                               ba_iterations=options.ba_iterations,
+                                               transitivity=options.transitivity, seed=sfm_options.seed,
                                                log_path=log_path)
         result.triangulation = asdict(triangulation)
-        result.seconds["triangulation"] = time.perf_counter() - start
+        _lap(result, "triangulation", start)
     _update_report(report, reconstruction, names, result)
     return result
 

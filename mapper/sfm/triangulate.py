@@ -42,12 +42,14 @@ class TriangulationReport:
 
 def triangulate_registered(reconstruction: pycolmap.Reconstruction, cache: pycolmap.DatabaseCache,
                            image_ids: list[int], *, max_error_px: float, min_angle_deg: float,
-                           ba_iterations: int, seed: int, log_path: Path | None = None) -> TriangulationReport:
+                           ba_iterations: int, transitivity: int, seed: int,
+                           log_path: Path | None = None) -> TriangulationReport:
     """Triangulate the verified matches of the registered images ``image_ids`` into ``reconstruction`` (changed in
     place; every pose and the camera fixed), as the module says. ``cache``: the database's images and verified
     matches over every registered frame (``pycolmap.DatabaseCache``); ``max_error_px`` / ``min_angle_deg``: the
     filters of the created and changed points; ``ba_iterations``: the Ceres iterations of the points' bundle
-    adjustment (0: none)."""
+    adjustment (0: none); ``transitivity``: how many match chains are followed to find a keypoint's other views
+    (through the keyframes' own matches: longer tracks without more matching)."""
     report = TriangulationReport(points_before=reconstruction.num_points3D())
     start = time.perf_counter()
     graph = cache.correspondence_graph
@@ -57,6 +59,7 @@ def triangulate_registered(reconstruction: pycolmap.Reconstruction, cache: pycol
     options.random_seed = seed
     options.complete_max_reproj_error = max_error_px
     options.merge_max_reproj_error = max_error_px
+    options.max_transitivity = transitivity
     report.seconds["graph"] = time.perf_counter() - start
 
     start = time.perf_counter()
