@@ -1,25 +1,29 @@
-"""Step 3c, registration: the frames that are not SfM keyframes, registered into the keyframes' model.
+"""Step 3c, registration: the frames the keyframes' model lacks, registered into it, and their matches triangulated.
 
-SfM maps the keyframes only (:mod:`mapper.keyframes`); every other frame is then put into the SAME
-``pycolmap.Reconstruction``, so that the point map, ``keyframes.txt`` and the landmark labelling see every
-registered frame with its 2-D/3-D observations:
+SfM maps the keyframes only (:mod:`mapper.keyframes`); every other frame, and every keyframe incremental SfM could not
+map (retried here), is then put into the SAME ``pycolmap.Reconstruction``, so that the point map, ``keyframes.txt``
+and the landmark labelling see every registered frame with its 2-D/3-D observations:
 
 1. its SIFT is in the same database (``lmap build``'s features step extracts every frame; a frame missing there is
    extracted into it with ``extract_features(append=True)``: the model's one camera);
 2. it is matched and verified with its ``neighbours`` nearest registered keyframes before and after it in
-   recording order (a bounded number of pairs per frame: the cost is linear in the walk);
-3. each of its keypoints matched to a keyframe keypoint that holds a 3-D point gives a 2-D/3-D correspondence;
-   LO-RANSAC PnP + non-linear refinement (``pycolmap.estimate_and_refine_absolute_pose``) gives its pose;
-4. it is added to the model with that pose and its inlier observations (the model's points, its structure and
-   the keyframes' poses are not changed).
+   recording order, and with the next ``frame_pairs`` frames to register (a bounded number of pairs per frame: the
+   cost is linear in the walk);
+3. the database is read once (``pycolmap.DatabaseCache``: keypoints and verified matches); each of its keypoints
+   matched to a keyframe keypoint that holds a 3-D point gives a 2-D/3-D correspondence; the package's one PnP
+   (:func:`mapper.sfm.pose.estimate_absolute_pose`) gives its pose;
+4. it is added to the model with that pose and its inlier observations;
+5. the registered frames' matches are triangulated with every pose fixed (:mod:`mapper.sfm.triangulate`): new
+   points, longer tracks. The keyframes' poses never change.
 
 Why this and not pycolmap's incremental mapping continued from the keyframe model with the keyframes fixed
-(``IncrementalPipelineOptions.fix_existing_frames``): that registers the same frames but also triangulates,
-runs local and global bundle adjustments and retriangulation for every frame it adds, which is the per-frame
-cost keyframing removes. Measured on hololens-000 (122 keyframes, the same database, docs/sfm.md "Keyframes"): the
-continued mapping took 53.3 s CPU, the PnP 1.3 s, both registered all 296 frames at the same ATE (0.0455 / 0.0454 m);
-the continued mapping also triangulated new points from the other frames (29,984 against 9,749). A frame that cannot be registered stays out of the
-model and is reported with its figures and a reason (:class:`UnregisteredFrame`), never dropped silently.
+(``IncrementalPipelineOptions.fix_existing_frames``): that registers the same frames but also runs local and global
+bundle adjustments and retriangulation for every frame it adds, which is the per-frame cost keyframing removes.
+Measured on hololens-000 (122 keyframes, the same database, docs/sfm.md "Keyframes"): the continued mapping took
+53.3 s CPU, the PnP 1.3 s, both registered all 296 frames at the same ATE (0.0455 / 0.0454 m); the continued mapping
+also triangulated new points (29,984 against 9,749), which step 5 now does for 1-3 s CPU. A frame that cannot be
+registered stays out of the model and is reported with its figures and a reason (:class:`UnregisteredFrame`), never
+dropped silently.
 """
 
 from __future__ import annotations
