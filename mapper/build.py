@@ -442,7 +442,8 @@ def registration_step(options: tuple[sfm.SfmOptions, RegistrationOptions, StepCo
              f"(first: {result.unregistered[0].name}, {result.unregistered[0].reason}); see the manifest")
     return {"sfm": report.to_dict(), "registration": result.to_dict(),
             "figures": {"frames": result.frames, "registered": result.registered,
-                        "pairs_matched": result.pairs_matched, "median_inliers": result.median_inliers}}
+                        "pairs_matched": result.pairs_matched, "median_inliers": result.median_inliers,
+                        "points": report.num_points}}
 
 
 def alignment_step(source: str, inputs: dict, out: Path) -> dict:
