@@ -17,7 +17,8 @@ at a small part of a single image's cost:
    a descriptor computed in this frame; nothing is inherited from the previous frame.
 
 Global localization (``Localizer.localize``, the single-image path) runs on the first frame, on a frame whose
-tracking failed (the same frame, at once), on the frame after a failure, and every ``recheck`` frames. A frame
+tracking failed (the same frame, at once), on the frame after a failure, and every ``recheck`` frames (where
+tracking still runs when the single-image path finds nothing). A frame
 without enough verified map matches is not localized: no pose is carried forward. Each result says how it was
 obtained (``method``: ``global`` or ``tracked``) and, when tracking was dropped, why (``tracking_lost``).
 """
@@ -52,7 +53,11 @@ class SequenceOptions:
     lk_max_iterations: int = 10  # per level; the detector's 4 leave large motions unconverged on the finest level
     lk_epsilon: float = 0.03  # stop iterating a point when its update is shorter than this (pixels of the level)
     pyramid_min_size: int = 16  # pyramid levels as the detector's (4 at 540x360)
-    prior_min_tracks: int = 8  # PnP inliers among the tracked points to search around their pose first
+    prior_min_tracks: int = 8  # PnP inliers among the tracked points to search around their pose first ...
+    # ... unless the tracks landed (median) within this of where the motion model put them: the prediction is then
+    # searched around, without that PnP (rendered stream: a tracked frame 3-5 ms cheaper, same poses; mod5: same
+    # poses). 0: always the PnP.
+    motion_model_tolerance_px: float = 3.0
     search_radius_px: float = 10.0  # a map point is matched to features this close to its predicted projection
     # After the first PnP, the map points are matched again around its pose within this radius and the checks judge
     # the new matches (kept when they pass): what a poor prior missed or took wrongly. Skipped when the pose moved
@@ -214,7 +219,8 @@ class SequenceTracker:
             return SequenceResult.of(self.localizer.localize(image, name), method="global")
         pyramid = build_pyramid(gray, self._pyramid_levels(gray), 0.6)
         lost = None
-        if self._track is not None and o.recheck and self._index - self._last_global >= o.recheck:
+        recheck = self._track is not None and o.recheck and self._index - self._last_global >= o.recheck
+        if recheck:
             lost = f"recheck: global localization every {o.recheck} frames"
         elif self._track is not None:
             tracked, state = self._tracked(gray, pyramid, name)
@@ -223,9 +229,15 @@ class SequenceTracker:
                 return tracked
             lost = tracked.reason
         result = SequenceResult.of(self.localizer.localize(image, name), method="global", tracking_lost=lost)
+        self._last_global = self._index
+        if recheck and not result.localized:  # the check found nothing: tracking still may
+            tracked, state = self._tracked(gray, pyramid, name)
+            if tracked.localized:
+                self._track = state
+                return tracked
+            result.tracking_lost = tracked.reason
         previous = self._track.cam_from_world if self._track is not None and self._track.index == self._index - 1 \
             else None
-        self._last_global = self._index
         self._track = self._seed(gray, pyramid, result, previous) if result.localized else None
         return result
 
@@ -263,7 +275,10 @@ class SequenceTracker:
         figures = {"method": "tracked", "tracked_points": int(found.sum())}
         result = None
         # The pose from the tracks first (they follow this frame's image), the motion model when it finds nothing.
-        for cam_from_world in self._priors(tracks, predicted):
+        # Tracks that landed where the motion model put them: the prediction is as good as a PnP on them.
+        agrees = found.any() and float(np.median(np.linalg.norm(xy[found] - guess[found], axis=1))) \
+            <= self.options.motion_model_tolerance_px
+        for cam_from_world in ([predicted] if agrees else self._priors(tracks, predicted)):
             attempt, state = self._attempt(gray, pyramid, name, tracks, cam_from_world, figures)
             if attempt.localized:
                 return attempt, state
