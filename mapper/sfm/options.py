@@ -45,7 +45,10 @@ class SfmOptions:
     long_links: int = 2  # also the first N of frame i + 2^k beyond the window (i+16, i+32); 0 turns them off
     retrieval: RetrievalOptions = field(default_factory=RetrievalOptions)  # loop closure; num_neighbors=0 turns it off
     min_pair_inliers: int = 15  # verified pairs with fewer inlier matches are discarded
-    match_block_size: int = 150  # pairs per matching call (granularity of the progress bar)
+    # Pairs per matching call (and progress-bar step). Each call loads (and indexes) the descriptors of every frame in
+    # its block again: COLMAP's own block of imported pairs, 1225, took 14 % less CPU than 150 on hololens-000's
+    # 1,986 pairs (79 against 91 s, the same verified pairs); memory stays bounded by the block's frames.
+    match_block_size: int = 1225
     # mapping
     refine_intrinsics: bool | None = None  # None: refine only an estimated (uncalibrated) camera
     # initialisation: which verified pair may start a fragment (lmap's own rule, see choose_initial_pair)
