@@ -75,7 +75,6 @@ class SequenceOptions:
     # than detect_below_matches. Detection is most of a tracked frame's cost.
     detect_below_tracks: int = 60
     detect_below_matches: int = 30
-    detect_mask_radius_px: int = 16  # detection looks this far around each projected map point
     # Matches carried to the next frame (the best by descriptor distance). LK, descriptors and PnP grow with them:
     # 400 -> 150 took a tracked frame from 25-32 to 18-20 ms (CPU, loaded machine) on the rendered stream and from
     # 34-42 to 31-32 ms on mod5, with the same poses.
@@ -134,6 +133,8 @@ class _Features:
     size: np.ndarray
     angle: np.ndarray
     descriptors: np.ndarray
+    frame: int = -1  # the stream's frame number they belong to
+    detected: bool = False  # the frame's own SIFT keypoints are among them
 
     def add(self, xy: np.ndarray, size: np.ndarray, angle: np.ndarray) -> None:
         self.xy = np.vstack([self.xy, xy])
@@ -198,6 +199,7 @@ class SequenceTracker:
         self._index = -1
         self._track: _Track | None = None
         self._last_global = 0  # the stream's frame number of the last global localization
+        self._features: _Features | None = None  # the current frame's keypoints and descriptors
         self._levels: int | None = None
 
     # ------------------------------------------------------------------------------------------------ frames
@@ -253,7 +255,9 @@ class SequenceTracker:
         """The verified matches of a globally localized frame: map points matched near their projection with its
         pose (what the next frame tracks)."""
         cam_from_world = np.linalg.inv(result.world_from_cam)[:3]
-        features, feature, point = self._match_near(gray, cam_from_world, None, detect_always=True)
+        features = self._features if self._features is not None and self._features.frame == self._index else \
+            _Features(np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros((0, 128), np.uint8), frame=self._index)
+        features, feature, point = self._match_near(gray, cam_from_world, features, detect_always=True)
         if not len(point):
             return None
         xy = features.xy[feature]
@@ -278,25 +282,28 @@ class SequenceTracker:
         # Tracks that landed where the motion model put them: the prediction is as good as a PnP on them.
         agrees = found.any() and float(np.median(np.linalg.norm(xy[found] - guess[found], axis=1))) \
             <= self.options.motion_model_tolerance_px
-        for cam_from_world in ([predicted] if agrees else self._priors(tracks, predicted)):
-            attempt, state = self._attempt(gray, pyramid, name, tracks, cam_from_world, figures)
+        priors = [predicted] if agrees else self._priors(tracks, predicted)
+        # The features are made once for every prior: the tracked keypoints, their scale following their point's
+        # depth from the first prior, and (when needed) the frame's own SIFT keypoints.
+        depth_before = self._depth(localizer.point_xyz[tracks["point"]], last.cam_from_world)
+        depth_now = self._depth(localizer.point_xyz[tracks["point"]], priors[0])
+        ok = depth_now > 1e-6
+        scale = np.clip(np.where(ok, depth_before / np.where(ok, depth_now, 1.0), 1.0), 0.5, 2.0)
+        self._features = _Features(tracks["xy"], tracks["size"] * scale, tracks["angle"], np.zeros((0, 128), np.uint8),
+                                   frame=self._index)
+        for cam_from_world in priors:
+            attempt, state = self._attempt(gray, pyramid, name, self._features, cam_from_world, figures)
             if attempt.localized:
                 return attempt, state
             result = result or attempt
         return result, last
 
-    def _attempt(self, gray: np.ndarray, pyramid: list[np.ndarray], name: str, tracks: dict,
+    def _attempt(self, gray: np.ndarray, pyramid: list[np.ndarray], name: str, features: _Features,
                  cam_from_world: np.ndarray, figures: dict) -> tuple[SequenceResult, _Track | None]:
         """Match near the projections with ``cam_from_world``, PnP and the single-image checks; then once more
         around the pose found (matches a poor prior missed or took wrongly), kept when the checks pass."""
         o, localizer, last = self.options, self.localizer, self._track
-        # A tracked keypoint's scale follows its point's depth.
-        depth_before = self._depth(localizer.point_xyz[tracks["point"]], last.cam_from_world)
-        depth_now = self._depth(localizer.point_xyz[tracks["point"]], cam_from_world)
-        ok = depth_now > 1e-6
-        scale = np.where(ok, depth_before / np.where(ok, depth_now, 1.0), 1.0)
-        tracks = dict(tracks, size=tracks["size"] * np.clip(scale, 0.5, 2.0))
-        features, feature, point = self._match_near(gray, cam_from_world, tracks)
+        features, feature, point = self._match_near(gray, cam_from_world, features)
         if len(point) < localizer.options.min_inliers:
             return SequenceResult(image=name, localized=False, world_from_cam=None, matches=len(point),
                                   reason=f"tracking: too few verified map matches ({len(point)} < "
@@ -382,43 +389,36 @@ class SequenceTracker:
         index = np.flatnonzero(inside & (self.localizer._point_row_count > 0))
         return index, xy[index]
 
-    def _match_near(self, gray: np.ndarray, cam_from_world: np.ndarray, tracks: dict | None,
-                    detect_always: bool = False) -> tuple["_Features", np.ndarray, np.ndarray]:
+    def _match_near(self, gray: np.ndarray, cam_from_world: np.ndarray, features: _Features,
+                    detect_always: bool = False) -> tuple[_Features, np.ndarray, np.ndarray]:
         """Map points matched to descriptors computed in this frame near their projection with ``cam_from_world``:
-        at the tracked keypoints, and at keypoints detected around the projections when the tracks are fewer than
-        ``detect_below_tracks`` or match fewer than ``detect_below_matches`` points. The features, and per match
-        (best first) its feature and map point."""
+        the given keypoints (the tracked ones), and the frame's own SIFT keypoints when those are fewer than
+        ``detect_below_tracks`` or match fewer than ``detect_below_matches`` points (detected once a frame, for
+        every prior). The features, and per match (best first) its feature and map point."""
         o = self.options
         visible, projected = self._visible(cam_from_world)
-        if tracks is not None:
-            features = _Features(tracks["xy"], tracks["size"], tracks["angle"], np.zeros((0, 128), np.uint8))
-        else:
-            features = _Features(np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros((0, 128), np.uint8))
         if not len(visible):
             return features, np.zeros(0, np.int64), np.zeros(0, np.int64)
         detect = detect_always or len(features.xy) < o.detect_below_tracks
         while True:
-            if detect:
-                features.add(*self._detect_near(gray, projected, features.xy))
+            if detect and not features.detected:
+                features.add(*self._detect_new(gray, features.xy))
+                features.detected = True
             # One descriptor pass over the keypoints not described yet (OpenCV builds its pyramid per call).
             done = len(features.descriptors)
-            features.descriptors = np.vstack([features.descriptors, self._sift.describe(
-                gray, features.xy[done:], features.size[done:], features.angle[done:])])
+            if done < len(features.xy):
+                features.descriptors = np.vstack([features.descriptors, self._sift.describe(
+                    gray, features.xy[done:], features.size[done:], features.angle[done:])])
             feature, point, distance = self._guided(features, visible, projected, o.search_radius_px)
-            if detect or len(point) >= o.detect_below_matches:
+            if features.detected or len(point) >= o.detect_below_matches:
                 break
             detect = True
         order = np.argsort(distance, kind="stable")  # best first
         return features, feature[order], point[order]
 
-    def _detect_near(self, gray: np.ndarray, projected: np.ndarray, known_xy: np.ndarray):
-        """SIFT keypoints within detect_mask_radius_px of a projected map point, but not on a known keypoint."""
-        radius = max(1, self.options.detect_mask_radius_px // 2)  # the mask is made on the halved frame
-        half = np.zeros((gray.shape[0] // 2, gray.shape[1] // 2), np.uint8)
-        cells = np.clip(np.rint(projected / 2).astype(int), 0, [half.shape[1] - 1, half.shape[0] - 1])
-        half[cells[:, 1], cells[:, 0]] = 255
-        half = cv2.dilate(half, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1)))
-        xy, size, angle = self._sift.detect(gray, half)
+    def _detect_new(self, gray: np.ndarray, known_xy: np.ndarray):
+        """The frame's SIFT keypoints that are not on a known (tracked) keypoint."""
+        xy, size, angle = self._sift.detect(gray, None)
         if len(known_xy) and len(xy):  # a detected keypoint on a tracked one is the same feature
             fresh = cKDTree(known_xy).query(xy, k=1)[0] > 2.0
             xy, size, angle = xy[fresh], size[fresh], angle[fresh]
