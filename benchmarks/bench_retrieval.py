@@ -90,8 +90,9 @@ class SyntheticWalkDescriptors(Sequence):
 
 
 def dense_loop_candidates(descriptors: list[np.ndarray], options: RetrievalOptions) -> list[tuple[int, int, float]]:
-    """The retrieval that lmap used before issue 13 (mapper/retrieval.py at commit a3b5bd3), unchanged: the plain
-    alternative. Holds every descriptor as float32, a dense N x N similarity and an N x N gap mask."""
+    """The retrieval that lmap used before issue 13 (mapper/retrieval.py at commit a3b5bd3), unchanged but for the
+    k-means fit on a float64 sample (as lmap's now: the same words): the plain alternative. Holds every descriptor
+    as float32, a dense N x N similarity and an N x N gap mask."""
     from sklearn.cluster import MiniBatchKMeans
 
     if options.num_neighbors <= 0 or len(descriptors) <= options.min_frame_gap:
@@ -110,7 +111,8 @@ def dense_loop_candidates(descriptors: list[np.ndarray], options: RetrievalOptio
             sample = all_descriptors
         kmeans = MiniBatchKMeans(n_clusters=num_words, random_state=options.seed, n_init=1, batch_size=4096,
                                  max_iter=50)
-        kmeans.fit(sample)
+        kmeans.fit(sample.astype(np.float64))
+        kmeans.cluster_centers_ = kmeans.cluster_centers_.astype(np.float32)
         counts = np.zeros((len(descriptors), num_words), dtype=np.float64)
         for i, d in enumerate(descriptors):
             if len(d):
