@@ -124,3 +124,23 @@ def test_the_shared_pnp_takes_the_map_camera_or_a_model_camera():
     assert np.array_equal(by_map.cam_from_world, by_model.cam_from_world)
     assert np.allclose(by_map.cam_from_world, cam_from_world, atol=1e-6)
     assert not by_map.inliers[:40].any()
+
+
+def test_a_frame_whose_pnp_fails_leaves_the_triangulation_of_the_others(keyframe_walk, tmp_path, monkeypatch):
+    """A frame with verified matches whose PnP fails has no image in the model; the triangulation of the frames
+    that did register must not trip over it (pycolmap's ObservationManager looks up every image of the graph)."""
+    from mapper.sfm import register as register_module
+
+    failing = keyframe_walk["traversal"].names()[3]
+    real_pnp = register_module.estimate_absolute_pose
+    calls = []
+
+    def pnp_failing_on_one_frame(*args, **kwargs):
+        calls.append(1)
+        return None if len(calls) == 2 else real_pnp(*args, **kwargs)  # the targets go in recording order: 1, 3, ...
+
+    monkeypatch.setattr(register_module, "estimate_absolute_pose", pnp_failing_on_one_frame)
+    model, result = register(keyframe_walk, tmp_path, sfm.RegistrationOptions())
+    assert [u.name for u in result.unregistered] == [failing] and "pose estimation" in result.unregistered[0].reason
+    assert result.registered == 3 and failing not in sfm.world_from_cam_poses(model)
+    assert result.triangulation["points_after"] > result.triangulation["points_before"]

@@ -258,6 +258,12 @@ def register_frames(database_path: Path, reconstruction: pycolmap.Reconstruction
 
     if options.triangulate and added:
         start = _clock()
+        in_model = {image.name for image in reconstruction.images.values()}
+        if any(name not in in_model for name in names):
+            # pycolmap's ObservationManager looks up every image of the graph's pairs in the model (IndexError for
+            # a frame that has verified matches but no pose): triangulate over the frames the model holds.
+            cache, _, _ = _read_walk(database_path, [n for n in names if n in in_model], [],
+                                     sfm_options.min_pair_inliers)
         triangulation = triangulate_registered(reconstruction, cache, added, max_error_px=options.max_error_px,
                                                min_angle_deg=options.min_angle_deg,
                                                ba_iterations=options.ba_iterations,
