@@ -4,22 +4,24 @@ A robot's frames follow each other; after a localized frame the next one is foun
 at a small part of a single image's cost:
 
 1. the previous frame's verified matches (map point, pixel, SIFT scale and orientation) are tracked into this
-   frame by the paper's pyramidal Lucas-Kanade (``landmarks.lk``);
-2. the pose is predicted: PnP on those tracks when they agree (they are not verified yet: only a prior), else
-   constant velocity from the last two localized frames, else the last pose;
-3. the map's points are projected with the prediction and each is matched to this frame's features near its
-   projection only (descriptor distance, ratio test among the nearby features). The features are SIFT descriptors
-   computed IN THIS FRAME: at the tracked points first (OpenCV's SIFT at given keypoints, converted to the map's
-   RootSIFT uint8 form); when those find too few matches, also at SIFT keypoints detected around the projections
-   on the half-resolution frame (octave 0 and up of the full frame, a quarter of its cost);
+   frame by the paper's top-down pyramidal Lucas-Kanade (``landmarks.lk``, each level by its
+   ``track_level_opencv``), started where the constant-velocity pose puts them;
+2. the pose to search around: that prediction when the tracks landed where it put them, else a PnP on the
+   tracks (they are not verified yet: a prior only), then the prediction if the PnP's finds nothing;
+3. the map's points are projected with it and each is matched to this frame's features near its projection only
+   (descriptor distance, ratio test among the nearby features). The features are SIFT descriptors computed IN
+   THIS FRAME: at the tracked points (OpenCV's SIFT at given keypoints, converted to the map's RootSIFT uint8
+   form); when those are or match too few, also at the frame's own SIFT keypoints, detected once on the halved
+   frame (octave 0 and up of the full frame, a quarter of its cost);
 4. PnP and the single-image acceptance checks (``Localizer._judge``: inliers, inlier ratio, landmarks, the
-   lone-landmark rule, the height check) judge the matches. Every inlier is a map point whose descriptor matched
-   a descriptor computed in this frame; nothing is inherited from the previous frame.
+   lone-landmark rule, the height check) judge the matches, and once more the matches around the pose found.
+   Every inlier is a map point whose descriptor matched a descriptor computed in this frame; nothing is inherited
+   from the previous frame.
 
 Global localization (``Localizer.localize``, the single-image path) runs on the first frame, on a frame whose
 tracking failed (the same frame, at once), on the frame after a failure, and every ``recheck`` frames (where
-tracking still runs when the single-image path finds nothing). A frame
-without enough verified map matches is not localized: no pose is carried forward. Each result says how it was
+tracking still runs when the single-image path finds nothing). A frame without enough verified map matches is not
+localized: no pose is carried forward. Each result says how it was
 obtained (``method``: ``global`` or ``tracked``) and, when tracking was dropped, why (``tracking_lost``).
 """
 
@@ -169,7 +171,8 @@ class FrameSift:
         root = np.sqrt(descriptors / np.maximum(descriptors.sum(axis=1, keepdims=True), 1e-9))  # L1 then sqrt
         return np.minimum(np.rint(512.0 * root), 255).astype(np.uint8)
 
-    def detect(self, gray: np.ndarray, half_mask: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def detect(self, gray: np.ndarray, half_mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray,
+                                                                                   np.ndarray]:
         """SIFT keypoints of the frame at octave 0 and up: OpenCV's detector (which doubles its input) on the frame
         halved, where ``half_mask`` (the halved frame's size) is set. (xy (n, 2) full-frame pixels, size (n,),
         angle (n,))."""
@@ -418,7 +421,7 @@ class SequenceTracker:
 
     def _detect_new(self, gray: np.ndarray, known_xy: np.ndarray):
         """The frame's SIFT keypoints that are not on a known (tracked) keypoint."""
-        xy, size, angle = self._sift.detect(gray, None)
+        xy, size, angle = self._sift.detect(gray)
         if len(known_xy) and len(xy):  # a detected keypoint on a tracked one is the same feature
             fresh = cKDTree(known_xy).query(xy, k=1)[0] > 2.0
             xy, size, angle = xy[fresh], size[fresh], angle[fresh]
