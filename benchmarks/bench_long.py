@@ -27,11 +27,17 @@ empty ``XDG_CACHE_HOME``, so no cache anywhere):
           (``bench_mapper.model_figures``, i.e. ``mapper.poses.trajectory_error``)
 
 Figures: wall seconds of the whole command (Python start-up included, as a user waits for it), seconds per frame,
+CPU seconds (user + system of the child's whole tree, from ``wait4``: what a loaded machine changes least),
 peak RSS (``wait4``'s ``ru_maxrss``: the largest single process of the child's tree; and the peak of the summed
 RSS of the whole tree, sampled every 0.2 s, which counts parallel worker processes), models (lmap: its fragments
-mapped before they were joined; its output is one model), frames in the (largest) model, ATE in metres and as a
-share of the path's length. Then the ratio lmap / plain of the wall times, and for the synthetic sizes (and
-several prefixes of one recording) seconds per frame and peak RSS against the smallest size.
+mapped before they were joined, and how many of them were left out; its output is one model), frames in the
+(largest) model, ATE in metres and as a share of the path's length. Then the ratio lmap / plain of the wall
+times, and per group of sizes (the synthetic walks; the prefixes of one recording) the growth table: per size
+the frames SfM mapped (keyframes) and its segments, s/frame and CPU s/frame and peak RSS with their ratio to the
+smallest size, ATE %; lmap's steps' wall and CPU seconds per frame (the manifest's ``steps`` entries) and the
+mapping's parts (``sfm.seconds``, retrieval, registration) with their ratios; and the issue's targets for the
+largest size (s/frame within 1.3x of the smallest's, peak RSS <= 4 GB, one model with ATE < 0.5 % of the path).
+``--json FILE`` keeps every figure.
 
 Timings are only comparable within one run (the machine's load changes between runs). Prints; asserts nothing.
 """
@@ -412,9 +418,10 @@ def main() -> None:
           f"work folder {work}; {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}", flush=True)
     results: list[tuple[Dataset, dict[str, Run]]] = []
     try:
-        datasets = [recorded_dataset(spec, args.data, work) for spec in args.datasets.split(",") if spec]
+        # absolute paths: the children run in --repo's folder
+        datasets = [recorded_dataset(spec, args.data.resolve(), work) for spec in args.datasets.split(",") if spec]
         for size in (int(s) for s in args.synthetic.split(",") if s):
-            datasets.append(synthetic_dataset(size, args.seed, args.walks or work / "walks"))
+            datasets.append(synthetic_dataset(size, args.seed, args.walks.resolve() if args.walks else work / "walks"))
         for dataset in (d for d in datasets if d is not None):
             runs: dict[str, Run] = {}
             folder = work / "runs" / dataset.label.replace(":", "-")
