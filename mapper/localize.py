@@ -512,9 +512,13 @@ class Localizer:
         """Every seen landmark must lie in front of the camera (its points' median depth > 0).
 
         Its inliers reproject by construction; a pose that explains them while putting the landmark's body
-        behind the camera is the mirrored solution of a near-planar configuration.
+        behind the camera is the mirrored solution of a near-planar configuration. The ground is left out: it
+        spans the whole walk (kitti00: 89 m of road), so half of it is behind any camera past its middle, and the
+        height check already judges the camera against it.
         """
         for landmark_id in landmark_ids:
+            if self._is_ground(landmark_id):
+                continue
             xyz = self.point_xyz[self.point_landmark == landmark_id]
             depth = xyz @ cam_from_world[2, :3] + cam_from_world[2, 3]
             if np.median(depth) <= 0:

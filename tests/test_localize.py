@@ -318,3 +318,25 @@ def test_query_scales_from_the_command_line(sample_map, sample_dir, tmp_path):
     assert bad.exit_code == 2 and "--query-scales" in bad.output
     out_of_range = run("localize", sample_map / "out" / "map.lmap", query, "-o", results_path, "--query-scales", "0")
     assert out_of_range.exit_code == 1 and "error: query scales 0.0: give one or more factors" in out_of_range.output
+
+
+def test_the_in_front_check_judges_landmarks_but_not_a_ground_that_runs_behind_the_camera():
+    """A poster behind the camera refuses the pose; a ground that spans the walk, half of it behind a camera past
+    its middle (kitti00's road), does not (the height check judges the camera against the ground)."""
+    from landmarks.types import MapCamera
+    from mapper.localize import GroundReference
+
+    camera = MapCamera(camera_id=1, model="PINHOLE", width=540, height=360,
+                       params=np.array([400.0, 400.0, 270.0, 180.0]))
+    road = np.column_stack([np.zeros(60), np.full(60, 1.5), np.linspace(-40, 10, 60)])  # y down: 1.5 m below
+    poster = np.column_stack([np.linspace(-1, 1, 20), np.zeros(20), np.full(20, -5.0)])  # 5 m behind
+    xyz = np.vstack([road, poster])
+    landmark = np.array([7] * 60 + [3] * 20)
+    localizer = Localizer(point_xyz=xyz, descriptors=np.zeros((80, 128), np.uint8), descriptor_point=np.arange(80),
+                          point_landmark=landmark, keyframes=[], camera=camera)
+    cam_from_world = np.eye(4)  # the camera at the origin looking along +z: most of the road is behind it
+    assert localizer._landmarks_inconsistent([7], cam_from_world) == "landmark 7 would be behind the camera"
+    localizer.ground = GroundReference(landmark_id=7, point=np.array([0.0, 1.5, 0.0]),
+                                       normal=np.array([0.0, -1.0, 0.0]), keyframe_heights=np.array([1.5]))
+    assert localizer._landmarks_inconsistent([7], cam_from_world) is None
+    assert localizer._landmarks_inconsistent([7, 3], cam_from_world) == "landmark 3 would be behind the camera"
