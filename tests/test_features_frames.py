@@ -20,11 +20,15 @@ def test_frames_between_keyframes_get_the_cheaper_sift_and_keyframes_keep_theirs
     traversal, camera = sample_walk(6)
     names = traversal.names()
     keyframes = names[::3]
-    options = sfm.SfmOptions()
+    options = sfm.SfmOptions(frame_first_octave=0)  # the cheaper SIFT (the default is the keyframes')
     every = tmp_path / "every.db"
     sfm.extract_features(every, traversal, camera, options, tmp_path / "log.txt", progress=False)
     split = tmp_path / "split.db"
     sfm.extract_features(split, traversal, camera, options, tmp_path / "log.txt", progress=False, keyframes=keyframes)
+    default = tmp_path / "default.db"  # by default every frame gets the keyframes' SIFT
+    sfm.extract_features(default, traversal, camera, sfm.SfmOptions(), tmp_path / "log.txt", progress=False,
+                         keyframes=keyframes)
+    assert sfm.feature_counts(default, names) == sfm.feature_counts(every, names)
     full = dict(zip(names, sfm.feature_counts(every, names)))
     cheap = dict(zip(names, sfm.feature_counts(split, names)))
     for name in names:
@@ -39,7 +43,7 @@ def test_a_frame_with_too_few_cheap_features_is_extracted_again_as_a_keyframe(tm
     names = traversal.names()
     keyframes = names[:1]
     # every other frame falls under the minimum, so each is extracted again with the keyframes' options
-    options = sfm.SfmOptions(frame_min_features=100_000)
+    options = sfm.SfmOptions(frame_first_octave=0, frame_min_features=100_000)
     database = tmp_path / "db.db"
     sfm.extract_features(database, traversal, camera, options, tmp_path / "log.txt", progress=False, keyframes=keyframes)
     reference = tmp_path / "reference.db"

@@ -29,11 +29,12 @@ class SfmOptions:
     # features
     max_num_features: int = 4096  # SIFT features kept per frame (matching cost grows with its square)
     sift_peak_threshold: float = 0.002  # COLMAP's default 0.0067 finds ~500 features on plain office walls; lower = more
-    # Frames that are not keyframes are only registered by PnP against their neighbouring keyframes: their SIFT skips
-    # the 2x upsampled octave (first_octave 0 instead of COLMAP's -1), 4x cheaper (hololens-000 67 against 275 ms a
-    # frame on one core, kitti00 223 against 852), keeping the larger-scale features (hololens-000 ~400 a frame,
-    # kitti00 ~1,450), which also makes their matching with the keyframes cheaper.
-    frame_first_octave: int = 0
+    # Frames that are not keyframes are registered by PnP against their neighbouring keyframes, then their matches
+    # are triangulated into new points. 0 skips SIFT's 2x upsampled octave on them: 4x cheaper (hololens-000 67
+    # against 275 ms a frame on one core, kitti00 223 against 852), ~400 features a frame instead of ~2,000, but
+    # half the triangulated points and fewer landmarks (hololens-000: 18,785 points and 16 landmarks against
+    # 37,489 and 25; an every-frame build has 24). The landmarks are the product, so COLMAP's -1 stays the default.
+    frame_first_octave: int = -1
     frame_max_num_features: int = 4096  # at most this many SIFT features on a frame that is not a keyframe
     frame_min_features: int = 200  # fewer on such a frame: extracted again as a keyframe (registration needs 100)
     # matching
