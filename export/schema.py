@@ -476,7 +476,7 @@ BUILD_OPTIONS: tuple[OptionSpec, ...] = (
     OptionSpec("features", "sift_peak_threshold", "float", 0, 1, low_open=True),
     OptionSpec("patches", "patch_histogram_min", "float", 0, 1),
     OptionSpec("patches", "patch_ncc_min", "float", 0, 1, low_open=True),
-    OptionSpec("patches", "patch_ncc_size", "int", 4, 256),
+    OptionSpec("patches", "patch_ncc_size", "int", 4, 64),  # size^2 floats per stored patch in memory
     OptionSpec("patches", "patch_linkage", "word", choices=("complete", "average", "single")),
 )
 BUILD_OPTION_SPECS: dict[tuple[str, str], OptionSpec] = {(o.section, o.name): o for o in BUILD_OPTIONS}

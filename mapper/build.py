@@ -173,11 +173,14 @@ def build_into(staging: Path, build_id: str, traversal_path: str | Path, options
         name="keyframes", walk=label, out_dir=walk, run=keyframes_step, options=options.keyframes,
         inputs={"frames": frames, "tracks": Produced(walk / DETECTION_OUTPUTS[1])}, after=("detect_landmarks",)))
     keyframe_names = keyframes["selection"]["names"]
-    features = runner.run(Step(  # every frame's SIFT: the keyframes' for SfM, the others' (cheaper) for registration
+    # Every frame's SIFT. Only when the frames between keyframes get cheaper SIFT does the choice of keyframes
+    # decide the features; otherwise a change of keyframe options reuses them.
+    by_keyframes = options.sfm.cheaper_frame_sift()
+    features = runner.run(Step(
         name="features", walk=label, out_dir=walk, run=features_step, options=(options.sfm, run),
         key=sfm_fields(options.sfm, SFM_FEATURE_FIELDS),
-        inputs={"frames": frames, "camera": camera_input, "keyframes": keyframe_names}, after=("keyframes",),
-        outputs=(FEATURES_DB,)))
+        inputs={"frames": frames, "camera": camera_input, **({"keyframes": keyframe_names} if by_keyframes else {})},
+        after=("keyframes",) if by_keyframes else (), outputs=(FEATURES_DB,)))
     matching = runner.run(Step(
         name="matching", walk=label, out_dir=walk, run=matching_step, options=(options.sfm, run),
         key=sfm_fields(options.sfm, SFM_MATCHING_FIELDS), inputs={"frames": frames, "keyframes": keyframe_names},
@@ -355,19 +358,21 @@ def read_input(traversal_path: str | Path, options: BuildOptions, walk: Path, pr
 
 
 def features_step(options: tuple[sfm.SfmOptions, StepContext], inputs: dict, out: Path) -> dict:
-    """SIFT of every frame into ``features.db``: the keyframes' for SfM, the other frames' (only registered by PnP)
-    with the cheaper options (``SfmOptions.frame_first_octave``)."""
+    """SIFT of every frame into ``features.db``; with ``SfmOptions.cheaper_frame_sift()`` (the keyframes among the
+    inputs), the frames only registered by PnP get the cheaper options (``frame_first_octave``)."""
     sfm_options, run = options
     database = out / FEATURES_DB
-    keyframes = set(inputs["keyframes"])
+    keyframes = set(inputs["keyframes"]) if "keyframes" in inputs else None  # None: every frame the same SIFT
     sfm.extract_features(database, inputs["frames"], inputs["camera"], sfm_options, run.log, run.progress,
                          keyframes=keyframes)
     names = inputs["frames"].names()
     counts = sfm.feature_counts(database, names)
-    keyframe_counts = [c for n, c in zip(names, counts) if n in keyframes]
-    return {"figures": {"frames": len(counts), "features": int(sum(counts)),
-                        "median_per_frame": int(np.median(counts)) if counts else 0,
-                        "median_per_keyframe": int(np.median(keyframe_counts)) if keyframe_counts else 0}}
+    figures = {"frames": len(counts), "features": int(sum(counts)),
+               "median_per_frame": int(np.median(counts)) if counts else 0}
+    if keyframes is not None:
+        keyframe_counts = [c for n, c in zip(names, counts) if n in keyframes]
+        figures["median_per_keyframe"] = int(np.median(keyframe_counts)) if keyframe_counts else 0
+    return {"figures": figures}
 
 
 def matching_step(options: tuple[sfm.SfmOptions, StepContext], inputs: dict, out: Path) -> dict:

@@ -298,6 +298,12 @@ class Localizer:
             self.start_sequence()
         return self._sequence.track(image, name)
 
+    def lose_track(self) -> None:
+        """A frame of the stream is missing (unreadable): the next one is localized globally, not tracked from a
+        frame that is no longer the previous one."""
+        if getattr(self, "_sequence", None) is not None:
+            self._sequence.reset()
+
     def start_sequence(self, options=None) -> None:
         """Begin a new stream for :meth:`track` (``options``: a mapper.sequence.SequenceOptions)."""
         from mapper.sequence import SequenceTracker
@@ -690,12 +696,16 @@ def localize_queries(localizer: Localizer, queries: list[tuple[str, Path]], prog
                 verb = "refused" if isinstance(error, ImageTooLargeError) else "cannot read"
                 results.append(LocalizationResult(image=name, localized=False, world_from_cam=None,
                                                   reason=f"{verb} {path} as an image: {error.detail}"))
+                if sequence:
+                    localizer.lose_track()  # the next frame is not the one after the last tracked
                 stage.advance()
                 continue
             image = cv2.imread(str(path), cv2.IMREAD_COLOR)  # colour for the patch test; grey for the rest
             if image is None:
                 results.append(LocalizationResult(image=name, localized=False, world_from_cam=None,
                                                   reason=f"cannot read {path} as an image"))
+                if sequence:
+                    localizer.lose_track()
             else:
                 results.append(localizer.track(image, name) if sequence else localizer.localize(image, name))
             stage.advance()

@@ -45,8 +45,9 @@ from mapper.localize import LocalizationResult, Localizer
 class SequenceOptions:
     """Sequence mode. Pixel thresholds are for the frame's own resolution."""
 
-    # Global localization every this many frames even while tracking holds (0: never; only when lost): a check of
-    # the tracked poses against the single-image path at the cost of one single-image localization in N.
+    # Global localization every this many frames even while tracking holds (0: never; only when lost): the stream
+    # is anchored again by the single-image path (its pose replaces the track's when it localizes; when it does not,
+    # the frame is tracked), at the cost of one single-image localization in N. It does not compare the two poses.
     recheck: int = 30
     # Lucas-Kanade window (pixels of each pyramid level), chosen on hololens-000 mod5 as a stream (5 frames apart,
     # 50-200 px of motion): of 611 points tracked over 5 pairs, 86 (window 11), 105 (15), 110 (21), 92 (31) landed
@@ -85,7 +86,14 @@ class SequenceOptions:
     def validate(self) -> None:
         checks = [(self.recheck >= 0, "recheck must be 0 (never) or more"),
                   (self.lk_window >= 3 and self.lk_window % 2 == 1, "lk_window must be odd and 3 or more"),
+                  (self.lk_max_iterations >= 1, "lk_max_iterations must be 1 or more"),
+                  (self.pyramid_min_size >= 8, "pyramid_min_size must be 8 or more"),
                   (self.search_radius_px > 0, "search_radius_px must be positive"),
+                  (self.search_neighbours >= 1, "search_neighbours must be 1 or more"),
+                  (self.max_tracked_points >= 1, "max_tracked_points must be 1 or more"),
+                  (self.refine_radius_px >= 0, "refine_radius_px must be 0 (off) or more"),
+                  (self.motion_model_tolerance_px >= 0, "motion_model_tolerance_px must be 0 or more"),
+                  (self.max_distance > 0, "max_distance must be positive"),
                   (0 < self.ratio <= 1, "ratio must be in (0, 1]")]
         for ok, message in checks:
             if not ok:
@@ -150,8 +158,9 @@ def _homogeneous(cam_from_world: np.ndarray) -> np.ndarray:
 class FrameSift:
     """SIFT descriptors of one frame at given keypoints (OpenCV), in the map's form (pycolmap: RootSIFT as uint8)."""
 
-    def __init__(self, contrast_threshold: float = 0.04) -> None:
-        self._sift = cv2.SIFT_create(contrastThreshold=contrast_threshold)
+    def __init__(self, contrast_threshold: float = 0.04, max_features: int = 4096) -> None:
+        # capped: the map's recorded peak threshold can be tiny, and detection runs on the whole halved frame
+        self._sift = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=contrast_threshold)
 
     @staticmethod
     def _keypoints(xy: np.ndarray, size: np.ndarray, angle: np.ndarray) -> list:
@@ -194,7 +203,8 @@ class SequenceTracker:
         o = self.options
         self._lk = LKSettings(window=o.lk_window, max_iterations=o.lk_max_iterations, epsilon=o.lk_epsilon)
         # OpenCV's contrast threshold is 2 x layers (3) x a DoG peak threshold like pycolmap's (the map's queries').
-        self._sift = FrameSift(contrast_threshold=6.0 * localizer.options.sift_peak_threshold)
+        self._sift = FrameSift(contrast_threshold=6.0 * localizer.options.sift_peak_threshold,
+                               max_features=localizer.options.max_features)
         self.reset()
 
     def reset(self) -> None:

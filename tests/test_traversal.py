@@ -152,3 +152,15 @@ def test_fingerprint_follows_names_and_bytes(tmp_path):
     image[0, 0, 0] += 1  # one pixel's value
     cv2.imwrite(str(tmp_path / "c" / "0001.png"), image)
     assert open_traversal(tmp_path / "c").fingerprint() != same
+
+
+def test_fingerprint_tells_apart_walks_whose_names_and_bytes_run_together(tmp_path):
+    """Two frames, and one frame whose file holds the first's bytes, the second's name and its bytes (a PNG reads
+    up to its end chunk and ignores what follows): names and bytes back to back give both the same stream."""
+    write_frames(tmp_path / "two", 2)
+    first, second = ((tmp_path / "two" / n).read_bytes() for n in ("0000.png", "0001.png"))
+    (tmp_path / "one").mkdir()
+    (tmp_path / "one" / "0000.png").write_bytes(first + b"0001.png" + second)
+    two, one = open_traversal(tmp_path / "two"), open_traversal(tmp_path / "one")
+    assert (len(two.frames), len(one.frames)) == (2, 1)
+    assert two.fingerprint() != one.fingerprint()

@@ -70,7 +70,7 @@ def extract_features(database_path: Path, traversal: Traversal, camera: CameraMo
         # as a keyframe: the registration needs features to match (hololens-000: 6 of 162 under 200; one at 85).
         sparse = [n for n, count in zip(groups[1][0], feature_counts(database_path, groups[1][0]))
                   if count < options.frame_min_features]
-        if sparse and (options.frame_first_octave != -1 or options.frame_max_num_features < options.max_num_features):
+        if sparse and options.cheaper_frame_sift():
             _forget_features(database_path, sparse)
             with native_log_to(log_path):
                 pycolmap.extract_features(database_path, traversal.image_dir, image_names=sparse,

@@ -80,6 +80,11 @@ class SfmOptions:
     segment_ba_rounds: int = 2  # re-triangulate + global BA rounds after joining segments (1: ATE 0.051 m, not 0.037)
     segment_ba_max_iterations: int = 20  # Ceres iterations per global BA after joining (Ceres: 100; same ATE at 20)
 
+    def cheaper_frame_sift(self) -> bool:
+        """Whether the frames that are not keyframes get other SIFT options than the keyframes (then which frames
+        are keyframes decides the features)."""
+        return self.frame_first_octave != -1 or self.frame_max_num_features < self.max_num_features
+
 
 def lmap_pipeline_basics(options: SfmOptions, refine_intrinsics: bool) -> pycolmap.IncrementalPipelineOptions:
     """pycolmap's defaults with what every lmap mapping sets: smallest model, threads, seeds, intrinsics."""

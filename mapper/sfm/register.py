@@ -37,7 +37,7 @@ import numpy as np
 import pycolmap
 
 from mapper.camera import CameraModel
-from mapper.console import Stage
+from mapper.console import Stage, native_log_to
 from mapper.traversal import Traversal
 from mapper.sfm.features import extract_features
 from mapper.sfm.matching import match_pairs
@@ -198,7 +198,7 @@ def register_frames(database_path: Path, reconstruction: pycolmap.Reconstruction
     start = _clock()
     # One read of the database after matching: keypoints and verified matches of the whole walk, for the PnP
     # correspondences here and the triangulation after it.
-    cache, image_ids, keypoints = _read_walk(database_path, names, targets, sfm_options.min_pair_inliers)
+    cache, image_ids, keypoints = _read_walk(database_path, names, targets, sfm_options.min_pair_inliers, log_path)
     graph = cache.correspondence_graph
     result.verified_pairs = sum(1 for a, b in pairs if graph.num_matches_between_images(image_ids[a], image_ids[b]))
     _lap(result, "database", start)
@@ -263,7 +263,7 @@ def register_frames(database_path: Path, reconstruction: pycolmap.Reconstruction
             # pycolmap's ObservationManager looks up every image of the graph's pairs in the model (IndexError for
             # a frame that has verified matches but no pose): triangulate over the frames the model holds.
             cache, _, _ = _read_walk(database_path, [n for n in names if n in in_model], [],
-                                     sfm_options.min_pair_inliers)
+                                     sfm_options.min_pair_inliers, log_path)
         triangulation = triangulate_registered(reconstruction, cache, added, max_error_px=options.max_error_px,
                                                min_angle_deg=options.min_angle_deg,
                                                ba_iterations=options.ba_iterations,
@@ -276,7 +276,7 @@ def register_frames(database_path: Path, reconstruction: pycolmap.Reconstruction
 
 
 def _read_walk(database_path: Path, names: list[str], targets: list[str], min_num_matches: int,
-               ) -> tuple[pycolmap.DatabaseCache, dict[str, int], dict[str, np.ndarray]]:
+               log_path: Path | None = None) -> tuple[pycolmap.DatabaseCache, dict[str, int], dict[str, np.ndarray]]:
     """The walk's correspondence cache (every frame's keypoints and verified matches), its image ids by name and the
     targets' keypoints (n x 2, COLMAP pixels), from one opening of the database."""
     cache_options = pycolmap.DatabaseCacheOptions()
@@ -284,7 +284,8 @@ def _read_walk(database_path: Path, names: list[str], targets: list[str], min_nu
     cache_options.image_names = set(names)
     db = pycolmap.Database.open(database_path)
     try:
-        cache = pycolmap.DatabaseCache.create(db, cache_options)
+        with native_log_to(log_path):  # its glog lines ("Building correspondence graph...") go to the log
+            cache = pycolmap.DatabaseCache.create(db, cache_options)
         # Ids from the database, not DatabaseCache.find_image_with_name: pycolmap 4.2.1 frees its result twice.
         image_ids = {image.name: image.image_id for image in db.read_all_images()}
         keypoints = {name: np.asarray(db.read_keypoints(image_ids[name]))[:, :2].astype(np.float64)
