@@ -82,6 +82,9 @@ def test_a_stream_is_tracked_accurately_and_rechecked(room):
     root, truth = room
     localizer = Localizer.from_map(root / "out" / "map.lmap")
     localizer.start_sequence(SequenceOptions(recheck=15))
+    single_image_calls = []
+    single_image = localizer.localize
+    localizer.localize = lambda *args, **kwargs: single_image_calls.append(1) or single_image(*args, **kwargs)
     results = [localizer.track(image, name) for name, image in stream(root)]
     assert all(r.localized for r in results), [(r.image, r.reason) for r in results if not r.localized]
     for r in results:
@@ -93,10 +96,8 @@ def test_a_stream_is_tracked_accurately_and_rechecked(room):
     assert all(r.tracking_lost.startswith("recheck") for r in results[15::15])
     assert all(r.tracked_points >= 20 and r.inliers >= 20 for r in results if r.method == "tracked")
     assert all(r.time_ms > 0 for r in results)
-    # A tracked frame costs a fraction of a global one (time_ms: the whole frame, from the decoded image on).
-    tracked_ms = np.median([r.time_ms for r in results if r.method == "tracked"])
-    global_ms = np.median([r.time_ms for r in results if r.method == "global"])
-    assert tracked_ms < global_ms, (tracked_ms, global_ms)
+    # A tracked frame never runs the single-image path (its full-image SIFT and search): only the 3 global ones do.
+    assert len(single_image_calls) == 3
 
 
 @pytest.mark.slow
