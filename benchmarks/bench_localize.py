@@ -30,7 +30,8 @@ Then the ablation (issue 18, deliverable 5), on the same queries, each check add
                        the test that seen landmarks lie in front of the camera has no option and stays on
   + >= 2 landmarks     min_landmarks 2, a lone landmark never enough (single_landmark_min_inliers 10**9)
   + lone-landmark rule one landmark with >= single_landmark_min_inliers inliers, seen from <= lone_landmark_max_range
-                       x the farthest keyframe that saw it, is enough (the defaults: 20, 1.25)
+                       x the farthest keyframe that saw it, is enough (the defaults: 20, 1.25; 1.5 once the height
+                       check is on, lone_landmark_max_range_height_checked)
   + height check       the camera's height above the map's ground among the keyframes' (height_check)
   + patch test         matches in a detector box whose patch passes the paper's patch test count box_vote_weight (2)
                        = the landmark map's defaults (the `single` row above)

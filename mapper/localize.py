@@ -86,6 +86,11 @@ class LocalizeOptions:
     # the poster from 3.5 m where the map saw it from at most 2.4 m). It was 30 before the height check below
     # existed; with it, 20 localized return 13 -> 16 of 47 and mod5 58 -> 59 of 60, with no gross error.
     lone_landmark_max_range: float = 1.25
+    # The same range where the height check guards the pose (a map with a ground, height_check on): the mirrored
+    # pose above (3.5 / 2.4 = 1.46 x the range) sat 0.82 m above the floor, which the height check refuses. Chosen
+    # on mod5: 1.5 localized 59/60 (98.3 %) against 58/60 at 1.25, 0 gross errors; return (not tuned on) 20/47
+    # against 18/47, 0 gross.
+    lone_landmark_max_range_height_checked: float = 1.5
     # Maps with a ground landmark: the camera's height above the floor must lie within the keyframes' heights
     # widened by this share of their median height on each side (hololens-000: 1.55-1.70 m widened by 0.24 m).
     # It is what catches the mirrored lone-landmark solution above (0.82 m above the floor). 0 turns it off.
@@ -507,12 +512,16 @@ class Localizer:
         return self.ground is not None and landmark_id == self.ground.landmark_id
 
     def _within_seen_range(self, landmark_id: int, world_from_cam: np.ndarray) -> bool:
-        """The query is no farther from the landmark than lone_landmark_max_range x the map's farthest view."""
+        """The query is no farther from the landmark than lone_landmark_max_range x the map's farthest view
+        (lone_landmark_max_range_height_checked where the height check has judged the pose)."""
         seen_from = self.landmark_range.get(landmark_id)
         if seen_from is None:
             return False
         centre, farthest = seen_from
-        return float(np.linalg.norm(world_from_cam[:3, 3] - centre)) <= self.options.lone_landmark_max_range * farthest
+        o = self.options
+        height_checked = self.ground is not None and o.height_check and o.height_tolerance > 0
+        factor = o.lone_landmark_max_range_height_checked if height_checked else o.lone_landmark_max_range
+        return float(np.linalg.norm(world_from_cam[:3, 3] - centre)) <= factor * farthest
 
     def _landmarks_inconsistent(self, landmark_ids: list[int], cam_from_world: np.ndarray) -> str | None:
         """Every seen landmark must lie in front of the camera (its points' median depth > 0).

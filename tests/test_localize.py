@@ -340,3 +340,26 @@ def test_the_in_front_check_judges_landmarks_but_not_a_ground_that_runs_behind_t
                                        normal=np.array([0.0, -1.0, 0.0]), keyframe_heights=np.array([1.5]))
     assert localizer._landmarks_inconsistent([7], cam_from_world) is None
     assert localizer._landmarks_inconsistent([7, 3], cam_from_world) == "landmark 3 would be behind the camera"
+
+
+def test_a_lone_landmark_may_be_farther_only_where_the_height_check_guards_the_pose():
+    """One landmark seen from 1.4 x the farthest keyframe that saw it: too far for the lone-landmark rule on its
+    own (1.25 x), trusted where the height check has judged the pose (1.5 x), and not with that check off."""
+    from landmarks.types import MapCamera
+    from mapper.localize import GroundReference, LocalizeOptions
+
+    camera = MapCamera(camera_id=1, model="PINHOLE", width=540, height=360,
+                       params=np.array([400.0, 400.0, 270.0, 180.0]))
+    localizer = Localizer(point_xyz=np.zeros((2, 3)), descriptors=np.zeros((2, 128), np.uint8),
+                          descriptor_point=np.arange(2), point_landmark=np.array([3, 3]), keyframes=[], camera=camera,
+                          landmark_range={3: (np.zeros(3), 2.0)})
+    world_from_cam = np.eye(4)
+    world_from_cam[:3, 3] = [0.0, 0.0, -2.8]  # 1.4 x the 2 m the map saw landmark 3 from
+    assert not localizer._within_seen_range(3, world_from_cam)
+    localizer.ground = GroundReference(landmark_id=7, point=np.array([0.0, 1.5, 0.0]),
+                                       normal=np.array([0.0, -1.0, 0.0]), keyframe_heights=np.array([1.5]))
+    assert localizer._within_seen_range(3, world_from_cam)
+    localizer.options = LocalizeOptions(height_check=False)
+    assert not localizer._within_seen_range(3, world_from_cam)
+    world_from_cam[:3, 3] = [0.0, 0.0, -2.4]  # 1.2 x: within the rule's own range either way
+    assert localizer._within_seen_range(3, world_from_cam)
