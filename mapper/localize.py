@@ -454,15 +454,9 @@ class Localizer:
         _, near = cKDTree(keypoints).query(xy, k=k, distance_upper_bound=o.guided_radius_px)
         near = near.reshape(len(visible), k)
         valid = (near < len(keypoints)) & (self._point_row_count[visible] > 0)[:, None]
-        # Descriptor distance of each (point, nearby feature): the smallest over the point's stored descriptors.
         pair_point, pair_feature = np.repeat(visible, k)[valid.ravel()], near[valid]
-        rows_per_pair = self._point_row_count[pair_point]
-        rows = self._point_rows[np.repeat(self._point_row_start[pair_point], rows_per_pair)
-                                + _ranges(rows_per_pair)]
-        row_distance = np.linalg.norm(self._descriptors[rows].astype(np.float32)
-                                      - descriptors[np.repeat(pair_feature, rows_per_pair)].astype(np.float32), axis=1)
         distance = np.full(near.shape, np.inf)
-        distance[valid] = np.minimum.reduceat(row_distance, np.cumsum(rows_per_pair) - rows_per_pair)
+        distance[valid] = self._descriptor_distances(pair_point, descriptors[pair_feature])
         order = np.argsort(distance, axis=1)
         best = np.take_along_axis(distance, order[:, :1], axis=1)[:, 0]
         second = np.take_along_axis(distance, order[:, 1:2], axis=1)[:, 0] if k > 1 else np.full(len(best), np.inf)
@@ -476,6 +470,15 @@ class Localizer:
         old = ~np.isin(query_idx, new_feature) & ~np.isin(point_idx, new_point)
         return (np.concatenate([new_feature, query_idx[old]]).astype(np.int64),
                 np.concatenate([new_point, point_idx[old]]).astype(np.int64))
+
+    def _descriptor_distances(self, pair_point: np.ndarray, pair_descriptors: np.ndarray) -> np.ndarray:
+        """Per (map point, query descriptor) pair: the smallest L2 distance over the point's stored descriptors
+        (each pair's point must have at least one)."""
+        rows_per_pair = self._point_row_count[pair_point]
+        rows = self._point_rows[np.repeat(self._point_row_start[pair_point], rows_per_pair) + _ranges(rows_per_pair)]
+        row_distance = np.linalg.norm(self._descriptors[rows].astype(np.float32)
+                                      - np.repeat(pair_descriptors, rows_per_pair, axis=0).astype(np.float32), axis=1)
+        return np.minimum.reduceat(row_distance, np.cumsum(rows_per_pair) - rows_per_pair)
 
     def _recognise(self, boxes: "_QueryBoxes", query_xy: np.ndarray, match_landmark: np.ndarray):
         """Votes per landmark (box-weighted); keep the matches of the best ``max_candidate_landmarks``.

@@ -453,14 +453,8 @@ class SequenceTracker:
         pair_point, pair_feature = np.repeat(visible, k)[valid.ravel()], near[valid]
         if not len(pair_point):
             return none
-        rows_per_pair = loc._point_row_count[pair_point]
-        starts = np.repeat(loc._point_row_start[pair_point], rows_per_pair)
-        rows = loc._point_rows[starts + np.arange(int(rows_per_pair.sum())) - np.repeat(
-            np.cumsum(rows_per_pair) - rows_per_pair, rows_per_pair)]
-        row_distance = np.linalg.norm(loc._descriptors[rows].astype(np.float32)
-                                      - descriptors[np.repeat(pair_feature, rows_per_pair)].astype(np.float32), axis=1)
         distance = np.full(near.shape, np.inf)
-        distance[valid] = np.minimum.reduceat(row_distance, np.cumsum(rows_per_pair) - rows_per_pair)
+        distance[valid] = loc._descriptor_distances(pair_point, descriptors[pair_feature])
         order = np.argsort(distance, axis=1)
         best_col = order[:, 0]
         rows_all = np.arange(len(visible))
