@@ -177,7 +177,7 @@ def evaluate_localization(results_path: Path, ground_truth: Path,
     """
     import numpy as np
 
-    from mapper.poses import umeyama
+    from mapper.poses import ground_truth_names, umeyama
 
     records = read_results(results_path)
     reference = read_pose_file(ground_truth)
@@ -187,11 +187,13 @@ def evaluate_localization(results_path: Path, ground_truth: Path,
     query_names = {r["image"] for r in records}
     sim = None
     if map_keyframes:
-        common = sorted((set(map_keyframes) & set(reference)) - query_names)
+        # A site map's keyframes are LABEL/IMAGE: each is matched to the walk's own ground-truth name.
+        truth_of = ground_truth_names(map_keyframes, reference)
+        common = sorted(n for n, truth in truth_of.items() if truth not in query_names)
         if len(common) < 3:
             raise InputError("fewer than 3 map keyframes have ground truth to align the map with")
         sim = umeyama(np.array([map_keyframes[n][:3, 3] for n in common]),
-                      np.array([reference[n][:3, 3] for n in common]))
+                      np.array([reference[truth_of[n]][:3, 3] for n in common]))
     translation, rotation, times = [], [], []
     within = {f"{m:g}m/{d:g}deg": 0 for m, d in RECALL_THRESHOLDS}
     gross_queries, failed_queries = [], []

@@ -45,16 +45,35 @@ def match_priors(priors: dict[str, np.ndarray], names: list[str], source: str) -
                          f"(it names {len(priors)} frames, e.g. {example}); first frames without one: "
                          f"{', '.join(unmatched[:3])}. The pose file must name the frames as the traversal does "
                          "(e.g. 00003.jpg)")
-    centres = np.array([pose[:3, 3] for pose in matched.values()])
-    if np.linalg.matrix_rank(centres - centres.mean(0), tol=1e-6) < 2:
-        raise InputError(f"--align-to {source}: the prior camera centres of the frames lie on a line or a point; "
-                         "a similarity needs a trajectory that spans at least a plane")
+    check_prior_spread(np.array([pose[:3, 3] for pose in matched.values()]), source)
     if unmatched:
         from mapper.console import warn
 
         warn(f"--align-to {source}: {len(unmatched)} of the {len(names)} frames have no pose there (first: "
              f"{', '.join(unmatched[:3])}); the alignment uses the other {len(matched)}")
     return matched
+
+
+def check_prior_spread(centres: np.ndarray, source: str) -> None:
+    """An InputError when the prior camera centres (n, 3) lie on a line or a point: no similarity fits them."""
+    if np.linalg.matrix_rank(centres - centres.mean(0), tol=1e-6) < 2:
+        raise InputError(f"--align-to {source}: the prior camera centres of the frames lie on a line or a point; "
+                         "a similarity needs a trajectory that spans at least a plane")
+
+
+def ground_truth_names(names, reference: dict) -> dict[str, str]:
+    """name -> the name of the same frame in ``reference`` (a ground truth): the name itself; else, when no name
+    of the ground truth holds a '/', a site name ``LABEL/IMAGE``'s ``IMAGE`` (a build of several walks evaluated
+    against one walk's own ground truth: A/00150.jpg and B/00150.jpg are both 00150.jpg). Names without a match
+    are left out."""
+    bare_truth = not any("/" in key for key in reference)
+    found = {}
+    for name in names:
+        if name in reference:
+            found[name] = name
+        elif bare_truth and "/" in name and name.split("/", 1)[1] in reference:
+            found[name] = name.split("/", 1)[1]
+    return found
 
 
 def by_frame_name(poses: dict[str, np.ndarray], names) -> dict[str, np.ndarray]:
