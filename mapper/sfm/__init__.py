@@ -26,7 +26,9 @@ Steps (each a function taking options, inputs and an output location):
 from __future__ import annotations
 
 from mapper.errors import ReconstructionError  # noqa: F401  (what SfM raises)
-from mapper.sfm.bridging import merge_fragments, triangulate_and_adjust  # noqa: F401
+from mapper.sfm.bridging import (  # noqa: F401
+    Placement, adjust_globally, merge_fragments, place_fragments, triangulate_and_adjust,
+)
 from mapper.sfm.features import (  # noqa: F401
     QueryFeatureExtractor, extract_features, feature_counts, read_descriptors, read_keypoints,
 )
@@ -56,6 +58,9 @@ from mapper.sfm.register import (  # noqa: F401
 )
 from mapper.sfm.records import (  # noqa: F401
     Fragment, InitialisationError, SfmReport, UnregisteredFrame,
+)
+from mapper.sfm.site import (  # noqa: F401
+    SiteJoin, SiteOptions, SitePart, join_walks, match_across_walks, site_database,
 )
 from mapper.sfm.triangulate import (  # noqa: F401
     TriangulationReport, triangulate_registered,

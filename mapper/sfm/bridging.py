@@ -4,6 +4,7 @@ re-triangulated from the database's verified matches, then bundle-adjusted globa
 from __future__ import annotations
 
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -16,9 +17,8 @@ from mapper.sfm.records import Fragment, SfmReport
 
 
 
-def _point_ids(fragment: Fragment) -> dict[str, np.ndarray]:
-    """Per registered frame of ``fragment``: the 3-D point id behind each keypoint (-1: none), from the tracks."""
-    model = fragment.reconstruction
+def _point_ids(model: pycolmap.Reconstruction) -> dict[str, np.ndarray]:
+    """Per registered frame of ``model``: the 3-D point id behind each keypoint (-1: none), from the tracks."""
     ids = {image.image_id: np.full(image.num_points2D(), -1, np.int64)
            for image in model.images.values() if image.has_pose}
     for point_id, point in model.points3D.items():
@@ -67,16 +67,16 @@ def _point_correspondences(source: dict[str, np.ndarray], target: dict[str, np.n
     return (np.array([src_points[int(s)].xyz for s, _ in links]), np.array([tgt_points[int(t)].xyz for _, t in links]))
 
 
-def _robust_sim3(src: np.ndarray, tgt: np.ndarray, target: Fragment, options: SfmOptions) -> tuple[pycolmap.Sim3d | None, int]:
+def _robust_sim3(src: np.ndarray, tgt: np.ndarray, target: pycolmap.Reconstruction, min_inliers: int,
+                 seed: int) -> tuple[pycolmap.Sim3d | None, int]:
     """tgt_from_src Sim3 by LO-RANSAC; the inlier threshold follows the target's scene depth."""
-    if len(src) < options.bridge_min_inliers:
+    if len(src) < min_inliers:
         return None, 0
-    centers = np.array([image.projection_center() for image in target.reconstruction.images.values()
-                        if image.has_pose])
+    centers = np.array([image.projection_center() for image in target.images.values() if image.has_pose])
     depth = np.median(np.linalg.norm(tgt[:, None, :] - centers[None, ::max(1, len(centers) // 20), :], axis=2))
     ransac = pycolmap.RANSACOptions()
     ransac.max_error = 0.05 * float(depth)
-    ransac.random_seed = options.seed
+    ransac.random_seed = seed
     sim = pycolmap.estimate_sim3d_robust(src, tgt, ransac)
     if sim is None:
         return None, 0
@@ -86,48 +86,80 @@ def _robust_sim3(src: np.ndarray, tgt: np.ndarray, target: Fragment, options: Sf
     return tgt_from_src, inliers
 
 
-def merge_fragments(fragments: list[Fragment], stats: dict, database_path: Path, options: SfmOptions,
-                     report: SfmReport) -> pycolmap.Reconstruction:
-    """Join every fragment that can be bridged into the frame of the largest; return poses-only model.
+@dataclass
+class Placement:
+    """What :func:`place_fragments` did: each placed model's Sim3 into the base's frame, the bridges that placed
+    them (in the order they were accepted) and every bridge it tried."""
 
-    ``fragments`` are models in their own gauges: a walk's fragments, a long walk's segments' fragments, or
-    whole walks (names unique across them; ``stats`` the verified pairs of one database holding them all).
-    Greedy: each round bridges the pending fragment with the most Sim3 inliers to one already placed. A
-    bridge depends only on its two fragments (each in its own frame), so each pair's correspondence search and
-    Sim3 run at most once, however many rounds follow."""
-    order = sorted(range(len(fragments)), key=lambda i: -len(fragments[i].names))
-    base = fragments[order[0]]
+    world_from_fragment: dict[int, pycolmap.Sim3d]  # model index -> world_from_fragment (the base: identity)
+    accepted: list[tuple[int, int, int, int]]  # (placed model, model it was bridged to, inliers, correspondences)
+    attempts: dict[tuple[int, int], tuple[pycolmap.Sim3d | None, int, int]]  # (src, tgt) -> tgt_from_src, inliers, candidates
+
+
+def place_fragments(models: list[pycolmap.Reconstruction], order: list[int], stats: dict, min_inliers: int, seed: int,
+                    attempts: dict | None = None) -> Placement:
+    """Place models greedily in the frame of ``models[order[0]]``: each round bridges the pending model (the rest
+    of ``order``) with the most Sim3 inliers (at least ``min_inliers``) to one already placed (ties: the earlier
+    in ``order``, then the earlier placed). A model no bridge reaches stays out.
+
+    ``models`` are in their own gauges (a walk's fragments, a long walk's segments' fragments, or whole walks), image
+    names unique across them; ``stats`` the verified pairs of one database holding them all. A bridge depends only
+    on its two models (each in its own frame), so each pair's correspondence search and Sim3 run at most once,
+    however many rounds follow; ``attempts`` (filled in place) carries them over to another call on other orders
+    of the same models."""
+    attempts = {} if attempts is None else attempts
     world_from_fragment: dict[int, pycolmap.Sim3d] = {order[0]: pycolmap.Sim3d()}
-    pending = order[1:]
-    point_ids = [_point_ids(fragment) for fragment in fragments]
+    pending = list(order[1:])
+    point_ids: dict[int, dict[str, np.ndarray]] = {}
     pairs = list(stats.values())
     pairs_by_name = _pairs_by_name(stats)
-    bridges: dict[tuple[int, int], tuple[pycolmap.Sim3d | None, int, int]] = {}  # (i, j) -> sim, inliers, candidates
 
     def bridge(i: int, j: int) -> tuple[pycolmap.Sim3d | None, int, int]:
-        if (i, j) not in bridges:
-            src, tgt = _point_correspondences(point_ids[i], point_ids[j], fragments[i].reconstruction,
-                                              fragments[j].reconstruction, pairs, pairs_by_name)
-            sim, inliers = _robust_sim3(src, tgt, fragments[j], options)
-            bridges[(i, j)] = (sim, inliers, len(src))
-        return bridges[(i, j)]
+        if (i, j) not in attempts:
+            for k in (i, j):
+                if k not in point_ids:
+                    point_ids[k] = _point_ids(models[k])
+            src, tgt = _point_correspondences(point_ids[i], point_ids[j], models[i], models[j], pairs, pairs_by_name)
+            sim, inliers = _robust_sim3(src, tgt, models[j], min_inliers, seed)
+            attempts[(i, j)] = (sim, inliers, len(src))
+        return attempts[(i, j)]
 
+    accepted = []
     while pending:
         best = None
         for i in pending:
             for j in world_from_fragment:
                 sim, inliers, candidates = bridge(i, j)
-                if sim is not None and inliers >= options.bridge_min_inliers and (best is None or inliers > best[2]):
+                if sim is not None and inliers >= min_inliers and (best is None or inliers > best[2]):
                     best = (i, j, inliers, sim, candidates)
         if best is None:
             break
         i, j, inliers, sim, candidates = best
         world_from_fragment[i] = _compose(world_from_fragment[j], sim)
         pending.remove(i)
+        accepted.append((i, j, inliers, candidates))
+    return Placement(world_from_fragment, accepted, attempts)
+
+
+def merge_fragments(fragments: list[Fragment], stats: dict, database_path: Path, options: SfmOptions,
+                     report: SfmReport) -> pycolmap.Reconstruction:
+    """Join every fragment that can be bridged into the frame of the largest (:func:`place_fragments`); return
+    poses-only model.
+
+    ``fragments`` are models in their own gauges: a walk's fragments, a long walk's segments' fragments, or
+    whole walks (names unique across them; ``stats`` the verified pairs of one database holding them all)."""
+    order = sorted(range(len(fragments)), key=lambda i: -len(fragments[i].names))
+    base = fragments[order[0]]
+    placement = place_fragments([f.reconstruction for f in fragments], order, stats, options.bridge_min_inliers,
+                                options.seed)
+    world_from_fragment = placement.world_from_fragment
+    for i, j, inliers, candidates in placement.accepted:
         first, last = fragments[i].first_last
         report.bridges.append({"fragment": f"{first}..{last}", "joined_to": "{}..{}".format(*fragments[j].first_last),
                                "correspondences": candidates, "inliers": inliers})
-    for i in pending:
+    for i in order:
+        if i in world_from_fragment:
+            continue
         first, last = fragments[i].first_last
         warn(f"fragment {first}..{last} ({len(fragments[i].names)} frames) shares too few points with the "
              "rest of the map to be bridged; its frames are reported as unregistered")
@@ -193,6 +225,16 @@ def triangulate_and_adjust(reconstruction: pycolmap.Reconstruction, database_pat
     reconstruction = pycolmap.triangulate_points(reconstruction, database_path, image_dir, work_dir,
                                                  clear_points=True, options=pipeline,
                                                  refine_intrinsics=refine_intrinsics)
+    adjust_globally(reconstruction, options, refine_intrinsics, max_ba_iterations)
+    return reconstruction
+
+
+def adjust_globally(reconstruction: pycolmap.Reconstruction, options: SfmOptions, refine_intrinsics: bool,
+                    max_ba_iterations: int | None = None, constant_frames: list[int] | None = None) -> None:
+    """A global bundle adjustment with free poses, the reprojection filter, and a second adjustment (in place).
+
+    ``max_ba_iterations``: a cap on each adjustment's Ceres iterations (None: Ceres' own, 100);
+    ``constant_frames``: frame ids whose poses stay fixed, the gauge (None: pycolmap's own choice of gauge)."""
     ba = pycolmap.BundleAdjustmentOptions()
     ba.refine_focal_length = refine_intrinsics
     ba.refine_extra_params = refine_intrinsics
@@ -201,9 +243,20 @@ def triangulate_and_adjust(reconstruction: pycolmap.Reconstruction, database_pat
     ba.ceres.solver_options.num_threads = options.mapping_threads
     if max_ba_iterations is not None:
         ba.ceres.solver_options.max_num_iterations = max_ba_iterations
-    # Plain squared loss: pycolmap 4.2's Cauchy loss with free poses diverged on hololens-000 (errors 1e154);
-    # outliers are filtered by reprojection error between the two adjustments instead.
-    pycolmap.bundle_adjustment(reconstruction, ba)
+
+    # Plain squared loss (the options' default): pycolmap 4.2's Cauchy loss with free poses diverged on
+    # hololens-000 (errors 1e154); outliers are filtered by reprojection error between the two adjustments instead.
+    def adjust() -> None:
+        if constant_frames is None:
+            pycolmap.bundle_adjustment(reconstruction, ba)
+            return
+        config = pycolmap.BundleAdjustmentConfig()
+        for image_id in sorted(reconstruction.reg_image_ids()):
+            config.add_image(image_id)
+        for frame_id in constant_frames:
+            config.set_constant_rig_from_world_pose(frame_id)
+        pycolmap.create_default_bundle_adjuster(ba, config, reconstruction).solve()
+
+    adjust()
     pycolmap.ObservationManager(reconstruction).filter_all_points3D(options.max_reprojection_error, 1.5)
-    pycolmap.bundle_adjustment(reconstruction, ba)
-    return reconstruction
+    adjust()
