@@ -220,6 +220,12 @@ def _read_site(path: str | Path) -> tuple[list[WalkInput], bool]:
             values["align_to"] = defaults["align_to"]
         walks.append(WalkInput(**values))
     _refuse_repeats(walks, f"site file {path}")
+    labelled: dict[str, int] = {}
+    for number, walk in enumerate(walks, 1):
+        if walk.label is not None and walk.label in labelled:
+            raise InputError(f"site file {path}: walks {labelled[walk.label]} and {number} both have the label "
+                             f"{walk.label!r}; labels name each walk's frames and folder, so each must be unique")
+        labelled.setdefault(walk.label, number)
     return walks, defaults["calibration"] is not None or defaults["camera"] is not None
 
 
@@ -295,19 +301,25 @@ def walk_inputs(paths: list, calibration: str | Path | None = None, camera: str 
 def _priors_of_walks(priors: dict[str, np.ndarray], names_by_label: dict[str, list[str]]
                      ) -> dict[str, dict[str, np.ndarray]]:
     """label -> {frame name: prior}: ``LABEL/IMAGE`` for that walk's frame first, then a bare name for every walk
-    with a frame of that name (exact, else the file name alone as ``mapper.poses.by_frame_name``)."""
+    with a frame of that name (exact, else the file name alone as ``mapper.poses.by_frame_name``). A name with a
+    '/' that is not one of the walks' (``C/00003.jpg`` with walks A and B) is matched exactly only: by its file name
+    alone it would give another walk's pose to a frame that merely shares the file name."""
     labels = set(names_by_label)
     labelled: dict[str, dict[str, np.ndarray]] = {label: {} for label in labels}
     bare: dict[str, np.ndarray] = {}
+    exact_only: dict[str, np.ndarray] = {}
     for key, pose in priors.items():
         label, name = split_site_name(key, labels)
-        if label is None:
-            bare[key] = pose
-        else:
+        if label is not None:
             labelled[label][name] = pose
+        elif "/" in key:
+            exact_only[key] = pose
+        else:
+            bare[key] = pose
     matched = {}
     for label, names in names_by_label.items():
         own = {n: labelled[label][n] for n in names if n in labelled[label]}
+        own.update({n: exact_only[n] for n in names if n not in own and n in exact_only})
         rest = [n for n in names if n not in own]
         found = {**by_frame_name(bare, rest), **own} if bare and rest else own
         matched[label] = {n: found[n] for n in names if n in found}  # in the walk's frame order
@@ -378,6 +390,12 @@ def _checked_site_priors(per_walk: dict[str, tuple[dict[str, np.ndarray], str]],
     check_prior_spread(np.array([pose[:3, 3] for pose in site.values()]), sources)
     from mapper.console import warn
 
+    for source, (priors, _) in by_source.items():
+        others = sorted({key.split("/", 1)[0] for key in priors if "/" in key} - set(names_by_label)
+                        - {key.split("/", 1)[0] for names in names_by_label.values() for key in names if "/" in key})
+        if others:
+            warn(f"--align-to {source}: its poses of {', '.join(others[:5])} name no walk of this build (walks: "
+                 f"{', '.join(names_by_label)}); they are not used")
     for label, names in names_by_label.items():
         got = len(matched.get(label, {}))
         if got == 0:
