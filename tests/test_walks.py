@@ -438,3 +438,22 @@ def test_bench_walks_reads_a_finished_run(tmp_path):
     assert bench_walks.manifest_walks({"walks": {"A": {"frames": 3, "registered": 3}}}) == [
         {"label": "A", "frames": 3, "registered": 3, "component": None, "joined": None, "reason": None}]
 
+
+
+def test_the_site_file_example_of_the_docs_reads(hololens_dir, kitti_dir, tmp_path):
+    """docs/site-file.md's example, saved in a checkout beside ../shared/data, names the real walks and their
+    calibrations, and both calibrations load for their walk's frames."""
+    from mapper.camera import load_calibration
+
+    text = (ROOT / "docs" / "site-file.md").read_text(encoding="utf-8")
+    example = text.split("```yaml\n", 1)[1].split("```", 1)[0]
+    (tmp_path / "shared").mkdir()
+    (tmp_path / "shared" / "data").symlink_to(hololens_dir.parent)
+    checkout = folder(tmp_path / "main")
+    walks = read_site_file(site(checkout, example))
+    data = checkout / ".." / "shared" / "data"
+    assert [(w.label, w.path, w.calibration, w.align_to) for w in walks] == [
+        ("office", data / "hololens-000/images", data / "hololens-000/K.txt", data / "hololens-000/poses.txt"),
+        ("street", data / "kitti00/images", data / "kitti00/K.txt", None)]
+    assert load_calibration(walks[0].calibration, 540, 360).describe() != load_calibration(
+        walks[1].calibration, 1241, 376).describe()
