@@ -7,7 +7,7 @@
   two or more name every frame ``LABEL/IMAGE``.
 * The site file (``--site site.yaml``, ``docs/site-file.md``): :func:`read_site_file`; :func:`walk_inputs` is what
   the CLI calls with its WALK arguments or its ``--site`` file.
-* Pose priors in either form (:func:`site_priors`, :func:`walk_priors`): a prior named ``LABEL/IMAGE`` is that walk's
+* Pose priors in either form (:func:`site_priors`, :func:`walk_priors`, :func:`priors_of_walk`): a prior named ``LABEL/IMAGE`` is that walk's
   frame; a bare ``IMAGE`` applies to every walk that has a frame of that name.
 
 This module never imports pycolmap at import time (``mapper.build`` imports it, and ``walk_label`` lives there).
@@ -324,6 +324,14 @@ def _priors_of_walks(priors: dict[str, np.ndarray], names_by_label: dict[str, li
         found = {**by_frame_name(bare, rest), **own} if bare and rest else own
         matched[label] = {n: found[n] for n in names if n in found}  # in the walk's frame order
     return matched
+
+
+def priors_of_walk(priors: dict[str, np.ndarray], label: str, names: list[str]) -> dict[str, np.ndarray]:
+    """One walk's priors, keyed by its bare frame names, from a file that may name the frames of several walks:
+    ``LABEL/IMAGE`` of this walk first, then bare names (exact, else by file name alone); another walk's
+    ``OTHER/IMAGE`` never (unlike ``match_priors``' file-name fallback, which would give this walk's ``IMAGE`` the
+    other walk's pose). No checks: :func:`site_priors` checks the site's priors as a whole."""
+    return _priors_of_walks(priors, {label: list(names)})[label]
 
 
 def site_priors(priors: dict[str, np.ndarray], names_by_label: dict[str, list[str]],

@@ -13,8 +13,8 @@ import pytest
 from mapper.errors import InputError
 from mapper.evaluate import evaluate_localization, evaluate_map
 from mapper.poses import format_pose_lines
-from mapper.walks import (WalkInput, read_site_file, site_frame_names, site_name, site_priors, split_site_name,
-                          unique_labels, validate_label, walk_inputs, walk_labels, walk_priors)
+from mapper.walks import (WalkInput, priors_of_walk, read_site_file, site_frame_names, site_name, site_priors,
+                          split_site_name, unique_labels, validate_label, walk_inputs, walk_labels, walk_priors)
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -245,6 +245,20 @@ def test_site_priors_labelled_names_go_to_their_walk_only(capfd, monkeypatch):
     matched = site_priors(mixed, {"A": HOLO_A, "B": HOLO_B})
     assert np.array_equal(matched["A/00150.jpg"], a_priors["00150.jpg"])
     assert np.array_equal(matched["B/00150.jpg"], b_priors["00150.jpg"])
+
+
+def test_priors_of_one_walk_from_a_site_file():
+    a_priors = trajectory(HOLO_A)
+    b_priors = trajectory(HOLO_B, offset=(100, 0, 0))
+    priors = {**{f"A/{n}": p for n, p in a_priors.items()}, **{f"B/{n}": p for n, p in b_priors.items()}}
+    of_a = priors_of_walk(priors, "A", HOLO_A)
+    assert list(of_a) == HOLO_A and np.array_equal(of_a["00150.jpg"], a_priors["00150.jpg"])
+    of_b = priors_of_walk({**priors, "00300.jpg": np.eye(4)}, "B", HOLO_B)
+    assert np.array_equal(of_b["00150.jpg"], b_priors["00150.jpg"]) and np.array_equal(of_b["00300.jpg"],
+                                                                                      b_priors["00300.jpg"])
+    # only B's poses: A gets none of them, though its 00150.jpg shares the file name of B/00150.jpg
+    assert priors_of_walk({f"B/{n}": p for n, p in b_priors.items()}, "A", HOLO_A) == {}
+    assert list(priors_of_walk(trajectory(HOLO_B), "B", HOLO_B)) == HOLO_B  # bare names
 
 
 def test_site_priors_single_walk_is_match_priors():
