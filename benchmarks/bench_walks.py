@@ -14,7 +14,7 @@ Runs (``--runs``, in this order; each a cold subprocess with an empty ``XDG_CACH
   ab      ``lmap build A B -o OUT --calibration hololens-000/K.txt``
   ba      ``lmap build B A ...`` (the result must not depend on the order)
   a       ``lmap build A ...``
-  extend  ``lmap extend OUT_a B -o OUT_extend --calibration hololens-000/K.txt`` (needs ``a``)
+  extend  ``lmap extend OUT_a B -o OUT_extend --calibration hololens-000/K.txt`` (needs ``a``; OUT_a's seed)
   b       ``lmap build B ...`` alone: the extend's time against it
   site    ``lmap build --site WORK/site.yaml -o OUT`` (hololens-000 + kitti00: two components expected)
 
@@ -115,7 +115,9 @@ def commands(prepared: dict, work: Path, seed: int) -> dict[str, list]:
         "ab": ["build", a, b, "-o", out["ab"], *common, "--fresh"],
         "ba": ["build", b, a, "-o", out["ba"], *common, "--fresh"],
         "a": ["build", a, "-o", out["a"], *common, "--fresh"],
-        "extend": ["extend", out["a"], b, "-o", out["extend"], *common],
+        # extend takes OUT's seed and options; --fresh: nothing of an earlier NEW_OUT (OUT's walks still reused)
+        "extend": ["extend", out["a"], b, "-o", out["extend"], "--calibration", prepared["calibration"], "--quiet",
+                   "--fresh"],
         "b": ["build", b, "-o", out["b"], *common, "--fresh"],
         "site": ["build", "--site", prepared["site"], "-o", out["site"], "--seed", seed, "--quiet", "--fresh"],
     }

@@ -398,7 +398,16 @@ def test_bench_walks_prepares_the_split_and_the_site_file(tmp_path):
     commands = bench_walks.commands(prepared, work, 0)
     assert commands["ab"][:3] == ["build", a, b] and commands["ba"][:3] == ["build", b, a]
     assert commands["extend"][:5] == ["extend", work / "runs/a/out", b, "-o", work / "runs/extend/out"]
+    assert "--seed" not in commands["extend"] and "--seed" in commands["b"]  # extend keeps OUT's options
     assert commands["site"][:3] == ["build", "--site", prepared["site"]]
+    from mapper.cli import main
+
+    (work / "runs" / "a" / "out").mkdir(parents=True)  # the extend's OUT: click checks that it exists
+    for name, arguments in commands.items():  # every run's options are the CLI's (parsed, not run)
+        arguments = [str(a) for a in arguments]
+        params = main.commands[arguments[0]].make_context(arguments[0], arguments[1:]).params
+        assert params["quiet"] and params["out_dir"] == str(work / "runs" / name / "out"), name
+        assert params.get("calibration") == (None if name == "site" else str(data / "hololens-000" / "K.txt"))
     (a / "stray.jpg").write_bytes(b"x")
     with pytest.raises(SystemExit, match="stray.jpg: not one of walk A's links"):
         bench_walks.prepare(data, work)
