@@ -186,7 +186,7 @@ def _read_site(path: str | Path) -> tuple[list[WalkInput], bool]:
     if not isinstance(entries, list) or not entries:
         got = "an empty list" if isinstance(entries, list) else _kind(entries)
         raise InputError(f"site file {path}: 'walks' must be a list of at least one walk, got {got}")
-    base = path.parent
+    base = Path(os.path.abspath(path.parent))  # absolute: the manifest keeps the walks' paths for a later extend
     defaults = {key: _value(data, key, f"site file {path}", base) for key in ("calibration", "camera", "align_to")}
     if defaults["calibration"] is not None and defaults["camera"] is not None:
         raise InputError(f"site file {path}: the top level gives both 'calibration' and 'camera'; give one default "
@@ -234,7 +234,7 @@ def _value(entry: dict, key: str, where: str, base: Path):
     if key not in entry:
         return None
     value = entry[key]
-    if key == "label":
+    if key == "label" and value is not None:
         return value  # checked by validate_label, which says what a label may hold
     if not isinstance(value, str) or not value.strip():
         raise InputError(f"{where}: '{key}' must be {'a path' if key in PATH_KEYS else 'text'}, got "

@@ -153,6 +153,7 @@ walks:
     ("walks:\n  - path: a\n    calibration: missing.txt\n", r"calibration .*missing.txt does not exist"),
     ("walks:\n  - path: a\n    topic:\n", r"'topic' must be text, got no value; give a value or leave the key out"),
     ("walks:\n  - path: 12\n", r"'path' must be a path, got a number"),
+    ("walks:\n  - path: a\n    label:\n", r"walk 1: 'label' must be text, got no value"),
     ("walks:\n  - path: a\n  - path: ./a\n", r"walks 1 and 2 are the same traversal"),
     ("walks:\n  - [a]\n", r"walk 1: a walk is a mapping .* or a path, got a list"),
     ("calibration: K.txt\ncamera: PINHOLE\nwalks: [a]\n", r"the top level gives both 'calibration' and 'camera'"),
@@ -177,6 +178,14 @@ def test_read_site_file_refuses_a_large_or_binary_file_and_python_tags(tmp_path)
     with pytest.raises(InputError, match="not YAML"):
         read_site_file(evil)
     assert not (tmp_path / "pwned").exists()
+
+
+def test_site_file_paths_are_absolute_from_its_folder(tmp_path, monkeypatch):
+    folder(tmp_path / "walks" / "a")
+    site(tmp_path, "walks:\n  - path: walks/a\n")
+    monkeypatch.chdir(tmp_path / "walks")
+    walks = read_site_file(Path("..") / "site.yaml")  # a relative site file: its walks still absolute
+    assert walks[0].path.is_absolute() and walks[0].path.resolve() == (tmp_path / "walks" / "a").resolve()
 
 
 def test_walk_inputs(tmp_path):
