@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 FORMAT_NAME = "landmark-map"
 SCHEMA_MAJOR = 1
-SCHEMA_MINOR = 3
+SCHEMA_MINOR = 4
 SCHEMA_VERSION = f"{SCHEMA_MAJOR}.{SCHEMA_MINOR}"
 MAP_SUFFIX = ".lmap"
 
@@ -137,9 +137,10 @@ HISTOGRAM_SUM_TOLERANCE = 1e-3  # |sum - 1| of an HSV histogram (256 float32)
 GROUND_KIND = "ground"
 KINDS_WITH_NORMAL = ("planar", GROUND_KIND)  # landmark kinds that must have a normal
 ONE_WORD_TEXT = (("cameras", "model"), ("landmarks", "kind"), ("landmarks", "colour_name"), ("landmark_edges", "kind"),
-                 ("build_options", "section"), ("build_options", "name"))
-NON_EMPTY_TEXT = (("keyframes", "name"), ("build_options", "value"), *ONE_WORD_TEXT)
-NULLABLE = (("keyframes", "timestamp"), ("landmarks", "normal_x"), ("landmarks", "normal_y"), ("landmarks", "normal_z"))
+                 ("build_options", "section"), ("build_options", "name"), ("walks", "label"))
+NON_EMPTY_TEXT = (("keyframes", "name"), ("build_options", "value"), ("walks", "source"), *ONE_WORD_TEXT)
+NULLABLE = (("keyframes", "timestamp"), ("landmarks", "normal_x"), ("landmarks", "normal_y"), ("landmarks", "normal_z"),
+            ("walks", "source"))
 COLOUR_COLUMNS = (("landmark_points", "red"), ("landmark_points", "green"), ("landmark_points", "blue"))
 UNBOUNDED_REALS = (("keyframes", "timestamp"),)  # REALs that the magnitudes rule leaves alone (finite only)
 NON_NEGATIVE = (("landmarks", "extent_x"), ("landmarks", "extent_y"), ("landmarks", "extent_z"), ("landmarks", "size"),
@@ -148,7 +149,8 @@ UNIT_VECTORS = (("landmarks", ("normal_x", "normal_y", "normal_z")),
                 ("landmark_views", ("bearing_x", "bearing_y", "bearing_z")))
 BOXES = ("landmark_views", "patches")  # tables with box_x0, box_y0, box_x1, box_y1
 UNIQUE = (("keyframes", ("name",)), ("landmark_edges", ("kind", "landmark_a", "landmark_b")),
-          ("build_options", ("section", "name")))
+          ("build_options", ("section", "name")), ("walks", ("label",)), ("landmark_walks", ("landmark_id", "walk_id")))
+WALK_NAME_SEPARATOR = "/"  # a map of two or more walks names every keyframe LABEL/IMAGE; a label holds no "/"
 
 # Every rule a map file obeys, in the order ``lmap validate`` checks them; the first broken one is reported as
 # "... (rule: NAME)". docs/map-format.md lists the same rules with the same words (tests/test_mapfuzz.py checks).
@@ -166,12 +168,12 @@ RULES: tuple[tuple[str, str], ...] = (
              "conventions), every key and value is text, `units` is `metres` or `unscaled`, and every convention "
              "has its fixed value"),
     ("types", "every value has its column's type (INTEGER: an integer; REAL: a real or an integer; TEXT: text; "
-              "BLOB: a blob), and NULL is only in `keyframes.timestamp` and `landmarks.normal_*` (SQLite stores NaN "
-              "as NULL, so a NaN elsewhere is refused here)"),
-    ("text", "all text is valid UTF-8; outside `meta` it has no control characters, `keyframes.name` and "
-             "`build_options.value` are not empty, and `cameras.model`, `landmarks.kind`, `landmarks.colour_name`, "
-             "`landmark_edges.kind`, `build_options.section` and `build_options.name` are one word (not empty, no "
-             "spaces)"),
+              "BLOB: a blob), and NULL is only in `keyframes.timestamp`, `landmarks.normal_*` and `walks.source` "
+              "(SQLite stores NaN as NULL, so a NaN elsewhere is refused here)"),
+    ("text", "all text is valid UTF-8; outside `meta` it has no control characters, `keyframes.name`, "
+             "`build_options.value` and `walks.source` are not empty, and `cameras.model`, `landmarks.kind`, "
+             "`landmarks.colour_name`, `landmark_edges.kind`, `build_options.section`, `build_options.name` and "
+             "`walks.label` are one word (not empty, no spaces)"),
     ("blobs", "every blob has its exact size (Blob layouts below; `cameras.params` 8 bytes per parameter of the "
               "model)"),
     ("finite", "no REAL value and no element of a float blob is NaN or infinite"),
@@ -197,11 +199,16 @@ RULES: tuple[tuple[str, str], ...] = (
                 "are whole with correct CRCs, its only critical chunks IHDR, PLTE, IDAT and IEND (last), and its "
                 "image data inflates to exactly height x (1 + 3 x width) bytes with valid row filters (inflated "
                 "in bounded steps, never past that size)"),
-    ("unique", "keyframe names are unique, and so is (`kind`, `landmark_a`, `landmark_b`) in `landmark_edges` and "
-               "(`section`, `name`) in `build_options`"),
+    ("unique", "keyframe names are unique, and so is (`kind`, `landmark_a`, `landmark_b`) in `landmark_edges`, "
+               "(`section`, `name`) in `build_options`, `label` in `walks` and (`landmark_id`, `walk_id`) in "
+               "`landmark_walks`"),
     ("references", "every reference resolves (the arrows in the tables below) and no edge joins a landmark to "
                    "itself"),
     ("ground", "at most one landmark is of kind `ground`, and no view, patch or edge refers to it"),
+    ("walks", "no `walks.label` holds `/`; in a map of two or more walks every keyframe is named `LABEL/IMAGE` "
+              "(IMAGE not empty) with its own walk's label; `landmark_walks` has exactly one row for each landmark "
+              "and walk of its views, and its `num_views` is the number of that landmark's views in that walk's "
+              "keyframes"),
     ("options", "every `build_options.value` is JSON text of at most 1000 characters holding one finite number, "
                 "`true`, `false` or a string; an option of the Build options table has its type there and lies in "
                 "its range (an unknown section or name is allowed)"),
@@ -209,16 +216,23 @@ RULES: tuple[tuple[str, str], ...] = (
 RULE_NAMES = tuple(name for name, _ in RULES)
 
 # Tables in dependency order (a table only references tables before it).
-TABLES = ("meta", "cameras", "keyframes", "landmarks", "landmark_points", "point_descriptors", "landmark_views",
-          "patches", "landmark_edges", "build_options")
+TABLES = ("meta", "cameras", "walks", "keyframes", "landmarks", "landmark_points", "point_descriptors",
+          "landmark_views", "patches", "landmark_edges", "build_options", "landmark_walks")
 
 # The minor version that added a table; a file of an older minor does not have it (and is still valid).
-TABLE_SINCE_MINOR: dict[str, int] = {"point_descriptors": 1, "build_options": 3}
+TABLE_SINCE_MINOR: dict[str, int] = {"point_descriptors": 1, "build_options": 3, "walks": 4, "landmark_walks": 4}
+# The minor version that added a column to a table older than it (a file of an older minor lacks the column).
+COLUMN_SINCE_MINOR: dict[tuple[str, str], int] = {("keyframes", "walk_id"): 4}
 
 
 def tables_of_version(minor: int) -> tuple[str, ...]:
     """The tables a file of ``SCHEMA_MAJOR.minor`` has (a newer minor's extra tables are not looked at)."""
     return tuple(t for t in TABLES if TABLE_SINCE_MINOR.get(t, 0) <= minor)
+
+
+def column_of_version(table: str, column: str, minor: int) -> bool:
+    """Whether a file of ``SCHEMA_MAJOR.minor`` has ``table.column`` (its table's own minor decides first)."""
+    return TABLE_SINCE_MINOR.get(table, 0) <= minor and COLUMN_SINCE_MINOR.get((table, column), 0) <= minor
 
 SCHEMA_SQL = """
 CREATE TABLE meta (
@@ -234,14 +248,24 @@ CREATE TABLE cameras (
     params    BLOB NOT NULL
 );
 
+CREATE TABLE walks (
+    walk_id   INTEGER PRIMARY KEY,
+    label     TEXT NOT NULL UNIQUE,
+    source    TEXT,
+    frames    INTEGER NOT NULL CHECK (frames >= 0),
+    component INTEGER NOT NULL CHECK (component >= 0)
+);
+
 CREATE TABLE keyframes (
     keyframe_id    INTEGER PRIMARY KEY,
     name           TEXT NOT NULL UNIQUE,
     frame_index    INTEGER NOT NULL,
     camera_id      INTEGER NOT NULL REFERENCES cameras (camera_id),
     timestamp      REAL,
-    world_from_cam BLOB NOT NULL
+    world_from_cam BLOB NOT NULL,
+    walk_id        INTEGER NOT NULL REFERENCES walks (walk_id)
 );
+CREATE INDEX keyframes_by_walk ON keyframes (walk_id);
 
 CREATE TABLE landmarks (
     landmark_id   INTEGER PRIMARY KEY,
@@ -343,6 +367,15 @@ CREATE TABLE build_options (
     value     TEXT NOT NULL,
     UNIQUE (section, name)
 );
+
+CREATE TABLE landmark_walks (
+    landmark_walk_id INTEGER PRIMARY KEY,
+    landmark_id      INTEGER NOT NULL REFERENCES landmarks (landmark_id),
+    walk_id          INTEGER NOT NULL REFERENCES walks (walk_id),
+    num_views        INTEGER NOT NULL CHECK (num_views >= 1),
+    UNIQUE (landmark_id, walk_id)
+);
+CREATE INDEX landmark_walks_by_walk ON landmark_walks (walk_id);
 """
 
 PRIMARY_KEYS: dict[str, str] = {
@@ -356,6 +389,8 @@ PRIMARY_KEYS: dict[str, str] = {
     "patches": "patch_id",
     "landmark_edges": "edge_id",
     "build_options": "option_id",
+    "walks": "walk_id",
+    "landmark_walks": "landmark_walk_id",
 }
 
 
@@ -380,6 +415,9 @@ REFERENCES: tuple[Reference, ...] = (
     Reference("patches", "keyframe_id", "keyframes", "keyframe_id"),
     Reference("landmark_edges", "landmark_a", "landmarks", "landmark_id"),
     Reference("landmark_edges", "landmark_b", "landmarks", "landmark_id"),
+    Reference("keyframes", "walk_id", "walks", "walk_id"),
+    Reference("landmark_walks", "landmark_id", "landmarks", "landmark_id"),
+    Reference("landmark_walks", "walk_id", "walks", "walk_id"),
 )
 
 

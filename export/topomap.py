@@ -40,7 +40,10 @@ from landmarks.types import (
     LandmarkPoint,
     LandmarkView,
     MapCamera,
+    SINGLE_WALK_ID,
+    MapWalk,
     Patch,
+    implicit_walk,
 )
 
 SQLITE_HEADER = b"SQLite format 3\x00"
@@ -71,6 +74,7 @@ class MapSummary:
     edges_by_kind: dict[str, int]
     bytes_by_table: dict[str, int] | None  # pages per table incl. its indexes; None without SQLite's dbstat
     option_sections: list[str] = field(default_factory=list)  # build option sections recorded (schema 1.3+)
+    walks: dict[str, int] = field(default_factory=dict)  # walk label -> its keyframes (one implicit walk before 1.4)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -89,6 +93,10 @@ class MapSummary:
             f"  edges      {self.n_edges} ({edges})",
             f"  options    {', '.join(self.option_sections) or 'none recorded'} (what the map was built with)",
         ]
+        if self.walks:
+            shown = ", ".join(f"{label} {n}" for label, n in list(self.walks.items())[:10])
+            more = f", ... {len(self.walks) - 10} more" if len(self.walks) > 10 else ""
+            lines.append(f"  walks      {len(self.walks)} ({shown}{more} keyframes)")
         if self.bytes_by_table:
             parts = ", ".join(f"{t} {format_bytes(n)}" for t, n in self.bytes_by_table.items())
             lines.append(f"  bytes by table: {parts}")
@@ -231,12 +239,17 @@ def _table_rows(landmark_map: LandmarkMap, meta: dict[str, str]) -> Iterator[tup
                        _encode(np.asarray(c.params, dtype=np.float64), schema.blob_layout("cameras", "params"),
                                f"camera {c.camera_id}"))
                       for c in landmark_map.cameras)
+    yield "walks", ((w.walk_id, w.label, w.source, int(w.frames), int(w.component))
+                    for w in landmark_map.walks_or_implicit())
     yield "keyframes", ((k.keyframe_id, k.name, int(k.index), k.camera_id,
                          None if k.timestamp is None else _number(k.timestamp, f"keyframe {k.name} timestamp"),
                          _encode(k.world_from_cam, schema.blob_layout("keyframes", "world_from_cam"),
-                                 f"keyframe {k.name}"))
+                                 f"keyframe {k.name}"), k.walk_id)
                         for k in landmark_map.keyframes)
     yield "landmarks", (_landmark_row(lm) for lm in landmark_map.landmarks)
+    yield "landmark_walks", ((None, landmark_id, walk_id, num_views)
+                             for landmark_id, walks in landmark_map.landmark_walks().items()
+                             for walk_id, num_views in walks.items())
     descriptor = schema.blob_layout("landmark_points", "descriptor")
     yield "landmark_points", ((p.point_id, p.landmark_id, *_vector(p.xyz, 3, f"point {p.point_id} xyz"),
                                *(int(v) for v in np.asarray(p.rgb).reshape(3)),
@@ -320,6 +333,7 @@ def _check_map(landmark_map: LandmarkMap) -> None:
     for keyframe in landmark_map.keyframes:
         if keyframe.camera_id not in camera_ids:
             raise ValueError(f"keyframe {keyframe.name}: camera {keyframe.camera_id} is not in the map")
+    _check_walks(landmark_map, unique)
     landmark_ids = unique([lm.landmark_id for lm in landmark_map.landmarks], "landmark ids")
     unique([p.point_id for p in landmark_map.points], "point ids")
     unique([p.patch_id for p in landmark_map.patches], "patch ids")
@@ -357,6 +371,39 @@ def _check_map(landmark_map: LandmarkMap) -> None:
             raise ValueError(f"{edge.kind} edge {edge.landmark_a}-{edge.landmark_b}: an edge joins two landmarks")
 
 
+def _check_walks(landmark_map: LandmarkMap, unique: Callable[[list, str], set]) -> None:
+    """Walks (rule ``walks``): ids and labels unique, labels one word without "/", every keyframe in a walk, and in a
+    map of two or more walks every keyframe named LABEL/IMAGE with its own walk's label."""
+    walks = landmark_map.walks_or_implicit()
+    walk_ids = unique([w.walk_id for w in walks], "walk ids")
+    unique([w.label for w in walks], "walk labels")
+    for walk in walks:
+        what = f"walk {walk.walk_id} ({walk.label!r})"
+        if not isinstance(walk.label, str) or not walk.label or any(ch.isspace() or ord(ch) < 32 or ord(ch) == 127
+                                                                    for ch in walk.label):
+            raise ValueError(f"{what}: a walk label is one word (not empty, no spaces or control characters)")
+        if schema.WALK_NAME_SEPARATOR in walk.label:
+            raise ValueError(f"{what}: a walk label holds no {schema.WALK_NAME_SEPARATOR!r} (frames are named "
+                             "LABEL/IMAGE)")
+        if walk.source is not None and (not isinstance(walk.source, str) or not walk.source.strip()
+                                        or any(ord(ch) < 32 or ord(ch) == 127 for ch in walk.source)):
+            raise ValueError(f"{what}: source {walk.source!r} must be None or a non-empty text without control "
+                             "characters")
+        for name in ("walk_id", "frames", "component"):
+            value = getattr(walk, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 0 <= value <= schema.INT_MAX:
+                raise ValueError(f"{what}: {name} {value!r} is not an integer 0..{schema.INT_MAX}")
+    label_of = {w.walk_id: w.label for w in walks}
+    for keyframe in landmark_map.keyframes:
+        if keyframe.walk_id not in walk_ids:
+            raise ValueError(f"keyframe {keyframe.name}: walk {keyframe.walk_id} is not in the map "
+                             f"(walks {sorted(walk_ids)[:10]})")
+        prefix = label_of[keyframe.walk_id] + schema.WALK_NAME_SEPARATOR
+        if len(walks) > 1 and not (keyframe.name.startswith(prefix) and len(keyframe.name) > len(prefix)):
+            raise ValueError(f"keyframe {keyframe.name}: a map of {len(walks)} walks names its keyframes LABEL/IMAGE; "
+                             f"this one is in walk {keyframe.walk_id}, so its name starts with {prefix!r}")
+
+
 def _check_build_options(build_options: dict) -> None:
     """Sections and names one word, values JSON scalars (the file's rule ``options`` checks the known ones)."""
     if not isinstance(build_options, dict):
@@ -372,22 +419,24 @@ def _check_build_options(build_options: dict) -> None:
                 raise ValueError(f"build option {section}.{name} = {value!r}: a finite number, a boolean or a string")
 
 
-@lru_cache(maxsize=1)
-def _schema_columns() -> dict[str, list[tuple[str, str, bool]]]:
-    """table -> [(column, declared type, nullable)] of this version's schema, from the SQL itself."""
+@lru_cache(maxsize=None)
+def _schema_columns(minor: int = schema.SCHEMA_MINOR) -> dict[str, list[tuple[str, str, bool]]]:
+    """table -> [(column, declared type, nullable)] of a file of ``SCHEMA_MAJOR.minor`` (this version's by default),
+    from the SQL itself: the tables and columns added after ``minor`` left out."""
     connection = sqlite3.connect(":memory:")
     try:
         connection.executescript(schema.SCHEMA_SQL)
         return {table: [(name, declared, not notnull and not pk)
                         for _cid, name, declared, notnull, _default, pk
-                        in connection.execute(f"PRAGMA table_info({table})")]
-                for table in schema.TABLES}
+                        in connection.execute(f"PRAGMA table_info({table})")
+                        if schema.column_of_version(table, name, minor)]
+                for table in schema.tables_of_version(minor)}
     finally:
         connection.close()
 
 
-def _expected_columns() -> dict[str, list[str]]:
-    return {table: [name for name, _t, _n in columns] for table, columns in _schema_columns().items()}
+def _expected_columns(minor: int = schema.SCHEMA_MINOR) -> dict[str, list[str]]:
+    return {table: [name for name, _t, _n in columns] for table, columns in _schema_columns(minor).items()}
 
 
 # ---------------------------------------------------------------------------------------------- reader
@@ -594,8 +643,9 @@ class MapReader:
             # One read transaction: the rows checked are the rows read, even if another process writes meanwhile.
             self._rows("BEGIN")
             self.meta, self.schema_version = self._check_version()
-            # A file of an older minor lacks the tables added since; a newer minor's extra tables are ignored.
-            self.tables = schema.tables_of_version(min(self.schema_version[1], schema.SCHEMA_MINOR))
+            # A file of an older minor lacks the tables and columns added since; a newer minor's extras are ignored.
+            self.minor = min(self.schema_version[1], schema.SCHEMA_MINOR)
+            self.tables = schema.tables_of_version(self.minor)
             self.check()
         except BaseException:
             self._db.close()
@@ -678,7 +728,15 @@ class MapReader:
             landmarks_by_kind=dict(self._rows("SELECT kind, COUNT(*) FROM landmarks GROUP BY kind ORDER BY kind")),
             edges_by_kind=dict(self._rows("SELECT kind, COUNT(*) FROM landmark_edges GROUP BY kind ORDER BY kind")),
             bytes_by_table=self._bytes_by_table(),
-            option_sections=sorted(self.build_options()) if "build_options" in self.tables else [])
+            option_sections=sorted(self.build_options()) if "build_options" in self.tables else [],
+            walks=self._keyframes_by_walk())
+
+    def _keyframes_by_walk(self) -> dict[str, int]:
+        walks = self.walks()
+        if "walks" not in self.tables:
+            return {walks[0].label: self.count("keyframes")}
+        counts = dict(self._rows("SELECT walk_id, COUNT(*) FROM keyframes GROUP BY walk_id"))
+        return {w.label: int(counts.get(w.walk_id, 0)) for w in walks}
 
     def _bytes_by_table(self) -> dict[str, int] | None:
         try:
@@ -701,11 +759,37 @@ class MapReader:
 
     def keyframes(self) -> list[Keyframe]:
         layout = schema.blob_layout("keyframes", "world_from_cam")
+        # before 1.4 every keyframe is the one implicit walk's (SINGLE_WALK_ID, the reader's own constant)
+        walk = "walk_id" if schema.column_of_version("keyframes", "walk_id", self.minor) else str(SINGLE_WALK_ID)
         return [Keyframe(keyframe_id=kid, name=name, index=index, camera_id=camera_id,
-                         world_from_cam=_decode(pose, layout, f"keyframe {name}"), timestamp=timestamp)
-                for kid, name, index, camera_id, timestamp, pose in self._rows(
-                    "SELECT keyframe_id, name, frame_index, camera_id, timestamp, world_from_cam FROM keyframes "
-                    "ORDER BY keyframe_id")]
+                         world_from_cam=_decode(pose, layout, f"keyframe {name}"), timestamp=timestamp,
+                         walk_id=walk_id)
+                for kid, name, index, camera_id, timestamp, pose, walk_id in self._rows(
+                    f"SELECT keyframe_id, name, frame_index, camera_id, timestamp, world_from_cam, {walk} "
+                    "FROM keyframes ORDER BY keyframe_id")]
+
+    def walks(self) -> list[MapWalk]:
+        """The walks the map was built from, by walk_id; a file before schema 1.4 is one implicit walk
+        (``landmarks.types.implicit_walk``: walk_id 1, labelled from ``meta.source``)."""
+        if "walks" not in self.tables:
+            return [implicit_walk(self.meta.get("source"), self.count("keyframes"))]
+        return [MapWalk(walk_id=walk_id, label=label, source=source, frames=frames, component=component)
+                for walk_id, label, source, frames, component in self._rows(
+                    "SELECT walk_id, label, source, frames, component FROM walks ORDER BY walk_id")]
+
+    def landmark_walks(self) -> dict[int, dict[int, int]]:
+        """landmark id -> {walk id: its views in that walk}: the ``landmark_walks`` table (checked against the views
+        by the rule ``walks``), or derived from the views in a file before 1.4 (all in the implicit walk)."""
+        if "landmark_walks" in self.tables:
+            rows = self._rows("SELECT landmark_id, walk_id, num_views FROM landmark_walks "
+                              "ORDER BY landmark_id, walk_id")
+        else:
+            rows = self._rows(f"SELECT landmark_id, {SINGLE_WALK_ID}, COUNT(*) FROM landmark_views "
+                              "GROUP BY landmark_id ORDER BY landmark_id")
+        out: dict[int, dict[int, int]] = {}
+        for landmark_id, walk_id, num_views in rows:
+            out.setdefault(landmark_id, {})[walk_id] = num_views
+        return out
 
     def landmarks(self) -> list[Landmark]:
         axes_layout = schema.blob_layout("landmarks", "axes")
@@ -812,7 +896,7 @@ class MapReader:
         return LandmarkMap(units=self.units, cameras=self.cameras(), keyframes=self.keyframes(),
                            landmarks=self.landmarks(), points=self.points(), views=self.views(),
                            patches=self.patches(), edges=self.edges(), meta=self.producer_meta,
-                           build_options=self.build_options())
+                           build_options=self.build_options(), walks=self.walks())
 
     # -- validation
     def check(self) -> None:
@@ -828,13 +912,14 @@ class MapReader:
             raise MapFormatError(f"{self.path}: damaged SQLite file ({report})", "integrity")
         self._check_tables()
         self._check_meta()
-        checks = _scalar_checks()
+        checks = _scalar_checks(self.minor)
         first_bad = self._scan()
         # The rules whose checks go beyond one SQL condition per row run in Python, at their place in the order.
         in_python = {"text": self._rule_text, "finite": self._rule_finite, "magnitudes": self._rule_magnitudes,
                      "camera": self._rule_camera, "poses": self._rule_poses, "axes": self._rule_axes,
                      "histograms": self._rule_histograms, "patches": self._rule_patches, "unique": self._rule_unique,
-                     "references": self._rule_references, "ground": self._rule_ground, "options": self._rule_options}
+                     "references": self._rule_references, "ground": self._rule_ground, "walks": self._rule_walks,
+                     "options": self._rule_options}
         for rule in schema.RULE_NAMES[schema.RULE_NAMES.index("types"):]:
             for index, check in enumerate(checks):
                 if check.rule == rule and first_bad.get(index) is not None:
@@ -847,9 +932,7 @@ class MapReader:
 
     def _check_tables(self) -> None:
         present = {name for (name,) in self._rows("SELECT name FROM sqlite_master WHERE type = 'table'")}
-        for table, columns in _expected_columns().items():
-            if table not in self.tables:
-                continue
+        for table, columns in _expected_columns(self.minor).items():
             if table not in present:
                 self._fail(f"table {table} is missing", "tables")
             info = {row[1]: row for row in self._rows(f"PRAGMA table_info({table})")}
@@ -879,7 +962,7 @@ class MapReader:
 
     def _scan(self) -> dict[int, int | None]:
         """check index -> the first row id (primary key) that breaks it, one query per table."""
-        checks = _scalar_checks()
+        checks = _scalar_checks(self.minor)
         first_bad: dict[int, int | None] = {}
         for table in self.tables:
             indices = [i for i, c in enumerate(checks) if c.table == table]
@@ -904,12 +987,14 @@ class MapReader:
                 text = _decode_text(raw or b"")
                 if _bad_text(text, False, False) == "is not valid UTF-8":
                     self._fail(f"meta {what} {_show(text)} is not valid UTF-8", "text")
-        for table, columns in _schema_columns().items():
-            if table == "meta" or table not in self.tables:
+        for table, columns in _schema_columns(self.minor).items():
+            if table == "meta":
                 continue
             key = schema.PRIMARY_KEYS[table]
-            for column in (c for c, declared, _ in columns if declared == "TEXT"):
+            for column, nullable in ((c, n) for c, declared, n in columns if declared == "TEXT"):
                 for row_id, raw in self._rows(f"SELECT {key}, CAST({column} AS BLOB) FROM {table}"):
+                    if raw is None and nullable:  # a NULL where the types rule allows one (walks.source)
+                        continue
                     text = _decode_text(raw or b"")
                     problem = _bad_text(text, (table, column) in one_word, (table, column) in non_empty)
                     if problem:
@@ -1049,7 +1134,7 @@ class MapReader:
 
     def _rule_references(self) -> None:
         for ref in schema.REFERENCES:
-            if ref.table not in self.tables:
+            if not schema.column_of_version(ref.table, ref.column, self.minor):
                 continue
             key = schema.PRIMARY_KEYS[ref.table]
             bad = self._rows(f"SELECT c.{key}, c.{ref.column} FROM {ref.table} c LEFT JOIN {ref.parent} p "
@@ -1079,6 +1164,37 @@ class MapReader:
                 self._fail(f"{table} row {key}={bad[0][0]}: {column} {grounds[0]} is the ground landmark, which "
                            "has no views, patches or edges", "ground")
 
+    def _rule_walks(self) -> None:
+        if "walks" not in self.tables:
+            return  # a file before 1.4: one implicit walk, nothing to check
+        separator = schema.WALK_NAME_SEPARATOR
+        bad = self._rows("SELECT walk_id, label FROM walks WHERE instr(label, ?) > 0 ORDER BY walk_id LIMIT 1",
+                         (separator,))
+        if bad:
+            self._fail(f"walks row walk_id={bad[0][0]}: label {_show(bad[0][1])} holds {separator!r} (keyframes of a "
+                       "map of several walks are named LABEL/IMAGE)", "walks")
+        walks = self.count("walks")
+        if walks > 1:
+            bad = self._rows("SELECT k.keyframe_id, k.name, w.label FROM keyframes k JOIN walks w USING (walk_id) "
+                             "WHERE substr(k.name, 1, length(w.label) + 1) != w.label || ? "
+                             "OR length(k.name) <= length(w.label) + 1 ORDER BY k.keyframe_id LIMIT 1", (separator,))
+            if bad:
+                self._fail(f"keyframes row keyframe_id={bad[0][0]}: name {_show(bad[0][1])} does not start with its "
+                           f"walk's label {_show(bad[0][2] + separator)}; a map of {walks} walks names every keyframe "
+                           "LABEL/IMAGE", "walks")
+        derived = {(lid, wid): n for lid, wid, n in self._rows(
+            "SELECT v.landmark_id, k.walk_id, COUNT(*) FROM landmark_views v JOIN keyframes k USING (keyframe_id) "
+            "GROUP BY v.landmark_id, k.walk_id")}
+        recorded = {(lid, wid): (row_id, n) for row_id, lid, wid, n in self._rows(
+            "SELECT landmark_walk_id, landmark_id, walk_id, num_views FROM landmark_walks")}
+        for lid, wid in sorted(set(derived) | set(recorded)):
+            if (lid, wid) not in recorded:
+                self._fail(f"landmark_walks has no row for landmark {lid} in walk {wid}, which has {derived[lid, wid]} "
+                           "of its views", "walks")
+            row_id, n = recorded[lid, wid]
+            if derived.get((lid, wid), 0) != n:
+                self._fail(f"landmark_walks row landmark_walk_id={row_id}: num_views = {_show(n)}, but landmark {lid} "
+                           f"has {derived.get((lid, wid), 0)} views in walk {wid}'s keyframes", "walks")
 
     def _rule_options(self) -> None:
         if "build_options" not in self.tables:
@@ -1128,14 +1244,15 @@ class _Scalar:
     message: Callable[..., str]
 
 
-@lru_cache(maxsize=1)
-def _scalar_checks() -> tuple[_Scalar, ...]:
-    """Every per-row condition of the rules, built from the schema (one scan per table evaluates them all)."""
+@lru_cache(maxsize=None)
+def _scalar_checks(minor: int = schema.SCHEMA_MINOR) -> tuple[_Scalar, ...]:
+    """Every per-row condition of the rules for a file of ``SCHEMA_MAJOR.minor``, built from the schema (one scan per
+    table evaluates them all)."""
     allowed_types = {"INTEGER": ("integer",), "REAL": ("real", "integer"), "TEXT": ("text",), "BLOB": ("blob",)}
     nullable = set(schema.NULLABLE)
     checks: list[_Scalar] = []
     limit = schema.MAGNITUDE_MAX
-    for table, columns in _schema_columns().items():
+    for table, columns in _schema_columns(minor).items():
         if table == "meta":
             continue
         for column, declared, _ in columns:

@@ -13,7 +13,9 @@ Conventions (the map file documents the same):
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
+from pathlib import PurePath
 
 import numpy as np
 
@@ -22,6 +24,14 @@ KIND_COMPACT = "compact"  # a 3-D object: furniture, a plant, a crate
 # The floor of the walk: no detector view, its points kept for localization (seen from every direction, it is what
 # a robot facing the other way still shares with the map). At most one per map; its normal points up.
 KIND_GROUND = "ground"
+
+# The walk of a one-walk map, and the one implicit walk of a map file older than schema 1.4 (no walks table).
+SINGLE_WALK_ID = 1
+IMPLICIT_WALK_LABEL = "walk"  # that walk's label when the map says nothing about its source
+WALK_SEPARATOR = "/"  # a map of two or more walks names every keyframe LABEL/IMAGE (a label holds no "/")
+# A folder name that says nothing about the walk: the label is then its parent's (samples/hololens-000/images ->
+# hololens-000), as lmap build labels a walk.
+GENERIC_FOLDER_NAMES = frozenset({"images", "image", "frames", "rgb", "color", "colour", "imgs", "img", "cam0", "data"})
 
 EDGE_COVISIBILITY = "covisibility"  # two landmarks seen from the same keyframes; weight = shared keyframes
 EDGE_ROUTE = "route"  # consecutive landmarks along the recorded walk; weight = 1 / frames between them
@@ -47,15 +57,47 @@ class MapCamera:
 
 
 @dataclass
+class MapWalk:
+    """One recording (traversal) of the site that went into the map (map file 1.4+; an older file is one walk)."""
+
+    walk_id: int
+    label: str  # unique in the map, one word without "/"; a map of several walks names its keyframes LABEL/IMAGE
+    source: str | None = None  # the traversal as the build was given it (a path); None when not known
+    frames: int = 0  # frames the build took from the walk (after --frames/--every), registered or not
+    component: int = 0  # the joined component it belongs to: walks of one component share one map frame
+
+
+def walk_label_of_source(source: str | None) -> str:
+    """The label of a walk that only its source names (a map file before 1.4): the source's last name without its
+    extension (a generic folder name such as ``images`` takes its parent's), every character but letters, digits,
+    '.', '_' and '-' as '_', at most 64 characters; ``IMPLICIT_WALK_LABEL`` when nothing is left."""
+    if not source:
+        return IMPLICIT_WALK_LABEL
+    path = PurePath(source)
+    name = path.stem if path.suffix and not path.suffix[1:].isdigit() else path.name
+    if name.lower() in GENERIC_FOLDER_NAMES and path.parent.name:
+        name = path.parent.name
+    label = re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._-")[:64]
+    return label or IMPLICIT_WALK_LABEL
+
+
+def implicit_walk(source: str | None, frames: int) -> MapWalk:
+    """The one walk of a map that lists none (a file before 1.4, or a ``LandmarkMap`` with ``walks == []``)."""
+    return MapWalk(walk_id=SINGLE_WALK_ID, label=walk_label_of_source(source), source=source or None,
+                   frames=int(frames), component=0)
+
+
+@dataclass
 class Keyframe:
     """An observation point: a registered frame of the walk."""
 
     keyframe_id: int
-    name: str  # frame name in the traversal
+    name: str  # frame name in the traversal; LABEL/IMAGE in a map of two or more walks
     index: int  # position in recording order
     camera_id: int
     world_from_cam: np.ndarray  # (4, 4) float64
     timestamp: float | None = None  # seconds, when the recording says
+    walk_id: int = SINGLE_WALK_ID  # the MapWalk it was recorded in
 
 
 @dataclass
@@ -147,6 +189,24 @@ class LandmarkMap:
     # The options the map was built with that a reader must repeat (map file 1.3+): section ("detector", "features",
     # "patches") -> {option name: JSON scalar}; {} when not recorded (an older map).
     build_options: dict[str, dict] = field(default_factory=dict)
+    # The walks the map was built from (map file 1.4+), by walk_id. [] means one implicit walk (SINGLE_WALK_ID,
+    # labelled from meta["source"]): what the writer writes then, and what a file before 1.4 reads as.
+    walks: list[MapWalk] = field(default_factory=list)
+
+    def walks_or_implicit(self) -> list[MapWalk]:
+        """``walks``, or the one implicit walk when the list is empty."""
+        return self.walks or [implicit_walk(self.meta.get("source"), len(self.keyframes))]
+
+    def landmark_walks(self) -> dict[int, dict[int, int]]:
+        """landmark id -> {walk id: its views in that walk's keyframes}, derived from the views (the one source of
+        truth; the map file's ``landmark_walks`` table is written from it). The ground (no views) has none."""
+        walk_of = {k.keyframe_id: k.walk_id for k in self.keyframes}
+        out: dict[int, dict[int, int]] = {}
+        for view in self.views:
+            walks = out.setdefault(view.landmark_id, {})
+            walk_id = walk_of[view.keyframe_id]
+            walks[walk_id] = walks.get(walk_id, 0) + 1
+        return {lid: dict(sorted(walks.items())) for lid, walks in sorted(out.items())}
 
     @property
     def objects(self) -> list[Landmark]:

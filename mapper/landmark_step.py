@@ -23,7 +23,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -42,8 +42,9 @@ from landmarks.landmark_options import LandmarkOptions
 from landmarks.options import DetectorOptions
 from landmarks.patches import (combine_patches, crop, decode_png, downscale, hsv_histogram, ncc_vector, png_bytes,
                                select_representatives)
-from landmarks.types import (EDGE_COVISIBILITY, EDGE_ROUTE, KIND_COMPACT, KIND_GROUND, KIND_PLANAR, Landmark,
-                             LandmarkMap, LandmarkPoint, Patch, PointMap)
+from landmarks.types import (EDGE_COVISIBILITY, EDGE_ROUTE, KIND_COMPACT, KIND_GROUND, KIND_PLANAR, WALK_SEPARATOR,
+                             Keyframe, Landmark, LandmarkMap, LandmarkPoint, MapWalk, Patch, PointMap,
+                             walk_label_of_source)
 from mapper.console import Stage
 from mapper.errors import InputError
 from mapper.traversal import Traversal
@@ -127,16 +128,22 @@ class LandmarkSummary:
 def build_landmarks(point_map: PointMap, traversal: Traversal, detections: list[dict],
                     options: LandmarkOptions | None = None, out_dir: str | os.PathLike | None = None,
                     units: str = "unscaled", progress: bool = True, detector_options: DetectorOptions | None = None,
-                    sift_options: dict | None = None) -> tuple[LandmarkMap, LandmarkSummary]:
-    """Landmarks of one walk: (the landmark map, its summary); writes the gallery, top-down plot and summary.
+                    sift_options: dict | None = None, walks: list[dict] | None = None
+                    ) -> tuple[LandmarkMap, LandmarkSummary]:
+    """Landmarks of one walk or a site: (the landmark map, its summary); writes the gallery, top-down plot and summary.
 
     ``detections``: the records of ``detections.jsonl`` (``mapper.detect.read_detections``), frames named as in
     ``point_map.keyframes``. ``units``: "metres" for a map aligned to metric priors, else "unscaled".
     ``out_dir`` None writes nothing. ``detector_options`` (the detector that made ``detections``) and
     ``sift_options`` (``max_num_features``, ``sift_peak_threshold`` of the map's SIFT) are recorded in the map with
     the patch test's options, for the localizer to repeat (:func:`recorded_build_options`); None records none.
+    ``walks``: the walks of the map (map file 1.4), each ``{"label", "source", "frames", "component"}`` (and
+    optionally ``"walk_id"``, else its position + 1), whose frames are named ``LABEL/IMAGE`` when there are two or
+    more; None: one walk, the traversal (:func:`map_walks`).
     """
     started = time.perf_counter()
+    map_walk_list = map_walks(walks, traversal)
+    keyframes_with_walks = keyframes_in_walks(point_map.keyframes, map_walk_list)
     options = options or LandmarkOptions()
     try:
         options.validate()
@@ -169,6 +176,7 @@ def build_landmarks(point_map: PointMap, traversal: Traversal, detections: list[
                                    surroundings)
     if options.store_ground and point_filter.ground is not None:
         add_ground(landmark_map, records, point_filter.ground, options)
+    landmark_map.walks, landmark_map.keyframes = map_walk_list, keyframes_with_walks
     landmark_map.build_options = recorded_build_options(options, detector_options, sift_options)
     summary = summarize(landmark_map, point_map, point_filter, labelling, grouping, options, units,
                         patches_in=len(crops), seconds=time.perf_counter() - started)
@@ -181,6 +189,50 @@ def build_landmarks(point_map: PointMap, traversal: Traversal, detections: list[
         write_bytes_atomic(summary.topdown_path, topdown_png(landmark_map, point_map, point_filter.keep))
         write_text_atomic(summary.summary_path, json.dumps(summary.to_dict(), indent=2) + "\n")
     return landmark_map, summary
+
+
+# ----------------------------------------------------------------------------------------- walks
+
+def map_walks(walks: list[dict] | None, traversal: Traversal) -> list[MapWalk]:
+    """The map's walks from ``build_landmarks``' ``walks`` (None: one walk, the traversal, labelled by
+    ``landmarks.types.walk_label_of_source``), checked: labels one word without "/", unique; counts >= 0."""
+    if walks is None:
+        source = str(traversal.source)
+        return [MapWalk(walk_id=1, label=walk_label_of_source(source), source=source, frames=len(traversal.frames),
+                        component=0)]
+    out = []
+    for position, walk in enumerate(walks):
+        label = walk.get("label")
+        if not isinstance(label, str) or not label or WALK_SEPARATOR in label or any(ch.isspace() or ord(ch) < 32
+                                                                                     for ch in label):
+            raise InputError(f"walk {position + 1}: label {label!r} must be one word without '{WALK_SEPARATOR}'")
+        numbers = {key: walk.get(key, default) for key, default in (("walk_id", position + 1), ("frames", 0),
+                                                                    ("component", 0))}
+        if any(isinstance(v, bool) or not isinstance(v, int) or v < 0 for v in numbers.values()):
+            raise InputError(f"walk {label}: walk_id, frames and component must be integers >= 0, got {numbers}")
+        source = walk.get("source")
+        out.append(MapWalk(label=label, source=None if source is None else str(source), **numbers))
+    for what in ("label", "walk_id"):
+        values = [getattr(w, what) for w in out]
+        if len(set(values)) != len(values):
+            raise InputError(f"walks: a {what} is given twice ({', '.join(map(str, values))})")
+    return out
+
+
+def keyframes_in_walks(keyframes: list[Keyframe], walks: list[MapWalk]) -> list[Keyframe]:
+    """Copies of ``keyframes`` with their walk: the only walk's, or (two or more walks) the walk whose label is the
+    name's ``LABEL/`` prefix."""
+    if len(walks) == 1:
+        return [replace(k, walk_id=walks[0].walk_id) for k in keyframes]
+    by_label = {w.label: w.walk_id for w in walks}
+    out = []
+    for keyframe in keyframes:
+        label, separator, image = keyframe.name.partition(WALK_SEPARATOR)
+        if not separator or not image or label not in by_label:
+            raise InputError(f"keyframe {keyframe.name}: in a map of {len(walks)} walks every frame is named "
+                             f"LABEL/IMAGE with one of the labels {', '.join(sorted(by_label))}")
+        out.append(replace(keyframe, walk_id=by_label[label]))
+    return out
 
 
 # ----------------------------------------------------------------------------------------- patches

@@ -135,13 +135,14 @@ class LocalizationResult:
     matches: int = 0
     time_ms: float = 0.0
     reason: str | None = None  # why not localized
+    walk: str | None = None  # the label of nearest_keyframe's walk (map file 1.4; an older map: its one walk)
 
     def to_record(self) -> dict:
         return {"image": self.image, "localized": self.localized,
                 "world_from_cam": None if self.world_from_cam is None
                 else [float(v) for v in self.world_from_cam.reshape(-1)],
                 "landmarks": [int(i) for i in self.landmarks], "nearest_keyframe": self.nearest_keyframe,
-                "inliers": int(self.inliers), "matches": int(self.matches), "time_ms": round(self.time_ms, 2),
+                "walk": self.walk, "inliers": int(self.inliers), "matches": int(self.matches), "time_ms": round(self.time_ms, 2),
                 "reason": self.reason}
 
 
@@ -192,7 +193,7 @@ class Localizer:
                  kind: str = "landmarks", landmark_range: dict[int, tuple[np.ndarray, float]] | None = None,
                  ground: GroundReference | None = None,
                  landmark_patches: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
-                 units: str | None = None) -> None:
+                 units: str | None = None, keyframe_walks: list[str | None] | None = None) -> None:
         self.options = options or LocalizeOptions()
         scales = self.options.query_scales
         if not scales or not all(math.isfinite(v) and 0.05 <= v <= 4 for v in scales):
@@ -209,6 +210,8 @@ class Localizer:
         # landmark id -> (HSV histograms (P, B), NCC vectors (P, size^2)) of its stored patches
         self.landmark_patches = landmark_patches or {}
         self.keyframes = keyframes
+        # the walk label of each keyframe (what a result names); None when not known
+        self.keyframe_walks = list(keyframe_walks) if keyframe_walks is not None else [None] * len(keyframes)
         self._keyframe_centres = np.array([k.world_from_cam[:3, 3] for k in keyframes]).reshape(-1, 3)
         self._keyframe_axes = np.array([k.world_from_cam[:3, 2] for k in keyframes]).reshape(-1, 3)
         if len(descriptors) < 2:
@@ -254,12 +257,14 @@ class Localizer:
                                      ).astype(np.uint8)
         owners = np.repeat(np.arange(len(xyz)), [1 + len(p.extra_descriptors) for p in landmark_map.points])
         point_landmark = np.array([p.landmark_id for p in landmark_map.points], dtype=np.int64)
+        label_of = {w.walk_id: w.label for w in landmark_map.walks_or_implicit()}
         return cls(point_xyz=xyz, descriptors=descriptors, descriptor_point=owners, point_landmark=point_landmark,
                    keyframes=landmark_map.keyframes, camera=camera or landmark_map.cameras[0], options=options,
                    kind="landmarks", landmark_range=landmark_ranges(landmark_map),
                    ground=GroundReference.from_landmark_map(landmark_map), units=landmark_map.units,
                    landmark_patches=landmark_patch_vectors(landmark_map, options.patch_ncc_size),
-                   detector_options=detector_options)
+                   detector_options=detector_options,
+                   keyframe_walks=[label_of.get(k.walk_id) for k in landmark_map.keyframes])
 
     @classmethod
     def from_map(cls, map_path: str | Path, options: LocalizeOptions | None = None,
@@ -283,9 +288,11 @@ class Localizer:
             raise InputError(f"--against full needs the build folder's sparse/ and its COLMAP database "
                              f"({database.relative_to(build_dir)}) beside the map; {build_dir} has not both")
         index = sfm.full_point_index(build_dir / "sparse", database)
+        walk_of = walks_by_keyframe_name(build_dir / "map.lmap")
         return cls(point_xyz=index.xyz, descriptors=index.descriptors, descriptor_point=index.descriptor_point,
                    point_landmark=None, keyframes=index.keyframes, camera=camera or index.camera,
-                   options=options or LocalizeOptions(guided_radius_px=0.0), kind="full")
+                   options=options or LocalizeOptions(guided_radius_px=0.0), kind="full",
+                   keyframe_walks=[walk_of.get(k.name) for k in index.keyframes])
 
     # ---------------------------------------------------------------------------------------- localize
 
@@ -434,8 +441,10 @@ class Localizer:
             problem = self._landmarks_inconsistent(seen, pose.cam_from_world)
             if problem:
                 return refuse(problem, seen)
+        nearest = self._nearest_keyframe_index(world_from_cam)
         return LocalizationResult(image=name, localized=True, world_from_cam=world_from_cam, landmarks=seen,
-                                  nearest_keyframe=self._nearest_keyframe(world_from_cam), inliers=inliers,
+                                  nearest_keyframe=None if nearest is None else self.keyframes[nearest].name,
+                                  walk=None if nearest is None else self.keyframe_walks[nearest], inliers=inliers,
                                   matches=matches), pose
 
     def _add_guided_matches(self, keypoints: np.ndarray, descriptors: np.ndarray, cam_from_world: np.ndarray,
@@ -543,7 +552,7 @@ class Localizer:
                 return f"landmark {landmark_id} would be behind the camera"
         return None
 
-    def _nearest_keyframe(self, world_from_cam: np.ndarray) -> str | None:
+    def _nearest_keyframe_index(self, world_from_cam: np.ndarray) -> int | None:
         """The keyframe closest in position among those looking within 60 degrees of the query's direction."""
         if not len(self.keyframes):
             return None
@@ -552,7 +561,7 @@ class Localizer:
             return None
         distances = np.linalg.norm(self._keyframe_centres - world_from_cam[:3, 3], axis=1)
         distances[~facing] = np.inf
-        return self.keyframes[int(np.argmin(distances))].name
+        return int(np.argmin(distances))
 
 
 class _QueryBoxes:
@@ -643,6 +652,18 @@ def landmark_patch_vectors(landmark_map: LandmarkMap, ncc_size: int) -> dict[int
             by_landmark.setdefault(patch.landmark_id, []).append((patch.hsv_histogram, ncc_vector(image, ncc_size)))
     return {lid: (np.array([h for h, _ in rows], dtype=np.float32), np.array([v for _, v in rows]))
             for lid, rows in by_landmark.items()}
+
+
+def walks_by_keyframe_name(map_path: Path) -> dict[str, str]:
+    """keyframe name -> its walk's label, from a map file (checked on opening); {} when there is none (the full
+    baseline of a build folder without its map)."""
+    from export.topomap import open_map
+
+    if not map_path.is_file():
+        return {}
+    with open_map(map_path) as reader:
+        label_of = {w.walk_id: w.label for w in reader.walks()}
+        return {k.name: label_of.get(k.walk_id) for k in reader.keyframes()}
 
 
 def landmark_ranges(landmark_map: LandmarkMap) -> dict[int, tuple[np.ndarray, float]]:

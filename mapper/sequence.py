@@ -117,7 +117,7 @@ class SequenceResult(LocalizationResult):
     def of(cls, result: LocalizationResult, **fields) -> "SequenceResult":
         return cls(image=result.image, localized=result.localized, world_from_cam=result.world_from_cam,
                    landmarks=result.landmarks, nearest_keyframe=result.nearest_keyframe, inliers=result.inliers,
-                   matches=result.matches, time_ms=result.time_ms, reason=result.reason, **fields)
+                   matches=result.matches, time_ms=result.time_ms, reason=result.reason, walk=result.walk, **fields)
 
 
 @dataclass

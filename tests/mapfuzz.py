@@ -428,7 +428,7 @@ def out_of_range(base: BaseMap, table: str, column: str, declared: str, row: int
             out.append(("a new kind word", update_sql(table, "kind = 'tree'", base.landmark_of_kind("compact"), key),
                         "accept"))
         if name in ("landmarks.kind", "landmarks.colour_name", "landmark_edges.kind", "build_options.section",
-                    "build_options.name"):
+                    "build_options.name", "walks.label"):
             out.append(("two words", "big red", "text"))
         if name == "keyframes.name":
             out.append(("with spaces", "frame 0001 left.jpg", "accept"))
@@ -615,10 +615,96 @@ def structural_variants(base: BaseMap) -> list[Variant]:
                                  f"box_y1, num_points, bearing_x, bearing_y, bearing_z, distance) VALUES ({ground}, "
                                  f"{keyframe}, 1, 1, 5, 5, 1, 0, 0, 1, 2)"], "ground", "out-of-range",
         "landmark_views.landmark_id")
-    add("empty map", [f"DELETE FROM {t}" for t in ("landmark_edges", "patches", "landmark_views", "point_descriptors",
-                                                    "landmark_points", "landmarks", "keyframes", "cameras")],
+    add("empty map", [f"DELETE FROM {t}" for t in ("landmark_walks", "landmark_edges", "patches", "landmark_views",
+                                                    "point_descriptors", "landmark_points", "landmarks", "keyframes",
+                                                    "walks", "cameras")],
         "accept", "control")
     add("no landmark points", ["DELETE FROM point_descriptors", "DELETE FROM landmark_points"], "accept", "control")
+    return out
+
+
+# A second walk for the variants of a map of several walks (schema 1.4): its label and the SQL that adds it.
+SECOND_WALK = "second"
+ADD_SECOND_WALK = (f"INSERT INTO walks (walk_id, label, source, frames, component) VALUES "
+                   f"((SELECT MAX(walk_id) + 1 FROM walks), '{SECOND_WALK}', '/data/{SECOND_WALK}', 40, 1)")
+PREFIX_NAMES = "UPDATE keyframes SET name = (SELECT label FROM walks w WHERE w.walk_id = keyframes.walk_id) || '/' || name"
+# The first keyframe that has a view, into the second walk (renamed SECOND/IMAGE)
+MOVE_A_KEYFRAME = (f"UPDATE keyframes SET walk_id = (SELECT walk_id FROM walks WHERE label = '{SECOND_WALK}'), "
+                   f"name = '{SECOND_WALK}/' || substr(name, instr(name, '/') + 1) "
+                   "WHERE keyframe_id = (SELECT MIN(keyframe_id) FROM landmark_views)")
+RECOUNT_LANDMARK_WALKS = ("DELETE FROM landmark_walks",
+                          "INSERT INTO landmark_walks (landmark_id, walk_id, num_views) SELECT v.landmark_id, k.walk_id, "
+                          "COUNT(*) FROM landmark_views v JOIN keyframes k USING (keyframe_id) GROUP BY 1, 2")
+
+
+def walks_variants(base: BaseMap) -> list[Variant]:
+    """The walks of schema 1.4 (table walks, keyframes.walk_id, table landmark_walks): labels, a second walk with
+    and without LABEL/IMAGE names, landmark_walks out of step with the views, duplicates, missing parts, and the
+    same file as a 1.3 file. The generic column damage (NULL, types, ranges, dangling ids) is in sql_variants."""
+    out = []
+
+    def add(label, statements, expect, category="out-of-range", target="walks.label"):
+        def damage(path: Path, statements=statements) -> None:
+            relax_schema(path)
+            for statement in statements:
+                if isinstance(statement, tuple) and callable(statement[0]):
+                    statement[0](path, *statement[1:])
+                else:
+                    execute(path, statement)
+        out.append(Variant(name=f"walks:{category}:{label}", category=category, target=target, damage=damage,
+                           expect=expect))
+
+    walk = base.ids["walks"][0]
+    add("a label with '/'", [f"UPDATE walks SET label = 'a/b' WHERE walk_id = {walk}"], "walks")
+    add("a label 'a.b-c_9'", [f"UPDATE walks SET label = 'a.b-c_9' WHERE walk_id = {walk}"], "accept", "control")
+    add("a second walk, keyframes with bare names", [ADD_SECOND_WALK], "walks", "control", "keyframes.name")
+    add("a second walk, every keyframe LABEL/IMAGE", [ADD_SECOND_WALK, PREFIX_NAMES], "accept", "control",
+        "keyframes.name")
+    add("two walks, a name that is LABEL/ alone",
+        [ADD_SECOND_WALK, PREFIX_NAMES, "UPDATE keyframes SET name = (SELECT label FROM walks w WHERE w.walk_id = "
+         "keyframes.walk_id) || '/' WHERE keyframe_id = (SELECT MIN(keyframe_id) FROM keyframes)"], "walks",
+        target="keyframes.name")
+    add("two walks, a keyframe moved to the other walk without its name",
+        [ADD_SECOND_WALK, PREFIX_NAMES, f"UPDATE keyframes SET walk_id = (SELECT walk_id FROM walks WHERE label = "
+         f"'{SECOND_WALK}') WHERE keyframe_id = (SELECT MIN(keyframe_id) FROM keyframes)"], "walks",
+        target="keyframes.walk_id")
+    add("two walks, a keyframe with views moved, landmark_walks not updated", [ADD_SECOND_WALK, PREFIX_NAMES,
+                                                                              MOVE_A_KEYFRAME],
+        "walks", target="landmark_walks.walk_id")
+    add("two walks, a keyframe with views moved, landmark_walks recounted",
+        [ADD_SECOND_WALK, PREFIX_NAMES, MOVE_A_KEYFRAME, *RECOUNT_LANDMARK_WALKS], "accept", "control",
+        "landmark_walks.walk_id")
+    add("two walks, one label twice", [(drop_unique, "walks"), ADD_SECOND_WALK.replace(f"'{SECOND_WALK}',", "(SELECT "
+                                                                                     "label FROM walks LIMIT 1),")],
+        "unique")
+    add("a landmark_walks row deleted", ["DELETE FROM landmark_walks WHERE landmark_walk_id = (SELECT "
+                                         "MIN(landmark_walk_id) FROM landmark_walks)"], "walks", target="landmark_walks")
+    for label, assignment in (("num_views + 1", "num_views + 1"), ("num_views 0", "0")):
+        add(f"landmark_walks {label}", [f"UPDATE landmark_walks SET num_views = {assignment} WHERE landmark_walk_id = "
+                                        "(SELECT MAX(landmark_walk_id) FROM landmark_walks)"], "walks",
+            target="landmark_walks.num_views")
+    add("a landmark_walks row for the ground", [f"INSERT INTO landmark_walks (landmark_id, walk_id, num_views) VALUES "
+                                                f"({base.landmark_of_kind('ground')}, {walk}, 1)"], "walks",
+        target="landmark_walks.landmark_id")
+    add("a landmark_walks row for a walk without its views", [ADD_SECOND_WALK, PREFIX_NAMES,
+                                                              "INSERT INTO landmark_walks (landmark_id, walk_id, "
+                                                              "num_views) SELECT landmark_id, (SELECT MAX(walk_id) "
+                                                              "FROM walks), 2 FROM landmark_walks LIMIT 1"],
+        "walks", target="landmark_walks.walk_id")
+    add("a landmark_walks row twice", [(drop_unique, "landmark_walks"),
+                                       "INSERT INTO landmark_walks (landmark_id, walk_id, num_views) SELECT landmark_id, "
+                                       "walk_id, num_views FROM landmark_walks LIMIT 1"], "unique",
+        target="landmark_walks.landmark_id")
+    add("table walks dropped", ["DROP TABLE walks"], "tables", target="walks.walk_id")
+    add("table landmark_walks dropped", ["DROP TABLE landmark_walks"], "tables", target="landmark_walks")
+    add("keyframes.walk_id dropped", ["DROP INDEX keyframes_by_walk", "ALTER TABLE keyframes DROP COLUMN walk_id"],
+        "tables", target="keyframes.walk_id")
+    as_1_3 = ["UPDATE meta SET value = '1.3' WHERE key = 'schema_version'", "PRAGMA user_version = 1003"]
+    add("a 1.3 file (no walks, no landmark_walks, no keyframes.walk_id)",
+        ["DROP TABLE landmark_walks", "DROP TABLE walks", "DROP INDEX keyframes_by_walk",
+         "ALTER TABLE keyframes DROP COLUMN walk_id", *as_1_3], "accept", "control", "")
+    add("a 1.3 file that still holds damaged walks (ignored)",
+        ["UPDATE walks SET label = 'a/b'", "DELETE FROM landmark_walks", *as_1_3], "accept", "control", "")
     return out
 
 
@@ -815,7 +901,7 @@ def make_variants(base_map: Path, seed: int = 0) -> list[Variant]:
     rng = random.Random(seed)
     base = BaseMap.read(base_map)
     variants = (file_variants(base_map, rng) + sql_variants(base, rng) + png_variants(base) + extreme_variants(base)
-                + options_variants())
+                + options_variants() + walks_variants(base))
     names = Counter(v.name for v in variants)
     for v in variants:  # unique names (two out-of-range labels may coincide)
         if names[v.name] > 1:

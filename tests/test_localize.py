@@ -49,6 +49,7 @@ def test_held_out_frames_are_localized_accurately(sample_map, sample_dir):
         world_from_cam = np.array(r["world_from_cam"]).reshape(4, 4)
         assert np.linalg.norm(world_from_cam[:3, 3] - truth[r["image"]][:3, 3]) < 0.25, r
         assert r["landmarks"] and r["nearest_keyframe"] and r["inliers"] >= 20 and r["reason"] is None
+        assert r["walk"] == "map_frames"  # the label of its nearest keyframe's walk (one walk: the list's name)
     for r in records:
         if not r["localized"]:
             assert r["world_from_cam"] is None and r["reason"]  # a failure says why, never a guessed pose
@@ -67,6 +68,7 @@ def test_full_point_map_baseline_has_the_same_output(sample_map, sample_dir):
     assert result.exit_code == 0, result.output
     record = json.loads(results_path.read_text())
     assert record["localized"] and record["landmarks"] == [] and len(record["world_from_cam"]) == 16
+    assert record["walk"] == "map_frames"  # the walk of its nearest keyframe, from the map beside the model
     guided = run("localize", sample_map / "out" / "map.lmap", sample_dir / "images" / HELD_OUT[2],
                  "-o", results_path, "--against", "full", "--guided", "--quiet")
     assert guided.exit_code == 0, guided.output

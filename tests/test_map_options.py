@@ -55,7 +55,7 @@ def test_build_options_round_trip_with_their_types(options_map):
     assert type(detector["pyramid_sigma"]) is int and type(back["features"]["sift_peak_threshold"]) is float
     with open_map(options_map) as reader:
         assert reader.summary().option_sections == ["detector", "features", "patches"]
-        assert reader.schema_version == (1, 3)
+        assert reader.schema_version == (1, schema.SCHEMA_MINOR) and schema.SCHEMA_MINOR >= 3
     rows = sqlite3.connect(options_map).execute("SELECT section, name, value FROM build_options "
                                                 "WHERE name IN ('fast_type', 'cluster_merge')").fetchall()
     assert sorted(rows) == [("detector", "cluster_merge", "false"), ("detector", "fast_type", '"9_16"')]

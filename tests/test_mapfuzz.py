@@ -44,6 +44,7 @@ def base_build(tmp_path_factory) -> Path:
     connection.close()
     assert kinds >= {"planar", "compact", "ground"}, kinds
     assert all(counts.values()), counts  # every table has rows to damage
+    assert counts["walks"] == 1  # a one-walk build: one walk row (tests/mapfuzz.walks_variants adds a second)
     return out
 
 
@@ -217,7 +218,8 @@ def test_localize_keeps_pycolmaps_log_off_the_console(base_build, tmp_path):
     assert run.returncode == 0, run.stderr
     assert not GLOG_LINE.search(run.stderr), run.stderr[:2000]
     assert "warning" not in run.stderr  # the map records its options
-    assert json.loads(results.read_text())["localized"]
+    record = json.loads(results.read_text())
+    assert record["localized"] and record["walk"] == read_map(base_build / "map.lmap").walks[0].label == "hololens-000"
     log = tmp_path / "out" / "results.pycolmap.log"
     text = log.read_text()
     assert text.startswith("# lmap localize: pycolmap's log") and len(GLOG_LINE.findall(text)) >= 10, text[:500]
