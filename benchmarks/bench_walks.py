@@ -24,7 +24,8 @@ camera centres after one Sim3, ``mapper.poses.umeyama``) of every walk of one re
 walk labels stripped: A/00150.jpg and B/00150.jpg are both poses.txt's 00150.jpg), also per component when the
 recording's walks are in several, and the landmarks with views from two walks or more (``export.topomap.MapReader``:
 each view's keyframe name carries its walk's ``LABEL/``), two of them shown. Then the extend's wall time against
-``b``'s. ``--json FILE`` keeps every figure. Timings are only comparable within one run. Prints; asserts nothing.
+``b``'s, and ``ab`` against ``ba`` (the same frames, keyframes.txt byte for byte, the largest camera-centre
+difference). ``--json FILE`` keeps every figure. Timings are only comparable within one run. Prints; asserts nothing.
 """
 
 from __future__ import annotations
@@ -255,6 +256,18 @@ def run_one(name: str, arguments: list, work: Path) -> dict:
     return result
 
 
+def order_difference(first: Path, second: Path) -> dict:
+    """Two builds of the same walks given in another order: the same frames? their keyframes.txt byte for byte,
+    and the largest camera-centre difference (map units; 0 when the order changes nothing)."""
+    from mapper.poses import read_pose_file
+
+    a, b = read_pose_file(first / "keyframes.txt"), read_pose_file(second / "keyframes.txt")
+    common = sorted(set(a) & set(b))
+    largest = max((float(np.linalg.norm(a[n][:3, 3] - b[n][:3, 3])) for n in common), default=float("nan"))
+    return {"same_frames": set(a) == set(b), "frames": len(common), "max_centre_difference": largest,
+            "identical_keyframes_txt": (first / "keyframes.txt").read_bytes() == (second / "keyframes.txt").read_bytes()}
+
+
 def format_run(result: dict) -> str:
     lines = [f"== {result['run']}: {result['command']}",
              f"   wall {result['seconds']:.1f} s, CPU {result['cpu_seconds']:.1f} s, exit {result['exit']}"]
@@ -311,6 +324,12 @@ def main(argv: list[str] | None = None) -> None:
             result["figures"] = run_figures(out, prepared["truth"])
         results[name] = result
         print(format_run(result), flush=True)
+    if all(results.get(name, {}).get("exit") == 0 for name in ("ab", "ba")):
+        order = order_difference(work / "runs" / "ab" / "out", work / "runs" / "ba" / "out")
+        results["order"] = order
+        print(f"A B against B A: same frames {order['same_frames']} ({order['frames']} in both), largest camera-centre "
+              f"difference {order['max_centre_difference']:.3g} map units, keyframes.txt identical "
+              f"{order['identical_keyframes_txt']}")
     if "extend" in results and "b" in results:
         ratio = results["extend"]["seconds"] / results["b"]["seconds"]
         print(f"extend A + B: {results['extend']['seconds']:.1f} s against build B alone "

@@ -462,11 +462,17 @@ def test_bench_walks_reads_a_finished_run(tmp_path):
     text = bench_walks.format_run({"run": "ab", "command": "lmap build A B", "seconds": 1.0, "cpu_seconds": 2.0,
                                    "exit": 0, "figures": figures})
     assert "components 1: 0: 299 frames (A, B)" in text and f"with views from two walks or more {expected}" in text
+    order = bench_walks.order_difference(out, out)
+    assert order == {"same_frames": True, "frames": 299, "max_centre_difference": 0.0, "identical_keyframes_txt": True}
     # two components: ATE per component too; a manifest of before issue 14 (walks as a mapping) is one walk
     walks[1]["component"], walks[1]["joined"] = 1, False
     fake_build(tmp_path / "two", estimated, list(estimated), walks)
     two = bench_walks.run_figures(tmp_path / "two", {"A": tmp_path / "poses.txt", "B": tmp_path / "poses.txt"})
     assert set(two["ate"][tmp_path.name]["per_component"]) == {"0", "1"}
+    shifted = {n: p.copy() for n, p in estimated.items()}
+    shifted["B/00300.jpg"][:3, 3] += [0, 0, 0.25]
+    fake_build(tmp_path / "shifted", shifted, list(shifted), walks)
+    assert bench_walks.order_difference(out, tmp_path / "shifted")["max_centre_difference"] == pytest.approx(0.25)
     assert bench_walks.manifest_walks({"walks": {"A": {"frames": 3, "registered": 3}}}) == [
         {"label": "A", "frames": 3, "registered": 3, "component": None, "joined": None, "reason": None}]
 
