@@ -1,0 +1,206 @@
+"""Many walks, one site map: the join core (mapper.sfm.site) on rendered walks built alone the way the build's
+per-walk steps build them (every frame's SIFT, the keyframes' matches, SfM, the other frames registered by PnP).
+
+Walk A goes forward down a rendered room; walk B comes back down the same room facing the other way (it sees the
+middle of the room from the other side, and no frame of A from nearby); walk C goes through another room."""
+
+from __future__ import annotations
+
+import shutil
+
+import cv2
+import numpy as np
+import pycolmap
+import pytest
+
+from mapper import sfm
+from mapper.camera import from_opencv
+from mapper.errors import LmapError
+from mapper.poses import trajectory_error
+from mapper.retrieval import RetrievalOptions
+from mapper.traversal import open_traversal
+from tests.scenes import render, room_tiles, walk_poses
+
+FRAMES = 12  # per walk through the first room; every second one a keyframe
+OTHER_FRAMES = 6  # the walk through the other room
+SIZE = (400, 300)
+FOCAL = 320.0
+# Small and fast: fewer SIFT features (the frames between keyframes without the upsampled octave), the vocabulary
+# learned from fewer descriptors. Its 512 words stay: with few words every word is in every keyframe of a short
+# walk, and TF-IDF weighs them all zero.
+OPTIONS = sfm.SfmOptions(seed=0, max_num_features=2048, frame_first_octave=0, frame_max_num_features=1024,
+                         retrieval=RetrievalOptions(max_training_descriptors=4_000))
+
+
+def back_poses(num_frames: int, start: float) -> list[np.ndarray]:
+    """walk_poses turned round: from z = start back towards the room's start, facing -z."""
+    turn = np.diag([-1.0, 1.0, -1.0, 1.0])
+    turn[2, 3] = start
+    return [turn @ pose for pose in walk_poses(num_frames)]
+
+
+def write_walk(folder, poses, room_seed):
+    folder.mkdir(parents=True, exist_ok=True)
+    K = np.array([[FOCAL, 0, (SIZE[0] - 1) / 2], [0, FOCAL, (SIZE[1] - 1) / 2], [0, 0, 1]])
+    tiles = room_tiles(room_seed)
+    truth = {}
+    for i, world_from_cam in enumerate(poses):
+        name = f"{i:05d}.png"
+        cv2.imwrite(str(folder / name), render(tiles, K, np.linalg.inv(world_from_cam), SIZE))
+        truth[name] = world_from_cam
+    return K, truth
+
+
+def build_walk(walk, images, K):
+    """features.db, database.db (the keyframes' matches) and registered_model/ of one walk, as lmap build's
+    features, matching, mapping and registration steps leave them; returns the keyframes."""
+    walk.mkdir(parents=True, exist_ok=True)
+    traversal = open_traversal(images)
+    camera = from_opencv(K, None, traversal.width, traversal.height, source="test")
+    names = traversal.names()
+    keyframes = names[::2] + ([names[-1]] if (len(names) - 1) % 2 else [])
+    log = walk / "log.txt"
+    sfm.extract_features(walk / "features.db", traversal, camera, OPTIONS, log, progress=False)
+    shutil.copy(walk / "features.db", walk / "database.db")
+    sfm.match_walk(walk / "database.db", keyframes, OPTIONS, walk / "work", log, progress=False)
+    model, report = sfm.reconstruct_walk(walk / "database.db", traversal, camera, walk, OPTIONS, log, progress=False,
+                                         names=keyframes)
+    assert report.registered == len(keyframes)
+    shutil.copy(walk / "database.db", walk / "registration.db")  # the build's registration matches a scratch copy
+    result = sfm.register_frames(walk / "registration.db", model, traversal, camera, keyframes, OPTIONS,
+                                 sfm.RegistrationOptions(), walk / "work", log, progress=False)
+    assert result.registered == len(names) - len(keyframes)
+    (walk / "registration.db").unlink()
+    sfm.write_model(model, walk / "registered_model")
+    return keyframes
+
+
+@pytest.fixture(scope="module")
+def walks(tmp_path_factory):
+    root = tmp_path_factory.mktemp("site")
+    scenes = {"A": (walk_poses(FRAMES), 0), "B": (back_poses(FRAMES, 8.5), 0), "C": (walk_poses(OTHER_FRAMES), 3)}
+    parts, truth = {}, {}
+    for label, (poses, room) in scenes.items():
+        K, walk_truth = write_walk(root / label, poses, room)
+        keyframes = build_walk(root / "walks" / label, root / label, K)
+        truth.update({f"{label}/{name}": pose for name, pose in walk_truth.items()})
+        parts[label] = dict(labels=[label], model=root / "walks" / label / "registered_model",
+                            database=root / "walks" / label / "database.db", prefix=f"{label}/", keyframes=keyframes,
+                            image_dir=root / label)
+    return {"root": root, "parts": parts, "truth": truth}
+
+
+def join(walks, labels, out, options=None):
+    """site_database, match_across_walks and join_walks on the walks ``labels``, in that order."""
+    parts = [sfm.SitePart(**walks["parts"][label]) for label in labels]
+    options = options or sfm.SiteOptions()
+    sfm.site_database(parts, out / "site.db")
+    counts = sfm.match_across_walks(out / "site.db", parts, OPTIONS, options, out / "work", out / "log.txt", False)
+    result = sfm.join_walks(parts, out / "site.db", OPTIONS, options, out / "work", out / "log.txt", False)
+    return counts, result
+
+
+@pytest.fixture(scope="module")
+def joined(walks, tmp_path_factory):
+    """The three walks joined, given as A, B, C and as C, B, A."""
+    return {order: join(walks, order, tmp_path_factory.mktemp("join")) for order in ("ABC", "CBA")}
+
+
+def test_forward_and_return_walks_join_and_another_room_stays_apart(walks, joined):
+    counts, result = joined["ABC"]
+    walk = {w["label"]: w for w in result.walks}
+    assert [c["labels"] for c in result.components] == [["A", "B"], ["C"]]
+    assert [c["id"] for c in result.components] == [0, 1]
+    assert walk["A"]["component"] == walk["B"]["component"] == 0 and walk["C"]["component"] == 1
+    assert walk["A"]["joined"] and walk["B"]["joined"] and not walk["C"]["joined"]
+    assert walk["B"]["reason"].startswith("joined to A: ") and "Sim3 inliers of" in walk["B"]["reason"]
+    assert walk["C"]["reason"] == "no verified pair with another walk"
+    # Every frame of A and B in the site model, none of C's.
+    names = {image.name for image in result.reconstruction.images.values() if image.has_pose}
+    assert names == {n for n in walks["truth"] if not n.startswith("C/")}
+    assert walk["A"]["registered"] == walk["A"]["frames"] == FRAMES == walk["B"]["registered"]
+    assert walk["C"]["frames"] == OTHER_FRAMES and walk["C"]["registered"] == 0
+    # One camera per walk, site names.
+    assert len(result.reconstruction.cameras) == 2
+    assert {result.reconstruction.images[i].camera_id for i in result.reconstruction.reg_image_ids()} == {1, 2}
+    # The cross-walk pairs: only between walks, verified only between A and B (the same room).
+    assert counts["walk_pairs"]["A|B"]["verified_pairs"] > 0
+    assert counts["walk_pairs"].get("A|C", {}).get("verified_pairs", 0) == 0
+    assert counts["walk_pairs"].get("B|C", {}).get("verified_pairs", 0) == 0
+    accepted = [b for b in result.bridges if b["accepted"]]
+    assert [(b["walk"], b["to"]) for b in accepted] == [("B", "A")] and accepted[0]["inliers"] >= 20
+    # Poses against the truth after one Sim3 (the room is in metres; the walks are 1.3 m long, 7 m apart).
+    poses = sfm.world_from_cam_poses(result.reconstruction)
+    error = trajectory_error(poses, {n: walks["truth"][n] for n in poses})
+    assert error.rmse < 0.03, error
+    # Cross-walk tracks: points seen from both walks after the merge.
+    both = 0
+    for point in result.reconstruction.points3D.values():
+        seen = {result.reconstruction.images[e.image_id].name[0] for e in point.track.elements}
+        both += seen == {"A", "B"}
+    assert both >= 20
+    assert result.reconstruction.compute_mean_reprojection_error() < 1.0
+
+
+def test_the_order_the_walks_are_given_in_changes_nothing(joined):
+    (counts1, first), (counts2, second) = joined["ABC"], joined["CBA"]
+    assert counts1 == {**counts2, "retrieval_seconds": counts1["retrieval_seconds"],
+                       "matching_seconds": counts1["matching_seconds"]}
+    assert first.walks == second.walks and first.components == second.components and first.bridges == second.bridges
+    poses1, poses2 = sfm.world_from_cam_poses(first.reconstruction), sfm.world_from_cam_poses(second.reconstruction)
+    assert sorted(poses1) == sorted(poses2)
+    for name in poses1:
+        np.testing.assert_array_equal(poses1[name], poses2[name])
+    assert first.reconstruction.num_points3D() == second.reconstruction.num_points3D()
+
+
+def test_site_database_renames_reids_and_keeps_every_match(walks, tmp_path):
+    parts = [sfm.SitePart(**walks["parts"][label]) for label in ("B", "A")]
+    sfm.site_database(parts, tmp_path / "site.db")
+    db = pycolmap.Database.open(tmp_path / "site.db")
+    try:
+        images = sorted(db.read_all_images(), key=lambda image: image.image_id)
+        assert [image.name for image in images] == sorted(f"{w}/{i:05d}.png" for w in "AB" for i in range(FRAMES))
+        assert [image.camera_id for image in images] == [1] * FRAMES + [2] * FRAMES
+        assert db.num_cameras() == 2 and db.num_frames() == 2 * FRAMES
+        site = {image.name: image.image_id for image in images}
+        for part in parts:
+            source = pycolmap.Database.open(part.database)
+            try:
+                names = {image.image_id: image.name for image in source.read_all_images()}
+                for image_id, name in names.items():
+                    np.testing.assert_array_equal(db.read_keypoints(site[part.prefix + name]),
+                                                  source.read_keypoints(image_id))
+                pair_ids, geometries = source.read_two_view_geometries()
+                for pair_id, geometry in zip(pair_ids, geometries):
+                    id1, id2 = pycolmap.pair_id_to_image_pair(pair_id)
+                    # the same inlier matches, whichever way round the new ids put the pair
+                    moved = np.asarray(db.read_two_view_geometry(site[part.prefix + names[id1]],
+                                                                 site[part.prefix + names[id2]]).inlier_matches)
+                    np.testing.assert_array_equal(moved, np.asarray(geometry.inlier_matches))
+            finally:
+                source.close()
+    finally:
+        db.close()
+    with pytest.raises(LmapError, match="unique"):
+        sfm.site_database([parts[0], parts[0]], tmp_path / "twice.db")
+
+
+def test_cross_candidates_never_pair_a_walk_with_itself_or_two_old_parts():
+    """Retrieval's choice alone: four keyframes per walk, every histogram alike."""
+    from mapper.sfm.site import _cross_candidates
+    import scipy.sparse
+
+    parts = [sfm.SitePart(labels=["old1", "old2"], model=None, database=None, prefix=None, keyframes=[],
+                          image_dir=None, new=False),
+             sfm.SitePart(labels=["new"], model=None, database=None, prefix="new/", keyframes=[], image_dir=None)]
+    entries = ([(f"old1/{i}", 0, "old1", i) for i in range(4)] + [(f"old2/{i}", 0, "old2", i) for i in range(4)]
+               + [(f"new/{i}", 1, "new", i) for i in range(4)])
+    histograms = scipy.sparse.csr_matrix(np.ones((12, 8)) / np.sqrt(8))
+    found = _cross_candidates(histograms, entries, parts, k=3, nms=2, min_similarity=0.05, max_block_elements=50)
+    walk = [e[2] for e in entries]
+    assert found and all(walk[i] != walk[j] for i, j, _ in found)
+    assert not any(walk[i].startswith("old") and walk[j].startswith("old") for i, j, _ in found)
+    # an old keyframe gets new ones only, two positions apart (0 and 2: the earliest on a tie); a new one gets k
+    assert [j for i, j, _ in found if i == 0] == [8, 10]
+    assert [j for i, j, _ in found if i == 8] == [0, 2, 4]
