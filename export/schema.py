@@ -263,7 +263,7 @@ CREATE TABLE keyframes (
     camera_id      INTEGER NOT NULL REFERENCES cameras (camera_id),
     timestamp      REAL,
     world_from_cam BLOB NOT NULL,
-    walk_id        INTEGER NOT NULL REFERENCES walks (walk_id)
+    walk_id        INTEGER NOT NULL DEFAULT 1 REFERENCES walks (walk_id)
 );
 CREATE INDEX keyframes_by_walk ON keyframes (walk_id);
 

@@ -5,8 +5,12 @@ assignment; landmark ids carried over ``lmap extend``; each localization result 
 from __future__ import annotations
 
 import json
+import os
 import re
+import shutil
 import sqlite3
+import subprocess
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -168,6 +172,32 @@ def test_a_1_3_reader_reads_a_1_4_file_and_ignores_its_walks(tmp_path, monkeypat
     back = read_map(path)
     assert {k.walk_id for k in back.keyframes} == {1} and len(back.walks) == 1
     assert back.keyframes[0].name == "A/00003.jpg"
+
+
+LAST_1_3_COMMIT = "bbc26f0"  # the last commit whose writer and reader were schema 1.3
+
+
+def test_the_1_3_code_itself_reads_a_1_4_file(tmp_path):
+    """The export and landmarks packages as they were at 1.3 (from git), in a child process: they open, validate and
+    read a two-walk 1.4 file (their tables and columns are there; the walks are ignored)."""
+    if shutil.which("git") is None:
+        pytest.skip("git is not installed: the 1.3 code comes from the repository's history")
+    old_code = tmp_path / "code-1.3"
+    old_code.mkdir()
+    archive = subprocess.run(["git", "-C", str(ROOT), "archive", LAST_1_3_COMMIT, "export", "landmarks"],
+                             capture_output=True, timeout=60)
+    if archive.returncode != 0:
+        pytest.skip(f"commit {LAST_1_3_COMMIT} is not in this checkout's history (a shallow clone?)")
+    subprocess.run(["tar", "-x", "-C", str(old_code)], input=archive.stdout, check=True, timeout=60)
+    path = tmp_path / "map.lmap"
+    write_map(two_walk_map(), path)
+    code = ("import sys; from export import schema; from export.topomap import read_map, validate_map; "
+            f"m = read_map({str(path)!r}); s = validate_map({str(path)!r}); "
+            "print(schema.SCHEMA_VERSION, s.schema_version, len(m.keyframes), m.keyframes[4].name, len(m.landmarks))")
+    result = subprocess.run([sys.executable, "-c", code], cwd=old_code, capture_output=True, text=True, timeout=120,
+                            env={**os.environ, "PYTHONPATH": str(old_code)})
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.split() == ["1.3", "1.4", "8", "B/00007.jpg", "5"]
 
 
 # -------------------------------------------------------------------------------------------- the writer
