@@ -33,6 +33,7 @@ from matplotlib.collections import PolyCollection
 from export.figures import figure_png, new_figure
 from export.files import write_bytes_atomic, write_text_atomic
 from export.style import kind_hex
+from landmarks.carry import carry_landmark_ids
 from landmarks.describe import (camera_centre, colour_name, covisibility_edges, landmark_view, max_baseline,
                                 oriented_box, route_edges)
 from landmarks.grouping import (Group, GroundPlane, Grouping, PointFilter, cluster_labelled_points, filter_point_map,
@@ -128,8 +129,8 @@ class LandmarkSummary:
 def build_landmarks(point_map: PointMap, traversal: Traversal, detections: list[dict],
                     options: LandmarkOptions | None = None, out_dir: str | os.PathLike | None = None,
                     units: str = "unscaled", progress: bool = True, detector_options: DetectorOptions | None = None,
-                    sift_options: dict | None = None, walks: list[dict] | None = None
-                    ) -> tuple[LandmarkMap, LandmarkSummary]:
+                    sift_options: dict | None = None, walks: list[dict] | None = None,
+                    carry_from: LandmarkMap | None = None) -> tuple[LandmarkMap, LandmarkSummary]:
     """Landmarks of one walk or a site: (the landmark map, its summary); writes the gallery, top-down plot and summary.
 
     ``detections``: the records of ``detections.jsonl`` (``mapper.detect.read_detections``), frames named as in
@@ -139,7 +140,8 @@ def build_landmarks(point_map: PointMap, traversal: Traversal, detections: list[
     the patch test's options, for the localizer to repeat (:func:`recorded_build_options`); None records none.
     ``walks``: the walks of the map (map file 1.4), each ``{"label", "source", "frames", "component"}`` (and
     optionally ``"walk_id"``, else its position + 1), whose frames are named ``LABEL/IMAGE`` when there are two or
-    more; None: one walk, the traversal (:func:`map_walks`).
+    more; None: one walk, the traversal (:func:`map_walks`). ``carry_from``: the earlier map of an ``lmap extend``,
+    whose landmarks keep their ids (``landmarks.carry.carry_landmark_ids``, before the figures are drawn).
     """
     started = time.perf_counter()
     map_walk_list = map_walks(walks, traversal)
@@ -177,6 +179,8 @@ def build_landmarks(point_map: PointMap, traversal: Traversal, detections: list[
     if options.store_ground and point_filter.ground is not None:
         add_ground(landmark_map, records, point_filter.ground, options)
     landmark_map.walks, landmark_map.keyframes = map_walk_list, keyframes_with_walks
+    if carry_from is not None:
+        carry_landmark_ids(carry_from, landmark_map)
     landmark_map.build_options = recorded_build_options(options, detector_options, sift_options)
     summary = summarize(landmark_map, point_map, point_filter, labelling, grouping, options, units,
                         patches_in=len(crops), seconds=time.perf_counter() - started)
