@@ -455,3 +455,32 @@ def test_each_localization_result_names_its_walk(tmp_path):
 
     assert SequenceResult.of(records[0], method="tracked").to_record()["walk"] == "B"
 
+
+
+def test_the_landmark_step_carries_an_earlier_maps_ids(tmp_path):
+    """build_landmarks(carry_from=...) on a rendered scene: the earlier map's landmarks (renumbered here 40, 41, ...
+    in reverse) come back with those ids, and the landmark step writes the map's walk."""
+    from landmarks.carry import renumber_landmarks
+    from landmarks.landmark_options import LandmarkOptions
+    from mapper.landmark_step import build_landmarks
+    from mapper.traversal import open_traversal
+    from tests.landmark_scenes import make_scene, render_frames
+
+    scene = make_scene()
+    render_frames(scene, tmp_path / "frames")
+    traversal = open_traversal(tmp_path / "frames")
+    earlier, _ = build_landmarks(scene.point_map, traversal, scene.detections(), LandmarkOptions(), progress=False)
+    label = walk_label_of_source(str(traversal.source))  # "frames" says nothing: its parent folder's name
+    assert label != "frames" and label in tmp_path.name.replace("[", "_")
+    assert earlier.walks == [MapWalk(walk_id=1, label=label, source=str(traversal.source),
+                                     frames=len(traversal.frames), component=0)]
+    ids = [lm.landmark_id for lm in earlier.landmarks]
+    assert len(ids) >= 3
+    renumber_landmarks(earlier, {old: 40 + len(ids) - 1 - i for i, old in enumerate(ids)})
+    points_of = {lm.landmark_id: lm.point_ids for lm in earlier.landmarks}
+    again, _ = build_landmarks(scene.point_map, traversal, scene.detections(), LandmarkOptions(), progress=False,
+                               carry_from=earlier)
+    assert {lm.landmark_id: lm.point_ids for lm in again.landmarks} == points_of
+    write_map(again, tmp_path / "map.lmap")
+    assert sorted(read_map(tmp_path / "map.lmap").landmark_walks()) == sorted(
+        lm.landmark_id for lm in again.objects)
