@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.collections import PolyCollection
 
-from export.buildfiles import (NotABuildError, build_output, check_manifest,
+from export.buildfiles import (DETECTIONS_FILE, NotABuildError, build_output, check_manifest,
                                read_detections, read_manifest)
 from export.figures import figure_png, new_figure
 from export.files import write_text_atomic
@@ -137,6 +137,18 @@ def load_build(folder: Path, manifest: dict | None = None) -> BuildFolder:
         notes.append("no keyframes.txt: no trajectory to draw; registration is taken from the manifest")
     detections_path = build_output(folder, manifest, "detections")  # walks/LABEL/, or OUT/ before that layout
     detections = read_detections(detections_path) if detections_path.is_file() else None
+    site_walks = manifest.get("walks") if isinstance(manifest.get("walks"), list) else []
+    if len(site_walks) > 1:  # a site: every walk's detections, frames by site name (LABEL/IMAGE)
+        detections = []
+        for walk in site_walks:
+            label, walk_folder = walk.get("label"), walk.get("folder")
+            inside = isinstance(walk_folder, str) and Path(walk_folder).parts[:1] == ("walks",) and \
+                ".." not in Path(walk_folder).parts  # a manifest names folders of its own build only
+            path = folder / walk_folder / DETECTIONS_FILE if inside else None
+            if not isinstance(label, str) or path is None or not path.is_file():
+                notes.append(f"walk {label}: no detections.jsonl, its frames have no detector figures")
+                continue
+            detections += [{**d, "frame": f"{label}/{d.get('frame')}"} for d in read_detections(path)]
     if detections is None:
         notes.append("no detections.jsonl: no per-frame detector figures")
     landmark_map, map_summary = None, None
@@ -522,6 +534,47 @@ def gallery_section(build: BuildFolder) -> str:
     return section_html("gallery", title, counts + intro + "".join(rows))
 
 
+def walks_section(build: BuildFolder) -> str:
+    """A site's walks (label, frames, what the map holds, component, why) and its landmarks seen from two or more
+    walks, each with its patches side by side per walk. Nothing for a one-walk build."""
+    walks = build.manifest.get("walks")
+    if not isinstance(walks, list) or len(walks) < 2 or not all(isinstance(w, dict) for w in walks):
+        return ""
+    rows = [[w.get("label"), w.get("frames"), w.get("registered"), w.get("component"),
+             "yes" if w.get("joined") else "no", w.get("reason")] for w in walks]
+    body = table_html(["walk", "frames", "in the map", "component", "joined", "why"], rows)
+    body += ("<p>Component 0 is the map. A walk that shares no verifiable overlap with the others is its own "
+             "component: its frames are not in this map (its own model is in walks/LABEL/registered_model).</p>")
+    landmark_map = build.landmark_map
+    if landmark_map is not None and landmark_map.objects:
+        names = {kf.keyframe_id: kf.name for kf in landmark_map.keyframes}
+        walk_of = {kf_id: name.split("/", 1)[0] if "/" in name else "" for kf_id, name in names.items()}
+        patches_of: dict[int, list[Patch]] = {}
+        for patch in landmark_map.patches:
+            patches_of.setdefault(patch.landmark_id, []).append(patch)
+        shared = []
+        for lm in landmark_map.objects:
+            seen = sorted({walk_of.get(k, "") for k in lm.keyframe_ids} - {""})
+            if len(seen) > 1:
+                shared.append((lm, seen))
+        body += (f"<p>{len(shared)} of {len(landmark_map.objects)} landmarks have views from two or more walks"
+                 + (" (each shown with its patches from every walk):" if shared else ".") + "</p>")
+        for lm, seen in shared[:MAX_SHARED_SHOWN]:
+            cells = []
+            for label in seen:
+                patches = [p for p in patches_of.get(lm.landmark_id, []) if walk_of.get(p.keyframe_id) == label]
+                images = "".join(f'<img src="{data_uri(p.png)}" alt="patch {p.patch_id}" '
+                                 f'title="{esc(names.get(p.keyframe_id))}">' for p in patches[:4])
+                views = sum(1 for k in lm.keyframe_ids if walk_of.get(k) == label)
+                cells.append(f"<td><b>{esc(label)}</b> ({views} keyframes)<br>{images or esc('(no patch of this walk)')}</td>")
+            body += (f'<div class="landmark"><b>#{lm.landmark_id}</b> {esc(lm.kind)} {esc(lm.colour_name)}'
+                     f"<table><tr>{''.join(cells)}</tr></table></div>")
+    return section_html("walks", "Walks", body)
+
+
+MAX_SHARED_SHOWN = 12  # landmarks seen from several walks drawn in the report (the count says how many in all)
+
+
 def landmark_row_html(lm, patches: list[Patch], keyframe_names: dict[int, str], unit: str) -> str:
     colour = kind_hex(lm.kind)
     images = "".join(
@@ -823,7 +876,8 @@ def render_report(build: BuildFolder) -> str:
         sections = [header_html(build), failure_section(build), stages_section(build), initialisation_section(build),
                     timing_section(build), footer_html(build)]
     else:
-        sections = [header_html(build), glance_html(build), topdown_section(build), gallery_section(build),
+        sections = [header_html(build), glance_html(build), walks_section(build), topdown_section(build),
+                    gallery_section(build),
                     timing_section(build), detector_section(build), sfm_section(build), mapfile_section(build),
                     occupancy_section(build), footer_html(build)]
     title = f"lmap build report: {short_source((build.manifest.get('input') or {}).get('source', ''))}"

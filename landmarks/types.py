@@ -239,6 +239,8 @@ class PointMap:
     # More track descriptors (other viewpoints), spread along each track: (E, 128) uint8 and (E,) point index.
     extra_descriptors: np.ndarray = field(default_factory=lambda: np.zeros((0, 128), np.uint8))
     extra_descriptor_point: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+    # every camera the keyframes use (a site of walks with different cameras); empty: ``camera`` alone
+    cameras: list[MapCamera] = field(default_factory=list)
 
     def observations_of_frame(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
         """(point indices, pixel positions) observed in keyframe ``frame``."""

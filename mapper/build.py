@@ -25,6 +25,7 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from importlib import metadata
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -41,7 +42,7 @@ from mapper.camera import CameraModel, resolve_camera
 from mapper.console import info, warn
 from mapper.detect import read_detections, read_tracks, run_detection
 from mapper.keyframes import KeyframeOptions, select_keyframes
-from mapper.sfm import RegistrationOptions
+from mapper.sfm import RegistrationOptions, SiteOptions
 from mapper.landmark_step import build_landmarks
 from mapper.errors import InputError, LmapError
 from export.files import write_text_atomic
@@ -49,6 +50,9 @@ from export.style import format_bytes
 from mapper.poses import common_centres, format_pose_lines, match_priors, read_pose_file, robust_umeyama
 from mapper.steps import Content, Produced, Step, StepRunner, canonical_json, clone_or_copy, remove_path
 from mapper.traversal import Traversal, TraversalOptions, longest_missing_run, open_traversal
+
+if TYPE_CHECKING:
+    from mapper.site_steps import EarlierSite
 
 DEPENDENCIES = ("pycolmap", "opencv-contrib-python-headless", "open3d", "scikit-learn", "numpy", "scipy",
                 "trimesh", "click", "matplotlib", "pyyaml")
@@ -66,6 +70,7 @@ class BuildOptions:
     landmarks: LandmarkOptions = field(default_factory=LandmarkOptions)  # views -> landmarks (paper 3, 3.2)
     keyframes: KeyframeOptions = field(default_factory=KeyframeOptions)  # which frames SfM maps (the tracker's rule)
     registration: RegistrationOptions = field(default_factory=RegistrationOptions)  # the other frames, by PnP
+    site: SiteOptions = field(default_factory=SiteOptions)  # two or more walks: how they are joined
     align_to: str | None = None  # pose priors (NAME + 16 numbers, world_from_cam, metres) to Sim3-align to
     align_to_topic: str | None = None  # a bag's Odometry/PoseStamped topic, interpolated per frame, as the priors
     camera_mount: str | None = None  # "X,Y,Z,QX,QY,QZ,QW" base_from_camera for align_to_topic (None: /tf_static)
@@ -119,49 +124,99 @@ class BuildProgress:
         return time.perf_counter() - self._started if self.current else 0.0
 
 
-def build(traversal_path: str | Path, out_dir: str | Path, options: BuildOptions,
-          claimed: outdir.Claim | None = None) -> BuildResult:
+@dataclass(kw_only=True)
+class WalkSpec:
+    """One walk of a build: its traversal and what is said about it alone (a site file's entry, or the command line's
+    options for every walk). Options of the whole build (SfM, detector, landmarks) are ``BuildOptions``'."""
+
+    label: str  # its folder under OUT/walks/ and, in a build of two or more walks, the LABEL/ of its frames' names
+    path: str  # the traversal: image folder, video, list file or bag, as given
+    traversal: TraversalOptions = field(default_factory=TraversalOptions)  # which frames of it
+    calibration: str | None = None  # calibration file (None: BuildOptions.calibration)
+    camera: str | None = None  # "MODEL W H p1,p2,..." (None: BuildOptions.camera)
+    align_to: str | None = None  # pose priors of this walk alone, bare or LABEL/ names (None: none of its own)
+
+    def to_dict(self) -> dict:
+        data = asdict(self)
+        data["traversal"]["frames"] = str(self.traversal.frames)
+        return data
+
+
+def single_walk(traversal_path: str | Path, options: BuildOptions) -> WalkSpec:
+    """The one walk of ``lmap build TRAVERSAL``: every input option is the command line's."""
+    return WalkSpec(label=walk_label(traversal_path), path=str(traversal_path), traversal=options.traversal,
+                    calibration=options.calibration, camera=options.camera, align_to=options.align_to)
+
+
+def build(traversal_path: str | Path | None, out_dir: str | Path, options: BuildOptions,
+          claimed: outdir.Claim | None = None, walks: list[WalkSpec] | None = None,
+          earlier: "EarlierSite | None" = None) -> BuildResult:
     """Build into OUT's staging folder under OUT's lock and publish it (``mapper.outdir``: OUT is replaced
     only when it is provably an earlier lmap build, and only once this one has finished). ``claimed``: OUT
     already claimed by the caller (the CLI claims it before its slow imports, so a busy OUT refuses at once).
     Steps whose fingerprint matches are reused from the staging folder an earlier run left or from the
-    published OUT (``mapper.steps``), unless ``options.fresh``."""
+    published OUT (``mapper.steps``), unless ``options.fresh``. ``walks``: the walks of a site build (two or
+    more, or one with ``earlier``); None: the one walk ``traversal_path`` with the options' inputs.
+    ``earlier``: ``lmap extend``'s earlier build (``mapper.site_steps.EarlierSite``), joined as the anchor."""
+    walks = walks if walks is not None else [single_walk(traversal_path, options)]
+    described = walks[0].path if len(walks) == 1 else [w.path for w in walks]
     with (contextlib.nullcontext(claimed) if claimed
           else outdir.claim(out_dir, outdir.KIND_BUILD, resume=not options.fresh)) as claim:
         # The staging folder's manifest.json says how far the build got at every stage (status "running"), so
         # that even a killed build leaves its progress for `lmap report OUT.partial`; the last one replaces it.
         progress = BuildProgress(record=lambda p: write_text_atomic(
-            claim.staging / MANIFEST_FILE, json.dumps(progress_manifest(claim.staging, claim.build_id, traversal_path,
-                                                                   options, p), indent=2) + "\n"))
+            claim.staging / MANIFEST_FILE, json.dumps(progress_manifest(claim.staging, claim.build_id, described,
+                                                                   options, p, walks=walks), indent=2) + "\n"))
         sources = [] if options.fresh or claim.previous_build() is None else [claim.out]
+        if earlier is not None:
+            sources.append(earlier.out)  # the earlier build's walks: their steps are reused from there
         try:
-            manifest = build_into(claim.staging, claim.build_id, traversal_path, options, progress, sources)
+            manifest = build_into(claim.staging, claim.build_id, described, options, progress, sources, walks=walks,
+                                  earlier=earlier)
         except (Exception, KeyboardInterrupt) as error:  # the staging folder explains it (its report), under the lock
-            report_failed_build(claim.staging, claim.build_id, traversal_path, options, progress, error)
+            report_failed_build(claim.staging, claim.build_id, described, options, progress, error, walks=walks)
             raise
         claim.publish()
     print_summary(claim.out, manifest)
     return BuildResult(claim.out, manifest)
 
 
-def build_into(staging: Path, build_id: str, traversal_path: str | Path, options: BuildOptions,
-               progress: BuildProgress | None = None, sources: list[Path] | None = None) -> dict:
-    """Every output of a build, written into ``staging`` (marked by lmap; new, or what an earlier run of this
-    OUT left), the manifest last; returns it. The build is the list of steps below, run by one
-    :class:`mapper.steps.StepRunner`; ``progress`` records each stage's seconds and figures as it finishes (for
-    a failed build's report); ``sources``: finished builds to reuse step outputs from (the published OUT)."""
-    progress = progress if progress is not None else BuildProgress()
-    runner = StepRunner(staging, sources=sources or [], fresh=options.fresh, progress=progress,
-                        versions=dependency_versions())
-    runner.begin()  # what an earlier run left: reusable step outputs stay, everything else goes
-    started = time.perf_counter()
-    (staging / "logs").mkdir(exist_ok=True)
-    label = walk_label(traversal_path)
+@dataclass
+class WalkBuilt:
+    """What a walk's own steps gave: what the site steps (or the one-walk map) go on from."""
+
+    spec: WalkSpec
+    folder: Path  # OUT.partial/walks/LABEL
+    traversal: Traversal
+    camera: CameraModel
+    priors: dict[str, np.ndarray] | None  # its own pose priors by its bare names (None: none)
+    priors_source: str | None
+    frames: Content  # the traversal with its digest
+    camera_input: Content
+    keyframes: dict  # the keyframes step's record
+    features: dict
+    mapping: dict
+    registration: dict
+    detection: dict
+
+
+def walk_input(runner: StepRunner, spec: WalkSpec, options: BuildOptions, staging: Path, progress: BuildProgress,
+               site: bool = False) -> tuple:
+    """A walk's input read and checked (:func:`read_input`): every walk's before any walk's work."""
+    walk = staging / WALKS_DIR / spec.label
+    return runner.call("read_input", lambda: read_input(spec, options, walk, progress, site), walk=spec.label)
+
+
+def walk_steps(runner: StepRunner, spec: WalkSpec, options: BuildOptions, staging: Path,
+               progress: BuildProgress, read: tuple) -> WalkBuilt:
+    """A walk's own steps, into ``OUT.partial/walks/LABEL/``: the live detector, the keyframes, SIFT, matching,
+    mapping the keyframes, registering the other frames, from ``read`` (:func:`walk_input`). Nothing here looks at
+    another walk (GUIDE.md section 9), so each walk's steps are reused alone."""
+    label = spec.label
     walk = staging / WALKS_DIR / label
     run = StepContext(log=staging / "logs" / "pycolmap.log", progress=options.progress, walk=walk)
 
-    traversal, camera, priors, priors_source = runner.call(
-        "read_input", lambda: read_input(traversal_path, options, walk, progress), walk=label)
+    traversal, camera, priors, priors_source = read
     frames = Content(traversal, traversal.fingerprint())  # every frame's name and bytes, hashed once
     camera_input = Content(camera, canonical_json(camera.to_dict()))
 
@@ -198,6 +253,43 @@ def build_into(staging: Path, build_id: str, traversal_path: str | Path, options
         inputs={"frames": frames, "camera": camera_input, "keyframes": keyframe_names,
                 "model": Produced(walk / WALK_MODEL), "database": Produced(walk / DATABASE), "sfm": mapping["sfm"]},
         after=("features", "keyframes", "matching", "mapping"), outputs=(REGISTERED_MODEL,)))
+    return WalkBuilt(spec=spec, folder=walk, traversal=traversal, camera=camera, priors=priors,
+                     priors_source=priors_source, frames=frames, camera_input=camera_input, keyframes=keyframes,
+                     features=features, mapping=mapping, registration=registration, detection=detection)
+
+
+def build_into(staging: Path, build_id: str, traversal_path: str | Path | list, options: BuildOptions,
+               progress: BuildProgress | None = None, sources: list[Path] | None = None,
+               walks: list[WalkSpec] | None = None, earlier: "EarlierSite | None" = None) -> dict:
+    """Every output of a build, written into ``staging`` (marked by lmap; new, or what an earlier run of this
+    OUT left), the manifest last; returns it. The build is the list of steps below, run by one
+    :class:`mapper.steps.StepRunner`; ``progress`` records each stage's seconds and figures as it finishes (for
+    a failed build's report); ``sources``: finished builds to reuse step outputs from (the published OUT).
+    ``walks`` / ``earlier``: as :func:`build`; two or more walks (or an earlier build) go on to the site steps
+    (``mapper.site_steps``)."""
+    progress = progress if progress is not None else BuildProgress()
+    walks = walks if walks is not None else [single_walk(traversal_path, options)]
+    runner = StepRunner(staging, sources=sources or [], fresh=options.fresh, progress=progress,
+                        versions=dependency_versions())
+    runner.begin()  # what an earlier run left: reusable step outputs stay, everything else goes
+    started = time.perf_counter()
+    (staging / "logs").mkdir(exist_ok=True)
+    # In label order: the same walks given in another order run the same steps in the same order.
+    site = len(walks) > 1 or earlier is not None
+    walks = sorted(walks, key=lambda w: w.label)
+    inputs = [walk_input(runner, spec, options, staging, progress, site) for spec in walks]
+    if site:  # the site's pose priors are checked before any walk's work
+        from mapper.site_steps import site_into, site_priors_of
+
+        priors = site_priors_of(walks, [read[0] for read in inputs], [read[2] for read in inputs], options, earlier)
+    built = [walk_steps(runner, spec, options, staging, progress, read) for spec, read in zip(walks, inputs)]
+    if site:
+        return site_into(runner, staging, build_id, built, options, progress, started, earlier, priors)
+    (one,) = built
+    traversal, camera, priors, priors_source, frames = one.traversal, one.camera, one.priors, one.priors_source, one.frames
+    label, walk = one.spec.label, one.folder
+    run = StepContext(log=staging / "logs" / "pycolmap.log", progress=options.progress, walk=walk)
+    keyframes, registration, detection = one.keyframes, one.registration, one.detection
 
     model_step = "registration"
     alignment = None
@@ -228,15 +320,14 @@ def build_into(staging: Path, build_id: str, traversal_path: str | Path, options
 
     seconds = {s["stage"]: s["seconds"] for s in progress.stages}
     seconds["total"] = time.perf_counter() - started
-    walk_folder = (WALKS_DIR / label).as_posix()
     manifest = make_manifest(traversal, camera, options, frames.digest, registration["sfm"], alignment, seconds,
                              written["registered_names"])
     manifest["sfm"]["keyframes"] = keyframes["selection"]  # which registered frames SfM mapped, why, how far apart
     manifest["sfm"]["registration"] = registration["registration"]  # the other frames, registered by PnP
     manifest["build_id"] = build_id  # the same id as the folder's marker: proof that lmap wrote both
     manifest["steps"] = runner.entries  # per step: "ran" or "reused", its fingerprint, seconds
-    manifest["walks"] = {label: {"folder": walk_folder, "source": str(traversal.source), "frames": len(traversal.frames),
-                                 "features": features["figures"]["features"]}}
+    manifest["walks"] = [walk_entry(one, len(written["registered_names"]), component=0, joined=False,
+                                    reason="only walk")]
     manifest["landmarks"] = landmarks["summary"]
     manifest["map_file"] = {"path": "map.lmap", **landmarks["map_file"]}
     manifest["detection"] = detection["summary"]
@@ -301,6 +392,16 @@ def walk_outputs(label: str) -> dict[str, str]:
             "tracks": f"{folder}/{DETECTION_OUTPUTS[1]}", "frames": f"{folder}/frames/", "logs": "logs/"}
 
 
+def walk_entry(walk: "WalkBuilt", registered: int, *, component: int, joined: bool, reason: str) -> dict:
+    """The manifest's ``walks`` item of one walk: what it is, where its files are, how much of it the map holds, and
+    what ``lmap extend`` needs to take it up again (``input``)."""
+    return {"label": walk.spec.label, "folder": (WALKS_DIR / walk.spec.label).as_posix(),
+            "source": str(walk.traversal.source), "kind": walk.traversal.kind, "frames": len(walk.traversal.frames),
+            "keyframes": len(walk.keyframes["selection"]["names"]), "registered": registered, "component": component,
+            "joined": joined, "reason": reason, "features": walk.features["figures"]["features"],
+            "camera": walk.camera.to_dict(), "sha256": walk.frames.digest, "input": walk.spec.to_dict()}
+
+
 def sfm_fields(options: sfm.SfmOptions, fields: set[str] | None = None) -> dict:
     """The SfmOptions that decide a step's outputs: ``fields`` plus every unclassified field (None: all that
     decide outputs)."""
@@ -329,14 +430,15 @@ class LandmarksStep:
     sift: dict = field(default_factory=dict)  # the SIFT options the map's descriptors had, recorded in the map
 
 
-def read_input(traversal_path: str | Path, options: BuildOptions, walk: Path, progress: BuildProgress):
-    """The traversal (a video's or a bag's frames decoded into the walk's folder), the camera, the priors; every
-    check that must hold before any work."""
-    traversal = open_traversal(traversal_path, options.traversal, frames_dir=walk / "frames")
-    camera = resolve_camera(options.calibration, options.camera, traversal.width, traversal.height,
-                            traversal.carried_camera)
-    priors = read_pose_file(options.align_to) if options.align_to else None
-    priors_source = options.align_to
+def read_input(spec: WalkSpec, options: BuildOptions, walk: Path, progress: BuildProgress, site: bool = False):
+    """The walk's traversal (a video's or a bag's frames decoded into the walk's folder), camera and priors (its
+    own, by its bare names; in a ``site`` build only a bag topic's); every check that must hold before any work."""
+    traversal = open_traversal(spec.path, spec.traversal, frames_dir=walk / "frames")
+    camera = resolve_camera(spec.calibration or options.calibration, spec.camera or options.camera,
+                            traversal.width, traversal.height, traversal.carried_camera)
+    # A site's pose files are read by the site steps (mapper.site_steps.site_priors_of: names in either form).
+    priors = read_pose_file(spec.align_to) if spec.align_to and not site else None
+    priors_source = spec.align_to
     if options.align_to_topic:
         priors, priors_source = topic_priors(traversal, options)
     if priors is not None:
@@ -345,7 +447,8 @@ def read_input(traversal_path: str | Path, options: BuildOptions, walk: Path, pr
         warn("no calibration given: the focal length is guessed from the image size and refined by SfM; "
              "give --calibration or --camera for a reliable map")
     if len(traversal.frames) < 3:
-        raise InputError(f"a walk needs at least 3 frames, {traversal.source} gives {len(traversal.frames)}")
+        raise InputError(f"a walk needs at least 3 frames, {traversal.source} gives {len(traversal.frames)}"
+                         + (f" (walk {spec.label})" if spec.label != walk_label(spec.path) else ""))
     progress.context.update(input={"source": str(traversal.source), "kind": traversal.kind,
                                    "frames": len(traversal.frames), "width": traversal.width,
                                    "height": traversal.height, "frame_names": traversal.names()},
@@ -477,9 +580,17 @@ def landmarks_step(options: tuple[LandmarksStep, StepContext], inputs: dict, out
                               {f.name: f.timestamp for f in traversal.frames},
                               extra_descriptors_per_point=options.landmarks.extra_descriptors,
                               extra_min_distance=options.landmarks.extra_descriptor_min_distance)
-    landmark_map, summary = build_landmarks(point_map, traversal, read_detections(inputs["detections"]),
-                                            options.landmarks, out, options.units, run.progress,
-                                            detector_options=options.detector, sift_options=options.sift)
+    detections = inputs["detections"]  # a walk's folder, or a site's records (frames by site name)
+    detections = detections if isinstance(detections, list) else read_detections(detections)
+    walks = {"walks": inputs["walks"]} if inputs.get("walks") else {}  # a site's walks table (None: the one walk)
+    landmark_map, summary = build_landmarks(point_map, traversal, detections, options.landmarks, out, options.units,
+                                            run.progress, detector_options=options.detector, sift_options=options.sift,
+                                            **walks)
+    if inputs.get("earlier_map"):  # lmap extend: the earlier map's landmarks keep their ids
+        from export.topomap import read_map
+        from landmarks.carry import carry_landmark_ids
+
+        carry_landmark_ids(read_map(inputs["earlier_map"]), landmark_map)
     landmark_map.meta.update({"tool_version": __version__, "source": options.source,
                               "source_sha256": options.source_sha256, "built_unix": f"{time.time():.0f}"})
     map_summary = write_map(landmark_map, out / "map.lmap", tool_version=__version__)
@@ -552,12 +663,12 @@ PIPELINE = ("read_input", "detect_landmarks", "keyframes", "features", "matching
             "alignment", "landmarks_and_map", "write_outputs")  # the stages of build_into, in order ("alignment" only with --align-to)
 
 
-def report_failed_build(staging: Path, build_id: str, traversal_path: str | Path, options: BuildOptions,
-                        progress: BuildProgress, error: BaseException) -> None:
+def report_failed_build(staging: Path, build_id: str, traversal_path: str | Path | list, options: BuildOptions,
+                        progress: BuildProgress, error: BaseException, walks: list[WalkSpec] | None = None) -> None:
     """A failed build's ``manifest.json`` (``"status": "failed"``) and ``report.html`` in its staging folder: the
     stages that ran with their figures, the one that stopped and why. Never publishes; the error's message gains
     the report's path. A failure to write them is a warning: the build's own error is what the user must see."""
-    manifest = progress_manifest(staging, build_id, traversal_path, options, progress, error)
+    manifest = progress_manifest(staging, build_id, traversal_path, options, progress, error, walks=walks)
     try:
         write_text_atomic(staging / MANIFEST_FILE, json.dumps(manifest, indent=2) + "\n")
         path = write_report(staging, manifest)
@@ -568,8 +679,9 @@ def report_failed_build(staging: Path, build_id: str, traversal_path: str | Path
         error.args = (f"{error} (what ran and why it stopped: {path})",)
 
 
-def progress_manifest(staging: Path, build_id: str, traversal_path: str | Path, options: BuildOptions,
-                      progress: BuildProgress, error: BaseException | None = None) -> dict:
+def progress_manifest(staging: Path, build_id: str, traversal_path: str | Path | list, options: BuildOptions,
+                      progress: BuildProgress, error: BaseException | None = None,
+                      walks: list[WalkSpec] | None = None) -> dict:
     """The manifest of a build that has not finished: ``"status": "running"`` (its progress so far) or, with
     ``error``, ``"failed"`` (the stage that stopped and why)."""
     stopped = progress.current or ("report" if progress.stages else "read_input")  # after write_outputs: the report
@@ -587,8 +699,13 @@ def progress_manifest(staging: Path, build_id: str, traversal_path: str | Path, 
         "units": "none (not finished)", "stages": stages,
         "planned_stages": [s for s in PIPELINE if s != "alignment" or options.align_to or options.align_to_topic],
         "seconds": {s["stage"]: s["seconds"] for s in stages} | {"total": round(sum(s["seconds"] for s in stages), 3)},
-        "sfm": {}, "failure": None, "outputs": walk_outputs(walk_label(traversal_path)),
+        "sfm": {}, "failure": None,
+        "outputs": walk_outputs(walks[0].label if walks else walk_label(traversal_path)),
     }
+    if walks and len(walks) > 1:
+        manifest["input"] = progress.context.get("site_input") or {"source": "; ".join(str(w.path) for w in walks)}
+        manifest["walks"] = [{"label": w.label, "folder": (WALKS_DIR / w.label).as_posix(), "source": str(w.path)}
+                             for w in sorted(walks, key=lambda w: w.label)]
     if error is not None:
         diagnosis = getattr(error, "diagnosis", None)
         manifest["failure"] = {
@@ -682,6 +799,14 @@ def print_summary(out_dir: Path, manifest: dict) -> None:
     if detection:
         lines.append(f"  landmark boxes      {detection['mean_boxes_per_frame']:.2f} per frame, detector "
                      f"{detection['frames_per_second']:.0f} frames/s")
+    walks = manifest.get("walks")
+    if isinstance(walks, list) and len(walks) > 1:
+        components = len({w["component"] for w in walks})
+        lines.append(f"  walks               {len(walks)} in {components} component{'s' if components > 1 else ''} "
+                     f"(component 0 is the map)")
+        for walk in walks:
+            lines.append(f"    {walk['label']:<18}{walk['registered']}/{walk['frames']} frames, component "
+                         f"{walk['component']}: {walk['reason']}")
     lines.append("  seconds             " + ", ".join(f"{k} {v:.1f}" for k, v in manifest["seconds"].items()))
     reused = [s for s in manifest.get("steps", []) if s.get("status") == "reused"]
     if reused:

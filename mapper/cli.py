@@ -8,9 +8,11 @@ prints it on the console too).
 
 from __future__ import annotations
 
+import dataclasses
 import errno
 import functools
 import json
+import os
 import sys
 import traceback
 from pathlib import Path
@@ -100,7 +102,7 @@ def report_unexpected(error: BaseException) -> str:
                     "please report it with that file)")
 
 
-PUBLISHING_COMMANDS = ("build", "detect")  # the commands that stage their output in OUT.partial
+PUBLISHING_COMMANDS = ("build", "extend", "detect")  # the commands that stage their output in OUT.partial
 LMAP_PACKAGES = ("mapper", "export", "landmarks")
 
 
@@ -227,10 +229,13 @@ A build into the same OUT reuses every step whose inputs and options are unchang
 OUT.partial a failed or killed build left or from the finished OUT (it says what it reused);
 --fresh reuses nothing.
 """)
-@click.argument("traversal", type=click.Path(exists=True))
+@click.argument("traversal", nargs=-1, type=click.Path(exists=True))
 @click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False),
               help="Output folder: new, empty, or an earlier lmap build holding only its own files (replaced "
                    "once this build has finished). Anything else is refused, never deleted.")
+@click.option("--site", "site_file", type=click.Path(dir_okay=False, exists=True), default=None,
+              help="A site file (YAML, docs/site-file.md): the walks with each one's traversal, calibration, priors "
+                   "and label, for walks recorded with different cameras. Instead of TRAVERSAL arguments.")
 @camera_options
 @traversal_options
 @bag_options
@@ -261,14 +266,17 @@ OUT.partial a failed or killed build left or from the finished OUT (it says what
               help="Reuse nothing of an earlier build of OUT (its OUT.partial is deleted, OUT is replaced at the end).")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @user_errors
-def build(traversal, out_dir, calibration, camera, frame_range, every, max_frames, max_pixels, topic, time_range,
-          align_to, align_to_topic, camera_mount, seed, init_min_inliers, init_min_angle, init_fallback, keyframes,
-          max_keyframe_gap, fresh, quiet):
-    """Reconstruct one recorded walk into one map.
+def build(traversal, out_dir, site_file, calibration, camera, frame_range, every, max_frames, max_pixels, topic,
+          time_range, align_to, align_to_topic, camera_mount, seed, init_min_inliers, init_min_angle, init_fallback,
+          keyframes, max_keyframe_gap, fresh, quiet):
+    """Reconstruct one or more recorded walks into one map.
 
     TRAVERSAL is an image folder (frames in natural name order: 2.png before 10.png), a video file, a TUM-style list file
     ("timestamp path" per line), or a ROS bag (ROS 1 .bag, a ROS 2 bag folder or its .db3/.mcap file; its
-    CameraInfo is the calibration when none is given).
+    CameraInfo is the calibration when none is given). Two or more (or --site): walks of one site, each
+    built on its own, then joined where they share verified matches; frames are named LABEL/IMAGE, the
+    label being the walk's folder or file name (made unique), and the manifest's "walks" says which walks
+    joined and why the others did not.
     """
     from mapper import outdir
 
@@ -276,6 +284,10 @@ def build(traversal, out_dir, calibration, camera, frame_range, every, max_frame
         raise click.UsageError("give --align-to or --align-to-topic, not both")
     if camera_mount and not align_to_topic:
         raise click.UsageError("--camera-mount applies to --align-to-topic")
+    if not traversal and not site_file:
+        raise click.UsageError("give a TRAVERSAL (or several), or --site FILE")
+    if traversal and site_file:
+        raise click.UsageError("give TRAVERSAL arguments or --site FILE, not both (the site file lists the walks)")
 
     # Options are parsed before OUT is claimed: a typo must not cost the last run's OUT.partial and its report.
     selection = make_traversal_options(frame_range, every, max_frames, max_pixels, topic, time_range)
@@ -283,6 +295,10 @@ def build(traversal, out_dir, calibration, camera, frame_range, every, max_frame
         from mapper.bags import parse_mount
 
         parse_mount(camera_mount)
+    walks = None
+    if len(traversal) > 1 or site_file:
+        walks = site_walks(traversal, site_file, selection, calibration, camera)
+        check_out_outside(out_dir, walks)
     # before the slow imports: a busy OUT refuses at once
     with outdir.claim(out_dir, outdir.KIND_BUILD, resume=not fresh) as claim:
         from mapper.build import BuildOptions, build as run_build
@@ -296,7 +312,92 @@ def build(traversal, out_dir, calibration, camera, frame_range, every, max_frame
                                progress=not quiet, fresh=fresh)
         options.sfm.retrieval.seed = seed
         options.keyframes.enabled, options.keyframes.max_gap = keyframes, max_keyframe_gap
-        run_build(traversal, Path(out_dir), options, claimed=claim)
+        run_build(traversal[0] if walks is None else None, Path(out_dir), options, claimed=claim, walks=walks)
+
+
+def site_walks(traversal, site_file, selection, calibration, camera, taken=()):
+    """The walks of a site build (or the new walks of an extend): labels unique across them and ``taken``, in an
+    order that does not depend on the order they were given."""
+    from mapper.build import WalkSpec
+    from mapper.walks import walk_inputs, walk_labels
+
+    inputs = walk_inputs(list(traversal), calibration, camera, None, site_file)
+    specs = []
+    for walk, label in zip(inputs, walk_labels(inputs, taken)):
+        chosen = selection
+        if walk.topic:
+            chosen = dataclasses.replace(selection, topic=walk.topic)
+        specs.append(WalkSpec(label=label, path=str(walk.path), traversal=chosen,
+                              calibration=None if walk.calibration is None else str(walk.calibration),
+                              camera=walk.camera, align_to=None if walk.align_to is None else str(walk.align_to)))
+    return sorted(specs, key=lambda w: w.label)
+
+
+def check_out_outside(out_dir, walks) -> None:
+    """OUT must not be one of the walks' folders or inside one (its frames would become outputs)."""
+    out = Path(os.path.abspath(out_dir))
+    for walk in walks:
+        source = Path(os.path.abspath(walk.path))
+        if out == source or source in out.parents:
+            raise click.UsageError(f"-o {out_dir} is inside walk {walk.label}'s input {walk.path}: give an OUT "
+                                   "outside every input")
+
+
+@main.command(context_settings=CONTEXT, epilog="""\b
+Examples:
+  lmap build walkA/ --calibration K.txt -o out/site
+  lmap extend out/site walkB/ walkC/ -o out/site2
+  lmap extend out/site2 --site new-wing.yaml -o out/site3
+\b
+OUT is read, never written. NEW_OUT gets OUT's walks (their own steps reused from OUT, not run again) and
+the new ones, joined to OUT's model where they share verified matches: OUT's model is re-adjusted
+with them, never rebuilt, and its frame is kept. The new walks get OUT's SfM, detector and landmark
+options; only their inputs (--calibration, --camera, --site, --align-to, frame selection) are new.
+Landmarks of OUT keep their ids in NEW_OUT. OUT's walks must still be readable where OUT's build read
+them (their frames are cut again for the landmark patches).
+""")
+@click.argument("earlier", metavar="OUT", type=click.Path(exists=True, file_okay=False))
+@click.argument("traversal", nargs=-1, type=click.Path(exists=True))
+@click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False),
+              help="The extended build's folder (not OUT): new, empty, or an earlier lmap build of its own.")
+@click.option("--site", "site_file", type=click.Path(dir_okay=False, exists=True), default=None,
+              help="A site file (docs/site-file.md) listing the new walks, instead of TRAVERSAL arguments.")
+@camera_options
+@traversal_options
+@bag_options
+@click.option("--align-to", type=click.Path(dir_okay=False, exists=True), default=None,
+              help="Pose priors of the new walks (NAME or LABEL/NAME + 16 numbers, world_from_cam, metres).")
+@click.option("--fresh", is_flag=True, help="Reuse nothing of an earlier run of NEW_OUT (OUT's walks are still reused).")
+@click.option("--quiet", is_flag=True, help="No progress bars.")
+@user_errors
+def extend(earlier, traversal, out_dir, site_file, calibration, camera, frame_range, every, max_frames, max_pixels,
+           topic, time_range, align_to, fresh, quiet):
+    """Add walks to an earlier build, into a new folder.
+
+    OUT is a finished `lmap build` (of this lmap); TRAVERSAL as for `lmap build`. New walks' labels are made
+    unique against OUT's.
+    """
+    from mapper import outdir
+
+    if not traversal and not site_file:
+        raise click.UsageError("give the new walks: TRAVERSAL arguments or --site FILE")
+    if traversal and site_file:
+        raise click.UsageError("give TRAVERSAL arguments or --site FILE, not both")
+    old, new = Path(os.path.abspath(earlier)), Path(os.path.abspath(out_dir))
+    if old == new or old in new.parents:
+        raise click.UsageError(f"-o {out_dir} is {'OUT itself' if old == new else 'inside OUT'}: extend never writes "
+                               "into the earlier build; give a new folder")
+    selection = make_traversal_options(frame_range, every, max_frames, max_pixels, topic, time_range)
+    from mapper.extend import load_earlier
+
+    earlier_site, options, old_walks = load_earlier(old)
+    walks = site_walks(traversal, site_file, selection, calibration, camera, taken=[w.label for w in old_walks])
+    check_out_outside(out_dir, walks + old_walks)
+    with outdir.claim(out_dir, outdir.KIND_BUILD, resume=not fresh) as claim:
+        from mapper.build import build as run_build
+
+        options.align_to, options.progress, options.fresh = align_to, not quiet, fresh
+        run_build(None, Path(out_dir), options, claimed=claim, walks=old_walks + walks, earlier=earlier_site)
 
 
 @main.command(context_settings=CONTEXT, epilog="""\b

@@ -324,7 +324,7 @@ def describe_groups(point_map: PointMap, grouping: Grouping, crops: dict[int, Vi
     edges += route_edges(landmarks, frames_seen, options.route_max_gap)
     meta = {"landmark_options": json.dumps(options.to_dict(), sort_keys=True),
             "landmark_point_spacing": f"{spacing:.6g}"}
-    return LandmarkMap(units=units, cameras=[point_map.camera], keyframes=list(keyframes), landmarks=landmarks,
+    return LandmarkMap(units=units, cameras=point_map.cameras or [point_map.camera], keyframes=list(keyframes), landmarks=landmarks,
                        points=points, views=views, patches=patches, edges=edges, meta=meta)
 
 

@@ -43,7 +43,7 @@ from mapper.sfm.matching import (  # noqa: F401
     sequential_pairs,
 )
 from mapper.sfm.model import (  # noqa: F401
-    apply_sim3, distinct_descriptors, export_ply, point_map, read_model, registered_keyframes, track_medoid,
+    apply_sim3, distinct_descriptors, export_ply, model_figures, point_map, read_model, registered_keyframes, track_medoid,
     track_medoids, versions,
     world_from_cam_poses, write_model,
 )

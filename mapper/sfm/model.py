@@ -26,13 +26,18 @@ def registered_keyframes(reconstruction: pycolmap.Reconstruction, names: list[st
     """The registered images in recording order (``names``), as Keyframes, and the model's camera."""
     order = {name: i for i, name in enumerate(names)}
     images = sorted((im for im in reconstruction.images.values() if im.has_pose), key=lambda im: order[im.name])
-    camera = next(iter(reconstruction.cameras.values()))
-    map_camera = MapCamera(camera_id=int(camera.camera_id), model=camera.model.name, width=int(camera.width),
-                           height=int(camera.height), params=np.asarray(camera.params, dtype=np.float64))
+    map_camera = map_cameras(reconstruction)[0]
     keyframes = [Keyframe(keyframe_id=k, name=im.name, index=order[im.name], camera_id=int(im.camera_id),
                           world_from_cam=np.vstack([im.cam_from_world().inverse().matrix(), [0, 0, 0, 1]]),
                           timestamp=(timestamps or {}).get(im.name)) for k, im in enumerate(images)]
     return images, keyframes, map_camera
+
+
+def map_cameras(reconstruction: pycolmap.Reconstruction) -> list[MapCamera]:
+    """The model's cameras (one per walk in a site), by camera id."""
+    return [MapCamera(camera_id=int(camera.camera_id), model=camera.model.name, width=int(camera.width),
+                      height=int(camera.height), params=np.asarray(camera.params, dtype=np.float64))
+            for _, camera in sorted(reconstruction.cameras.items())]
 
 
 def point_map(reconstruction: pycolmap.Reconstruction, database_path: Path, names: list[str],
@@ -98,7 +103,7 @@ def point_map(reconstruction: pycolmap.Reconstruction, database_path: Path, name
                     extra_descriptor_point=np.asarray(extra_point, dtype=np.int32),
                     obs_frame=obs_frame_a, obs_point=obs_point_a,
                     obs_xy=np.asarray(obs_xy, dtype=np.float32).reshape(-1, 2), keyframes=keyframes,
-                    camera=map_camera)
+                    camera=map_camera, cameras=map_cameras(reconstruction))
 
 
 MEDOID_EXACT_LIMIT = 256  # a track this long or shorter gets its exact medoid (all pairs)
@@ -217,6 +222,15 @@ def distinct_descriptors(stack: np.ndarray, first: int, count: int, min_distance
         nearest = np.minimum(nearest, np.linalg.norm(stack - stack[i], axis=1))
         nearest[chosen + [first]] = -1.0
     return chosen
+
+
+def model_figures(reconstruction: pycolmap.Reconstruction) -> dict:
+    """The SfM report's model figures (``SfmReport``'s names): points, mean track length, mean reprojection error."""
+    points = reconstruction.num_points3D()
+    return {"num_points": points,
+            "mean_track_length": float(reconstruction.compute_mean_track_length()) if points else 0.0,
+            "mean_reprojection_error_px": float(reconstruction.compute_mean_reprojection_error()) if points
+            else float("nan")}
 
 
 def apply_sim3(reconstruction: pycolmap.Reconstruction, new_from_old: np.ndarray) -> None:

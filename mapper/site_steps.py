@@ -1,0 +1,399 @@
+"""The site steps of a build of two or more walks (``lmap build A B``) or of ``lmap extend``: after every walk's own
+steps (``mapper.build.walk_steps``), one site database with the walks' keyframes matched across walks, the walks
+joined where they truly overlap (``mapper.sfm.site``), the site model aligned to whatever priors the walks have,
+the landmarks of every walk together, and the site's outputs. Frames are named ``LABEL/IMAGE`` from here on.
+
+GUIDE.md section 9: what depends on one walk alone stays in ``walks/LABEL/`` (reused walk by walk, also from the
+earlier build an extend starts from); what needs all walks lives in ``site/`` and at the top of OUT.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from export.buildfiles import MANIFEST_FILE
+from export.files import write_text_atomic
+from export.report import write_report
+from mapper import sfm
+from mapper.build import (DATABASE, LANDMARK_OUTPUTS, REGISTERED_MODEL, SFM_MATCHING_FIELDS, BuildOptions,
+                          BuildProgress, LandmarksStep, StepContext, WalkBuilt, alignment_step, landmarks_step,
+                          make_manifest, priors_digest, sfm_fields, walk_entry, walk_outputs, write_outputs_step)
+from mapper.console import warn
+from mapper.detect import read_detections
+from mapper.errors import InputError
+from mapper.poses import read_pose_file
+from mapper.steps import Content, Produced, Step, StepRunner, canonical_json, clone_or_copy
+from mapper.traversal import Frame, Traversal
+
+SITE_DIR = Path("site")  # OUT/site/: the site database (every walk's frames, matches within and across walks), model/
+SITE_DATABASE = "database.db"
+SITE_MODEL = "model"  # the joined walks' model before any alignment (site names)
+SITE_STAGES = ("site_matching", "join")  # after every walk's own stages; then alignment, landmarks_and_map, ...
+
+
+@dataclass(kw_only=True)
+class EarlierSite:
+    """``lmap extend``'s earlier build: its map-frame model and database are one part of the join, its frame."""
+
+    out: Path  # the earlier build's folder (read only: never written)
+    build_id: str  # its id: what the site steps' fingerprints take of it
+    model: Path  # its map-frame model (OUT/sparse)
+    database: Path  # the database whose image names are the model's (OUT/site/database.db, or the one walk's)
+    prefix: str | None  # "LABEL/" for a one-walk build (bare names), None: names are site names already
+    joined_labels: list[str]  # the walks its model holds
+    metric: bool  # aligned to metric priors: its poses are priors of the extended site
+    map_path: Path  # its map.lmap: landmark ids are carried over from it
+
+    def describe(self) -> dict:
+        return {"out": str(self.out), "build_id": self.build_id, "labels": self.joined_labels, "metric": self.metric}
+
+
+class SiteTraversal(Traversal):
+    """Every walk's frames as one traversal, named ``LABEL/IMAGE`` and read from the walk's own folder."""
+
+    def __init__(self, walks: list[WalkBuilt]):
+        frames, self._dirs = [], {}
+        for walk in walks:
+            label = walk.spec.label
+            self._dirs[label] = walk.traversal
+            for frame in walk.traversal.frames:
+                frames.append(Frame(index=len(frames), name=f"{label}/{frame.name}", source_index=frame.source_index,
+                                    timestamp=frame.timestamp))
+        first = walks[0].traversal
+        super().__init__(source=Path(first.source), kind="site", image_dir=first.image_dir, frames=frames,
+                         width=first.width, height=first.height)
+
+    def path(self, frame: Frame) -> Path:
+        label, bare = frame.name.split("/", 1)
+        walk = self._dirs[label]
+        return walk.image_dir / bare
+
+
+def site_name(label: str, name: str) -> str:
+    return f"{label}/{name}"
+
+
+def site_into(runner: StepRunner, staging: Path, build_id: str, built: list[WalkBuilt], options: BuildOptions,
+              progress: BuildProgress, started: float, earlier: EarlierSite | None,
+              site_priors: tuple[dict[str, np.ndarray], str]) -> dict:
+    """The site steps after every walk's own; the manifest (written last), returned. ``site_priors``: what
+    :func:`site_priors_of` gave (checked before the walks' work)."""
+    site = staging / SITE_DIR
+    run = StepContext(log=staging / "logs" / "pycolmap.log", progress=options.progress, walk=site)
+    labels = [w.spec.label for w in built]
+    joined_before = set(earlier.joined_labels) if earlier else set()
+    parts = site_parts(built, earlier)
+    site_options = options.site
+    traversal = SiteTraversal(built)
+    frames = Content(traversal, canonical_json({w.spec.label: w.frames.digest for w in built}))
+    progress.context["site_input"] = site_input(built, frames.digest)
+    earlier_input = Content(earlier.describe(), earlier.build_id) if earlier else None
+
+    walk_after = tuple(f"{label}/{name}" for label in labels for name in ("matching", "registration"))
+    matching = runner.run(Step(
+        name="site_matching", out_dir=site, run=site_matching_step, options=(options.sfm, site_options, run, parts),
+        key=(sfm_fields(options.sfm, SFM_MATCHING_FIELDS), site_options),
+        inputs={"walks": labels, "earlier": earlier_input, "keyframes": {p.labels[0] if p.prefix else "earlier":
+                                                                        p.keyframes for p in parts}},
+        after=walk_after, outputs=(SITE_DATABASE,)))
+    join = runner.run(Step(
+        name="join", out_dir=site, run=join_step, options=(options.sfm, site_options, run, parts, built),
+        key=(sfm_fields(options.sfm), site_options), inputs={"walks": labels, "earlier": earlier_input},
+        after=walk_after + ("site_matching",), outputs=(SITE_MODEL,)))
+
+    priors, priors_source = site_priors
+    model_step, alignment = "join", None
+    if priors:
+        alignment = runner.run(Step(
+            name="alignment", out_dir=staging, run=alignment_step, options=priors_source,
+            inputs={"model": Produced(site / SITE_MODEL), "priors": Content(priors, priors_digest(priors))},
+            after=("join",), outputs=("sparse",)))["alignment"]
+        model_step = "alignment"
+    map_model = staging / "sparse" if priors else site / SITE_MODEL
+    # An extend of a metric build without new priors stays metric: the join keeps the earlier model's frame and
+    # scale (its first frames are the gauge), so the new walks are in metres through it.
+    units = "metres" if priors or (earlier is not None and earlier.metric) else "unscaled"
+    landmark_options = LandmarksStep(landmarks=options.landmarks, units=units,
+                                     source=", ".join(str(w.traversal.source) for w in built),
+                                     source_sha256=frames.digest, detector=options.detector,
+                                     sift={"max_num_features": options.sfm.max_num_features,
+                                           "sift_peak_threshold": options.sfm.sift_peak_threshold})
+    component_of = {w["label"]: w["component"] for w in join["walks"]}
+    walks_table = [{"label": w.spec.label, "source": str(w.traversal.source), "frames": len(w.traversal.frames),
+                    "component": component_of[w.spec.label]} for w in built]
+    landmarks = runner.run(Step(
+        name="landmarks_and_map", out_dir=staging, run=landmarks_step, options=(landmark_options, run),
+        key=landmark_options,
+        inputs={"frames": frames, "model": Produced(map_model), "database": Produced(site / SITE_DATABASE),
+                "detections": Content(site_detections(built), frames.digest),
+                "timestamps": [f.timestamp for f in traversal.frames], "walks": walks_table,
+                "earlier_map": Content(str(earlier.map_path), earlier.build_id) if earlier else None},
+        after=(model_step, "site_matching") + tuple(f"{label}/detect_landmarks" for label in labels),
+        outputs=LANDMARK_OUTPUTS))
+    written = runner.run(Step(
+        name="write_outputs", out_dir=staging, run=write_outputs_step, options=units,
+        inputs={"frames": frames, "model": Produced(map_model)}, after=(model_step,),
+        outputs=("keyframes.txt", "points.ply") + (() if priors else ("sparse",))))
+    runner.finish()
+
+    seconds = {s["stage"]: s["seconds"] for s in progress.stages}
+    seconds["total"] = time.perf_counter() - started
+    manifest = make_manifest(traversal, built[0].camera, options, frames.digest, join["sfm"], alignment, seconds,
+                             written["registered_names"])
+    manifest["input"] = site_input(built, frames.digest)
+    if units == "metres":
+        manifest["units"] = "metres"  # an extend of a metric build without new priors: the earlier frame's metres
+    manifest["build_id"] = build_id
+    manifest["steps"] = runner.entries
+    registered = set(written["registered_names"])
+    by_label = {w["label"]: w for w in join["walks"]}
+    manifest["walks"] = []
+    for walk in built:
+        entry = by_label[walk.spec.label]
+        count = sum(1 for n in walk.traversal.names() if site_name(walk.spec.label, n) in registered)
+        manifest["walks"].append({**walk_entry(walk, count, component=entry["component"], joined=entry["joined"],
+                                               reason=entry["reason"]),
+                                  "earlier": walk.spec.label in joined_before})
+    manifest["site"] = {"components": join["components"], "bridges": join["bridges"],
+                        "cross_walk_matching": matching["counts"],
+                        **({"extended_from": earlier.describe()} if earlier else {})}
+    manifest["sfm"]["keyframes"] = combined_keyframes(built)
+    manifest["sfm"]["registration"] = combined_registration(built)
+    manifest["landmarks"] = landmarks["summary"]
+    manifest["map_file"] = {"path": "map.lmap", **landmarks["map_file"]}
+    manifest["detection"] = combined_detection(built, staging)
+    manifest["outputs"].update({k: v for k, v in walk_outputs(built[0].spec.label).items() if k != "frames"})
+    manifest["outputs"].update({"site_database": (SITE_DIR / SITE_DATABASE).as_posix(),
+                                "site_model": (SITE_DIR / SITE_MODEL).as_posix() + "/"})
+    manifest["outputs"].update(landmarks["navigation_outputs"])
+    manifest["outputs"]["report"] = "report.html"
+    t0 = time.perf_counter()
+    write_report(staging, manifest)
+    manifest["seconds"]["report"] = round(time.perf_counter() - t0, 3)
+    write_text_atomic(staging / MANIFEST_FILE, json.dumps(manifest, indent=2) + "\n")
+    return manifest
+
+
+def site_input(built: list[WalkBuilt], digest: str) -> dict:
+    """The manifest's ``input`` of a site: every walk's source, all frames by site name."""
+    first = built[0].traversal
+    return {"source": "; ".join(str(w.traversal.source) for w in built),
+            "sources": [str(w.traversal.source) for w in built], "kind": "site", "walks": len(built),
+            "frames": sum(len(w.traversal.frames) for w in built), "width": first.width, "height": first.height,
+            "sha256": digest,
+            "frame_names": [site_name(w.spec.label, n) for w in built for n in w.traversal.names()]}
+
+
+def site_parts(built: list[WalkBuilt], earlier: EarlierSite | None) -> list[sfm.SitePart]:
+    """What the join places: each walk's own registered model, or for an extend the earlier build's model (the walks
+    it holds) and each other walk's own."""
+    joined_before = set(earlier.joined_labels) if earlier else set()
+    parts = []
+    for walk in built:
+        if walk.spec.label in joined_before:
+            continue
+        parts.append(sfm.SitePart(labels=[walk.spec.label], model=walk.folder / REGISTERED_MODEL,
+                                  database=walk.folder / DATABASE, prefix=f"{walk.spec.label}/",
+                                  keyframes=list(walk.keyframes["selection"]["names"]),
+                                  image_dir=walk.traversal.image_dir, new=True))
+    if earlier is not None:
+        old = [w for w in built if w.spec.label in joined_before]
+        if earlier.prefix:  # a one-walk build: bare names in its model and database
+            (walk,) = old
+            keyframes, image_dir = list(walk.keyframes["selection"]["names"]), walk.traversal.image_dir
+        else:
+            keyframes = [site_name(w.spec.label, n) for w in old for n in w.keyframes["selection"]["names"]]
+            image_dir = None  # site names: linked per walk by the join step (site_images)
+        parts.append(sfm.SitePart(labels=sorted(joined_before), model=earlier.model, database=earlier.database,
+                                  prefix=earlier.prefix, keyframes=keyframes, image_dir=image_dir, new=False))
+    return parts
+
+
+def site_matching_step(options, inputs: dict, out: Path) -> dict:
+    """The site database (every part's frames, site names, their matches) and the keyframes matched across walks."""
+    sfm_options, site_options, run, parts = options
+    database = out / SITE_DATABASE
+    (out / "work").mkdir(parents=True, exist_ok=True)
+    for k, part in enumerate(parts):
+        if not part.new:  # the earlier build's database: read from a copy (opening a COLMAP database writes to it)
+            copy = out / "work" / f"earlier-{k}.db"
+            clone_or_copy(part.database, copy)
+            part = parts[k] = dataclasses.replace(part, database=copy)
+    sfm.site_database(parts, database)
+    counts = sfm.match_across_walks(database, parts, sfm_options, site_options, out / "work", run.log, run.progress)
+    shutil.rmtree(out / "work", ignore_errors=True)
+    return {"counts": counts, "figures": {k: v for k, v in counts.items() if isinstance(v, (int, float))}}
+
+
+def join_step(options, inputs: dict, out: Path) -> dict:
+    """The walks placed by robust Sim3s where they share verified matches, re-adjusted together: ``model/``; the
+    record holds each walk's component and why."""
+    sfm_options, site_options, run, parts, built = options
+    with site_images(out / "images", built, parts) as linked:
+        for part in parts:
+            if part.image_dir is None:
+                part.image_dir = linked
+        join = sfm.join_walks(parts, out / SITE_DATABASE, sfm_options, site_options, out / "work", run.log,
+                              run.progress)
+    shutil.rmtree(out / "work", ignore_errors=True)
+    sfm.write_model(join.reconstruction, out / SITE_MODEL)
+    report = site_report(join, built)
+    for walk in join.walks:
+        if not walk["joined"] and walk["reason"] != "only walk":
+            warn(f"walk {walk['label']} is not joined to the others (component {walk['component']}): {walk['reason']}")
+    figures = {"components": len(join.components), "registered_frames": report["registered"],
+               "points": report["num_points"]}
+    return {"walks": join.walks, "components": join.components, "bridges": join.bridges, "sfm": report,
+            "figures": figures}
+
+
+class site_images:
+    """A scratch folder with one link per walk (``LABEL`` -> the walk's image folder), for pycolmap, which reads a
+    model's images by name under one folder (colours); the links go when the step ends, never their targets."""
+
+    def __init__(self, folder: Path, built: list[WalkBuilt], parts: list) -> None:
+        self.folder, self.built = folder, built
+        self.needed = any(p.image_dir is None for p in parts)
+
+    def __enter__(self) -> Path | None:
+        if not self.needed:
+            return None
+        self.folder.mkdir(parents=True, exist_ok=True)
+        for walk in self.built:
+            link = self.folder / walk.spec.label
+            if link.is_symlink():
+                link.unlink()
+            os.symlink(os.path.abspath(walk.traversal.image_dir), link, target_is_directory=True)
+        return self.folder
+
+    def __exit__(self, *exc) -> None:
+        if not self.needed or not self.folder.is_dir():
+            return
+        for link in self.folder.iterdir():
+            if link.is_symlink():
+                link.unlink()  # the link only: the walk's frames are the user's
+        try:
+            self.folder.rmdir()
+        except OSError:
+            pass
+
+
+def site_report(join, built: list[WalkBuilt]) -> dict:
+    """An SfM report of the site (what ``SfmReport.to_dict`` holds for one walk): each walk's fragments and
+    unregistered frames by site name, and every frame of a walk outside the site model with the walk's reason."""
+    reconstruction = join.reconstruction
+    figures = sfm.model_figures(reconstruction)
+    registered = set(sfm.world_from_cam_poses(reconstruction))
+    component = {w["label"]: w for w in join.walks}
+    fragments, unregistered = [], []
+    for walk in built:
+        label = walk.spec.label
+        walk_report = walk.registration["sfm"]
+        for fragment in walk_report.get("fragments", []):
+            fragments.append({**fragment, "walk": label})
+        missing = {u["name"]: u for u in walk_report.get("unregistered", [])}
+        for name in walk.traversal.names():
+            full = site_name(label, name)
+            if full in registered:
+                continue
+            if name in missing:
+                unregistered.append({**missing[name], "name": full})
+            else:
+                reason = component[label]["reason"] if not component[label]["joined"] else \
+                    "left out by the site's adjustment"
+                unregistered.append({"name": full, "features": 0, "verified_pairs": 0, "best_inliers": 0,
+                                     "reason": f"walk {label} is not in the site model: {reason}"
+                                     if component[label]["component"] != 0 else reason})
+    return {"num_frames": sum(len(w.traversal.frames) for w in built), "registered": len(registered),
+            "fragments": fragments, "bridges": [{**b, "joined_to": b.get("joined_to")} for b in join.bridges],
+            "unregistered": unregistered, "counts": {}, "seconds": {}, "fallback": None, **figures}
+
+
+def site_priors_of(walks: list, traversals: list[Traversal], topic_priors: list, options: BuildOptions,
+                   earlier: EarlierSite | None) -> tuple[dict[str, np.ndarray], str]:
+    """Every pose prior of the site by site name: each walk's own (site file, bag topic), the build's --align-to
+    (bare names apply to every walk with that frame), and an extend's earlier metric poses. ``walks``: the
+    WalkSpecs, with their ``traversals`` and the bag topics' priors (``read_input``'s, by bare names, or None)."""
+    from mapper.walks import priors_of_walk, site_priors
+
+    priors: dict[str, np.ndarray] = {}
+    sources = []
+    names = {spec.label: traversal.names() for spec, traversal in zip(walks, traversals)}
+    for spec, own in zip(walks, topic_priors):  # a bag topic's (read_input)
+        if own:
+            priors.update({site_name(spec.label, n): pose for n, pose in own.items()})
+            sources.append(f"{spec.label}: {options.align_to_topic}")
+    files: dict[str, dict[str, np.ndarray]] = {}
+    for spec in walks:  # each walk's own pose file (a site file's align_to), read once per file
+        if spec.align_to:
+            source = str(spec.align_to)
+            if source not in files:
+                files[source] = read_pose_file(source)
+                sources.append(source)
+            label = spec.label
+            own = priors_of_walk(files[source], label, names[label])
+            if not own:
+                raise InputError(f"align_to {source} of walk {label}: none of its {len(files[source])} poses names "
+                                 f"a frame of the walk (e.g. {label}/{names[label][0]} or {names[label][0]})")
+            priors.update({site_name(label, n): pose for n, pose in own.items()})
+    if options.align_to:  # the build's --align-to: bare names apply to every walk with that frame
+        priors.update(site_priors(read_pose_file(options.align_to), names, str(options.align_to)))
+        sources.append(str(options.align_to))
+    if earlier is not None and earlier.metric and priors:
+        for name, pose in read_pose_file(earlier.out / "keyframes.txt").items():
+            full = name if "/" in name else site_name(earlier.joined_labels[0], name)
+            priors.setdefault(full, pose)
+        sources.append(f"{earlier.out}/keyframes.txt")
+    return priors, "; ".join(sources)
+
+
+def site_detections(built: list[WalkBuilt]) -> list[dict]:
+    """Every walk's detection records, frames by site name, indices over the site traversal."""
+    records, index = [], 0
+    for walk in built:
+        for record in read_detections(walk.folder):
+            records.append({**record, "frame": site_name(walk.spec.label, record["frame"]), "index": index})
+            index += 1
+    return records
+
+
+def combined_keyframes(built: list[WalkBuilt]) -> dict:
+    """The keyframe selections of every walk, in the manifest's one-walk shape (names by site name, gaps over all)."""
+    names, reasons, gaps = [], {}, []
+    for walk in built:
+        selection = walk.keyframes["selection"]
+        names += [site_name(walk.spec.label, n) for n in selection["names"]]
+        for key, value in selection.get("reasons", {}).items():
+            reasons[site_name(walk.spec.label, key)] = value
+        gaps.append(selection["gaps"])
+    first = built[0].keyframes["selection"]
+    return {**first, "names": names, "keyframes": len(names), "reasons": reasons,
+            "gaps": {"min": min(g["min"] for g in gaps), "median": float(np.median([g["median"] for g in gaps])),
+                     "max": max(g["max"] for g in gaps)},
+            "per_walk": {w.spec.label: {k: v for k, v in w.keyframes["selection"].items() if k not in ("names",
+                                                                                                     "reasons")}
+                         for w in built}}
+
+
+def combined_registration(built: list[WalkBuilt]) -> dict:
+    records = {w.spec.label: w.registration["registration"] for w in built}
+    return {"frames": sum(r.get("frames", 0) for r in records.values()),
+            "registered": sum(r.get("registered", 0) for r in records.values()), "per_walk": records}
+
+
+def combined_detection(built: list[WalkBuilt], staging: Path) -> dict:
+    """The detector's summary over every walk (the first walk's files for the report's figures)."""
+    first = dict(built[0].detection["summary"])
+    frames = sum(w.detection["summary"].get("frames", 0) for w in built)
+    boxes = sum(w.detection["summary"].get("boxes", 0) for w in built)
+    first.update(frames=frames, boxes=boxes, mean_boxes_per_frame=boxes / frames if frames else 0.0,
+                 per_walk={w.spec.label: w.detection["summary"] for w in built})
+    return first

@@ -1,0 +1,44 @@
+"""`lmap extend` takes the earlier build's options from its manifest: they must come back exactly as they were
+(else the earlier walks' steps would not be reused), and a manifest that is not this lmap's is refused clearly."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from mapper.build import BuildOptions, WalkSpec, options_dict
+from mapper.errors import InputError
+from mapper.extend import load_earlier, options_from_dict
+from mapper.traversal import FrameRange, TraversalOptions
+
+
+def test_build_options_come_back_from_the_manifest_unchanged():
+    default = BuildOptions()
+    assert options_from_dict(BuildOptions, json.loads(json.dumps(options_dict(default)))) == default
+    changed = BuildOptions(traversal=TraversalOptions(frames=FrameRange(3, 150), every=2), calibration="K.txt")
+    changed.sfm.seed, changed.sfm.retrieval.num_neighbors = 7, 3
+    changed.keyframes.max_gap, changed.landmarks.cluster_eps = 5, 2.5
+    assert options_from_dict(BuildOptions, json.loads(json.dumps(options_dict(changed)))) == changed
+
+
+def test_walk_specs_come_back_unchanged():
+    spec = WalkSpec(label="A", path="/data/A", traversal=TraversalOptions(frames=FrameRange(None, 40), max_frames=9),
+                    calibration="K.txt", align_to="poses.txt")
+    assert options_from_dict(WalkSpec, json.loads(json.dumps(spec.to_dict()))) == spec
+
+
+def test_unknown_options_are_refused():
+    data = options_dict(BuildOptions())
+    data["sfm"]["warp_drive"] = True
+    with pytest.raises(ValueError, match="warp_drive"):
+        options_from_dict(BuildOptions, data)
+
+
+def test_a_folder_that_is_not_a_build_cannot_be_extended(tmp_path):
+    with pytest.raises(InputError, match="not a finished lmap build"):
+        load_earlier(tmp_path)
+    (tmp_path / "manifest.json").write_text(json.dumps({"tool": "landmark-mapper", "status": "ok",
+                                                        "options": {}}))
+    with pytest.raises(InputError, match="before builds kept their steps"):
+        load_earlier(tmp_path)

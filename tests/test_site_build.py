@@ -1,0 +1,112 @@
+"""Builds of several walks (`lmap build A B`, `lmap extend`): one site map from rendered walks with known poses.
+
+Walk A and walk B are two overlapping stretches of one rendered walk down a textured room (so their frames are
+known to overlap); walk C is a walk through another room (nothing in common with A or B).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mapper.poses import read_pose_file, robust_umeyama
+from tests.scenes import write_room_walk
+
+ROOM_FRAMES = 30
+A_FRAMES, B_FRAMES = range(0, 18), range(13, 30)  # five frames in common
+
+
+@pytest.fixture(scope="module")
+def walks(tmp_path_factory) -> dict:
+    root = tmp_path_factory.mktemp("site-walks")
+    K, truth = write_room_walk(root / "room", num_frames=ROOM_FRAMES, size=(400, 300), focal=320.0)
+    names = sorted(truth)
+    for label, frames in (("A", A_FRAMES), ("B", B_FRAMES)):
+        (root / label).mkdir()
+        for i in frames:
+            shutil.copy(root / "room" / names[i], root / label / names[i])
+    _, other = write_room_walk(root / "C", num_frames=14, size=(400, 300), focal=320.0, seed=5)
+    np.savetxt(root / "K.txt", K)
+    return {"root": root, "truth": truth, "K": root / "K.txt"}
+
+
+def lmap(*args: str, check: bool = True) -> subprocess.CompletedProcess:
+    result = subprocess.run([sys.executable, "-m", "mapper.cli", *args, "--quiet"], capture_output=True, text=True,
+                            env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
+    if check and result.returncode != 0:
+        raise AssertionError(f"lmap {' '.join(args)} failed ({result.returncode}):\n{result.stderr[-3000:]}")
+    return result
+
+
+def site_ate(out: Path, truth: dict[str, np.ndarray]) -> tuple[float, int]:
+    """ATE (RMSE of camera centres after one Sim3) of OUT/keyframes.txt against the truth, labels stripped."""
+    poses = read_pose_file(out / "keyframes.txt")
+    names = sorted(poses)
+    src = np.array([poses[n][:3, 3] for n in names])
+    tgt = np.array([truth[n.split("/", 1)[-1]][:3, 3] for n in names])
+    sim, _ = robust_umeyama(src, tgt)
+    return float(np.sqrt(np.mean(np.sum((sim.apply(src) - tgt) ** 2, axis=1)))), len(names)
+
+
+def test_two_overlapping_walks_make_one_site_map_in_any_order(walks, tmp_path):
+    root = walks["root"]
+    lmap("build", str(root / "A"), str(root / "B"), "--calibration", str(walks["K"]), "-o", str(tmp_path / "ab"))
+    lmap("build", str(root / "B"), str(root / "A"), "--calibration", str(walks["K"]), "-o", str(tmp_path / "ba"))
+    manifest = json.loads((tmp_path / "ab" / "manifest.json").read_text())
+    by_label = {w["label"]: w for w in manifest["walks"]}
+    assert sorted(by_label) == ["A", "B"]
+    assert all(w["component"] == 0 and w["joined"] for w in by_label.values()), manifest["walks"]
+    assert by_label["A"]["registered"] == len(A_FRAMES) and by_label["B"]["registered"] == len(B_FRAMES)
+    ate, count = site_ate(tmp_path / "ab", walks["truth"])
+    assert count == len(A_FRAMES) + len(B_FRAMES) and ate < 0.03, ate
+    names = [line.split()[0] for line in (tmp_path / "ab" / "keyframes.txt").read_text().splitlines()
+             if not line.startswith("#")]
+    assert all(n.split("/")[0] in ("A", "B") for n in names)  # every frame LABEL/IMAGE
+    # the other order: the same walks, the same labels, the same map
+    other = read_pose_file(tmp_path / "ba" / "keyframes.txt")
+    mine = read_pose_file(tmp_path / "ab" / "keyframes.txt")
+    assert sorted(other) == sorted(mine)
+    assert max(np.abs(other[n] - mine[n]).max() for n in mine) < 1e-6
+    # the map file knows both walks
+    from export.topomap import read_map
+
+    site_map = read_map(tmp_path / "ab" / "map.lmap")
+    assert {k.name.split("/")[0] for k in site_map.keyframes} == {"A", "B"}
+
+
+def test_extend_adds_a_walk_without_touching_the_earlier_build(walks, tmp_path):
+    root = walks["root"]
+    lmap("build", str(root / "A"), "--calibration", str(walks["K"]), "-o", str(tmp_path / "a"))
+    before = {p: p.stat().st_mtime_ns for p in (tmp_path / "a").rglob("*")}
+    refused = lmap("extend", str(tmp_path / "a"), str(root / "B"), "--calibration", str(walks["K"]),
+                   "-o", str(tmp_path / "a"), check=False)
+    assert refused.returncode == 2 and "earlier build" in refused.stderr
+    lmap("extend", str(tmp_path / "a"), str(root / "B"), "--calibration", str(walks["K"]), "-o", str(tmp_path / "ab"))
+    assert {p: p.stat().st_mtime_ns for p in (tmp_path / "a").rglob("*")} == before  # OUT untouched
+    manifest = json.loads((tmp_path / "ab" / "manifest.json").read_text())
+    assert [w["label"] for w in manifest["walks"]] == ["A", "B"]
+    assert all(w["joined"] for w in manifest["walks"])
+    reused = {(s["walk"], s["step"]) for s in manifest["steps"] if s["status"] == "reused"}
+    assert {("A", "features"), ("A", "matching"), ("A", "mapping"), ("A", "registration")} <= reused
+    ate, count = site_ate(tmp_path / "ab", walks["truth"])
+    assert count == len(A_FRAMES) + len(B_FRAMES) and ate < 0.03, ate
+
+
+@pytest.mark.slow
+def test_walks_through_different_rooms_stay_apart(walks, tmp_path):
+    root = walks["root"]
+    lmap("build", str(root / "A"), str(root / "C"), "--calibration", str(walks["K"]), "-o", str(tmp_path / "ac"))
+    manifest = json.loads((tmp_path / "ac" / "manifest.json").read_text())
+    by_label = {w["label"]: w for w in manifest["walks"]}
+    assert by_label["A"]["component"] != by_label["C"]["component"]
+    assert not by_label["A"]["joined"] and not by_label["C"]["joined"]
+    assert by_label["C"]["reason"] and by_label["A"]["reason"]
+    names = read_pose_file(tmp_path / "ac" / "keyframes.txt")
+    assert {n.split("/")[0] for n in names} == {"A"}  # no frame of C placed in A's map (A: more frames)
