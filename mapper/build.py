@@ -583,14 +583,13 @@ def landmarks_step(options: tuple[LandmarksStep, StepContext], inputs: dict, out
     detections = inputs["detections"]  # a walk's folder, or a site's records (frames by site name)
     detections = detections if isinstance(detections, list) else read_detections(detections)
     walks = {"walks": inputs["walks"]} if inputs.get("walks") else {}  # a site's walks table (None: the one walk)
+    if inputs.get("earlier_map"):  # lmap extend: the earlier map's landmarks keep their ids
+        from export.topomap import read_map
+
+        walks["carry_from"] = read_map(inputs["earlier_map"])
     landmark_map, summary = build_landmarks(point_map, traversal, detections, options.landmarks, out, options.units,
                                             run.progress, detector_options=options.detector, sift_options=options.sift,
                                             **walks)
-    if inputs.get("earlier_map"):  # lmap extend: the earlier map's landmarks keep their ids
-        from export.topomap import read_map
-        from landmarks.carry import carry_landmark_ids
-
-        carry_landmark_ids(read_map(inputs["earlier_map"]), landmark_map)
     landmark_map.meta.update({"tool_version": __version__, "source": options.source,
                               "source_sha256": options.source_sha256, "built_unix": f"{time.time():.0f}"})
     map_summary = write_map(landmark_map, out / "map.lmap", tool_version=__version__)
