@@ -14,6 +14,7 @@ an OUT that looks complete (its logs stay in ``OUT.partial``). Ownership, the lo
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import json
 import os
@@ -586,7 +587,10 @@ def landmarks_step(options: tuple[LandmarksStep, StepContext], inputs: dict, out
     if inputs.get("earlier_map"):  # lmap extend: the earlier map's landmarks keep their ids
         from export.topomap import read_map
 
-        walks["carry_from"] = read_map(inputs["earlier_map"])
+        earlier = read_map(inputs["earlier_map"])
+        if len(earlier.walks) == 1 and len(inputs.get("earlier_labels") or []) == 1:  # a map before 1.4: one implicit
+            earlier.walks = [dataclasses.replace(earlier.walks[0], label=inputs["earlier_labels"][0])]  # walk
+        walks["carry_from"] = earlier
     landmark_map, summary = build_landmarks(point_map, traversal, detections, options.landmarks, out, options.units,
                                             run.progress, detector_options=options.detector, sift_options=options.sift,
                                             **walks)

@@ -614,7 +614,7 @@ Examples:
   lmap localize out/site/map.lmap walk/ --sequence -o results.jsonl
 \b
 One JSON line per query: image, localized, world_from_cam (16 numbers, row-major, map frame) or
-null, landmarks (ids recognised), nearest_keyframe, inliers, time_ms, reason (when not localized);
+null, landmarks (ids recognised), nearest_keyframe, walk (the label of that keyframe's walk), inliers, time_ms, reason (when not localized);
 with --sequence also method (global, tracked), tracking_lost (why tracking was dropped) and
 tracked_points. A query that cannot be localized says why; it never gets a guessed pose. pycolmap's own log lines
 go to RESULTS.pycolmap.log beside the results file (results.jsonl: results.pycolmap.log), not the

@@ -126,16 +126,15 @@ def site_into(runner: StepRunner, staging: Path, build_id: str, built: list[Walk
                                      source_sha256=frames.digest, detector=options.detector,
                                      sift={"max_num_features": options.sfm.max_num_features,
                                            "sift_peak_threshold": options.sfm.sift_peak_threshold})
-    component_of = {w["label"]: w["component"] for w in join["walks"]}
-    walks_table = [{"label": w.spec.label, "source": str(w.traversal.source), "frames": len(w.traversal.frames),
-                    "component": component_of[w.spec.label]} for w in built]
+    walks_table = map_walks_table(built, join["walks"], earlier)
     landmarks = runner.run(Step(
         name="landmarks_and_map", out_dir=staging, run=landmarks_step, options=(landmark_options, run),
         key=landmark_options,
         inputs={"frames": frames, "model": Produced(map_model), "database": Produced(site / SITE_DATABASE),
                 "detections": Content(site_detections(built), frames.digest),
                 "timestamps": [f.timestamp for f in traversal.frames], "walks": walks_table,
-                "earlier_map": Content(str(earlier.map_path), earlier.build_id) if earlier else None},
+                "earlier_map": Content(str(earlier.map_path), earlier.build_id) if earlier else None,
+                "earlier_labels": earlier.joined_labels if earlier else None},
         after=(model_step, "site_matching") + tuple(f"{label}/detect_landmarks" for label in labels),
         outputs=LANDMARK_OUTPUTS))
     written = runner.run(Step(
@@ -180,6 +179,29 @@ def site_into(runner: StepRunner, staging: Path, build_id: str, built: list[Walk
     manifest["seconds"]["report"] = round(time.perf_counter() - t0, 3)
     write_text_atomic(staging / MANIFEST_FILE, json.dumps(manifest, indent=2) + "\n")
     return manifest
+
+
+def map_walks_table(built: list[WalkBuilt], joined: list[dict], earlier: EarlierSite | None) -> list[dict]:
+    """The map file's walks (``build_landmarks(walks=...)``): in label order, or for an extend the earlier map's
+    walks first with their ids, then the new ones after them (a walk's id never changes over extends)."""
+    from export.topomap import read_map
+
+    component_of = {w["label"]: w["component"] for w in joined}
+    table = {w.spec.label: {"label": w.spec.label, "source": str(w.traversal.source), "frames": len(w.traversal.frames),
+                            "component": component_of[w.spec.label]} for w in built}
+    if earlier is None:
+        return list(table.values())
+    old = read_map(earlier.map_path).walks
+    if len(old) == 1 and len(earlier.joined_labels) == 1:  # a map before 1.4: its implicit walk is the build's walk
+        old = [dataclasses.replace(old[0], label=earlier.joined_labels[0])]
+    ordered, next_id = [], max((w.walk_id for w in old), default=0) + 1
+    for walk in sorted(old, key=lambda w: w.walk_id):
+        if walk.label in table:
+            ordered.append({**table.pop(walk.label), "walk_id": walk.walk_id})
+    for label in sorted(table):
+        ordered.append({**table[label], "walk_id": next_id})
+        next_id += 1
+    return ordered
 
 
 def site_input(built: list[WalkBuilt], digest: str) -> dict:
