@@ -6,6 +6,7 @@ middle of the room from the other side, and no frame of A from nearby); walk C g
 
 from __future__ import annotations
 
+import re
 import shutil
 
 import cv2
@@ -23,6 +24,8 @@ from tests.scenes import render, room_tiles, walk_poses
 
 FRAMES = 12  # per walk through the first room; every second one a keyframe
 OTHER_FRAMES = 6  # the walk through the other room
+STEP = 0.12  # metres between frames
+BACK_START = 8.5  # where the return walk starts (z, metres): it sees z < 5.3, the forward walk z > 3.2
 SIZE = (400, 300)
 FOCAL = 320.0
 # Small and fast: fewer SIFT features (the frames between keyframes without the upsampled octave), the vocabulary
@@ -36,7 +39,7 @@ def back_poses(num_frames: int, start: float) -> list[np.ndarray]:
     """walk_poses turned round: from z = start back towards the room's start, facing -z."""
     turn = np.diag([-1.0, 1.0, -1.0, 1.0])
     turn[2, 3] = start
-    return [turn @ pose for pose in walk_poses(num_frames)]
+    return [turn @ pose for pose in walk_poses(num_frames, step=STEP)]
 
 
 def write_walk(folder, poses, room_seed):
@@ -78,7 +81,8 @@ def build_walk(walk, images, K):
 @pytest.fixture(scope="module")
 def walks(tmp_path_factory):
     root = tmp_path_factory.mktemp("site")
-    scenes = {"A": (walk_poses(FRAMES), 0), "B": (back_poses(FRAMES, 8.5), 0), "C": (walk_poses(OTHER_FRAMES), 3)}
+    scenes = {"A": (walk_poses(FRAMES, step=STEP), 0), "B": (back_poses(FRAMES, BACK_START), 0),
+              "C": (walk_poses(OTHER_FRAMES, step=STEP), 3)}
     parts, truth = {}, {}
     for label, (poses, room) in scenes.items():
         K, walk_truth = write_walk(root / label, poses, room)
@@ -94,6 +98,11 @@ def join(walks, labels, out, options=None):
     """site_database, match_across_walks and join_walks on the walks ``labels``, in that order."""
     parts = [sfm.SitePart(**walks["parts"][label]) for label in labels]
     options = options or sfm.SiteOptions()
+    return join_parts(parts, out, options)
+
+
+def join_parts(parts, out, options=None):
+    options = options or sfm.SiteOptions()
     sfm.site_database(parts, out / "site.db")
     counts = sfm.match_across_walks(out / "site.db", parts, OPTIONS, options, out / "work", out / "log.txt", False)
     result = sfm.join_walks(parts, out / "site.db", OPTIONS, options, out / "work", out / "log.txt", False)
@@ -102,12 +111,16 @@ def join(walks, labels, out, options=None):
 
 @pytest.fixture(scope="module")
 def joined(walks, tmp_path_factory):
-    """The three walks joined, given as A, B, C and as C, B, A."""
-    return {order: join(walks, order, tmp_path_factory.mktemp("join")) for order in ("ABC", "CBA")}
+    """The three walks joined, given as A, B, C and as C, B, A (with the folder of each join)."""
+    joins = {}
+    for order in ("ABC", "CBA"):
+        out = tmp_path_factory.mktemp("join")
+        joins[order] = (*join(walks, order, out), out)
+    return joins
 
 
 def test_forward_and_return_walks_join_and_another_room_stays_apart(walks, joined):
-    counts, result = joined["ABC"]
+    counts, result, _ = joined["ABC"]
     walk = {w["label"]: w for w in result.walks}
     assert [c["labels"] for c in result.components] == [["A", "B"], ["C"]]
     assert [c["id"] for c in result.components] == [0, 1]
@@ -143,7 +156,7 @@ def test_forward_and_return_walks_join_and_another_room_stays_apart(walks, joine
 
 
 def test_the_order_the_walks_are_given_in_changes_nothing(joined):
-    (counts1, first), (counts2, second) = joined["ABC"], joined["CBA"]
+    (counts1, first, _), (counts2, second, _) = joined["ABC"], joined["CBA"]
     assert counts1 == {**counts2, "retrieval_seconds": counts1["retrieval_seconds"],
                        "matching_seconds": counts1["matching_seconds"]}
     assert first.walks == second.walks and first.components == second.components and first.bridges == second.bridges
@@ -152,6 +165,50 @@ def test_the_order_the_walks_are_given_in_changes_nothing(joined):
     for name in poses1:
         np.testing.assert_array_equal(poses1[name], poses2[name])
     assert first.reconstruction.num_points3D() == second.reconstruction.num_points3D()
+
+
+def test_a_walk_under_min_inliers_is_its_own_component_with_the_figures(walks, joined):
+    """The same site database, a Sim3 bar no bridge reaches: three components, each walk with its best attempt."""
+    _, _, out = joined["ABC"]
+    parts = [sfm.SitePart(**walks["parts"][label]) for label in "ABC"]
+    result = sfm.join_walks(parts, out / "site.db", OPTIONS, sfm.SiteOptions(min_inliers=100_000), out / "work2",
+                            None, False)
+    walk = {w["label"]: w for w in result.walks}
+    assert [c["labels"] for c in result.components] == [["A"], ["B"], ["C"]]  # ties on frames: smallest label first
+    assert not any(w["joined"] for w in result.walks)
+    assert re.fullmatch(r"\d+ Sim3 inliers of \d+ correspondences with B, under min_inliers 100000", walk["A"]["reason"])
+    assert re.fullmatch(r"\d+ Sim3 inliers of \d+ correspondences with A, under min_inliers 100000", walk["B"]["reason"])
+    assert walk["C"]["reason"] == "no verified pair with another walk"
+    assert {image.name[0] for image in result.reconstruction.images.values()} == {"A"}
+    assert walk["B"]["registered"] == walk["C"]["registered"] == 0
+
+
+def test_extend_keeps_the_earlier_site_as_the_base(walks, tmp_path):
+    """An earlier site holding walk B alone (its model and database in site names), extended by walk A: one
+    component whose base is the earlier site (not the smallest label), its frame kept, its model re-adjusted."""
+    b = walks["parts"]["B"]
+    earlier = tmp_path / "earlier"
+    sfm.site_database([sfm.SitePart(**b)], earlier / "site.db")  # a lone walk: nothing to match across walks
+    alone = sfm.join_walks([sfm.SitePart(**b)], earlier / "site.db", OPTIONS, sfm.SiteOptions(), earlier / "work",
+                           None, False)
+    assert alone.walks == [{"label": "B", "frames": FRAMES, "registered": FRAMES, "component": 0, "joined": False,
+                            "reason": "only walk"}]
+    sfm.write_model(alone.reconstruction, earlier / "model")
+    old = sfm.SitePart(labels=["B"], model=earlier / "model", database=earlier / "site.db", prefix=None,
+                       keyframes=["B/" + name for name in b["keyframes"]], image_dir=walks["root"], new=False)
+    counts, result = join_parts([sfm.SitePart(**walks["parts"]["A"]), old], tmp_path / "extended")
+    assert counts["walk_pairs"]["A|B"]["verified_pairs"] > 0
+    assert result.components == [{"id": 0, "labels": ["A", "B"], "frames": 2 * FRAMES, "base": "B"}]
+    assert all(w["joined"] for w in result.walks)
+    before, after = sfm.world_from_cam_poses(alone.reconstruction), sfm.world_from_cam_poses(result.reconstruction)
+    kept = sorted(before)[:2]  # the gauge: the base's first two frames
+    for name in kept:
+        np.testing.assert_array_equal(after[name], before[name])
+    moved = [np.linalg.norm(after[n][:3, 3] - before[n][:3, 3]) for n in before]
+    scale = np.linalg.norm(before[sorted(before)[-1]][:3, 3] - before[kept[0]][:3, 3])
+    assert max(moved) < 0.02 * scale  # re-adjusted, in the earlier frame
+    error = trajectory_error(after, {n: walks["truth"][n] for n in after})
+    assert error.rmse < 0.03, error
 
 
 def test_site_database_renames_reids_and_keeps_every_match(walks, tmp_path):

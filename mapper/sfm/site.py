@@ -364,8 +364,10 @@ def _image_root(parts: list[SitePart], work_dir: Path) -> Path:
                  else [(label, Path(part.image_dir) / label) for label in part.labels])
         for relative, target in links:
             link = root / relative
-            if not relative or link.is_symlink() or link.exists():
+            if not relative:
                 continue
+            if link.is_symlink():  # an earlier join's link in the same work folder: this part's folder now
+                link.unlink()
             link.parent.mkdir(parents=True, exist_ok=True)
             os.symlink(os.path.abspath(target), link, target_is_directory=True)
     return root
