@@ -30,12 +30,13 @@ from mapper.console import warn
 from mapper.detect import read_detections
 from mapper.errors import InputError
 from mapper.poses import read_pose_file
-from mapper.steps import Content, Produced, Step, StepRunner, canonical_json, clone_or_copy
+from mapper.steps import Content, Produced, Step, StepRunner, canonical_json, clone_or_copy, remove_path
 from mapper.traversal import Frame, Traversal
 
 SITE_DIR = Path("site")  # OUT/site/: the site database (every walk's frames, matches within and across walks), model/
 SITE_DATABASE = "database.db"
 SITE_MODEL = "model"  # the joined walks' model before any alignment (site names)
+SITE_REGISTERED = "registered_model"  # the same with the frames the walks' own models lacked registered into it
 SITE_STAGES = ("site_matching", "join")  # after every walk's own stages; then alignment, landmarks_and_map, ...
 
 
@@ -109,15 +110,22 @@ def site_into(runner: StepRunner, staging: Path, build_id: str, built: list[Walk
         key=(sfm_fields(options.sfm), site_options), inputs={"walks": labels, "earlier": earlier_input},
         after=walk_after + ("site_matching",), outputs=(SITE_MODEL,)))
 
+    registration = runner.run(Step(
+        name="site_registration", out_dir=site, run=site_registration_step,
+        options=(options.sfm, options.registration, run, built), key=(sfm_fields(options.sfm), options.registration),
+        inputs={"walks": labels, "joined": [w["label"] for w in join["walks"] if w["component"] == 0],
+                "sfm": join["sfm"]},
+        after=("join",), outputs=(SITE_REGISTERED,)))
+    join["sfm"] = registration["sfm"]
     priors, priors_source = site_priors
-    model_step, alignment = "join", None
+    model_step, alignment = "site_registration", None
     if priors:
         alignment = runner.run(Step(
             name="alignment", out_dir=staging, run=alignment_step, options=priors_source,
-            inputs={"model": Produced(site / SITE_MODEL), "priors": Content(priors, priors_digest(priors))},
-            after=("join",), outputs=("sparse",)))["alignment"]
+            inputs={"model": Produced(site / SITE_REGISTERED), "priors": Content(priors, priors_digest(priors))},
+            after=("site_registration",), outputs=("sparse",)))["alignment"]
         model_step = "alignment"
-    map_model = staging / "sparse" if priors else site / SITE_MODEL
+    map_model = staging / "sparse" if priors else site / SITE_REGISTERED
     # An extend of a metric build without new priors stays metric: the join keeps the earlier model's frame and
     # scale (its first frames are the gauge), so the new walks are in metres through it.
     units = "metres" if priors or (earlier is not None and earlier.metric) else "unscaled"
@@ -275,6 +283,45 @@ def join_step(options, inputs: dict, out: Path) -> dict:
                "points": report["num_points"]}
     return {"walks": join.walks, "components": join.components, "bridges": join.bridges, "sfm": report,
             "figures": figures}
+
+
+def site_registration_step(options, inputs: dict, out: Path) -> dict:
+    """Every frame of a joined walk that the site model lacks (its walk's own model could not hold it: a fragment
+    the walk's bridging left out, now placed through another walk, or a frame between keyframes there) registered
+    by PnP against its walk's neighbouring frames in the site model (``sfm.register_frames``, walk by walk), its
+    matches triangulated: ``registered_model/``. The matches go into a scratch copy of the site database."""
+    sfm_options, registration, run, built = options
+    reconstruction = sfm.read_model(out / SITE_MODEL)
+    joined = set(inputs["joined"])
+    scratch = out / "registration.db"
+    clone_or_copy(out / SITE_DATABASE, scratch)
+    results = {}
+    try:
+        for walk in built:
+            label = walk.spec.label
+            if label not in joined:
+                continue
+            traversal = SiteTraversal([walk])
+            registered = set(sfm.world_from_cam_poses(reconstruction))
+            if all(name in registered for name in traversal.names()):
+                continue
+            # Its neighbours: every frame of the walk the site model holds (keyframes or not), in recording order.
+            anchors = [name for name in traversal.names() if name in registered]
+            result = sfm.register_frames(scratch, reconstruction, traversal, walk.camera, anchors, sfm_options,
+                                         registration, out / "work", run.log, run.progress)
+            results[label] = result.to_dict()
+    finally:
+        remove_path(scratch)  # with SQLite's side files
+        shutil.rmtree(out / "work", ignore_errors=True)
+    sfm.write_model(reconstruction, out / SITE_REGISTERED)
+    report = dict(inputs["sfm"])  # the join's report, updated to the frames now registered
+    names = set(sfm.world_from_cam_poses(reconstruction))
+    report.update(sfm.model_figures(reconstruction))
+    report["registered"] = len(names)
+    report["unregistered"] = [u for u in report.get("unregistered", []) if u["name"] not in names]
+    figures = {"frames": sum(r["frames"] for r in results.values()),
+               "registered": sum(r["registered"] for r in results.values()), "points": report.get("num_points", 0)}
+    return {"registration": results, "sfm": report, "figures": figures}
 
 
 class site_images:

@@ -173,7 +173,8 @@ def register_frames(database_path: Path, reconstruction: pycolmap.Reconstruction
     start = _clock()
     db = pycolmap.Database.open(database_path)
     try:
-        in_database = {image.name for image in db.read_all_images()}
+        camera_of = {image.name: image.camera_id for image in db.read_all_images()}  # a site: one camera per walk
+        in_database = set(camera_of)
     finally:
         db.close()
     missing = [n for n in names if n not in in_database]  # a build's features step already extracted every frame
@@ -205,7 +206,7 @@ def register_frames(database_path: Path, reconstruction: pycolmap.Reconstruction
 
     start = _clock()
     point_ids = _point_ids(reconstruction, {images[k].image_id for k in registered_keyframes})
-    model_camera = next(iter(reconstruction.cameras.values()))
+    first_camera = next(iter(reconstruction.cameras.values()))
     correspondences, inliers, added = [], [], []
     with Stage("registration (PnP)", len(targets), quiet=not progress) as stage:
         for frame in targets:
@@ -218,6 +219,8 @@ def register_frames(database_path: Path, reconstruction: pycolmap.Reconstruction
             verified, best = len(matches), max((len(m) for m in matches.values()), default=0)
             failure = None
             pose = None
+            model_camera = reconstruction.cameras[camera_of[frame]] if camera_of.get(frame) in \
+                reconstruction.cameras else first_camera  # its walk's camera (a frame extracted here: the first)
             if not registered_keyframes:
                 failure = "no registered keyframe to register against"
             elif len(keypoints[frame]) < 100:
