@@ -183,32 +183,43 @@ def test_a_walk_under_min_inliers_is_its_own_component_with_the_figures(walks, j
     assert walk["B"]["registered"] == walk["C"]["registered"] == 0
 
 
-def test_extend_keeps_the_earlier_site_as_the_base(walks, tmp_path):
-    """An earlier site holding walk B alone (its model and database in site names), extended by walk A: one
-    component whose base is the earlier site (not the smallest label), its frame kept, its model re-adjusted."""
+def test_extend_keeps_the_earlier_site_as_the_base_and_places_its_lost_keyframes(walks, tmp_path):
+    """An earlier site holding walk B alone (its model and database in site names; its model lacks two of B's
+    frames, as if B's own bridging had left them out), extended by walk A: one component whose base is the earlier
+    site (not the smallest label), its frame kept, its model re-adjusted, and the lost keyframe registered."""
     b = walks["parts"]["B"]
+    lost = ["00004.png", "00005.png"]  # a keyframe and the frame after it
+    lossy = sfm.read_model(b["model"])
+    for name in lost:
+        lossy.deregister_frame(lossy.find_image_with_name(name).frame_id)
+    sfm.write_model(lossy, tmp_path / "lossy")
+    walk_b = sfm.SitePart(**{**b, "model": tmp_path / "lossy"})
     earlier = tmp_path / "earlier"
-    sfm.site_database([sfm.SitePart(**b)], earlier / "site.db")  # a lone walk: nothing to match across walks
-    alone = sfm.join_walks([sfm.SitePart(**b)], earlier / "site.db", OPTIONS, sfm.SiteOptions(), earlier / "work",
-                           None, False)
-    assert alone.walks == [{"label": "B", "frames": FRAMES, "registered": FRAMES, "component": 0, "joined": False,
-                            "reason": "only walk"}]
+    sfm.site_database([walk_b], earlier / "site.db")  # a lone walk: nothing to match across walks
+    alone = sfm.join_walks([walk_b], earlier / "site.db", OPTIONS, sfm.SiteOptions(), earlier / "work", None, False)
+    assert alone.walks == [{"label": "B", "frames": FRAMES - 2, "registered": FRAMES - 2, "recovered": 0,
+                            "component": 0, "joined": False, "reason": "only walk"}]
     sfm.write_model(alone.reconstruction, earlier / "model")
     old = sfm.SitePart(labels=["B"], model=earlier / "model", database=earlier / "site.db", prefix=None,
                        keyframes=["B/" + name for name in b["keyframes"]], image_dir=walks["root"], new=False)
     counts, result = join_parts([sfm.SitePart(**walks["parts"]["A"]), old], tmp_path / "extended")
     assert counts["walk_pairs"]["A|B"]["verified_pairs"] > 0
-    assert result.components == [{"id": 0, "labels": ["A", "B"], "frames": 2 * FRAMES, "base": "B"}]
+    assert result.components == [{"id": 0, "labels": ["A", "B"], "frames": 2 * FRAMES - 2, "base": "B"}]
     assert all(w["joined"] for w in result.walks)
+    walk = {w["label"]: w for w in result.walks}
+    assert walk["B"]["recovered"] == 1 and walk["B"]["registered"] == FRAMES - 1
+    assert result.counts["recovered_keyframes"] == 1
     before, after = sfm.world_from_cam_poses(alone.reconstruction), sfm.world_from_cam_poses(result.reconstruction)
+    assert "B/00004.png" in after and "B/00005.png" not in after  # a frame between keyframes: the registration's
     kept = sorted(before)[:2]  # the gauge: the base's first two frames
     for name in kept:
         np.testing.assert_array_equal(after[name], before[name])
     moved = [np.linalg.norm(after[n][:3, 3] - before[n][:3, 3]) for n in before]
     scale = np.linalg.norm(before[sorted(before)[-1]][:3, 3] - before[kept[0]][:3, 3])
     assert max(moved) < 0.02 * scale  # re-adjusted, in the earlier frame
-    error = trajectory_error(after, {n: walks["truth"][n] for n in after})
+    error = trajectory_error(after, {n: walks["truth"][n] for n in after})  # the placed keyframes too
     assert error.rmse < 0.03, error
+    assert error.per_frame["B/00004.png"] < 0.05
 
 
 def test_site_database_renames_reids_and_keeps_every_match(walks, tmp_path):

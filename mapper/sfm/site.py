@@ -37,6 +37,8 @@ from mapper.retrieval import word_histograms
 from mapper.sfm.bridging import adjust_globally, place_fragments
 from mapper.sfm.matching import DatabaseDescriptors, match_pairs, read_pair_stats
 from mapper.sfm.options import SfmOptions
+from mapper.sfm.pose import estimate_absolute_pose
+from mapper.sfm.register import _add_frame, _correspondences, _point_ids
 from mapper.sfm.triangulate import triangulate_registered
 
 
@@ -61,6 +63,13 @@ class SiteOptions:
     # Match chains followed to find a keypoint's other views while merging tracks (as RegistrationOptions): through
     # a walk's own keyframe matches a cross-walk match reaches that walk's other views of the point.
     transitivity: int = 2
+    # A keyframe of a joined walk that its own model lacks (a fragment its bridging left out) is registered by PnP
+    # against the site model through its verified pairs (another walk's frames, its own walk's): as the
+    # registration of the frames between keyframes (RegistrationOptions' threshold, inliers and ratio).
+    pnp_max_error_px: float = 4.0
+    pnp_min_inliers: int = 25
+    pnp_min_inlier_ratio: float = 0.2
+    pnp_rounds: int = 10  # rounds of it (each round's new keyframes triangulated, so the next can use their points)
 
 
 @dataclass(kw_only=True)
@@ -338,7 +347,7 @@ def _combine(models: list[pycolmap.Reconstruction], keypoints: dict[int, np.ndar
     return combined
 
 
-def _correspondences(site_db: Path, names: list[str], min_num_matches: int,
+def _site_cache(site_db: Path, names: list[str], min_num_matches: int,
                      log_path: Path | None) -> tuple[pycolmap.DatabaseCache, dict[str, int]]:
     """The site database's verified matches among ``names`` (every one of them in the graph, also a frame whose own
     matches were the registration's and are not kept: pycolmap's ObservationManager looks up every model image
@@ -353,6 +362,63 @@ def _correspondences(site_db: Path, names: list[str], min_num_matches: int,
         # Ids from the database, not DatabaseCache.find_image_with_name: pycolmap 4.2.1 frees its result twice.
         image_ids = {image.name: image.image_id for image in db.read_all_images()}
     return cache, image_ids
+
+
+def _register_keyframes(reconstruction: pycolmap.Reconstruction, parts: list[SitePart], site_db: Path, stats: dict,
+                        sfm_options: SfmOptions, options: SiteOptions, log_path: Path | None) -> list[str]:
+    """The keyframes of ``parts`` that the site model lacks (their walk's own model could not hold them: a fragment
+    its bridging left out), registered by PnP through their verified pairs with the model's frames (any walk's: the
+    other walk that sees the place is what places them) and triangulated, in rounds (changed in place). Their walk's
+    frames between keyframes can then be registered against them. Returns their names."""
+    candidates = sorted({part.site_name(name) for part in parts for name in part.keyframes}, key=_site_order)
+    in_model = {image.name for image in reconstruction.images.values() if image.has_pose}
+    with contextlib.closing(pycolmap.Database.open(site_db)) as db:
+        site_images = {image.name: image for image in db.read_all_images()}
+        keypoints = {name: np.asarray(db.read_keypoints(site_images[name].image_id))[:, :2].astype(np.float64)
+                     for name in candidates if name in site_images and name not in in_model}
+    if not keypoints:
+        return []
+    pairs_of: dict[str, list] = {}
+    for stat in stats.values():
+        pairs_of.setdefault(stat.name1, []).append(stat)
+        pairs_of.setdefault(stat.name2, []).append(stat)
+    recovered: list[str] = []
+    for _ in range(options.pnp_rounds):
+        model_ids = {image.name: image.image_id for image in reconstruction.images.values() if image.has_pose}
+        pending = [name for name in candidates if name in keypoints and name not in model_ids]
+        point_ids = _point_ids(reconstruction, set(model_ids.values()))
+        added = []
+        for name in pending:
+            # Per registered partner: its inlier matches as (partner keypoint, this keypoint); most inliers first.
+            matches = {}
+            for stat in pairs_of.get(name, []):
+                other = stat.name2 if stat.name1 == name else stat.name1
+                if other in model_ids:
+                    matches[other] = stat.inliers if stat.name1 == other else stat.inliers[:, ::-1]
+            partners = sorted(matches, key=lambda other: (-len(matches[other]), _site_order(other)))
+            frame_keypoints, frame_points = _correspondences(partners, matches, point_ids, model_ids)
+            if len(frame_points) < options.pnp_min_inliers:
+                continue
+            camera = reconstruction.cameras[site_images[name].camera_id]
+            xyz = np.array([reconstruction.points3D[int(p)].xyz for p in frame_points])
+            pose = estimate_absolute_pose(keypoints[name][frame_keypoints] - 0.5, xyz, camera, options.pnp_max_error_px,
+                                          sfm_options.seed, options.pnp_min_inlier_ratio)
+            if pose is None or pose.num_inliers < options.pnp_min_inliers:
+                continue
+            image_id = site_images[name].image_id
+            _add_frame(reconstruction, name, image_id, keypoints[name], camera, pycolmap.Rigid3d(pose.cam_from_world))
+            for keypoint, point in zip(frame_keypoints[pose.inliers], frame_points[pose.inliers]):
+                reconstruction.add_observation(int(point), pycolmap.TrackElement(image_id, int(keypoint)))
+            added.append(image_id)
+            recovered.append(name)
+        if not added:
+            break
+        names = sorted((image.name for image in reconstruction.images.values()), key=_site_order)
+        cache, _ = _site_cache(site_db, names, sfm_options.min_pair_inliers, log_path)
+        triangulate_registered(reconstruction, cache, added, max_error_px=options.merge_max_error_px,
+                               min_angle_deg=options.merge_min_angle_deg, ba_iterations=0,
+                               transitivity=options.transitivity, seed=sfm_options.seed, log_path=log_path)
+    return recovered
 
 
 def _image_root(parts: list[SitePart], work_dir: Path) -> Path:
@@ -433,7 +499,7 @@ def join_walks(parts: list[SitePart], site_db: Path, sfm_options: SfmOptions, op
         seconds["combine"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         names = sorted((image.name for image in reconstruction.images.values()), key=_site_order)
-        cache, image_ids = _correspondences(Path(site_db), names, sfm_options.min_pair_inliers, log_path)
+        cache, image_ids = _site_cache(Path(site_db), names, sfm_options.min_pair_inliers, log_path)
         crossing = sorted({image_ids[name] for stat in stats.values() for name in (stat.name1, stat.name2)
                            if part_of.get(stat.name1) in members and part_of.get(stat.name2) in members
                            and part_of[stat.name1] != part_of[stat.name2]})
@@ -444,6 +510,11 @@ def join_walks(parts: list[SitePart], site_db: Path, sfm_options: SfmOptions, op
         counts["points_after_track_merge"] = reconstruction.num_points3D()
         counts["track_merge"] = {k: v for k, v in triangulation.__dict__.items() if k != "seconds"}
         seconds["tracks"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        recovered = _register_keyframes(reconstruction, [parts[k] for k in members], Path(site_db), stats,
+                                        sfm_options, options, log_path)
+        counts["recovered_keyframes"] = len(recovered)
+        seconds["keyframe_pnp"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         # The gauge: the base's first two frames (site-name order) keep their poses, so the base's frame (an
         # earlier site's map frame) is the site model's.
@@ -473,6 +544,7 @@ def _records(parts: list[SitePart], models: list[pycolmap.Reconstruction], frame
 
     component_of = {k: c for c, group in enumerate(groups) for k in group.world_from_fragment}
     registered_names = {image.name for image in reconstruction.images.values() if image.has_pose}
+    parts_in_model = set(groups[0].world_from_fragment)
     how: dict[int, str] = {}
     for group in groups:
         for i, j, inliers, correspondences in group.accepted:
@@ -484,7 +556,12 @@ def _records(parts: list[SitePart], models: list[pycolmap.Reconstruction], frame
         group = groups[component_of[k]]
         for label in sorted(part.labels):
             own = [image.name for image in models[k].images.values() if part.walk_of(image.name) == label]
-            record = {"label": label, "frames": len(own), "registered": sum(1 for n in own if n in registered_names),
+            in_site = [name for name in registered_names if k in parts_in_model and (
+                name.startswith(part.prefix) if part.prefix is not None else name.split("/", 1)[0] == label)]
+            registered = len(in_site)
+            record = {"label": label, "frames": len(own), "registered": registered,
+                      # frames its own model lacks, registered in the site model (by the join's keyframe PnP)
+                      "recovered": registered - sum(1 for n in own if n in registered_names),
                       "component": component_of[k]}
             if total_walks == 1:
                 record.update(joined=False, reason="only walk")
