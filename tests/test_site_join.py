@@ -272,3 +272,32 @@ def test_cross_candidates_never_pair_a_walk_with_itself_or_two_old_parts():
     # an old keyframe gets new ones only, two positions apart (0 and 2: the earliest on a tie); a new one gets k
     assert [j for i, j, _ in found if i == 0] == [8, 10]
     assert [j for i, j, _ in found if i == 8] == [0, 2, 4]
+
+
+def test_epipolar_agreement_rejects_a_wrong_pose():
+    """The check a keyframe placed through another walk must pass against its own walk's verified matches."""
+    from mapper.sfm.site import _epipolar_error
+
+    rng = np.random.default_rng(0)
+    camera = pycolmap.Camera(model="PINHOLE", width=640, height=480, params=[500.0, 500.0, 320.0, 240.0], camera_id=1)
+    points = rng.uniform([-2, -1.5, 4], [2, 1.5, 8], (200, 3))
+    other_from_world = np.hstack([np.eye(3), np.zeros((3, 1))])
+    angle = np.radians(10)
+    rotation = np.array([[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]])
+    this_from_world = np.hstack([rotation, [[-0.5], [0.05], [0.1]]])
+
+    def project(cam_from_world):
+        in_camera = points @ cam_from_world[:, :3].T + cam_from_world[:, 3]
+        return np.asarray(camera.img_from_cam(in_camera))
+
+    model = pycolmap.Reconstruction()
+    model.add_camera_with_trivial_rig(camera)
+    model.add_image_with_trivial_frame(pycolmap.Image(name="A/x.png", keypoints=project(other_from_world), camera_id=1,
+                                                      image_id=1), pycolmap.Rigid3d(other_from_world))
+    keypoints = project(this_from_world)
+    matches = np.stack([np.arange(200), np.arange(200)], axis=1)
+    other = model.images[1]
+    assert _epipolar_error(this_from_world, other, camera, camera, keypoints, matches) < 1e-6
+    wrong = this_from_world.copy()
+    wrong[:, 3] += [0.4, 0.3, 0.0]  # 0.5 m off
+    assert _epipolar_error(wrong, other, camera, camera, keypoints, matches) > 4.0

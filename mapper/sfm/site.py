@@ -64,11 +64,14 @@ class SiteOptions:
     # a walk's own keyframe matches a cross-walk match reaches that walk's other views of the point.
     transitivity: int = 2
     # A keyframe of a joined walk that its own model lacks (a fragment its bridging left out) is registered by PnP
-    # against the site model through its verified pairs (another walk's frames, its own walk's): as the
-    # registration of the frames between keyframes (RegistrationOptions' threshold, inliers and ratio).
-    pnp_max_error_px: float = 4.0
-    pnp_min_inliers: int = 25
-    pnp_min_inlier_ratio: float = 0.2
+    # against the site model through its verified pairs (another walk's frames, its own walk's), and kept only if
+    # its own walk's verified matches with registered frames agree with the pose (median Sampson distance).
+    pnp_max_error_px: float = 4.0  # PnP inlier threshold and the agreement's, pixels (as RegistrationOptions)
+    # PnP inliers it needs: more than a frame between keyframes (25), whose matches are its own neighbours'. At 25,
+    # three hololens-000 keyframes were placed 0.5-2.9 m off through a similar place 3 m away (the agreement check
+    # rejects them too); 40 and 60 gave the same ATE with 14 and 8 recovered.
+    pnp_min_inliers: int = 40
+    pnp_min_inlier_ratio: float = 0.2  # share of its 2-D/3-D correspondences (as RegistrationOptions)
     pnp_rounds: int = 10  # rounds of it (each round's new keyframes triangulated, so the next can use their points)
 
 
@@ -405,6 +408,15 @@ def _register_keyframes(reconstruction: pycolmap.Reconstruction, parts: list[Sit
                                           sfm_options.seed, options.pnp_min_inlier_ratio)
             if pose is None or pose.num_inliers < options.pnp_min_inliers:
                 continue
+            # Its own walk's verified matches must agree with the pose: a cross-walk PnP on a few wrong matches
+            # (a similar place elsewhere) can pass its own inlier count.
+            walk_of = next(part for part in parts if _holds(part, name)).walk_of(name)
+            disagreeing = [other for other in partners if _holds_walk(parts, other, walk_of) and _epipolar_error(
+                pose.cam_from_world, reconstruction.images[model_ids[other]], camera,
+                reconstruction.cameras[reconstruction.images[model_ids[other]].camera_id], keypoints[name],
+                matches[other]) > options.pnp_max_error_px]
+            if disagreeing:
+                continue
             image_id = site_images[name].image_id
             _add_frame(reconstruction, name, image_id, keypoints[name], camera, pycolmap.Rigid3d(pose.cam_from_world))
             for keypoint, point in zip(frame_keypoints[pose.inliers], frame_points[pose.inliers]):
@@ -419,6 +431,39 @@ def _register_keyframes(reconstruction: pycolmap.Reconstruction, parts: list[Sit
                                min_angle_deg=options.merge_min_angle_deg, ba_iterations=0,
                                transitivity=options.transitivity, seed=sfm_options.seed, log_path=log_path)
     return recovered
+
+
+def _holds(part: SitePart, site_name: str) -> bool:
+    """Whether ``site_name`` is one of ``part``'s images' site names (by its prefix or its walk label)."""
+    if part.prefix is not None:
+        return site_name.startswith(part.prefix)
+    return site_name.split("/", 1)[0] in part.labels
+
+
+def _holds_walk(parts: list[SitePart], site_name: str, label: str) -> bool:
+    """Whether ``site_name`` is an image of walk ``label``."""
+    return any(_holds(part, site_name) and part.walk_of(site_name) == label for part in parts)
+
+
+def _epipolar_error(cam_from_world: np.ndarray, other: pycolmap.Image, camera: pycolmap.Camera,
+                    other_camera: pycolmap.Camera, keypoints: np.ndarray, matches: np.ndarray) -> float:
+    """Median Sampson distance (pixels, at the camera's focal length) of verified ``matches`` (other keypoint, this
+    keypoint) under a pose ``cam_from_world`` (3 x 4) of this image and the other image's pose."""
+    this = np.vstack([cam_from_world, [0, 0, 0, 1]])
+    other_from_world = np.vstack([other.cam_from_world().matrix(), [0, 0, 0, 1]])
+    relative = this @ np.linalg.inv(other_from_world)  # this_from_other
+    rotation, translation = relative[:3, :3], relative[:3, 3]
+    essential = np.array([[0, -translation[2], translation[1]], [translation[2], 0, -translation[0]],
+                          [-translation[1], translation[0], 0]]) @ rotation
+    other_xy = np.asarray(other_camera.cam_from_img(np.array([other.points2D[int(i)].xy for i in matches[:, 0]])))
+    this_xy = np.asarray(camera.cam_from_img(keypoints[matches[:, 1]]))
+    x1 = np.hstack([other_xy, np.ones((len(other_xy), 1))])
+    x2 = np.hstack([this_xy, np.ones((len(this_xy), 1))])
+    ex1, etx2 = x1 @ essential.T, x2 @ essential
+    numerator = np.sum(x2 * ex1, axis=1) ** 2
+    denominator = ex1[:, 0] ** 2 + ex1[:, 1] ** 2 + etx2[:, 0] ** 2 + etx2[:, 1] ** 2
+    sampson = np.sqrt(numerator / np.maximum(denominator, 1e-18))
+    return float(np.median(sampson) * camera.mean_focal_length())
 
 
 def _image_root(parts: list[SitePart], work_dir: Path) -> Path:
