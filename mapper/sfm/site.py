@@ -13,7 +13,9 @@ Every walk is first mapped alone (features, keyframe matches, SfM, the other fra
    nearby views, so no subset of the matches is enough. Parts joined by accepted bridges are a component; the
    component with the most frames is the site model. Its parts' FULL models (points and tracks) are moved into
    the base's frame and combined, cross-walk tracks merged and extended from the site database's matches with
-   every pose fixed (:func:`mapper.sfm.triangulate.triangulate_registered`), then one bounded global bundle
+   every pose fixed (:func:`mapper.sfm.triangulate.triangulate_registered`); a joined walk's keyframes its own
+   model lacks (a fragment its bridging left out) registered by PnP through their verified pairs with the site
+   model (another walk's frames place them) when their own walk's matches agree; then one bounded global bundle
    adjustment with free poses (:func:`mapper.sfm.bridging.adjust_globally`; two frames of the base fixed, so an
    extend keeps the earlier map's frame). The earlier model is re-adjusted, never rebuilt. A part no bridge
    reaches is its own component, never forced in: none of its frames is in the site model.
@@ -410,8 +412,8 @@ def _register_keyframes(reconstruction: pycolmap.Reconstruction, parts: list[Sit
                 continue
             # Its own walk's verified matches must agree with the pose: a cross-walk PnP on a few wrong matches
             # (a similar place elsewhere) can pass its own inlier count.
-            walk_of = next(part for part in parts if _holds(part, name)).walk_of(name)
-            disagreeing = [other for other in partners if _holds_walk(parts, other, walk_of) and _epipolar_error(
+            label = next(part for part in parts if _holds(part, name)).walk_of(name)
+            disagreeing = [other for other in partners if _holds_walk(parts, other, label) and _epipolar_error(
                 pose.cam_from_world, reconstruction.images[model_ids[other]], camera,
                 reconstruction.cameras[reconstruction.images[model_ids[other]].camera_id], keypoints[name],
                 matches[other]) > options.pnp_max_error_px]
@@ -601,8 +603,8 @@ def _records(parts: list[SitePart], models: list[pycolmap.Reconstruction], frame
         group = groups[component_of[k]]
         for label in sorted(part.labels):
             own = [image.name for image in models[k].images.values() if part.walk_of(image.name) == label]
-            in_site = [name for name in registered_names if k in parts_in_model and (
-                name.startswith(part.prefix) if part.prefix is not None else name.split("/", 1)[0] == label)]
+            in_site = [name for name in registered_names
+                       if k in parts_in_model and _holds(part, name) and part.walk_of(name) == label]
             registered = len(in_site)
             record = {"label": label, "frames": len(own), "registered": registered,
                       # frames its own model lacks, registered in the site model (by the join's keyframe PnP)
