@@ -49,11 +49,13 @@ class SiteOptions:
     """How walks are joined into one site model."""
 
     # Candidate keyframes of other walks per keyframe: a place seen from the other direction ranks below the
-    # walk's own neighbours and the similar-looking places, so more than loop retrieval's 6; each costs one pair.
+    # similar-looking places, so more than loop retrieval's 6; each costs one pair (~15-35 ms). hololens-000 split
+    # in two (137 keyframes): 1,213 pairs, 58 verified; 5 would match 612 pairs holding 47 of those 58.
     neighbors: int = 10
     # A candidate closer than this (keyframe positions in its own walk) to a better candidate of the same walk is
     # dropped, so that the candidates are several places, not one place's neighbours (keyframes are a few frames
-    # apart: 5 keyframes span about loop retrieval's nms_radius of 10 frames). 1 turns it off.
+    # apart: 5 keyframes span about loop retrieval's nms_radius of 10 frames). 1 turns it off (hololens-000 split:
+    # 1,072 pairs holding 45 of the 58).
     nms_frames: int = 5
     min_inliers: int = 20  # Sim3 inliers (3-D correspondences) a walk needs to join (as SfmOptions.bridge_min_inliers)
     # Ceres iterations of each of the global adjustment's two solves: the parts are adjusted already, the join
