@@ -69,12 +69,11 @@ class SiteOptions:
     transitivity: int = 2
     # A keyframe of a joined walk that its own model lacks (a fragment its bridging left out) is registered by PnP
     # against the site model through its verified pairs (another walk's frames, its own walk's), and kept only if
-    # its own walk's verified matches with registered frames agree with the pose (median Sampson distance).
+    # its own walk's verified matches with registered frames agree with the pose (the median over those frames of
+    # each pair's median Sampson distance). Without that check three hololens-000 keyframes were placed 0.5-2.9 m
+    # off through a similar place 3 m away (ATE 0.19 m); with it none (ATE 0.0396 m, 17 keyframes placed).
     pnp_max_error_px: float = 4.0  # PnP inlier threshold and the agreement's, pixels (as RegistrationOptions)
-    # PnP inliers it needs: more than a frame between keyframes (25), whose matches are its own neighbours'. At 25,
-    # three hololens-000 keyframes were placed 0.5-2.9 m off through a similar place 3 m away (the agreement check
-    # rejects them too); 40 and 60 gave the same ATE with 14 and 8 recovered.
-    pnp_min_inliers: int = 40
+    pnp_min_inliers: int = 25  # PnP inliers it needs (as RegistrationOptions; 40: 15 placed, ATE 0.0392 m)
     pnp_min_inlier_ratio: float = 0.2  # share of its 2-D/3-D correspondences (as RegistrationOptions)
     pnp_rounds: int = 10  # rounds of it (each round's new keyframes triangulated, so the next can use their points)
 
@@ -413,13 +412,14 @@ def _register_keyframes(reconstruction: pycolmap.Reconstruction, parts: list[Sit
             if pose is None or pose.num_inliers < options.pnp_min_inliers:
                 continue
             # Its own walk's verified matches must agree with the pose: a cross-walk PnP on a few wrong matches
-            # (a similar place elsewhere) can pass its own inlier count.
+            # (a similar place elsewhere) can pass its own inlier count. Most of its own walk's registered partners
+            # must agree (one partner's pair or pose may be off).
             label = next(part for part in parts if _holds(part, name)).walk_of(name)
-            disagreeing = [other for other in partners if _holds_walk(parts, other, label) and _epipolar_error(
-                pose.cam_from_world, reconstruction.images[model_ids[other]], camera,
-                reconstruction.cameras[reconstruction.images[model_ids[other]].camera_id], keypoints[name],
-                matches[other]) > options.pnp_max_error_px]
-            if disagreeing:
+            errors = [_epipolar_error(pose.cam_from_world, reconstruction.images[model_ids[other]], camera,
+                                      reconstruction.cameras[reconstruction.images[model_ids[other]].camera_id],
+                                      keypoints[name], matches[other])
+                      for other in partners if _holds_walk(parts, other, label)]
+            if errors and np.median(errors) > options.pnp_max_error_px:
                 continue
             image_id = site_images[name].image_id
             _add_frame(reconstruction, name, image_id, keypoints[name], camera, pycolmap.Rigid3d(pose.cam_from_world))
