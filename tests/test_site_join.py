@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import re
 import shutil
+from types import SimpleNamespace
 
 import cv2
 import numpy as np
@@ -220,6 +221,27 @@ def test_extend_keeps_the_earlier_site_as_the_base_and_places_its_lost_keyframes
     error = trajectory_error(after, {n: walks["truth"][n] for n in after})  # the placed keyframes too
     assert error.rmse < 0.03, error
     assert error.per_frame["B/00004.png"] < 0.05
+
+
+def test_a_walks_frame_is_registered_into_the_site_model_by_its_own_neighbours(walks, joined, tmp_path):
+    """What the build's site registration does after the join: a frame of walk B the site model lacks, registered by
+    PnP against B's frames there and its matches triangulated, in a model that also holds walk A's frames (pycolmap's
+    ObservationManager needs every model image in the correspondence graph)."""
+    _, result, out = joined["ABC"]
+    sfm.write_model(result.reconstruction, tmp_path / "site")
+    model = sfm.read_model(tmp_path / "site")
+    model.deregister_frame(model.find_image_with_name("B/00005.png").frame_id)
+    shutil.copy(out / "site.db", tmp_path / "registration.db")
+    names = [f"B/{i:05d}.png" for i in range(FRAMES)]
+    traversal = SimpleNamespace(names=lambda: names, image_dir=walks["root"])
+    registered = sfm.register_frames(tmp_path / "registration.db", model, traversal, None,
+                                     [n for n in names if n != "B/00005.png"], OPTIONS, sfm.RegistrationOptions(),
+                                     tmp_path / "work", None, progress=False)
+    assert registered.registered == 1 and not registered.unregistered
+    assert registered.triangulation["created_observations"] > 0  # its matches triangulated
+    pose = sfm.world_from_cam_poses(model)["B/00005.png"]
+    before = sfm.world_from_cam_poses(result.reconstruction)["B/00005.png"]
+    assert np.linalg.norm(pose[:3, 3] - before[:3, 3]) < 0.02
 
 
 def test_site_database_renames_reids_and_keeps_every_match(walks, tmp_path):

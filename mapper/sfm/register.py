@@ -262,11 +262,12 @@ def register_frames(database_path: Path, reconstruction: pycolmap.Reconstruction
     if options.triangulate and added:
         start = _clock()
         in_model = {image.name for image in reconstruction.images.values()}
-        if any(name not in in_model for name in names):
-            # pycolmap's ObservationManager looks up every image of the graph's pairs in the model (IndexError for
-            # a frame that has verified matches but no pose): triangulate over the frames the model holds.
-            cache, _, _ = _read_walk(database_path, [n for n in names if n in in_model], [],
-                                     sfm_options.min_pair_inliers, log_path)
+        if in_model != set(names):
+            # pycolmap's ObservationManager looks up every image of the graph's pairs in the model and every model
+            # image in the graph (IndexError for a frame that has verified matches but no pose, or, in a site model,
+            # another walk's frame): triangulate over exactly the frames the model holds, also those without matches.
+            cache, _, _ = _read_walk(database_path, sorted(in_model), [], sfm_options.min_pair_inliers, log_path,
+                                     load_all_images=True)
         triangulation = triangulate_registered(reconstruction, cache, added, max_error_px=options.max_error_px,
                                                min_angle_deg=options.min_angle_deg,
                                                ba_iterations=options.ba_iterations,
@@ -279,12 +280,14 @@ def register_frames(database_path: Path, reconstruction: pycolmap.Reconstruction
 
 
 def _read_walk(database_path: Path, names: list[str], targets: list[str], min_num_matches: int,
-               log_path: Path | None = None) -> tuple[pycolmap.DatabaseCache, dict[str, int], dict[str, np.ndarray]]:
+               log_path: Path | None = None, load_all_images: bool = False
+               ) -> tuple[pycolmap.DatabaseCache, dict[str, int], dict[str, np.ndarray]]:
     """The walk's correspondence cache (every frame's keypoints and verified matches), its image ids by name and the
     targets' keypoints (n x 2, COLMAP pixels), from one opening of the database."""
     cache_options = pycolmap.DatabaseCacheOptions()
     cache_options.min_num_matches = min_num_matches
     cache_options.image_names = set(names)
+    cache_options.load_all_images = load_all_images  # also the frames without verified matches
     db = pycolmap.Database.open(database_path)
     try:
         with native_log_to(log_path):  # its glog lines ("Building correspondence graph...") go to the log

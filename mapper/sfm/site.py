@@ -40,7 +40,7 @@ from mapper.sfm.bridging import adjust_globally, place_fragments
 from mapper.sfm.matching import DatabaseDescriptors, match_pairs, read_pair_stats
 from mapper.sfm.options import SfmOptions
 from mapper.sfm.pose import estimate_absolute_pose
-from mapper.sfm.register import _add_frame, _correspondences, _point_ids
+from mapper.sfm.register import _add_frame, _correspondences, _point_ids, _read_walk
 from mapper.sfm.triangulate import triangulate_registered
 
 
@@ -353,23 +353,6 @@ def _combine(models: list[pycolmap.Reconstruction], keypoints: dict[int, np.ndar
     return combined
 
 
-def _site_cache(site_db: Path, names: list[str], min_num_matches: int,
-                     log_path: Path | None) -> tuple[pycolmap.DatabaseCache, dict[str, int]]:
-    """The site database's verified matches among ``names`` (every one of them in the graph, also a frame whose own
-    matches were the registration's and are not kept: pycolmap's ObservationManager looks up every model image
-    there) and the site ids by name."""
-    cache_options = pycolmap.DatabaseCacheOptions()
-    cache_options.min_num_matches = min_num_matches
-    cache_options.image_names = set(names)
-    cache_options.load_all_images = True
-    with contextlib.closing(pycolmap.Database.open(site_db)) as db:
-        with native_log_to(log_path):
-            cache = pycolmap.DatabaseCache.create(db, cache_options)
-        # Ids from the database, not DatabaseCache.find_image_with_name: pycolmap 4.2.1 frees its result twice.
-        image_ids = {image.name: image.image_id for image in db.read_all_images()}
-    return cache, image_ids
-
-
 def _register_keyframes(reconstruction: pycolmap.Reconstruction, parts: list[SitePart], site_db: Path, stats: dict,
                         sfm_options: SfmOptions, options: SiteOptions, log_path: Path | None) -> list[str]:
     """The keyframes of ``parts`` that the site model lacks (their walk's own model could not hold them: a fragment
@@ -430,7 +413,7 @@ def _register_keyframes(reconstruction: pycolmap.Reconstruction, parts: list[Sit
         if not added:
             break
         names = sorted((image.name for image in reconstruction.images.values()), key=_site_order)
-        cache, _ = _site_cache(site_db, names, sfm_options.min_pair_inliers, log_path)
+        cache, _, _ = _read_walk(site_db, names, [], sfm_options.min_pair_inliers, log_path, load_all_images=True)
         triangulate_registered(reconstruction, cache, added, max_error_px=options.merge_max_error_px,
                                min_angle_deg=options.merge_min_angle_deg, ba_iterations=0,
                                transitivity=options.transitivity, seed=sfm_options.seed, log_path=log_path)
@@ -548,7 +531,10 @@ def join_walks(parts: list[SitePart], site_db: Path, sfm_options: SfmOptions, op
         seconds["combine"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         names = sorted((image.name for image in reconstruction.images.values()), key=_site_order)
-        cache, image_ids = _site_cache(Path(site_db), names, sfm_options.min_pair_inliers, log_path)
+        # Every model image in the graph (pycolmap's ObservationManager looks each one up there), also the frames
+        # whose own matches were their walk's registration's and are not kept.
+        cache, image_ids, _ = _read_walk(Path(site_db), names, [], sfm_options.min_pair_inliers, log_path,
+                                         load_all_images=True)
         crossing = sorted({image_ids[name] for stat in stats.values() for name in (stat.name1, stat.name2)
                            if part_of.get(stat.name1) in members and part_of.get(stat.name2) in members
                            and part_of[stat.name1] != part_of[stat.name2]})
