@@ -59,7 +59,8 @@ class SiteOptions:
     nms_frames: int = 5
     min_inliers: int = 20  # Sim3 inliers (3-D correspondences) a walk needs to join (as SfmOptions.bridge_min_inliers)
     # Ceres iterations of each of the global adjustment's two solves: the parts are adjusted already, the join
-    # only settles the seams (SfmOptions.segment_ba_max_iterations: the same ATE at 20 as at Ceres' 100).
+    # only settles the seams (SfmOptions.segment_ba_max_iterations: the same ATE at 20 as at Ceres' 100; the
+    # hololens-000 split: 0.0396 m in 10 s, 50 iterations 0.0397 m in 17 s).
     ba_max_iterations: int = 20
     refine_intrinsics: bool = False  # each walk's camera is as its own build left it (calibrated or refined there)
     merge_max_error_px: float = 4.0  # reprojection error a merged or extended cross-walk track may have (as PnP's)
