@@ -11,8 +11,8 @@ Every walk is first mapped alone (features, keyframe matches, SfM, the other fra
    point correspondences through EVERY verified cross-walk match (:func:`mapper.sfm.bridging.place_fragments`,
    the fragments' own bridging): walks that see a place only from the other direction share no frame and few
    nearby views, so no subset of the matches is enough. Parts joined by accepted bridges are a component; the
-   component with the most frames is the site model. Its parts' FULL models (points and tracks) are moved into
-   the base's frame and combined, cross-walk tracks merged and extended from the site database's matches with
+   component with the most frames (an extend: the earlier site's) is the site model. Its parts' FULL models
+   (points and tracks) are moved into the base's frame and combined, cross-walk tracks merged and extended from the site database's matches with
    every pose fixed (:func:`mapper.sfm.triangulate.triangulate_registered`); a joined walk's keyframes its own
    model lacks (a fragment its bridging left out) registered by PnP through their verified pairs with the site
    model (another walk's frames place them) when their own walk's matches agree; then one bounded global bundle
@@ -513,7 +513,10 @@ def join_walks(parts: list[SitePart], site_db: Path, sfm_options: SfmOptions, op
             groups.append(placement)
             remaining = [k for k in remaining if k not in placement.world_from_fragment]
     seconds["placement"] = time.perf_counter() - t0
-    groups.sort(key=lambda g: (-sum(frames[k] for k in g.world_from_fragment),
+    # The site model: an extend's earlier site's component (its map stays the map, in its frame, whatever the new
+    # walks do), else the component with the most frames (ties: the smallest label).
+    groups.sort(key=lambda g: (all(parts[k].new for k in g.world_from_fragment),
+                               -sum(frames[k] for k in g.world_from_fragment),
                                min(min(parts[k].labels) for k in g.world_from_fragment)))
     site_group = groups[0]
 
