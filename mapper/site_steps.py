@@ -112,7 +112,8 @@ def site_into(runner: StepRunner, staging: Path, build_id: str, built: list[Walk
 
     registration = runner.run(Step(
         name="site_registration", out_dir=site, run=site_registration_step,
-        options=(options.sfm, options.registration, run, built), key=(sfm_fields(options.sfm), options.registration),
+        options=(options.sfm, options.registration, site_options, run, built),
+        key=(sfm_fields(options.sfm), options.registration, site_options),
         inputs={"walks": labels, "joined": [w["label"] for w in join["walks"] if w["component"] == 0],
                 "sfm": join["sfm"]},
         after=("join",), outputs=(SITE_REGISTERED,)))
@@ -290,7 +291,9 @@ def site_registration_step(options, inputs: dict, out: Path) -> dict:
     the walk's bridging left out, now placed through another walk, or a frame between keyframes there) registered
     by PnP against its walk's neighbouring frames in the site model (``sfm.register_frames``, walk by walk), its
     matches triangulated: ``registered_model/``. The matches go into a scratch copy of the site database."""
-    sfm_options, registration, run, built = options
+    sfm_options, registration, site_options, run, built = options
+    registration = dataclasses.replace(registration, neighbours=site_options.registration_neighbours,
+                                       frame_pairs=site_options.registration_frame_pairs)
     reconstruction = sfm.read_model(out / SITE_MODEL)
     joined = set(inputs["joined"])
     scratch = out / "registration.db"
@@ -302,14 +305,21 @@ def site_registration_step(options, inputs: dict, out: Path) -> dict:
             if label not in joined:
                 continue
             traversal = SiteTraversal([walk])
-            registered = set(sfm.world_from_cam_poses(reconstruction))
-            if all(name in registered for name in traversal.names()):
-                continue
-            # Its neighbours: every frame of the walk the site model holds (keyframes or not), in recording order.
-            anchors = [name for name in traversal.names() if name in registered]
-            result = sfm.register_frames(scratch, reconstruction, traversal, walk.camera, anchors, sfm_options,
-                                         registration, out / "work", run.log, run.progress)
-            results[label] = result.to_dict()
+            rounds = []
+            for _ in range(site_options.registration_rounds):
+                registered = set(sfm.world_from_cam_poses(reconstruction))
+                if all(name in registered for name in traversal.names()):
+                    break
+                # Its neighbours: every frame of the walk the site model holds (keyframes or not), recording order.
+                anchors = [name for name in traversal.names() if name in registered]
+                result = sfm.register_frames(scratch, reconstruction, traversal, walk.camera, anchors, sfm_options,
+                                             registration, out / "work", run.log, run.progress)
+                rounds.append(result.to_dict())
+                if not result.registered:
+                    break
+            if rounds:
+                results[label] = {"frames": rounds[0]["frames"], "registered": sum(r["registered"] for r in rounds),
+                                  "rounds": rounds}
     finally:
         remove_path(scratch)  # with SQLite's side files
         shutil.rmtree(out / "work", ignore_errors=True)

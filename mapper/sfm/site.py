@@ -68,6 +68,13 @@ class SiteOptions:
     # Match chains followed to find a keypoint's other views while merging tracks (as RegistrationOptions): through
     # a walk's own keyframe matches a cross-walk match reaches that walk's other views of the point.
     transitivity: int = 2
+    # The site registration (mapper.site_steps): frames a joined walk's own model lacked, registered by PnP against
+    # the walk's frames in the site model, in rounds (each round's frames are the next one's neighbours: a stretch
+    # its walk could not map, e.g. hololens-000 B's turn at 175-187, is closed from both ends in 5 rounds). More
+    # neighbours than a walk's registration (2): the frames next to such a stretch are few and weak.
+    registration_neighbours: int = 8
+    registration_frame_pairs: int = 3  # the next frames to register each frame is matched with (the walk's: 1)
+    registration_rounds: int = 8  # at most; a round that registers nothing ends them
     # A keyframe of a joined walk that its own model lacks (a fragment its bridging left out) is registered by PnP
     # against the site model through its verified pairs (another walk's frames, its own walk's), and kept only if
     # its own walk's verified matches with registered frames agree with the pose (the median over those frames of
