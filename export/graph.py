@@ -6,7 +6,7 @@ node-link JSON uses for the node itself):
 * ``landmark_<id>``: ``node_type`` "landmark", ``landmark_id``, ``kind`` (planar, compact, ground), ``x y z`` (centre),
   ``size``, ``num_views``, ``num_keyframes``, ``colour``;
 * ``keyframe_<id>``: ``node_type`` "keyframe", ``keyframe_id``, ``name``, ``index`` (recording order), ``x y z`` (camera
-  centre), ``timestamp`` (only when the recording has one).
+  centre), ``walk`` (its walk's label), ``timestamp`` (only when the recording has one).
 
 Edges (a multigraph: two nodes may share edges of different kinds; ``kind`` is also the edge key):
 
@@ -14,7 +14,8 @@ Edges (a multigraph: two nodes may share edges of different kinds; ``kind`` is a
   ``weight`` = 1 / frames between them; both with ``distance`` (centre to centre), from the map's edges;
 * ``observation`` (landmark-keyframe): the keyframe's detector boxes of the landmark, ``weight`` = the landmark
   points inside them, ``distance`` camera centre to landmark centre;
-* ``walk`` (keyframe-keyframe): consecutive keyframes of the recording, ``weight`` 1, ``distance`` between centres.
+* ``walk`` (keyframe-keyframe): consecutive keyframes of one walk's recording, ``weight`` 1, ``distance`` between
+  centres (none between two walks of a site).
 
 Graph attributes: ``format`` "landmark-map graph" (the signature), ``units``.
 """
@@ -65,12 +66,14 @@ def map_graph(landmark_map: LandmarkMap) -> nx.MultiGraph:
                        num_views=int(landmark.num_views), num_keyframes=len(landmark.keyframe_ids),
                        colour=landmark.colour_name)
     keyframes = sorted(landmark_map.keyframes, key=lambda k: k.index)
+    walk_label = {w.walk_id: w.label for w in landmark_map.walks}
     for keyframe in keyframes:
         node = f"keyframe_{keyframe.keyframe_id}"
         centre = np.asarray(keyframe.world_from_cam[:3, 3], dtype=np.float64)
         centre_of[node] = centre
         attributes = dict(node_type="keyframe", keyframe_id=int(keyframe.keyframe_id), name=keyframe.name,
-                          index=int(keyframe.index), x=float(centre[0]), y=float(centre[1]), z=float(centre[2]))
+                          index=int(keyframe.index), x=float(centre[0]), y=float(centre[1]), z=float(centre[2]),
+                          walk=walk_label.get(keyframe.walk_id, ""))
         if keyframe.timestamp is not None:
             attributes["timestamp"] = float(keyframe.timestamp)
         graph.add_node(node, **attributes)
@@ -87,6 +90,8 @@ def map_graph(landmark_map: LandmarkMap) -> nx.MultiGraph:
         graph.add_edge(landmark, keyframe, key="observation", kind="observation", weight=float(points), boxes=boxes,
                        distance=float(np.linalg.norm(centre_of[landmark] - centre_of[keyframe])))
     for a, b in zip(keyframes[:-1], keyframes[1:]):
+        if a.walk_id != b.walk_id:  # a site's walks follow each other in the list, not on the ground
+            continue
         na, nb = f"keyframe_{a.keyframe_id}", f"keyframe_{b.keyframe_id}"
         graph.add_edge(na, nb, key="walk", kind="walk", weight=1.0,
                        distance=float(np.linalg.norm(centre_of[na] - centre_of[nb])))

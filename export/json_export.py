@@ -1,7 +1,7 @@
 """The map as one JSON document, for people and for tools that do not speak SQLite.
 
-Top-level keys: ``meta``, ``cameras``, ``keyframes``, ``landmarks``, ``edges``. Each landmark carries its
-``views`` (``keyframe`` = the frame's name, ``box``, bearing, distance), its ``points`` (without SIFT
+Top-level keys: ``meta``, ``cameras``, ``walks``, ``keyframes`` (each with its ``walk_id``), ``landmarks``,
+``edges``. Each landmark carries its ``views`` (``keyframe`` = the frame's name, ``box``, bearing, distance), its ``points`` (without SIFT
 descriptors: localization reads those from the map file) and its ``patches`` (PNG as base64 only with
 ``include_patches``; ``meta.json.patch_png`` says which). Conventions are the map file's
 (``docs/map-format.md``): poses world_from_cam 4x4, OpenCV pixels, COLMAP camera parameters.
@@ -55,8 +55,10 @@ def map_to_json(landmark_map: LandmarkMap, *, include_patches: bool = False) -> 
         "meta": meta,
         "cameras": [{"id": c.camera_id, "model": c.model, "width": c.width, "height": c.height,
                      "params": _floats(c.params)} for c in landmark_map.cameras],
+        "walks": [{"id": w.walk_id, "label": w.label, "source": w.source, "frames": w.frames,
+                   "component": w.component} for w in landmark_map.walks],
         "keyframes": [{"id": k.keyframe_id, "name": k.name, "index": k.index, "camera_id": k.camera_id,
-                       "timestamp": k.timestamp, "world_from_cam": _floats(k.world_from_cam)}
+                       "walk_id": k.walk_id, "timestamp": k.timestamp, "world_from_cam": _floats(k.world_from_cam)}
                       for k in landmark_map.keyframes],
         "landmarks": [{
             "id": lm.landmark_id, "kind": lm.kind, "center": _floats(lm.center),

@@ -43,7 +43,7 @@ def map_path(tmp_path, landmark_map) -> Path:
 def test_json_has_the_required_keys_and_the_map_values(landmark_map, tmp_path):
     export_json(landmark_map, tmp_path / "map.json")
     document = json.loads((tmp_path / "map.json").read_text())
-    assert list(document) == ["meta", "cameras", "keyframes", "landmarks", "edges"]
+    assert list(document) == ["meta", "cameras", "walks", "keyframes", "landmarks", "edges"]
     assert document["meta"]["format"] == "landmark-map" and document["meta"]["units"] == "metres"
     assert document["meta"]["pose_convention"] == "world_from_cam" and document["meta"]["json"]["patch_png"] == "omitted"
     name_of = {k.keyframe_id: k.name for k in landmark_map.keyframes}

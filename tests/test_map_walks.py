@@ -484,3 +484,18 @@ def test_the_landmark_step_carries_an_earlier_maps_ids(tmp_path):
     write_map(again, tmp_path / "map.lmap")
     assert sorted(read_map(tmp_path / "map.lmap").landmark_walks()) == sorted(
         lm.landmark_id for lm in again.objects)
+
+
+def test_exports_name_each_keyframes_walk_and_never_link_two_walks():
+    from export.graph import map_graph
+    from export.json_export import map_to_json
+
+    landmark_map = two_walk_map()
+    graph = map_graph(landmark_map)
+    walk_of = {n: d["walk"] for n, d in graph.nodes(data=True) if d["node_type"] == "keyframe"}
+    assert set(walk_of.values()) == {w.label for w in landmark_map.walks}
+    walk_edges = [(a, b) for a, b, k in graph.edges(keys=True) if k == "walk"]
+    assert walk_edges and all(walk_of[a] == walk_of[b] for a, b in walk_edges)
+    document = map_to_json(landmark_map)
+    assert [w["label"] for w in document["walks"]] == [w.label for w in landmark_map.walks]
+    assert {k["walk_id"] for k in document["keyframes"]} == {w.walk_id for w in landmark_map.walks}

@@ -110,3 +110,27 @@ def test_walks_through_different_rooms_stay_apart(walks, tmp_path):
     assert by_label["C"]["reason"] and by_label["A"]["reason"]
     names = read_pose_file(tmp_path / "ac" / "keyframes.txt")
     assert {n.split("/")[0] for n in names} == {"A"}  # no frame of C placed in A's map (A: more frames)
+
+
+@pytest.mark.slow
+def test_priors_on_one_walk_make_the_joined_site_metric(walks, tmp_path):
+    """A site file gives walk A pose priors (the truth, scaled and moved) and B none: the site map is metric
+    through the join, B's frames in the priors' frame too."""
+    root, truth = walks["root"], walks["truth"]
+    scale, offset = 2.0, np.array([10.0, -3.0, 1.0])
+    lines = []
+    for name in sorted(truth):
+        if int(name[:5]) in A_FRAMES:
+            pose = truth[name].copy()
+            pose[:3, 3] = pose[:3, 3] * scale + offset
+            lines.append(name + " " + " ".join(f"{v:.9f}" for v in pose.ravel()))
+    (root / "A_priors.txt").write_text("\n".join(lines) + "\n")
+    (root / "site.yaml").write_text(f"calibration: {walks['K']}\nwalks:\n  - path: {root / 'A'}\n"
+                                    f"    align_to: {root / 'A_priors.txt'}\n  - path: {root / 'B'}\n")
+    lmap("build", "--site", str(root / "site.yaml"), "-o", str(tmp_path / "metric"))
+    manifest = json.loads((tmp_path / "metric" / "manifest.json").read_text())
+    assert manifest["units"] == "metres" and manifest["alignment"]["frames_used"] == len(A_FRAMES)
+    poses = read_pose_file(tmp_path / "metric" / "keyframes.txt")
+    errors = [np.linalg.norm(poses[f"B/{name}"][:3, 3] - (truth[name][:3, 3] * scale + offset))
+              for name in sorted(truth) if int(name[:5]) in B_FRAMES and f"B/{name}" in poses]
+    assert len(errors) == len(B_FRAMES) and max(errors) < 0.1 * scale, errors
