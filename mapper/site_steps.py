@@ -26,9 +26,10 @@ from mapper import sfm
 from mapper.build import (DATABASE, LANDMARK_OUTPUTS, REGISTERED_MODEL, SFM_MATCHING_FIELDS, BuildOptions,
                           BuildProgress, LandmarksStep, StepContext, WalkBuilt, alignment_step, landmarks_step,
                           make_manifest, priors_digest, sfm_fields, walk_entry, walk_outputs, write_outputs_step)
-from mapper.console import warn
+from mapper.console import native_log_to, warn
 from mapper.detect import read_detections
 from mapper.errors import InputError
+from mapper.inputs import natural_key
 from mapper.poses import read_pose_file
 from mapper.steps import Content, Produced, Step, StepRunner, canonical_json, clone_or_copy, remove_path
 from mapper.traversal import Frame, Traversal
@@ -115,7 +116,7 @@ def site_into(runner: StepRunner, staging: Path, build_id: str, built: list[Walk
         options=(options.sfm, options.registration, site_options, run, built),
         key=(sfm_fields(options.sfm), options.registration, site_options),
         inputs={"walks": labels, "joined": [w["label"] for w in join["walks"] if w["component"] == 0],
-                "sfm": join["sfm"]},
+                "sfm": join["sfm"], "base": join["components"][0]["base"]},
         after=("join",), outputs=(SITE_REGISTERED,)))
     join["sfm"] = registration["sfm"]
     priors, priors_source = site_priors
@@ -295,6 +296,7 @@ def site_registration_step(options, inputs: dict, out: Path) -> dict:
     registration = dataclasses.replace(registration, neighbours=site_options.registration_neighbours,
                                        frame_pairs=site_options.registration_frame_pairs)
     reconstruction = sfm.read_model(out / SITE_MODEL)
+    before = set(sfm.world_from_cam_poses(reconstruction))  # the join's frames (its gauge is among them)
     joined = set(inputs["joined"])
     scratch = out / "registration.db"
     clone_or_copy(out / SITE_DATABASE, scratch)
@@ -323,6 +325,17 @@ def site_registration_step(options, inputs: dict, out: Path) -> dict:
     finally:
         remove_path(scratch)  # with SQLite's side files
         shutil.rmtree(out / "work", ignore_errors=True)
+    if any(r["registered"] for r in results.values()):
+        # The frames registered here were placed by PnP against points they could not move: one more bounded
+        # adjustment settles them with the rest (hololens-000 A+B: ATE 0.052 -> 0.043 m over 297 frames, 20 s), in
+        # the join's gauge (its base walks' first two frames fixed: an extend keeps the earlier map's frame).
+        base = set(inputs["base"].split("+"))
+        fixed = sorted((image for image in reconstruction.images.values() if image.has_pose
+                        and image.name.split("/", 1)[0] in base and image.name in before),
+                       key=lambda image: (natural_key(image.name), image.name))[:2]
+        with native_log_to(run.log):
+            sfm.adjust_globally(reconstruction, sfm_options, site_options.refine_intrinsics,
+                                site_options.ba_max_iterations, constant_frames=[image.frame_id for image in fixed])
     sfm.write_model(reconstruction, out / SITE_REGISTERED)
     report = dict(inputs["sfm"])  # the join's report, updated to the frames now registered
     names = set(sfm.world_from_cam_poses(reconstruction))
