@@ -352,7 +352,6 @@ WALKS_DIR = Path("walks")  # OUT/walks/LABEL/: everything that depends on one wa
 FEATURES_DB = "features.db"  # COLMAP database after feature extraction (cameras, images, keypoints, descriptors)
 DATABASE = "database.db"  # the same plus matches and verified geometries: matching works on its own copy
 WALK_MODEL = "model"  # the walk's COLMAP model as mapping made it from the keyframes (SfM frame)
-WALK_FRAGMENTS = "unjoined_fragments"  # the fragments of the walk its bridging could not join (NNN/: a model each)
 REGISTERED_MODEL = "registered_model"  # the same with every other frame registered into it (OUT/sparse: map frame)
 DETECTION_OUTPUTS = ("detections.jsonl", "tracks.npz", "detections_contact_sheet.png")
 LANDMARK_OUTPUTS = ("map.lmap", "map.glb", "landmarks_gallery.png", "landmarks_topdown.png", "landmarks_summary.json",
@@ -494,24 +493,15 @@ def matching_step(options: tuple[sfm.SfmOptions, StepContext], inputs: dict, out
 def mapping_step(options: tuple[sfm.SfmOptions, StepContext], inputs: dict, out: Path) -> dict:
     """ONE model of the walk's keyframes into ``model/`` (sfm.reconstruct_walk); the SfM report as the record."""
     sfm_options, run = options
-    unjoined: list = []
     reconstruction, report = sfm.reconstruct_walk(out / DATABASE, inputs["frames"], inputs["camera"], out,
-                                                  sfm_options, run.log, run.progress, names=inputs["keyframes"],
-                                                  unjoined=unjoined)
+                                                  sfm_options, run.log, run.progress, names=inputs["keyframes"])
     report.counts.update(inputs["match_counts"])
     sfm.write_model(reconstruction, out / WALK_MODEL)
-    # The fragments the walk's own bridging could not join: a site may place them through another walk.
-    extra = []
-    for k, fragment in enumerate(unjoined):
-        folder = f"{WALK_FRAGMENTS}/{k:03d}"
-        sfm.write_model(fragment, out / folder)
-        extra.append(folder)
     figures = {"registered_frames": report.registered, "fragments": len(report.fragments),
                "points": report.num_points}
     if report.fallback:
         figures["weak_start"] = "pycolmap's relaxed initialisation"
-    return {"sfm": report.to_dict(), "figures": figures, "unjoined_fragments": extra,
-            "outputs": [WALK_FRAGMENTS] if extra else []}
+    return {"sfm": report.to_dict(), "figures": figures}
 
 
 def detection_step(options: tuple[DetectorOptions, StepContext], inputs: dict, out: Path) -> dict:

@@ -142,14 +142,12 @@ def place_fragments(models: list[pycolmap.Reconstruction], order: list[int], sta
 
 
 def merge_fragments(fragments: list[Fragment], stats: dict, database_path: Path, options: SfmOptions,
-                     report: SfmReport, unjoined: list[Fragment] | None = None) -> pycolmap.Reconstruction:
+                     report: SfmReport) -> pycolmap.Reconstruction:
     """Join every fragment that can be bridged into the frame of the largest (:func:`place_fragments`); return
     poses-only model.
 
     ``fragments`` are models in their own gauges: a walk's fragments, a long walk's segments' fragments, or
-    whole walks (names unique across them; ``stats`` the verified pairs of one database holding them all).
-    ``unjoined`` (when given) gets the fragments no bridge reached, largest first: a site may still place them
-    through another walk (``mapper.sfm.site``)."""
+    whole walks (names unique across them; ``stats`` the verified pairs of one database holding them all)."""
     order = sorted(range(len(fragments)), key=lambda i: -len(fragments[i].names))
     base = fragments[order[0]]
     placement = place_fragments([f.reconstruction for f in fragments], order, stats, options.bridge_min_inliers,
@@ -166,8 +164,6 @@ def merge_fragments(fragments: list[Fragment], stats: dict, database_path: Path,
         warn(f"fragment {first}..{last} ({len(fragments[i].names)} frames) shares too few points with the "
              "rest of the map to be bridged; its frames are reported as unregistered")
         report.bridges.append({"fragment": f"{first}..{last}", "joined_to": None, "inliers": 0})
-        if unjoined is not None:
-            unjoined.append(fragments[i])
     # Poses of every bridged fragment in the base frame; where fragments overlap the larger one wins.
     world_from_cam: dict[str, np.ndarray] = {}
     for i in sorted(world_from_fragment, key=lambda k: len(fragments[k].names)):

@@ -347,14 +347,12 @@ def _map_segments(database_path: Path, image_dir: Path, names: list[str], plan: 
 
 def reconstruct_walk(database_path: Path, traversal: Traversal, camera: CameraModel, out_dir: Path,
                      options: SfmOptions, log_path: Path | None = None,
-                     progress: bool = True, names: list[str] | None = None,
-                     unjoined: list[pycolmap.Reconstruction] | None = None
+                     progress: bool = True, names: list[str] | None = None
                      ) -> tuple[pycolmap.Reconstruction, SfmReport]:
     """ONE model of the walk: fragments mapped incrementally, bridged, merged, bundle-adjusted. ``names``: the
     frames to map, in recording order (the keyframes; None: every frame of the traversal). More than
     ``segment_frames`` frames: overlapping segments mapped independently (:func:`map_segment`), joined by the same
-    bridging, then a bounded global adjustment (docs/sfm.md, "Segments"). ``unjoined`` (when given) gets the
-    fragments the bridging could not join (of at least ``min_fragment_frames``), largest first, as mapped."""
+    bridging, then a bounded global adjustment (docs/sfm.md, "Segments")."""
     names = traversal.names() if names is None else list(names)
     report = SfmReport(num_frames=len(names))
     refine = _refine_intrinsics(camera, options)
@@ -400,10 +398,7 @@ def reconstruct_walk(database_path: Path, traversal: Traversal, camera: CameraMo
     else:
         start = time.perf_counter()
         with native_log_to(log_path):
-            left: list = []
-            merged = merge_fragments(fragments, stats, database_path, options, report, left)
-            if unjoined is not None:
-                unjoined.extend(f.reconstruction for f in left)
+            merged = merge_fragments(fragments, stats, database_path, options, report)
         report.seconds["merge_fragments"] = time.perf_counter() - start
         # A segmented walk's join is bounded: its segments are adjusted already, the join only settles the seams
         # and the loops, so each adjustment gets a cap on its iterations (docs/sfm.md, "Segments").
