@@ -145,8 +145,9 @@ class WalkSpec:
 
 def single_walk(traversal_path: str | Path, options: BuildOptions) -> WalkSpec:
     """The one walk of ``lmap build TRAVERSAL``: every input option is the command line's."""
-    return WalkSpec(label=walk_label(traversal_path), path=str(traversal_path), traversal=options.traversal,
-                    calibration=options.calibration, camera=options.camera, align_to=options.align_to)
+    return WalkSpec(label=walk_label(traversal_path), path=os.path.abspath(traversal_path), traversal=options.traversal,
+                    calibration=options.calibration and os.path.abspath(options.calibration), camera=options.camera,
+                    align_to=options.align_to and os.path.abspath(options.align_to))
 
 
 def build(traversal_path: str | Path | None, out_dir: str | Path, options: BuildOptions,
@@ -203,9 +204,15 @@ class WalkBuilt:
 
 def walk_input(runner: StepRunner, spec: WalkSpec, options: BuildOptions, staging: Path, progress: BuildProgress,
                site: bool = False) -> tuple:
-    """A walk's input read and checked (:func:`read_input`): every walk's before any walk's work."""
+    """A walk's input read and checked (:func:`read_input`), and its frames' digest: every walk's before any walk's
+    work. (traversal, camera, priors, priors' source, digest)"""
     walk = staging / WALKS_DIR / spec.label
-    return runner.call("read_input", lambda: read_input(spec, options, walk, progress, site), walk=spec.label)
+
+    def read():
+        (traversal, camera, priors, priors_source), figures = read_input(spec, options, walk, progress, site)
+        return (traversal, camera, priors, priors_source, traversal.fingerprint()), figures  # every frame, hashed once
+
+    return runner.call("read_input", read, walk=spec.label)
 
 
 def walk_steps(runner: StepRunner, spec: WalkSpec, options: BuildOptions, staging: Path,
@@ -217,8 +224,8 @@ def walk_steps(runner: StepRunner, spec: WalkSpec, options: BuildOptions, stagin
     walk = staging / WALKS_DIR / label
     run = StepContext(log=staging / "logs" / "pycolmap.log", progress=options.progress, walk=walk)
 
-    traversal, camera, priors, priors_source = read
-    frames = Content(traversal, traversal.fingerprint())  # every frame's name and bytes, hashed once
+    traversal, camera, priors, priors_source, digest = read
+    frames = Content(traversal, digest)  # every frame's name and bytes
     camera_input = Content(camera, canonical_json(camera.to_dict()))
 
     # The live detector first: its tracker's points choose the keyframes that SfM maps (mapper.keyframes).
@@ -270,7 +277,9 @@ def build_into(staging: Path, build_id: str, traversal_path: str | Path | list, 
     (``mapper.site_steps``)."""
     progress = progress if progress is not None else BuildProgress()
     walks = walks if walks is not None else [single_walk(traversal_path, options)]
-    runner = StepRunner(staging, sources=sources or [], fresh=options.fresh, progress=progress,
+    # --fresh reuses nothing of this OUT (its sources were left out for it); an extend's earlier build is still a
+    # source: its walks are what an extend adds to, never run again.
+    runner = StepRunner(staging, sources=sources or [], fresh=options.fresh and earlier is None, progress=progress,
                         versions=dependency_versions())
     runner.begin()  # what an earlier run left: reusable step outputs stay, everything else goes
     started = time.perf_counter()
@@ -279,8 +288,11 @@ def build_into(staging: Path, build_id: str, traversal_path: str | Path | list, 
     site = len(walks) > 1 or earlier is not None
     walks = sorted(walks, key=lambda w: w.label)
     inputs = [walk_input(runner, spec, options, staging, progress, site) for spec in walks]
-    if site:  # the site's pose priors are checked before any walk's work
-        from mapper.site_steps import site_into, site_priors_of
+    if site:  # the site's pose priors (and an extend's earlier walks) are checked before any walk's work
+        from mapper.site_steps import check_earlier_frames, site_into, site_priors_of
+
+        if earlier is not None:
+            check_earlier_frames(earlier, walks, [read[4] for read in inputs])
 
         priors = site_priors_of(walks, [read[0] for read in inputs], [read[2] for read in inputs], options, earlier)
     built = [walk_steps(runner, spec, options, staging, progress, read) for spec, read in zip(walks, inputs)]
@@ -311,7 +323,10 @@ def build_into(staging: Path, build_id: str, traversal_path: str | Path | list, 
         key=landmark_options, inputs={"frames": frames, "model": Produced(map_model), "database": Produced(walk / DATABASE),
                 "detections": Produced(walk),
                 # the map's keyframe times (a list file's first column): not in the frames' digest (names, bytes)
-                "timestamps": [f.timestamp for f in traversal.frames]},
+                "timestamps": [f.timestamp for f in traversal.frames],
+                # the map's one walk, labelled as the build labels it (walks/LABEL/, localize's "walk")
+                "walks": [{"label": label, "source": str(traversal.source), "frames": len(traversal.frames),
+                           "component": 0}]},
         after=(model_step, "matching", "detect_landmarks"), outputs=LANDMARK_OUTPUTS))
     written = runner.run(Step(
         name="write_outputs", out_dir=staging, run=write_outputs_step, options=units,
@@ -335,7 +350,13 @@ def build_into(staging: Path, build_id: str, traversal_path: str | Path | list, 
     manifest["outputs"].update({k: v for k, v in walk_outputs(label).items() if k != "frames"})
     if traversal.image_dir.is_relative_to(staging):  # a video's or a bag's frames, decoded into the walk's folder
         manifest["outputs"]["frames"] = traversal.image_dir.relative_to(staging).as_posix() + "/"
-    manifest["outputs"].update(landmarks["navigation_outputs"])
+    return finish_manifest(staging, manifest, landmarks["navigation_outputs"])
+
+
+def finish_manifest(staging: Path, manifest: dict, navigation_outputs: dict) -> dict:
+    """The last of a build: the navigation outputs and the report in the manifest, the report, then the manifest
+    itself (last: its presence says the build finished)."""
+    manifest["outputs"].update(navigation_outputs)
     manifest["outputs"]["report"] = "report.html"
     t0 = time.perf_counter()
     write_report(staging, manifest)
@@ -556,9 +577,10 @@ def registration_step(options: tuple[sfm.SfmOptions, RegistrationOptions, StepCo
 
 
 def alignment_step(source: str, inputs: dict, out: Path) -> dict:
-    """The walk's model Sim3-aligned onto the priors, as the map-frame model ``sparse/``."""
+    """The walk's model Sim3-aligned onto the priors, as the map-frame model ``sparse/``; a site's priors (input
+    ``exact``) by their site names only."""
     reconstruction = sfm.read_model(inputs["model"])
-    alignment = align_to_priors(reconstruction, inputs["priors"], source)
+    alignment = align_to_priors(reconstruction, inputs["priors"], source, exact=bool(inputs.get("exact")))
     sfm.write_model(reconstruction, out / "sparse")
     return {"alignment": alignment.to_dict(),
             "figures": {"frames_used": alignment.frames_used, "residual_rmse_m": round(alignment.residual_rmse, 4)}}
@@ -644,10 +666,11 @@ def topic_priors(traversal: Traversal, options: BuildOptions) -> tuple[dict[str,
     return priors.poses, priors.source
 
 
-def align_to_priors(reconstruction, priors: dict[str, np.ndarray], source: str) -> Alignment:
-    """Sim3-align the model's camera centres onto the priors' (robust to a few bad priors)."""
+def align_to_priors(reconstruction, priors: dict[str, np.ndarray], source: str, exact: bool = False) -> Alignment:
+    """Sim3-align the model's camera centres onto the priors' (robust to a few bad priors); ``exact``: priors by
+    the model's names only (a site: no frame takes another walk's prior through a shared file name)."""
     world_from_cam = sfm.world_from_cam_poses(reconstruction)
-    common, src, tgt = common_centres(world_from_cam, priors)
+    common, src, tgt = common_centres(world_from_cam, priors, exact=exact)
     if len(common) < 3:
         raise InputError(f"--align-to {source}: only {len(common)} of the {len(world_from_cam)} mapped frames "
                          "have a pose there; the pose file must name the frames (e.g. 00003.jpg)")
@@ -706,6 +729,11 @@ def progress_manifest(staging: Path, build_id: str, traversal_path: str | Path |
         "outputs": walk_outputs(walks[0].label if walks else walk_label(traversal_path)),
     }
     if walks and len(walks) > 1:
+        from mapper.site_steps import SITE_STAGES
+
+        planned = manifest["planned_stages"]
+        at = planned.index("registration") + 1  # every walk's own stages, then the site's
+        manifest["planned_stages"] = planned[:at] + list(SITE_STAGES) + planned[at:]
         manifest["input"] = progress.context.get("site_input") or {"source": "; ".join(str(w.path) for w in walks)}
         manifest["walks"] = [{"label": w.label, "folder": (WALKS_DIR / w.label).as_posix(), "source": str(w.path)}
                              for w in sorted(walks, key=lambda w: w.label)]
@@ -768,14 +796,17 @@ def make_manifest(traversal: Traversal, camera: CameraModel, options: BuildOptio
 def print_summary(out_dir: Path, manifest: dict) -> None:
     counts = manifest["counts"]
     sfm_report = manifest["sfm"]
+    walks = manifest.get("walks")
+    site = isinstance(walks, list) and len(walks) > 1
     lines = [f"map written to {out_dir}/",
              f"  frames registered   {counts['registered_frames']}/{counts['frames']}"
-             f" (longest unregistered run {counts['longest_unregistered_run']})",
-             f"  fragments           {counts['fragments']} mapped, "
-             f"{sum(1 for b in sfm_report['bridges'] if b['joined_to'])} bridged into one model",
-             f"  points              {counts['points']}  (mean track length {sfm_report['mean_track_length']:.1f}, "
-             f"reprojection error {sfm_report['mean_reprojection_error_px']:.2f} px)",
-             f"  units               {manifest['units']}"]
+             f" (longest unregistered run {counts['longest_unregistered_run']})"]
+    if not site:  # a site's walks say it below, walk by walk
+        lines.append(f"  fragments           {counts['fragments']} mapped, "
+                     f"{sum(1 for b in sfm_report['bridges'] if b['joined_to'])} bridged into one model")
+    lines += [f"  points              {counts['points']}  (mean track length {sfm_report['mean_track_length']:.1f}, "
+              f"reprojection error {sfm_report['mean_reprojection_error_px']:.2f} px)",
+              f"  units               {manifest['units']}"]
     if sfm_report.get("keyframes"):
         chosen, registration = sfm_report["keyframes"], sfm_report.get("registration") or {}
         gaps = chosen["gaps"]
@@ -802,8 +833,7 @@ def print_summary(out_dir: Path, manifest: dict) -> None:
     if detection:
         lines.append(f"  landmark boxes      {detection['mean_boxes_per_frame']:.2f} per frame, detector "
                      f"{detection['frames_per_second']:.0f} frames/s")
-    walks = manifest.get("walks")
-    if isinstance(walks, list) and len(walks) > 1:
+    if site:
         components = len({w["component"] for w in walks})
         lines.append(f"  walks               {len(walks)} in {components} component{'s' if components > 1 else ''} "
                      f"(component 0 is the map)")
@@ -814,7 +844,8 @@ def print_summary(out_dir: Path, manifest: dict) -> None:
     reused = [s for s in manifest.get("steps", []) if s.get("status") == "reused"]
     if reused:
         saved = sum(s.get("seconds_when_run") or 0 for s in reused)
-        lines.append(f"  reused              {', '.join(s['step'] for s in reused)} (their inputs and options unchanged; "
+        steps = ", ".join(f"{s['walk']}/{s['step']}" if site and s.get("walk") else s["step"] for s in reused)
+        lines.append(f"  reused              {steps} (their inputs and options unchanged; "
                      f"{saved:.1f} s when they ran; --fresh runs every step)")
     for line in lines:
         info(line)

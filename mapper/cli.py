@@ -327,17 +327,29 @@ def site_walks(traversal, site_file, selection, calibration, camera, taken=()):
         chosen = selection
         if walk.topic:
             chosen = dataclasses.replace(selection, topic=walk.topic)
-        specs.append(WalkSpec(label=label, path=str(walk.path), traversal=chosen,
-                              calibration=None if walk.calibration is None else str(walk.calibration),
-                              camera=walk.camera, align_to=None if walk.align_to is None else str(walk.align_to)))
+        # Absolute paths: the manifest keeps them for a later `lmap extend`, which may run from another folder.
+        specs.append(WalkSpec(label=label, path=os.path.abspath(walk.path), traversal=chosen,
+                              calibration=None if walk.calibration is None else os.path.abspath(walk.calibration),
+                              camera=walk.camera,
+                              align_to=None if walk.align_to is None else os.path.abspath(walk.align_to)))
     return sorted(specs, key=lambda w: w.label)
+
+
+def refuse_repeated_walks(earlier_walks, new_walks) -> None:
+    """A new walk of an extend that is one of OUT's walks (the same traversal and topic) would put every frame of it
+    in the map twice."""
+    held = {(os.path.realpath(w.path), w.traversal.topic): w.label for w in earlier_walks}
+    for walk in new_walks:
+        label = held.get((os.path.realpath(walk.path), walk.traversal.topic))
+        if label is not None:
+            raise click.UsageError(f"{walk.path} is already walk {label} of the earlier build; give only new walks")
 
 
 def check_out_outside(out_dir, walks) -> None:
     """OUT must not be one of the walks' folders or inside one (its frames would become outputs)."""
-    out = Path(os.path.abspath(out_dir))
+    out = Path(os.path.realpath(out_dir))  # real paths: a symlinked parent must not hide that they are one
     for walk in walks:
-        source = Path(os.path.abspath(walk.path))
+        source = Path(os.path.realpath(walk.path))
         if out == source or source in out.parents:
             raise click.UsageError(f"-o {out_dir} is inside walk {walk.label}'s input {walk.path}: give an OUT "
                                    "outside every input")
@@ -351,7 +363,8 @@ Examples:
 \b
 OUT is read, never written. NEW_OUT gets OUT's walks (their own steps reused from OUT, not run again) and
 the new ones, joined to OUT's model where they share verified matches: OUT's model is re-adjusted
-with them, never rebuilt, and its frame is kept. The new walks get OUT's SfM, detector and landmark
+with them, never rebuilt, and its frame (and a metric OUT's scale) is kept, unless --align-to moves
+the whole site onto new priors. OUT's component stays the map even when a new walk is larger. The new walks get OUT's SfM, detector and landmark
 options; only their inputs (--calibration, --camera, --site, --align-to, frame selection) are new.
 Landmarks of OUT keep their ids in NEW_OUT. OUT's walks must still be readable where OUT's build read
 them (their frames are cut again for the landmark patches).
@@ -366,8 +379,11 @@ them (their frames are cut again for the landmark patches).
 @traversal_options
 @bag_options
 @click.option("--align-to", type=click.Path(dir_okay=False, exists=True), default=None,
-              help="Pose priors of the new walks (NAME or LABEL/NAME + 16 numbers, world_from_cam, metres).")
-@click.option("--fresh", is_flag=True, help="Reuse nothing of an earlier run of NEW_OUT (OUT's walks are still reused).")
+              help="Pose priors (NAME or LABEL/NAME + 16 numbers, world_from_cam, metres): LABEL/NAME is that walk's "
+                   "frame, a bare NAME every walk's frame of that name (OUT's walks too). The whole site is then "
+                   "aligned to them (with OUT's own metric poses when OUT is metric).")
+@click.option("--fresh", is_flag=True,
+              help="Reuse nothing of an earlier run of NEW_OUT (OUT's walks are still reused from OUT).")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @user_errors
 def extend(earlier, traversal, out_dir, site_file, calibration, camera, frame_range, every, max_frames, max_pixels,
@@ -383,7 +399,8 @@ def extend(earlier, traversal, out_dir, site_file, calibration, camera, frame_ra
         raise click.UsageError("give the new walks: TRAVERSAL arguments or --site FILE")
     if traversal and site_file:
         raise click.UsageError("give TRAVERSAL arguments or --site FILE, not both")
-    old, new = Path(os.path.abspath(earlier)), Path(os.path.abspath(out_dir))
+    # Real paths: OUT reached through a symlinked folder is still OUT (abspath would let -o replace it).
+    old, new = Path(os.path.realpath(earlier)), Path(os.path.realpath(out_dir))
     if old == new or old in new.parents:
         raise click.UsageError(f"-o {out_dir} is {'OUT itself' if old == new else 'inside OUT'}: extend never writes "
                                "into the earlier build; give a new folder")
@@ -392,6 +409,7 @@ def extend(earlier, traversal, out_dir, site_file, calibration, camera, frame_ra
 
     earlier_site, options, old_walks = load_earlier(old)
     walks = site_walks(traversal, site_file, selection, calibration, camera, taken=[w.label for w in old_walks])
+    refuse_repeated_walks(old_walks, walks)
     check_out_outside(out_dir, walks + old_walks)
     with outdir.claim(out_dir, outdir.KIND_BUILD, resume=not fresh) as claim:
         from mapper.build import build as run_build

@@ -29,6 +29,7 @@ import numpy as np
 from export.buildfiles import DETECTIONS_FILE
 from export.buildfiles import read_detections as read_detection_records
 from export.files import write_bytes_atomic
+from landmarks.carry import box_iou
 from landmarks.detector import FrameDetections, LandmarkDetector
 from landmarks.options import DetectorOptions
 from landmarks.pyramid import pyramid_levels
@@ -216,17 +217,6 @@ def read_tracks(out_dir: str | os.PathLike) -> dict[str, TrackedPoints]:
     bounds = np.searchsorted(frame, np.arange(len(names) + 1))
     return {name: TrackedPoints(ids[a:b].astype(np.int64), xy[a:b].astype(np.float32), levels[a:b].astype(np.int8))
             for name, a, b in zip(names, bounds[:-1], bounds[1:])}
-
-
-def box_iou(a: Box, b: Box) -> float:
-    """Intersection over union of two (x0, y0, x1, y1) boxes."""
-    width = min(a[2], b[2]) - max(a[0], b[0])
-    height = min(a[3], b[3]) - max(a[1], b[1])
-    if width <= 0 or height <= 0:
-        return 0.0
-    inter = width * height
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / union
 
 
 def box_repeatability(boxes_per_frame: list[list[Box]], iou: float = REPEATABILITY_IOU) -> tuple[int, int]:

@@ -169,10 +169,11 @@ class TrajectoryError:
     per_frame: dict[str, float]
 
 
-def common_centres(estimated: dict[str, np.ndarray], reference: dict[str, np.ndarray]
+def common_centres(estimated: dict[str, np.ndarray], reference: dict[str, np.ndarray], exact: bool = False
                    ) -> tuple[list[str], np.ndarray, np.ndarray]:
-    """The frames in both (by name, else by file name) and their camera centres in each, (n, 3) arrays."""
-    reference = by_frame_name(reference, estimated)
+    """The frames in both (by name, else by file name; ``exact``: by name only, as a site's ``LABEL/IMAGE`` priors
+    must be) and their camera centres in each, (n, 3) arrays."""
+    reference = reference if exact else by_frame_name(reference, estimated)
     names = sorted(set(estimated) & set(reference))
     return (names, np.array([estimated[n][:3, 3] for n in names]).reshape(-1, 3),
             np.array([reference[n][:3, 3] for n in names]).reshape(-1, 3))

@@ -10,22 +10,19 @@ earlier build an extend starts from); what needs all walks lives in ``site/`` an
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from export.buildfiles import MANIFEST_FILE
-from export.files import write_text_atomic
-from export.report import write_report
 from mapper import sfm
 from mapper.build import (DATABASE, LANDMARK_OUTPUTS, REGISTERED_MODEL, SFM_MATCHING_FIELDS, BuildOptions,
-                          BuildProgress, LandmarksStep, StepContext, WalkBuilt, alignment_step, landmarks_step,
-                          make_manifest, priors_digest, sfm_fields, walk_entry, walk_outputs, write_outputs_step)
+                          BuildProgress, LandmarksStep, StepContext, WalkBuilt, alignment_step, finish_manifest,
+                          landmarks_step, make_manifest, priors_digest, sfm_fields, walk_entry, walk_outputs,
+                          write_outputs_step)
 from mapper.console import native_log_to, warn
 from mapper.detect import read_detections
 from mapper.errors import InputError
@@ -33,12 +30,14 @@ from mapper.inputs import natural_key
 from mapper.poses import read_pose_file
 from mapper.steps import Content, Produced, Step, StepRunner, canonical_json, clone_or_copy, remove_path
 from mapper.traversal import Frame, Traversal
+from mapper.walks import site_name
 
 SITE_DIR = Path("site")  # OUT/site/: the site database (every walk's frames, matches within and across walks), model/
 SITE_DATABASE = "database.db"
 SITE_MODEL = "model"  # the joined walks' model before any alignment (site names)
 SITE_REGISTERED = "registered_model"  # the same with the frames the walks' own models lacked registered into it
-SITE_STAGES = ("site_matching", "join")  # after every walk's own stages; then alignment, landmarks_and_map, ...
+SITE_MATCHING_FIELDS = ("neighbors", "nms_frames")  # the SiteOptions that decide the cross-walk matches
+SITE_STAGES = ("site_matching", "join", "site_registration")  # after every walk's own; then alignment, landmarks...
 
 
 @dataclass(kw_only=True)
@@ -53,6 +52,7 @@ class EarlierSite:
     joined_labels: list[str]  # the walks its model holds
     metric: bool  # aligned to metric priors: its poses are priors of the extended site
     map_path: Path  # its map.lmap: landmark ids are carried over from it
+    frame_digests: dict[str, str] = field(default_factory=dict)  # label -> its walk's frames' sha256 (the manifest's)
 
     def describe(self) -> dict:
         return {"out": str(self.out), "build_id": self.build_id, "labels": self.joined_labels, "metric": self.metric}
@@ -79,10 +79,6 @@ class SiteTraversal(Traversal):
         return walk.image_dir / bare
 
 
-def site_name(label: str, name: str) -> str:
-    return f"{label}/{name}"
-
-
 def site_into(runner: StepRunner, staging: Path, build_id: str, built: list[WalkBuilt], options: BuildOptions,
               progress: BuildProgress, started: float, earlier: EarlierSite | None,
               site_priors: tuple[dict[str, np.ndarray], str]) -> dict:
@@ -102,7 +98,8 @@ def site_into(runner: StepRunner, staging: Path, build_id: str, built: list[Walk
     walk_after = tuple(f"{label}/{name}" for label in labels for name in ("matching", "registration"))
     matching = runner.run(Step(
         name="site_matching", out_dir=site, run=site_matching_step, options=(options.sfm, site_options, run, parts),
-        key=(sfm_fields(options.sfm, SFM_MATCHING_FIELDS), site_options),
+        key=(sfm_fields(options.sfm, SFM_MATCHING_FIELDS),
+             {name: getattr(site_options, name) for name in SITE_MATCHING_FIELDS}),
         inputs={"walks": labels, "earlier": earlier_input, "keyframes": {p.labels[0] if p.prefix else "earlier":
                                                                         p.keyframes for p in parts}},
         after=walk_after, outputs=(SITE_DATABASE,)))
@@ -120,11 +117,17 @@ def site_into(runner: StepRunner, staging: Path, build_id: str, built: list[Walk
         after=("join",), outputs=(SITE_REGISTERED,)))
     join["sfm"] = registration["sfm"]
     priors, priors_source = site_priors
+    in_map = set(registration["registered_names"])
+    if priors and len(in_map & set(priors)) < 3:  # priors of walks the map does not hold cannot scale it
+        warn(f"the pose priors ({priors_source}) name {len(in_map & set(priors))} of the map's {len(in_map)} frames "
+             "(at least 3 needed): the map stays unscaled; give priors of the joined walks' frames")
+        priors = {}
     model_step, alignment = "site_registration", None
     if priors:
         alignment = runner.run(Step(
             name="alignment", out_dir=staging, run=alignment_step, options=priors_source,
-            inputs={"model": Produced(site / SITE_REGISTERED), "priors": Content(priors, priors_digest(priors))},
+            inputs={"model": Produced(site / SITE_REGISTERED), "priors": Content(priors, priors_digest(priors)),
+                    "exact": True},
             after=("site_registration",), outputs=("sparse",)))["alignment"]
         model_step = "alignment"
     map_model = staging / "sparse" if priors else site / SITE_REGISTERED
@@ -182,13 +185,17 @@ def site_into(runner: StepRunner, staging: Path, build_id: str, built: list[Walk
     manifest["outputs"].update({k: v for k, v in walk_outputs(built[0].spec.label).items() if k != "frames"})
     manifest["outputs"].update({"site_database": (SITE_DIR / SITE_DATABASE).as_posix(),
                                 "site_model": (SITE_DIR / SITE_MODEL).as_posix() + "/"})
-    manifest["outputs"].update(landmarks["navigation_outputs"])
-    manifest["outputs"]["report"] = "report.html"
-    t0 = time.perf_counter()
-    write_report(staging, manifest)
-    manifest["seconds"]["report"] = round(time.perf_counter() - t0, 3)
-    write_text_atomic(staging / MANIFEST_FILE, json.dumps(manifest, indent=2) + "\n")
-    return manifest
+    return finish_manifest(staging, manifest, landmarks["navigation_outputs"])
+
+
+def check_earlier_frames(earlier: EarlierSite, walks: list, digests: list[str]) -> None:
+    """An extend's earlier walks must be the frames the earlier build read (its manifest's digest): else their
+    steps would run again on other frames and the earlier model would not be theirs."""
+    for spec, digest in zip(walks, digests):
+        expected = earlier.frame_digests.get(spec.label)
+        if expected is not None and expected != digest:
+            raise InputError(f"walk {spec.label} of {earlier.out} ({spec.path}) is not what that build read: its frames "
+                             "changed or were moved; restore them there, or build the site again with `lmap build`")
 
 
 def map_walks_table(built: list[WalkBuilt], joined: list[dict], earlier: EarlierSite | None) -> list[dict]:
@@ -344,7 +351,7 @@ def site_registration_step(options, inputs: dict, out: Path) -> dict:
     report["unregistered"] = [u for u in report.get("unregistered", []) if u["name"] not in names]
     figures = {"frames": sum(r["frames"] for r in results.values()),
                "registered": sum(r["registered"] for r in results.values()), "points": report.get("num_points", 0)}
-    return {"registration": results, "sfm": report, "figures": figures}
+    return {"registration": results, "sfm": report, "registered_names": sorted(names), "figures": figures}
 
 
 class site_images:
@@ -441,7 +448,7 @@ def site_priors_of(walks: list, traversals: list[Traversal], topic_priors: list,
         sources.append(str(options.align_to))
     if earlier is not None and earlier.metric and priors:
         for name, pose in read_pose_file(earlier.out / "keyframes.txt").items():
-            full = name if "/" in name else site_name(earlier.joined_labels[0], name)
+            full = earlier.prefix + name if earlier.prefix else name  # a one-walk build's names are bare
             priors.setdefault(full, pose)
         sources.append(f"{earlier.out}/keyframes.txt")
     return priors, "; ".join(sources)

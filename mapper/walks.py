@@ -115,6 +115,13 @@ def walk_labels(walks: list[WalkInput], taken: Iterable[str] = ()) -> list[str]:
     labels = [walk.label for walk in walks]
     for i, label in zip(unlabelled, made):
         labels[i] = label
+    seen: dict[str, str] = {label.casefold(): label for label in taken}
+    for label in labels:  # walks/LABEL/ folders: one folder on a case-insensitive file system (macOS, Windows)
+        other = seen.setdefault(label.casefold(), label)
+        if other != label:
+            raise InputError(f"walk labels {other!r} and {label!r} differ only in case: they would share one folder "
+                             "on a case-insensitive file system; give the walks distinct labels (a site file's "
+                             "'label:')")
     return labels
 
 

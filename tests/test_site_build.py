@@ -79,6 +79,17 @@ def test_two_overlapping_walks_make_one_site_map_in_any_order(walks, tmp_path):
 
     site_map = read_map(tmp_path / "ab" / "map.lmap")
     assert {k.name.split("/")[0] for k in site_map.keyframes} == {"A", "B"}
+    assert [w.label for w in site_map.walks] == ["A", "B"]
+    # localization against the site map: every walk's landmarks, each result names its walk
+    queries = tmp_path / "queries"
+    queries.mkdir()
+    for name in (sorted(walks["truth"])[2], sorted(walks["truth"])[-3]):
+        shutil.copy(root / "room" / name, queries / name)
+    lmap("localize", str(tmp_path / "ab" / "map.lmap"), str(queries), "--calibration", str(walks["K"]),
+         "-o", str(tmp_path / "results.jsonl"))
+    results = [json.loads(line) for line in (tmp_path / "results.jsonl").read_text().splitlines()]
+    assert all(r["localized"] for r in results), results
+    assert [r["walk"] for r in results] == ["A", "B"]
 
 
 def test_extend_adds_a_walk_without_touching_the_earlier_build(walks, tmp_path):
@@ -97,6 +108,13 @@ def test_extend_adds_a_walk_without_touching_the_earlier_build(walks, tmp_path):
     assert {("A", "features"), ("A", "matching"), ("A", "mapping"), ("A", "registration")} <= reused
     ate, count = site_ate(tmp_path / "ab", walks["truth"])
     assert count == len(A_FRAMES) + len(B_FRAMES) and ate < 0.03, ate
+    # the earlier map's landmarks keep their ids (the same kind; their centres move as B's views add points)
+    from export.topomap import read_map
+
+    before, after = read_map(tmp_path / "a" / "map.lmap"), read_map(tmp_path / "ab" / "map.lmap")
+    kind_after = {lm.landmark_id: lm.kind for lm in after.landmarks}
+    assert before.landmarks and all(kind_after.get(lm.landmark_id) == lm.kind for lm in before.landmarks)
+    assert [w.walk_id for w in after.walks] == [1, 2]  # A keeps its walk id, B comes after it
 
 
 @pytest.mark.slow

@@ -83,6 +83,9 @@ class SiteOptions:
     pnp_max_error_px: float = 4.0  # PnP inlier threshold and the agreement's, pixels (as RegistrationOptions)
     pnp_min_inliers: int = 25  # PnP inliers it needs (as RegistrationOptions; 40: 15 placed, ATE 0.0392 m)
     pnp_min_inlier_ratio: float = 0.2  # share of its 2-D/3-D correspondences (as RegistrationOptions)
+    # PnP inliers a keyframe needs when none of its own walk's registered frames can check its pose (the first
+    # keyframe placed of a fragment its walk left out): twice pnp_min_inliers, the agreement check's stand-in.
+    pnp_min_inliers_unvouched: int = 50
     pnp_rounds: int = 10  # rounds of it (each round's new keyframes triangulated, so the next can use their points)
 
 
@@ -412,6 +415,8 @@ def _register_keyframes(reconstruction: pycolmap.Reconstruction, parts: list[Sit
                       for other in partners if _holds_walk(parts, other, label)]
             if errors and np.median(errors) > options.pnp_max_error_px:
                 continue
+            if not errors and pose.num_inliers < options.pnp_min_inliers_unvouched:
+                continue  # none of its own walk's frames can check it: only a pose far above chance
             image_id = site_images[name].image_id
             _add_frame(reconstruction, name, image_id, keypoints[name], camera, pycolmap.Rigid3d(pose.cam_from_world))
             for keypoint, point in zip(frame_keypoints[pose.inliers], frame_points[pose.inliers]):
