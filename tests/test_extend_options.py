@@ -42,3 +42,45 @@ def test_a_folder_that_is_not_a_build_cannot_be_extended(tmp_path):
                                                         "options": {}}))
     with pytest.raises(InputError, match="before builds kept their steps"):
         load_earlier(tmp_path)
+
+
+def fake_build(folder, walks: list[dict]):
+    """A folder that looks like a finished build up to its walks (a real map file, a manifest), for load_earlier."""
+    from export.topomap import write_map
+    from tests.mapdata import make_landmark_map
+
+    (folder / "sparse").mkdir(parents=True)
+    write_map(make_landmark_map(seed=3), folder / "map.lmap")
+    manifest = {"tool": "landmark-mapper", "status": "ok", "build_id": "b1", "steps": [], "units": "unscaled",
+                "options": options_dict(BuildOptions()), "walks": walks}
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    return folder
+
+
+def test_a_manifest_label_that_leaves_the_build_is_refused(tmp_path):
+    spec = WalkSpec(label="../../evil", path=str(tmp_path / "A")).to_dict()
+    fake_build(tmp_path / "out", [{"label": "../../evil", "component": 0, "input": spec}])
+    with pytest.raises(InputError, match="cannot be extended.*label"):
+        load_earlier(tmp_path / "out")
+
+
+def test_a_damaged_option_in_the_manifest_is_refused_before_any_work(tmp_path):
+    folder = fake_build(tmp_path / "out", [])
+    manifest = json.loads((folder / "manifest.json").read_text())
+    manifest["options"]["sfm"]["seed"] = "abc"
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(InputError, match="seed must be int"):
+        load_earlier(folder)
+
+
+def test_extend_into_out_through_a_symlinked_parent_is_refused(tmp_path):
+    from click.testing import CliRunner
+
+    from mapper.cli import main
+
+    (tmp_path / "site" / "out").mkdir(parents=True)
+    (tmp_path / "walk").mkdir()
+    (tmp_path / "alias").symlink_to(tmp_path / "site", target_is_directory=True)
+    result = CliRunner().invoke(main, ["extend", str(tmp_path / "site" / "out"), str(tmp_path / "walk"),
+                                       "-o", str(tmp_path / "alias" / "out")])
+    assert result.exit_code == 2 and "OUT itself" in result.output
