@@ -580,21 +580,27 @@ def meta_variants() -> list[Variant]:
     return out
 
 
+def relaxed_damage(statements: list):
+    """A variant's damage: the schema's constraints dropped, then each statement (SQL text, or a (function,
+    arguments...) tuple called with the path first)."""
+    def damage(path: Path) -> None:
+        relax_schema(path)
+        for statement in statements:
+            if isinstance(statement, tuple) and callable(statement[0]):
+                statement[0](path, *statement[1:])
+            else:
+                execute(path, statement)
+    return damage
+
+
 def structural_variants(base: BaseMap) -> list[Variant]:
     """Whole-table damage that a hostile writer can make: the control (constraints dropped, nothing else),
     tables and columns missing, a table without its primary key, duplicate rows."""
     out = []
 
     def add(label, statements, expect, category="control", target=""):
-        def damage(path: Path, statements=statements) -> None:
-            relax_schema(path)
-            for statement in statements:
-                if isinstance(statement, tuple) and callable(statement[0]):
-                    statement[0](path, *statement[1:])
-                else:
-                    execute(path, statement)
-        out.append(Variant(name=f"{category}:{label}", category=category, target=target, damage=damage,
-                           expect=expect))
+        out.append(Variant(name=f"{category}:{label}", category=category, target=target,
+                           damage=relaxed_damage(statements), expect=expect))
 
     add("constraints dropped, values intact", [], "accept")
     add("an extra unknown table", ["CREATE TABLE extra (x INTEGER)"], "accept")
@@ -644,15 +650,8 @@ def walks_variants(base: BaseMap) -> list[Variant]:
     out = []
 
     def add(label, statements, expect, category="out-of-range", target="walks.label"):
-        def damage(path: Path, statements=statements) -> None:
-            relax_schema(path)
-            for statement in statements:
-                if isinstance(statement, tuple) and callable(statement[0]):
-                    statement[0](path, *statement[1:])
-                else:
-                    execute(path, statement)
-        out.append(Variant(name=f"walks:{category}:{label}", category=category, target=target, damage=damage,
-                           expect=expect))
+        out.append(Variant(name=f"walks:{category}:{label}", category=category, target=target,
+                           damage=relaxed_damage(statements), expect=expect))
 
     walk = base.ids["walks"][0]
     add("a label with '/'", [f"UPDATE walks SET label = 'a/b' WHERE walk_id = {walk}"], "walks")

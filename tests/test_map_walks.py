@@ -44,6 +44,7 @@ from mapper.landmark_step import keyframes_in_walks, map_walks
 from mapper.localize import LocalizationResult, Localizer, walks_by_keyframe_name
 from tests.make_golden import GOLDEN, solid_png
 from tests.mapdata import assert_maps_equal, make_landmark_map
+from tests.mapfuzz import execute
 
 ROOT = Path(__file__).resolve().parents[1]
 # A 1.3 file from the 1.3 writer (at bbc26f0, before the walks): tests/make_golden.build_golden_map() with meta
@@ -65,16 +66,6 @@ def two_walk_map(seed: int = 5) -> LandmarkMap:
         walk = m.walks[0] if i < 4 else m.walks[1]
         k.walk_id, k.name = walk.walk_id, f"{walk.label}/{k.name}"
     return m
-
-
-def execute(path: Path, *statements: str) -> None:
-    connection = sqlite3.connect(path)
-    try:
-        for statement in statements:
-            connection.execute(statement)
-        connection.commit()
-    finally:
-        connection.close()
 
 
 def refusal(path: Path) -> MapFormatError:
