@@ -197,15 +197,18 @@ Examples:
   lmap evaluate-map out/demo --gt samples/hololens-000/poses.txt
   lmap info out/demo/map.lmap
   lmap localize out/demo/map.lmap queries/ -o results.jsonl
+  lmap build walkA/ walkB/ --calibration K.txt -o out/site     (two walks, one site map)
+  lmap extend out/site walkC/ -o out/site2
   lmap COMMAND --help     (every command has its own examples)
 """)
 @click.version_option(__version__, prog_name="lmap")
 @click.option("--debug", is_flag=True, help="Also print the traceback of an unexpected error on the console "
                                             "(it always goes to a crash log under ~/.cache/lmap/).")
 def main(debug):
-    """landmark-mapper: build a landmark map from one recorded walk, offline.
+    """landmark-mapper: build a landmark map from recorded walks, offline.
 
-    A walk (image folder, video or TUM-style list) is reconstructed with pycolmap into ONE point map,
+    A walk (image folder, video, TUM-style list or ROS bag) is reconstructed with pycolmap into ONE point
+    map (several walks of a site: each alone, then joined where they overlap; `lmap extend` adds more),
     the paper's live detector runs on every frame, its views are grouped into physical landmarks, and a
     portable map file (map.lmap, SQLite) is written; robots localize against it with `lmap localize`.
     """
