@@ -184,7 +184,8 @@ def site_into(runner: StepRunner, staging: Path, build_id: str, built: list[Walk
     manifest["detection"] = combined_detection(built, staging)
     manifest["outputs"].update({k: v for k, v in walk_outputs(built[0].spec.label).items() if k != "frames"})
     manifest["outputs"].update({"site_database": (SITE_DIR / SITE_DATABASE).as_posix(),
-                                "site_model": (SITE_DIR / SITE_MODEL).as_posix() + "/"})
+                                "site_model": (SITE_DIR / SITE_MODEL).as_posix() + "/",
+                                "site_registered_model": (SITE_DIR / SITE_REGISTERED).as_posix() + "/"})
     return finish_manifest(staging, manifest, landmarks["navigation_outputs"])
 
 
