@@ -175,12 +175,23 @@ def build(traversal_path: str | Path | None, out_dir: str | Path, options: Build
         try:
             manifest = build_into(claim.staging, claim.build_id, described, options, progress, sources, walks=walks,
                                   earlier=earlier)
+            if earlier is not None:
+                check_earlier_unchanged(earlier)
         except (Exception, KeyboardInterrupt) as error:  # the staging folder explains it (its report), under the lock
             report_failed_build(claim.staging, claim.build_id, described, options, progress, error, walks=walks)
             raise
         claim.publish()
     print_summary(claim.out, manifest)
     return BuildResult(claim.out, manifest)
+
+
+def check_earlier_unchanged(earlier: "EarlierSite") -> None:
+    """An extend read OUT without holding OUT's lock (a build of OUT may run meanwhile): OUT must still be the build
+    it read, else the new map mixes two builds and is not published."""
+    manifest = outdir.read_manifest_tool(earlier.out)
+    if manifest is None or manifest.get("build_id") != earlier.build_id:
+        raise InputError(f"{earlier.out} changed while this extend read it (another build replaced it); nothing was "
+                         "published: run the extend again")
 
 
 @dataclass

@@ -152,3 +152,22 @@ def test_priors_on_one_walk_make_the_joined_site_metric(walks, tmp_path):
     errors = [np.linalg.norm(poses[f"B/{name}"][:3, 3] - (truth[name][:3, 3] * scale + offset))
               for name in sorted(truth) if int(name[:5]) in B_FRAMES and f"B/{name}" in poses]
     assert len(errors) == len(B_FRAMES) and max(errors) < 0.1 * scale, errors
+
+
+@pytest.mark.slow
+def test_an_extend_whose_earlier_build_was_replaced_meanwhile_publishes_nothing(walks, tmp_path):
+    """extend reads OUT without OUT's lock: if another build replaced OUT meanwhile (its build id changed), the new
+    map would mix two builds; nothing is published and the line says why."""
+    from mapper.build import WalkSpec, build
+    from mapper.errors import InputError
+    from mapper.extend import load_earlier
+
+    root = walks["root"]
+    lmap("build", str(root / "A"), "--calibration", str(walks["K"]), "-o", str(tmp_path / "a"))
+    earlier, options, old_walks = load_earlier(tmp_path / "a")
+    earlier.build_id = "an-earlier-build-that-is-gone"  # as if OUT had been rebuilt while the extend ran
+    new = WalkSpec(label="B", path=str(root / "B"), calibration=str(walks["K"]))
+    options.progress = False
+    with pytest.raises(InputError, match="changed while this extend read it"):
+        build(None, tmp_path / "ab", options, walks=old_walks + [new], earlier=earlier)
+    assert not (tmp_path / "ab").exists() and (tmp_path / "ab.partial").is_dir()
