@@ -251,7 +251,8 @@ OUT.partial a failed or killed build left or from the finished OUT (it says what
                    "mounting from /tf_static or --camera-mount; with neither, the poses are the camera's own).")
 @click.option("--camera-mount", default=None, metavar="X,Y,Z,QX,QY,QZ,QW",
               help="The camera's pose in the odometry's child frame (metres, quaternion), instead of /tf_static.")
-@click.option("--seed", type=int, default=0, show_default=True, help="Random seed (same input + seed = same map).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Random seed (same input + seed = the same map: the same frames, poses within millimetres; COLMAP's "
+                   "multi-threaded verification draws RANSAC samples per thread, so not bit for bit).")
 @click.option("--init-min-inliers", type=click.IntRange(min=15), default=100, show_default=True,
               help="Verified inlier matches a pair of frames needs to start the map.")
 @click.option("--init-min-angle", type=click.FloatRange(min=0.0, max=60.0), default=3.0, show_default=True,

@@ -91,8 +91,8 @@ def test_walk_through_a_rendered_room_matches_ground_truth(tmp_path):
         poses.append(sfm.world_from_cam_poses(model))
     error = trajectory_error(poses[0], truth)
     assert error.rmse < 0.02  # metres, over a 2.8 m walk
-    for name in poses[0]:
-        np.testing.assert_allclose(poses[0][name], poses[1][name], atol=1e-6)
+    for name in poses[0]:  # the same up to multi-threaded verification's RANSAC samples (mapping itself: bit for bit)
+        np.testing.assert_allclose(poses[0][name], poses[1][name], atol=1e-3)
 
 
 @pytest.mark.parametrize("split", ["shared-frames", "cross-matches-only"])

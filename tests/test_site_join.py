@@ -158,14 +158,18 @@ def test_forward_and_return_walks_join_and_another_room_stays_apart(walks, joine
 
 def test_the_order_the_walks_are_given_in_changes_nothing(joined):
     (counts1, first, _), (counts2, second, _) = joined["ABC"], joined["CBA"]
-    assert counts1 == {**counts2, "retrieval_seconds": counts1["retrieval_seconds"],
-                       "matching_seconds": counts1["matching_seconds"]}
-    assert first.walks == second.walks and first.components == second.components and first.bridges == second.bridges
+    # The same candidates, walks, components and poses. Each join matches across walks on its own, and COLMAP's
+    # multi-threaded verification draws RANSAC samples per thread (which pairs a thread gets varies): the verified
+    # matches, and so inlier counts and poses, agree up to that, not bit for bit.
+    assert counts1["candidate_pairs"] == counts2["candidate_pairs"] and counts1["keyframes"] == counts2["keyframes"]
+    def shape(join):
+        return ([(w["label"], w["component"], w["joined"], w["registered"]) for w in join.walks],
+                [(c["labels"], c["base"]) for c in join.components])
+    assert shape(first) == shape(second)
     poses1, poses2 = sfm.world_from_cam_poses(first.reconstruction), sfm.world_from_cam_poses(second.reconstruction)
     assert sorted(poses1) == sorted(poses2)
     for name in poses1:
-        np.testing.assert_array_equal(poses1[name], poses2[name])
-    assert first.reconstruction.num_points3D() == second.reconstruction.num_points3D()
+        np.testing.assert_allclose(poses1[name], poses2[name], atol=1e-3)
 
 
 def test_a_walk_under_min_inliers_is_its_own_component_with_the_figures(walks, joined):
