@@ -138,9 +138,7 @@ class WalkSpec:
     align_to: str | None = None  # pose priors of this walk alone, bare or LABEL/ names (None: none of its own)
 
     def to_dict(self) -> dict:
-        data = asdict(self)
-        data["traversal"]["frames"] = str(self.traversal.frames)
-        return data
+        return {**asdict(self), "traversal": traversal_dict(self.traversal)}
 
 
 def single_walk(traversal_path: str | Path, options: BuildOptions) -> WalkSpec:
@@ -205,10 +203,8 @@ class WalkBuilt:
     priors: dict[str, np.ndarray] | None  # its own pose priors by its bare names (None: none)
     priors_source: str | None
     frames: Content  # the traversal with its digest
-    camera_input: Content
     keyframes: dict  # the keyframes step's record
     features: dict
-    mapping: dict
     registration: dict
     detection: dict
 
@@ -273,8 +269,8 @@ def walk_steps(runner: StepRunner, spec: WalkSpec, options: BuildOptions, stagin
                 "model": Produced(walk / WALK_MODEL), "database": Produced(walk / DATABASE), "sfm": mapping["sfm"]},
         after=("features", "keyframes", "matching", "mapping"), outputs=(REGISTERED_MODEL,)))
     return WalkBuilt(spec=spec, folder=walk, traversal=traversal, camera=camera, priors=priors,
-                     priors_source=priors_source, frames=frames, camera_input=camera_input, keyframes=keyframes,
-                     features=features, mapping=mapping, registration=registration, detection=detection)
+                     priors_source=priors_source, frames=frames, keyframes=keyframes, features=features,
+                     registration=registration, detection=detection)
 
 
 def build_into(staging: Path, build_id: str, traversal_path: str | Path | list, options: BuildOptions,
@@ -304,7 +300,6 @@ def build_into(staging: Path, build_id: str, traversal_path: str | Path | list, 
 
         if earlier is not None:
             check_earlier_frames(earlier, walks, [read[4] for read in inputs])
-
         priors = site_priors_of(walks, [read[0] for read in inputs], [read[2] for read in inputs], options, earlier)
     built = [walk_steps(runner, spec, options, staging, progress, read) for spec, read in zip(walks, inputs)]
     if site:
@@ -759,9 +754,12 @@ def progress_manifest(staging: Path, build_id: str, traversal_path: str | Path |
 
 
 def options_dict(options: BuildOptions) -> dict:
-    data = asdict(options)
-    data["traversal"]["frames"] = str(options.traversal.frames)
-    return data
+    return {**asdict(options), "traversal": traversal_dict(options.traversal)}
+
+
+def traversal_dict(traversal: TraversalOptions) -> dict:
+    """Frame selection as a manifest holds it: the frame range as its START:END text."""
+    return {**asdict(traversal), "frames": str(traversal.frames)}
 
 
 def dependency_versions() -> dict[str, str]:

@@ -10,7 +10,6 @@ earlier build an extend starts from); what needs all walks lives in ``site/`` an
 from __future__ import annotations
 
 import dataclasses
-import os
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -67,8 +66,8 @@ class SiteTraversal(Traversal):
             label = walk.spec.label
             self._dirs[label] = walk.traversal
             for frame in walk.traversal.frames:
-                frames.append(Frame(index=len(frames), name=f"{label}/{frame.name}", source_index=frame.source_index,
-                                    timestamp=frame.timestamp))
+                frames.append(Frame(index=len(frames), name=site_name(label, frame.name),
+                                    source_index=frame.source_index, timestamp=frame.timestamp))
         first = walks[0].traversal
         super().__init__(source=Path(first.source), kind="site", image_dir=first.image_dir, frames=frames,
                          width=first.width, height=first.height)
@@ -160,7 +159,7 @@ def site_into(runner: StepRunner, staging: Path, build_id: str, built: list[Walk
     seconds["total"] = time.perf_counter() - started
     manifest = make_manifest(traversal, built[0].camera, options, frames.digest, join["sfm"], alignment, seconds,
                              written["registered_names"])
-    manifest["input"] = site_input(built, frames.digest)
+    manifest["input"] = progress.context["site_input"]
     if units == "metres":
         manifest["units"] = "metres"  # an extend of a metric build without new priors: the earlier frame's metres
     manifest["build_id"] = build_id
@@ -202,14 +201,15 @@ def check_earlier_frames(earlier: EarlierSite, walks: list, digests: list[str]) 
 def map_walks_table(built: list[WalkBuilt], joined: list[dict], earlier: EarlierSite | None) -> list[dict]:
     """The map file's walks (``build_landmarks(walks=...)``): in label order, or for an extend the earlier map's
     walks first with their ids, then the new ones after them (a walk's id never changes over extends)."""
-    from export.topomap import read_map
+    from export.topomap import open_map
 
     component_of = {w["label"]: w["component"] for w in joined}
     table = {w.spec.label: {"label": w.spec.label, "source": str(w.traversal.source), "frames": len(w.traversal.frames),
                             "component": component_of[w.spec.label]} for w in built}
     if earlier is None:
         return list(table.values())
-    old = read_map(earlier.map_path).walks
+    with open_map(earlier.map_path) as reader:  # its walks only (the landmark step reads the whole map)
+        old = reader.walks()
     if len(old) == 1 and len(earlier.joined_labels) == 1:  # a map before 1.4: its implicit walk is the build's walk
         old = [dataclasses.replace(old[0], label=earlier.joined_labels[0])]
     ordered, next_id = [], max((w.walk_id for w in old), default=0) + 1
@@ -251,9 +251,10 @@ def site_parts(built: list[WalkBuilt], earlier: EarlierSite | None) -> list[sfm.
             keyframes, image_dir = list(walk.keyframes["selection"]["names"]), walk.traversal.image_dir
         else:
             keyframes = [site_name(w.spec.label, n) for w in old for n in w.keyframes["selection"]["names"]]
-            image_dir = None  # site names: linked per walk by the join step (site_images)
+            image_dir = None  # site names: each walk's frames in its own folder
         parts.append(sfm.SitePart(labels=sorted(joined_before), model=earlier.model, database=earlier.database,
-                                  prefix=earlier.prefix, keyframes=keyframes, image_dir=image_dir, new=False))
+                                  prefix=earlier.prefix, keyframes=keyframes, image_dir=image_dir, new=False,
+                                  walk_image_dirs={w.spec.label: w.traversal.image_dir for w in old}))
     return parts
 
 
@@ -262,13 +263,14 @@ def site_matching_step(options, inputs: dict, out: Path) -> dict:
     sfm_options, site_options, run, parts = options
     database = out / SITE_DATABASE
     (out / "work").mkdir(parents=True, exist_ok=True)
-    for k, part in enumerate(parts):
-        if not part.new:  # the earlier build's database: read from a copy (opening a COLMAP database writes to it)
-            copy = out / "work" / f"earlier-{k}.db"
-            clone_or_copy(part.database, copy)
-            part = parts[k] = dataclasses.replace(part, database=copy)
-    sfm.site_database(parts, database)
-    counts = sfm.match_across_walks(database, parts, sfm_options, site_options, out / "work", run.log, run.progress)
+    read = []  # the parts as this step reads them: the earlier build's database from a copy (opening a COLMAP
+    for k, part in enumerate(parts):  # database writes to it, and the earlier build is never written)
+        if not part.new:
+            clone_or_copy(part.database, out / "work" / f"earlier-{k}.db")
+            part = dataclasses.replace(part, database=out / "work" / f"earlier-{k}.db")
+        read.append(part)
+    sfm.site_database(read, database)
+    counts = sfm.match_across_walks(database, read, sfm_options, site_options, out / "work", run.log, run.progress)
     shutil.rmtree(out / "work", ignore_errors=True)
     return {"counts": counts, "figures": {k: v for k, v in counts.items() if isinstance(v, (int, float))}}
 
@@ -277,12 +279,7 @@ def join_step(options, inputs: dict, out: Path) -> dict:
     """The walks placed by robust Sim3s where they share verified matches, re-adjusted together: ``model/``; the
     record holds each walk's component and why."""
     sfm_options, site_options, run, parts, built = options
-    with site_images(out / "images", built, parts) as linked:
-        for part in parts:
-            if part.image_dir is None:
-                part.image_dir = linked
-        join = sfm.join_walks(parts, out / SITE_DATABASE, sfm_options, site_options, out / "work", run.log,
-                              run.progress)
+    join = sfm.join_walks(parts, out / SITE_DATABASE, sfm_options, site_options, out / "work", run.log, run.progress)
     shutil.rmtree(out / "work", ignore_errors=True)
     sfm.write_model(join.reconstruction, out / SITE_MODEL)
     report = site_report(join, built)
@@ -353,37 +350,6 @@ def site_registration_step(options, inputs: dict, out: Path) -> dict:
     figures = {"frames": sum(r["frames"] for r in results.values()),
                "registered": sum(r["registered"] for r in results.values()), "points": report.get("num_points", 0)}
     return {"registration": results, "sfm": report, "registered_names": sorted(names), "figures": figures}
-
-
-class site_images:
-    """A scratch folder with one link per walk (``LABEL`` -> the walk's image folder), for pycolmap, which reads a
-    model's images by name under one folder (colours); the links go when the step ends, never their targets."""
-
-    def __init__(self, folder: Path, built: list[WalkBuilt], parts: list) -> None:
-        self.folder, self.built = folder, built
-        self.needed = any(p.image_dir is None for p in parts)
-
-    def __enter__(self) -> Path | None:
-        if not self.needed:
-            return None
-        self.folder.mkdir(parents=True, exist_ok=True)
-        for walk in self.built:
-            link = self.folder / walk.spec.label
-            if link.is_symlink():
-                link.unlink()
-            os.symlink(os.path.abspath(walk.traversal.image_dir), link, target_is_directory=True)
-        return self.folder
-
-    def __exit__(self, *exc) -> None:
-        if not self.needed or not self.folder.is_dir():
-            return
-        for link in self.folder.iterdir():
-            if link.is_symlink():
-                link.unlink()  # the link only: the walk's frames are the user's
-        try:
-            self.folder.rmdir()
-        except OSError:
-            pass
 
 
 def site_report(join, built: list[WalkBuilt]) -> dict:

@@ -99,8 +99,9 @@ class SitePart:
     prefix: str | None  # "LABEL/" put before every image name of model+database (a walk part); None: already site names
     keyframes: list[str]  # its keyframes' names as in `database` (bare for a walk part), recording order per walk
     # Folder the names (as in `database`) are relative to (for colours); for a part with prefix None (earlier
-    # site) a folder holding LABEL/ subfolders or symlinks.
-    image_dir: Path
+    # site) a folder holding LABEL/ subfolders or symlinks, unless walk_image_dirs names each walk's own folder.
+    image_dir: Path | None
+    walk_image_dirs: dict[str, Path] = field(default_factory=dict)  # label -> its frames' folder (prefix None)
     # False for the earlier site's part in an extend: no cross-walk pairs are matched between two parts that are
     # both not new (their pairs are in the database already).
     new: bool = True
@@ -472,7 +473,8 @@ def _image_root(parts: list[SitePart], work_dir: Path) -> Path:
     root.mkdir(parents=True, exist_ok=True)
     for part in parts:
         links = ([(part.prefix.rstrip("/"), Path(part.image_dir))] if part.prefix is not None
-                 else [(label, Path(part.image_dir) / label) for label in part.labels])
+                 else [(label, Path(part.walk_image_dirs.get(label) or Path(part.image_dir) / label))
+                       for label in part.labels])
         for relative, target in links:
             link = root / relative
             if not relative:
