@@ -339,16 +339,6 @@ def site_walks(traversal, site_file, selection, calibration, camera, taken=()):
     return sorted(specs, key=lambda w: w.label)
 
 
-def refuse_repeated_walks(earlier_walks, new_walks) -> None:
-    """A new walk of an extend that is one of OUT's walks (the same traversal and topic) would put every frame of it
-    in the map twice."""
-    held = {(os.path.realpath(w.path), w.traversal.topic): w.label for w in earlier_walks}
-    for walk in new_walks:
-        label = held.get((os.path.realpath(walk.path), walk.traversal.topic))
-        if label is not None:
-            raise click.UsageError(f"{walk.path} is already walk {label} of the earlier build; give only new walks")
-
-
 def check_out_outside(out_dir, walks) -> None:
     """OUT must not be one of the walks' folders or inside one (its frames would become outputs)."""
     out = Path(os.path.realpath(out_dir))  # real paths: a symlinked parent must not hide that they are one
@@ -413,7 +403,14 @@ def extend(earlier, traversal, out_dir, site_file, calibration, camera, frame_ra
 
     earlier_site, options, old_walks = load_earlier(old)
     walks = site_walks(traversal, site_file, selection, calibration, camera, taken=[w.label for w in old_walks])
-    refuse_repeated_walks(old_walks, walks)
+    from mapper.errors import InputError
+    from mapper.walks import refuse_repeats
+
+    try:  # a walk OUT already holds, given again: a usage error (exit 2)
+        refuse_repeats([(w.path, w.traversal.topic) for w in walks], "the new walks",
+                       held=[(w.path, w.traversal.topic, w.label) for w in old_walks])
+    except InputError as error:
+        raise click.UsageError(str(error)) from None
     check_out_outside(out_dir, walks + old_walks)
     with outdir.claim(out_dir, outdir.KIND_BUILD, resume=not fresh) as claim:
         from mapper.build import build as run_build

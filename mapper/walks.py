@@ -258,12 +258,22 @@ def _value(entry: dict, key: str, where: str, base: Path):
 
 def _refuse_repeats(walks: list[WalkInput], where: str) -> None:
     """The same traversal (and topic) twice would put every frame in the map twice: refused, naming both."""
+    refuse_repeats([(walk.path, walk.topic) for walk in walks], where)
+
+
+def refuse_repeats(walks: list[tuple], where: str, held: list[tuple] = ()) -> None:
+    """``walks``: (traversal path, topic) each; the same traversal and topic twice, or one of ``held`` ((path,
+    topic, label) of the walks an extended build already has), would put every frame in the map twice: refused."""
+    earlier = {(os.path.realpath(path), topic): label for path, topic, label in held}
     seen: dict[tuple[str, str | None], int] = {}
-    for number, walk in enumerate(walks, 1):
-        key = (os.path.realpath(walk.path), walk.topic)
+    for number, (path, topic) in enumerate(walks, 1):
+        key = (os.path.realpath(path), topic)
+        shown = f"{path}{f' (topic {topic})' if topic else ''}"
+        if key in earlier:
+            raise InputError(f"{shown} is already walk {earlier[key]} of the earlier build; give only new walks")
         if key in seen:
-            raise InputError(f"{where}: walks {seen[key]} and {number} are the same traversal {walk.path}"
-                             f"{f' (topic {walk.topic})' if walk.topic else ''}; give each walk once")
+            raise InputError(f"{where}: walks {seen[key]} and {number} are the same traversal {shown}; give each "
+                             "walk once")
         seen[key] = number
 
 
