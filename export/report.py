@@ -523,15 +523,21 @@ def gallery_section(build: BuildFolder) -> str:
         return section_html("gallery", title, counts + note_html(
             "No landmarks: no detector box had enough labelled SfM points in one spatial cluster."))
     names = {kf.keyframe_id: kf.name for kf in landmark_map.keyframes}
-    patches_of: dict[int, list[Patch]] = {}
-    for patch in landmark_map.patches:
-        patches_of.setdefault(patch.landmark_id, []).append(patch)
+    patches_of = patches_by_landmark(landmark_map)
     unit = "m" if landmark_map.units == "metres" else "units"
     rows = [landmark_row_html(lm, sorted(patches_of.get(lm.landmark_id, []), key=lambda p: -p.num_merged), names,
                               unit) for lm in landmark_map.objects]
     intro = ("<p>One row per landmark: its representative patches (paper §3.2: views merged by HSV histogram and "
              "NCC; each patch stands for the views it merged), largest group first.</p>")
     return section_html("gallery", title, counts + intro + "".join(rows))
+
+
+def patches_by_landmark(landmark_map: LandmarkMap) -> dict[int, list[Patch]]:
+    """Each landmark's patches, in the map's order."""
+    patches_of: dict[int, list[Patch]] = {}
+    for patch in landmark_map.patches:
+        patches_of.setdefault(patch.landmark_id, []).append(patch)
+    return patches_of
 
 
 def walks_section(build: BuildFolder) -> str:
@@ -548,10 +554,9 @@ def walks_section(build: BuildFolder) -> str:
     landmark_map = build.landmark_map
     if landmark_map is not None and landmark_map.objects:
         names = {kf.keyframe_id: kf.name for kf in landmark_map.keyframes}
-        walk_of = {kf_id: name.split("/", 1)[0] if "/" in name else "" for kf_id, name in names.items()}
-        patches_of: dict[int, list[Patch]] = {}
-        for patch in landmark_map.patches:
-            patches_of.setdefault(patch.landmark_id, []).append(patch)
+        label_of = {walk.walk_id: walk.label for walk in landmark_map.walks}  # the map's own walk table
+        walk_of = {kf.keyframe_id: label_of.get(kf.walk_id, "") for kf in landmark_map.keyframes}
+        patches_of = patches_by_landmark(landmark_map)
         shared = []
         for lm in landmark_map.objects:
             seen = sorted({walk_of.get(k, "") for k in lm.keyframe_ids} - {""})
