@@ -171,3 +171,20 @@ def test_an_extend_whose_earlier_build_was_replaced_meanwhile_publishes_nothing(
     with pytest.raises(InputError, match="changed while this extend read it"):
         build(None, tmp_path / "ab", options, walks=old_walks + [new], earlier=earlier)
     assert not (tmp_path / "ab").exists() and (tmp_path / "ab.partial").is_dir()
+
+
+@pytest.mark.slow
+def test_a_site_of_two_walks_extends_with_a_third(walks, tmp_path):
+    """The earlier build holds two walks (its model and database in site names, each walk's frames in its own
+    folder): A, and C through another room as its own component. B joins A through the earlier map (whose frames
+    are read from A's own folder); C stays apart; OUT untouched."""
+    root = walks["root"]
+    lmap("build", str(root / "A"), str(root / "C"), "--calibration", str(walks["K"]), "-o", str(tmp_path / "ac"))
+    before = {p: p.stat().st_mtime_ns for p in (tmp_path / "ac").rglob("*")}
+    lmap("extend", str(tmp_path / "ac"), str(root / "B"), "--calibration", str(walks["K"]), "-o", str(tmp_path / "acb"))
+    assert {p: p.stat().st_mtime_ns for p in (tmp_path / "ac").rglob("*")} == before
+    by_label = {w["label"]: w for w in json.loads((tmp_path / "acb" / "manifest.json").read_text())["walks"]}
+    assert by_label["A"]["component"] == by_label["B"]["component"] == 0 and by_label["C"]["component"] == 1
+    assert by_label["A"]["registered"] == len(A_FRAMES) and by_label["B"]["registered"] == len(B_FRAMES)
+    ate, count = site_ate(tmp_path / "acb", walks["truth"])
+    assert count == len(A_FRAMES) + len(B_FRAMES) and ate < 0.03, ate

@@ -169,7 +169,12 @@ def site_database(parts: list[SitePart], site_db: Path) -> None:
         entries = []  # (site name, part index, the part's image)
         for k, db in enumerate(sources):
             for image in db.read_all_images():
-                entries.append((parts[k].site_name(image.name), k, image))
+                name = parts[k].site_name(image.name)
+                # An earlier site's database holds every walk it was built from; a walk it did not join is a part
+                # of its own now (its walk's database), so only the walks the part holds are taken from it.
+                if parts[k].prefix is None and name.split("/", 1)[0] not in parts[k].labels:
+                    continue
+                entries.append((name, k, image))
         entries.sort(key=lambda entry: _site_order(entry[0]))
         names = [entry[0] for entry in entries]
         if len(set(names)) != len(names):
@@ -206,11 +211,13 @@ def site_database(parts: list[SitePart], site_db: Path) -> None:
             pair_ids, matches = db.read_all_matches()
             for pair_id, pair_matches in zip(pair_ids, matches):
                 id1, id2 = pycolmap.pair_id_to_image_pair(pair_id)
-                out.write_matches(image_ids[(k, id1)], image_ids[(k, id2)], pair_matches)
+                if (k, id1) in image_ids and (k, id2) in image_ids:  # both images taken (above)
+                    out.write_matches(image_ids[(k, id1)], image_ids[(k, id2)], pair_matches)
             pair_ids, geometries = db.read_two_view_geometries()
             for pair_id, geometry in zip(pair_ids, geometries):
                 id1, id2 = pycolmap.pair_id_to_image_pair(pair_id)
-                out.write_two_view_geometry(image_ids[(k, id1)], image_ids[(k, id2)], geometry)
+                if (k, id1) in image_ids and (k, id2) in image_ids:
+                    out.write_two_view_geometry(image_ids[(k, id1)], image_ids[(k, id2)], geometry)
 
 
 def _keyframe_entries(parts: list[SitePart]) -> list[tuple[str, int, str, int]]:
