@@ -173,6 +173,45 @@ class Edge:
     distance: float  # |offset|
 
 
+# The change status of a landmark between walks (landmarks.changes, docs/landmarks.md "Changes between walks").
+CHANGE_STABLE = "stable"  # found by the later walks where they looked, and seen before
+CHANGE_GONE = "gone"  # seen by the earlier walks; the later walks looked like them and did not find it
+CHANGE_NEW = "new"  # found only by the later walks, where the earlier walks looked
+CHANGE_MOVED = "moved"  # a gone and a new landmark that look alike (patches, descriptors): one object, displaced
+CHANGE_UNKNOWN = "unknown"  # the walks that would have to say did not look (too few comparable views)
+CHANGE_STATUSES = (CHANGE_STABLE, CHANGE_GONE, CHANGE_NEW, CHANGE_MOVED, CHANGE_UNKNOWN)
+
+
+@dataclass
+class LandmarkEvidence:
+    """What one walk's frames say about one landmark (not the ground): map file 1.5 table ``landmark_evidence``.
+
+    ``found <= expected`` always: a frame that found the landmark also counts as having looked at it.
+    """
+
+    landmark_id: int
+    walk_id: int
+    expected: int  # frames of that walk that looked at the landmark's place like its own views, not blocked
+    found: int  # of those, frames where it was found (its points observed, or a detector box passed the patch test)
+
+
+@dataclass
+class LandmarkChange:
+    """A landmark's status, judged for the later walks (``judged_walk_ids``) against the earlier ones."""
+
+    landmark_id: int
+    status: str  # one of CHANGE_STATUSES
+    walks: list[str]  # labels of the walks that found it (evidence found > 0), in walk id order
+    center: np.ndarray  # (3,) its centre, map frame
+    expected: int  # summed over the judged (later) walks
+    found: int  # summed over the judged (later) walks
+    displacement: np.ndarray | None = None  # moved: the partner's centre minus this one's (map units), else None
+    partner_id: int | None = None  # moved: the landmark it is paired with (the same object's other place), else None
+    earlier_expected: int = 0  # summed over the earlier walks
+    earlier_found: int = 0  # summed over the earlier walks
+    judged_walk_ids: tuple[int, ...] = ()  # the later walks it was judged for (the rest are the earlier ones)
+
+
 @dataclass
 class LandmarkMap:
     """Everything the map file holds."""
@@ -192,6 +231,10 @@ class LandmarkMap:
     # The walks the map was built from (map file 1.4+), by walk_id. [] means one implicit walk (SINGLE_WALK_ID,
     # labelled from meta["source"]): what the writer writes then, and what a file before 1.4 reads as.
     walks: list[MapWalk] = field(default_factory=list)
+    # Per landmark (not the ground) and walk, what the walk's frames said (map file 1.5+; [] for one walk or an
+    # older file), and each landmark's status for the default split, the last walk against the others ([] likewise).
+    evidence: list[LandmarkEvidence] = field(default_factory=list)
+    changes: list[LandmarkChange] = field(default_factory=list)
 
     def walks_or_implicit(self) -> list[MapWalk]:
         """``walks``, or the one implicit walk when the list is empty."""
