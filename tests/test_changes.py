@@ -3,14 +3,19 @@ two-walk scene (looked / did not look / blocked), and the map file's evidence an
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, replace
+from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
 from landmarks.changes import (CHANGE_GONE, CHANGE_MOVED, CHANGE_NEW, CHANGE_STABLE, CHANGE_UNKNOWN, ChangeOptions,
-                               LandmarkEvidence, default_later_walks, judge_changes, status_counts)
-from landmarks.types import LandmarkMap, MapWalk
+                               LandmarkEvidence, compute_evidence, default_later_walks, judge_changes, status_counts)
+from landmarks.types import Keyframe, LandmarkMap, MapWalk, PointMap
+from mapper.landmark_step import build_landmarks
+from mapper.traversal import open_traversal
+from tests.landmark_scenes import HEIGHT, WIDTH, Scene, make_scene, project, render_frames, walk
 from tests.mapdata import make_landmark_map
 
 # ------------------------------------------------------------------------------------------- judging
@@ -133,3 +138,175 @@ def test_moved_pairs_each_landmark_once_best_first():
 def test_options_out_of_range_are_refused():
     with pytest.raises(ValueError, match="distance_ratio"):
         judge_changes(hand_map(1), [], options=replace(ChangeOptions(), distance_ratio=0.5))
+
+
+# ------------------------------------------------------------------------------------------- evidence
+
+CRATE, POSTER, PLANT, LAMP = 0, 1, 2, 3  # tests.landmark_scenes.default_objects()
+NUM_FRAMES = 24
+REMOVED = range(0, 12)  # B frames: walk A's poses, the crate taken away; the poster's points not tracked in 0-5
+AWAY = range(12, 18)  # B frames: A's positions, facing the other way
+BLOCKED = range(18, 24)  # B frames: A's poses, a screen of points between them and the plant
+
+
+def turned_around(pose: np.ndarray) -> np.ndarray:
+    out = pose.copy()
+    out[:3, :3] = np.diag([-1.0, 1.0, -1.0]) @ pose[:3, :3]  # 180 degrees about the world's vertical (y)
+    return out
+
+
+def projected_box(pose: np.ndarray, xyz: np.ndarray, margin: float = 6.0):
+    xy, visible = project(pose, xyz)
+    if visible.sum() < 10:
+        return None
+    pts = xy[visible]
+    return (max(0.0, pts[:, 0].min() - margin), max(0.0, pts[:, 1].min() - margin),
+            min(WIDTH - 0.5, pts[:, 0].max() + margin), min(HEIGHT - 0.5, pts[:, 1].max() + margin))
+
+
+@dataclass
+class Site:
+    scene: Scene
+    landmark_map: LandmarkMap
+    point_map: PointMap  # walks A and B, the screen observed by B
+    unscreened: PointMap  # the same without the screen's observations
+    boxes: dict[str, list]
+    folder: Path
+    landmark_of: dict[int, int]  # scene object -> landmark id
+
+    def read_image(self, name: str) -> np.ndarray | None:
+        return cv2.imread(str(self.folder / name))
+
+
+@pytest.fixture(scope="module")
+def site(tmp_path_factory) -> Site:
+    """Walk A = tests.landmark_scenes' walk (its landmarks built by build_landmarks), walk B = REMOVED + AWAY +
+    BLOCKED frames, with its rendered frames (the crate not painted) and detector boxes."""
+    folder = tmp_path_factory.mktemp("changes")
+    scene = make_scene(num_frames=NUM_FRAMES)
+    render_frames(scene, folder / "A")
+    landmark_map, _ = build_landmarks(scene.point_map, open_traversal(folder / "A"), scene.detections(),
+                                      progress=False)
+    pm = scene.point_map
+    owner = scene.object_of_point
+    landmark_of = {}
+    for lm in landmark_map.objects:
+        owners = set(owner[np.searchsorted(pm.point_ids, lm.point_ids)].tolist())
+        assert len(owners) == 1
+        landmark_of[owners.pop()] = lm.landmark_id
+    assert sorted(landmark_of) == [CRATE, POSTER, PLANT, LAMP]
+    # the screen: a disc of points 40 % of the way from the BLOCKED frames' middle camera to the plant
+    rng = np.random.default_rng(7)
+    poses = walk(NUM_FRAMES)
+    middle = np.mean([poses[k][:3, 3] for k in BLOCKED], axis=0)
+    plant = scene.objects[PLANT].centre
+    screen_centre = middle + 0.4 * (plant - middle)
+    screen = screen_centre + rng.uniform(-0.25, 0.25, (300, 3)) * [1.0, 1.0, 0.05]
+    xyz = np.vstack([pm.xyz, screen])
+    owner_all = np.concatenate([owner, np.full(len(screen), -4)])
+    b_poses = [turned_around(p) if k in AWAY else p for k, p in enumerate(poses)]
+    a_keyframes = [replace(k, name=f"A/{k.name}", walk_id=1) for k in pm.keyframes]
+    b_keyframes = [Keyframe(keyframe_id=100 + k, name=f"B/{k:05d}.png", index=NUM_FRAMES + k, camera_id=1,
+                            world_from_cam=pose, walk_id=2) for k, pose in enumerate(b_poses)]
+    frames, points, pixels = [pm.obs_frame], [pm.obs_point], [pm.obs_xy]
+    screen_rows = []
+    boxes = {k.name: list(scene.boxes[k.name.split("/")[1]]) for k in a_keyframes}
+    for k, pose in enumerate(b_poses):
+        xy, visible = project(pose, xyz)
+        visible &= owner_all != CRATE  # the crate is gone
+        if k in BLOCKED:
+            visible &= owner_all != PLANT  # behind the screen
+        else:
+            visible &= owner_all != -4
+        if k in range(0, 6):
+            visible &= owner_all != POSTER  # its tracks not joined: only the box and the patch test find it
+        idx = np.flatnonzero(visible)
+        frames.append(np.full(len(idx), NUM_FRAMES + k, np.int32))
+        points.append(idx.astype(np.int32))
+        pixels.append(xy[idx].astype(np.float32))
+        screen_rows.append(np.flatnonzero(owner_all[idx] == -4) + sum(len(p) for p in points[:-1]))
+        frame_boxes = [projected_box(pose, pm.xyz[owner == i]) for i in range(len(scene.objects))
+                       if not (k in BLOCKED and i == PLANT)]  # the crate's box stays: a false box on the background
+        boxes[b_keyframes[k].name] = [b for b in frame_boxes if b is not None]
+    n = len(xyz)
+    point_map = replace(pm, point_ids=np.concatenate([pm.point_ids, 10**6 + np.arange(len(screen))]), xyz=xyz,
+                        rgb=np.full((n, 3), 128, np.uint8), reprojection_error=np.full(n, 0.5),
+                        descriptors=np.zeros((n, 128), np.uint8), obs_frame=np.concatenate(frames),
+                        obs_point=np.concatenate(points), obs_xy=np.concatenate(pixels),
+                        keyframes=a_keyframes + b_keyframes)
+    keep = np.ones(len(point_map.obs_frame), bool)
+    keep[np.concatenate(screen_rows)] = False
+    unscreened = replace(point_map, obs_frame=point_map.obs_frame[keep], obs_point=point_map.obs_point[keep],
+                         obs_xy=point_map.obs_xy[keep])
+    landmark_map.keyframes = a_keyframes + b_keyframes
+    landmark_map.walks = [MapWalk(walk_id=1, label="A", frames=NUM_FRAMES), MapWalk(walk_id=2, label="B",
+                                                                                      frames=NUM_FRAMES)]
+    # walk B's frames as rendered: every object but the crate (object indices keep their textures)
+    b_scene = replace(scene, point_map=replace(pm, keyframes=[replace(k, name=k.name.split("/")[1])
+                                                             for k in b_keyframes]),
+                      object_of_point=np.where(owner == CRATE, -3, owner))
+    render_frames(b_scene, folder / "B", seed=1)
+    return Site(scene, landmark_map, point_map, unscreened, boxes, folder, landmark_of)
+
+
+def b_frames(site: Site, frames: range) -> np.ndarray:
+    return np.array([NUM_FRAMES + k for k in frames])
+
+
+def test_evidence_of_a_second_walk_that_looks_turns_away_and_is_blocked(site):
+    seen = []
+    rows = compute_evidence(site.landmark_map, site.point_map, site.boxes, site.read_image, ChangeOptions(), seen)
+    s = seen[0]
+    column = {lm.landmark_id: j for j, lm in enumerate(site.landmark_map.objects)}
+    crate, poster, plant, lamp = (column[site.landmark_of[i]] for i in (CRATE, POSTER, PLANT, LAMP))
+    assert len(rows) == 2 * 4 and {(r.landmark_id, r.walk_id) for r in rows} == {
+        (lid, w) for lid in site.landmark_of.values() for w in (1, 2)}
+    # walk A: its own views, every one found
+    for r in rows:
+        if r.walk_id == 1:
+            assert r.found == r.expected > 0
+    # facing away: looked at nothing
+    assert not s.comparable[b_frames(site, AWAY)].any() and not s.expected[b_frames(site, AWAY)].any()
+    # the crate's place looked at like A did, the crate not there: expected, never found (its false box fails)
+    removed = b_frames(site, REMOVED)
+    assert s.expected[removed, crate].sum() >= 5 and not s.found[removed, crate].any()
+    # the poster's points not tracked in B 0-5: found by its box and the patch test
+    untracked = b_frames(site, range(0, 6))
+    assert not s.found_by_points[untracked, poster].any()
+    assert s.found_by_patch[untracked, poster][s.comparable[untracked, poster]].all()
+    assert s.comparable[untracked, poster].sum() >= 4
+    # the plant behind the screen: comparable, blocked, not expected
+    blocked = b_frames(site, BLOCKED)
+    assert s.comparable[blocked, plant].all() and s.blocked[blocked, plant].all()
+    assert not s.expected[blocked, plant].any()
+    assert not s.blocked[blocked, lamp].any()  # the screen is not in front of the lamp
+    by_key = {(r.landmark_id, r.walk_id): r for r in rows}
+    assert by_key[site.landmark_of[PLANT], 2].expected == by_key[site.landmark_of[PLANT], 2].found > 0  # B 9-11
+    changes = {c.landmark_id: c.status for c in judge_changes(site.landmark_map, rows)}
+    assert changes == {site.landmark_of[CRATE]: CHANGE_GONE, site.landmark_of[POSTER]: CHANGE_STABLE,
+                       site.landmark_of[PLANT]: CHANGE_STABLE, site.landmark_of[LAMP]: CHANGE_STABLE}
+
+
+def test_without_the_screen_the_plant_is_expected_and_without_images_the_poster_only_by_points(site):
+    seen = []
+    compute_evidence(site.landmark_map, site.unscreened, None, None, ChangeOptions(), seen)
+    s = seen[0]
+    column = {lm.landmark_id: j for j, lm in enumerate(site.landmark_map.objects)}
+    plant, poster = column[site.landmark_of[PLANT]], column[site.landmark_of[POSTER]]
+    blocked = b_frames(site, BLOCKED)
+    assert not s.blocked[blocked, plant].any() and s.expected[blocked, plant].all()
+    assert not s.found[blocked, plant].any()  # hidden points, no patch test: expected, not found
+    untracked = b_frames(site, range(0, 6))
+    assert not s.found_by_patch.any() and not s.found[untracked, poster].any()
+
+
+def test_a_view_unlike_the_landmarks_own_is_not_expected(site):
+    seen = []
+    near = ChangeOptions(distance_ratio=1.0, max_angle_deg=1.0)
+    compute_evidence(site.landmark_map, site.unscreened, None, None, near, seen)
+    wide = []
+    compute_evidence(site.landmark_map, site.unscreened, None, None, ChangeOptions(), wide)
+    assert seen[0].comparable.sum() < wide[0].comparable.sum()
+    # A's and B's REMOVED frames share poses: an angle of 1 degree still takes them, B's turned frames never
+    removed = b_frames(site, REMOVED)
+    assert seen[0].comparable[removed].sum() > 0
