@@ -5,6 +5,9 @@ stage took the time, where did SfM struggle. The page shows, from the files of a
 
 * the trajectory and the landmarks from above, coloured by kind (the paper's Fig. 2 and 4), with unregistered gaps;
 * the landmark gallery: one row of representative patches per landmark (the paper's Fig. 7);
+* for a map of two or more walks, what changed: the latest walk's statuses (``landmarks.changes``), a plot from above
+  with the changes marked, and each changed landmark's patches from the earlier walks beside a crop of the latest
+  walk's frame at its place (from the walk's recording, where the build read it);
 * seconds per stage (bar chart and table);
 * detector statistics: boxes and tracked points per frame over the walk, repeatability;
 * SfM diagnostics: registered frames along the recording, fragments and bridges, unregistered runs and why,
@@ -42,7 +45,8 @@ from export.posefile import PoseFileError, parse_pose_text
 from export.style import format_bytes, kind_hex
 from export.topomap import MapSummary, open_map
 from landmarks.grouping import walk_down
-from landmarks.types import KIND_COMPACT, KIND_PLANAR, LandmarkMap, Patch
+from landmarks.types import (CHANGE_GONE, CHANGE_MOVED, CHANGE_NEW, CHANGE_STABLE, CHANGE_STATUSES, CHANGE_UNKNOWN,
+                             KIND_COMPACT, KIND_PLANAR, LandmarkMap, Patch)
 
 REPORT_FILE = "report.html"
 REGISTERED_COLOUR = "#2ca02c"
@@ -580,6 +584,175 @@ def walks_section(build: BuildFolder) -> str:
 MAX_SHARED_SHOWN = 12  # landmarks seen from several walks drawn in the report (the count says how many in all)
 
 
+# ----------------------------------------------------------------------------------------------- changes
+
+MAX_CHANGES_SHOWN = 24  # changed landmarks drawn with their patches and crops (the count says how many in all)
+MAX_PATCHES_SHOWN = 4  # stored patches per landmark and side (earlier walks, judged walk), largest group first
+CHANGE_COLOURS = {CHANGE_STABLE: "#b0b0b0", CHANGE_GONE: "#d62728", CHANGE_NEW: "#2ca02c", CHANGE_MOVED: "#ff7f0e",
+                  CHANGE_UNKNOWN: "#6baed6"}
+
+
+def schema_at_least(summary: MapSummary | None, minor: int) -> bool:
+    match = re.fullmatch(r"(\d+)\.(\d+)", summary.schema_version) if summary is not None else None
+    return bool(match) and (int(match.group(1)), int(match.group(2))) >= (1, minor)
+
+
+def changes_section(build: BuildFolder) -> str:
+    """What changed between the walks (a map of two or more walks): the statuses of the walk judged (the latest)
+    against the earlier ones, a plot from above with the changes marked, and each changed landmark's stored patches
+    from the earlier walks beside the judged walk's view of the same place. Nothing for a one-walk map."""
+    from export.changes_view import CHANGED, changes_of_map
+
+    landmark_map = build.landmark_map
+    if landmark_map is None or len(landmark_map.walks_or_implicit()) < 2:
+        return ""
+    title = "Changes between walks"
+    if not schema_at_least(build.map_summary, 5):
+        return section_html("changes", title, note_html(
+            f"The map file ({build.map_summary.schema_version}) predates change evidence (stored from 1.5 on): "
+            "rebuild with this version of lmap to see what changed between the walks."))
+    view = changes_of_map(landmark_map, build.folder / "map.lmap")
+    counts = view.summary()
+    judged, earlier = ", ".join(w.label for w in view.judged), ", ".join(w.label for w in view.earlier)
+    changed = [c for c in view.changes if c.status in CHANGED]
+    figures = ", ".join(f"{counts[s]} {s}" for s in CHANGE_STATUSES)
+    if not changed:
+        return section_html("changes", title, ok_html(f"No changes: walk {judged} against {earlier} ({figures})."))
+    body = (f"<p>Walk <b>{esc(judged)}</b> judged against {esc(earlier)} (the latest walk against the earlier ones; "
+            f"<code>lmap changes OUT --since LABEL</code> judges others): {esc(figures)}. <i>unknown</i>: the judged "
+            "walk did not look at the place as the earlier views did (never called gone for that).</p>")
+    body += figure_html(changes_topdown_png(build, view), "changes from above",
+                        "The walks and the landmarks from above: gone red, new green, moved orange (arrow from the "
+                        "old place to the new), unknown blue, stable grey; the judged walk's path black, earlier "
+                        "walks' grey.")
+    body += "".join(change_row_html(build, view, change) for change in changed[:MAX_CHANGES_SHOWN])
+    if len(changed) > MAX_CHANGES_SHOWN:
+        body += note_html(f"{len(changed) - MAX_CHANGES_SHOWN} more changed landmarks are not drawn; "
+                          "`lmap changes OUT` lists every one.")
+    return section_html("changes", title, body)
+
+
+def change_row_html(build: BuildFolder, view, change) -> str:
+    """One changed landmark: its stored patches from the earlier walks (or, when they never saw it, an earlier
+    walk's frame at its place), the judged walk's frame at its place, and the judged walk's own patches."""
+    from export.changes_view import moved_from_here
+
+    landmark_map = build.landmark_map
+    lm = next(x for x in landmark_map.landmarks if x.landmark_id == change.landmark_id)
+    judged_ids = {w.walk_id for w in view.judged}
+    earlier_ids = {w.walk_id for w in view.earlier}
+    walk_of = {k.keyframe_id: k.walk_id for k in landmark_map.keyframes}
+    names = {k.keyframe_id: k.name for k in landmark_map.keyframes}
+    patches = sorted(patches_by_landmark(landmark_map).get(lm.landmark_id, []), key=lambda p: -p.num_merged)
+
+    def patch_images(walk_ids: set[int]) -> str:
+        return "".join(f'<img src="{data_uri(p.png)}" alt="patch {p.patch_id}" title="{esc(names.get(p.keyframe_id))}">'
+                       for p in [p for p in patches if walk_of.get(p.keyframe_id) in walk_ids][:MAX_PATCHES_SHOWN])
+
+    judged, earlier = ", ".join(w.label for w in view.judged), ", ".join(w.label for w in view.earlier)
+    earlier_cell = patch_images(earlier_ids) or place_html(build, lm, earlier_ids)
+    cells = [f"<td><b>{esc(earlier)}</b> (earlier)<br>{earlier_cell}</td>",
+             f"<td><b>{esc(judged)}</b> at its place<br>{place_html(build, lm, judged_ids)}</td>"]
+    own = patch_images(judged_ids)
+    if own:
+        cells.append(f"<td><b>{esc(judged)}</b>'s patches<br>{own}</td>")
+    unit = "m" if landmark_map.units == "metres" else "units"
+    moved = ""
+    if change.displacement is not None:
+        direction = "to" if moved_from_here(change) else "from"
+        moved = f", moved {float(np.linalg.norm(change.displacement)):.2f} {unit} {direction} #{change.partner_id}"
+    colour = CHANGE_COLOURS.get(change.status, "#777")
+    return (f'<div class="landmark"><b>#{lm.landmark_id}</b> <span class="kind" style="background:{colour}">'
+            f"{esc(change.status)}</span> {esc(lm.kind)} {esc(lm.colour_name)}, {lm.size:.2f} {unit}{esc(moved)}; "
+            f"{esc(judged)}: found in {change.found} of {change.expected} frames that looked, earlier: "
+            f"{change.earlier_found} of {change.earlier_expected}<table><tr>{''.join(cells)}</tr></table></div>")
+
+
+def place_html(build: BuildFolder, lm, walk_ids: set[int]) -> str:
+    """A crop of the frame of ``walk_ids`` that looks at the landmark's place most like its views, or why none."""
+    from export.changes_view import best_frame, frame_file, place_crop, walk_image_dirs
+
+    landmark_map = build.landmark_map
+    keyframe = best_frame(landmark_map, lm, walk_ids)
+    if keyframe is None:
+        return esc("(no frame of this walk looks at its place)")
+    label = next((w.label for w in landmark_map.walks_or_implicit() if w.walk_id == keyframe.walk_id), "")
+    if len(landmark_map.walks_or_implicit()) < 2:
+        label = ""
+    path = frame_file(walk_image_dirs(build.folder, build.manifest), keyframe.name, label)
+    camera = next((c for c in landmark_map.cameras if c.camera_id == keyframe.camera_id), None)
+    jpeg = place_crop(path, lm, keyframe, camera) if path is not None and camera is not None else None
+    if jpeg is None:
+        why = "not found where the build read it" if path is None else "its place is not in it"
+        return esc(f"({keyframe.name}: {why})")
+    return (f'<img src="data:image/jpeg;base64,{base64.b64encode(jpeg).decode("ascii")}" '
+            f'alt="{esc(keyframe.name)} at landmark {lm.landmark_id}" title="{esc(keyframe.name)}">')
+
+
+def changes_topdown_png(build: BuildFolder, view) -> bytes:
+    """Every walk's path (the judged walk black) and every landmark's outline coloured by its status, moved ones
+    with an arrow from the old place to the new, over the SfM points."""
+    landmark_map = build.landmark_map
+    judged_ids = {w.walk_id for w in view.judged}
+    keyframes = sorted(landmark_map.keyframes, key=lambda k: (k.walk_id, k.index))
+    poses = np.array([k.world_from_cam for k in keyframes])
+    plane, origin = ground_plane(poses), poses[:, :3, 3].mean(0)
+
+    def to_plane(xyz: np.ndarray) -> np.ndarray:
+        return (np.asarray(xyz, dtype=np.float64).reshape(-1, 3) - origin) @ plane
+
+    figure = new_figure(9, 7)
+    axis = figure.add_subplot(1, 1, 1)
+    extents = [to_plane(poses[:, :3, 3])]
+    if len(build.points_xyz):
+        chosen = np.random.default_rng(0).permutation(len(build.points_xyz))[:MAX_BACKGROUND_POINTS // 2]
+        background = to_plane(build.points_xyz[chosen])
+        axis.scatter(background[:, 0], background[:, 1], s=0.3, c="0.85", linewidths=0, rasterized=True)
+        extents.append(np.percentile(background, [2, 98], axis=0))
+    for walk in view.walks:
+        path = to_plane(np.array([k.world_from_cam[:3, 3] for k in keyframes if k.walk_id == walk.walk_id]).reshape(-1, 3))
+        if len(path):
+            judged = walk.walk_id in judged_ids
+            axis.plot(path[:, 0], path[:, 1], "-", color="black" if judged else "0.55", lw=1.4 if judged else 1.0,
+                      label=f"walk {walk.label}" + (" (judged)" if judged else ""))
+    status_of = {c.landmark_id: c for c in view.changes}
+    counts = view.summary()
+    outlines, colours = [], []
+    for lm in landmark_map.objects:
+        change = status_of.get(lm.landmark_id)
+        status = change.status if change is not None else CHANGE_STABLE
+        colour = CHANGE_COLOURS.get(status, "#777")
+        outlines.append(box_footprint(lm.center, lm.axes, lm.extent, to_plane))
+        colours.append(colour)
+        if status != CHANGE_STABLE:
+            centre = to_plane(lm.center)[0]
+            axis.text(centre[0], centre[1], str(lm.landmark_id), fontsize=8, ha="center", va="center", weight="bold",
+                      color=colour)
+        if change is not None and change.displacement is not None and change.earlier_found > 0:
+            start, end = to_plane(lm.center)[0], to_plane(lm.center + change.displacement)[0]
+            axis.annotate("", xy=tuple(end), xytext=tuple(start),
+                          arrowprops={"arrowstyle": "->", "color": colour, "lw": 1.6})
+    if outlines:
+        axis.add_collection(PolyCollection(outlines, facecolors=colours, edgecolors=colours, alpha=0.35,
+                                           linewidths=1.2))
+        extents += outlines
+    for status in CHANGE_STATUSES:
+        axis.plot([], [], "s", color=CHANGE_COLOURS[status], label=f"{status} ({counts.get(status, 0)})")
+    low, high = np.min([e.min(0) for e in extents], 0), np.max([e.max(0) for e in extents], 0)
+    margin = 0.05 * max(float(np.max(high - low)), 1e-6)
+    axis.set_xlim(low[0] - margin, high[0] + margin)
+    axis.set_ylim(low[1] - margin, high[1] + margin)
+    axis.set_aspect("equal")
+    width, height = high - low + 2 * margin
+    figure.set_size_inches(9, float(np.clip(8 * height / width + 1, 3.5, 11)))
+    unit = "m" if landmark_map.units == "metres" else "SfM units"
+    axis.set_xlabel(f"along the walks' main direction ({unit})")
+    axis.set_ylabel(f"across ({unit})")
+    axis.legend(loc="best", fontsize=8, markerscale=1.2)
+    figure.tight_layout()
+    return figure_png(figure)
+
+
 def landmark_row_html(lm, patches: list[Patch], keyframe_names: dict[int, str], unit: str) -> str:
     colour = kind_hex(lm.kind)
     images = "".join(
@@ -881,7 +1054,8 @@ def render_report(build: BuildFolder) -> str:
         sections = [header_html(build), failure_section(build), stages_section(build), initialisation_section(build),
                     timing_section(build), footer_html(build)]
     else:
-        sections = [header_html(build), glance_html(build), walks_section(build), topdown_section(build),
+        sections = [header_html(build), glance_html(build), walks_section(build), changes_section(build),
+                    topdown_section(build),
                     gallery_section(build),
                     timing_section(build), detector_section(build), sfm_section(build), mapfile_section(build),
                     occupancy_section(build), footer_html(build)]

@@ -530,6 +530,58 @@ def validate(map_paths):
                    f"{summary.n_edges} edges")
 
 
+@main.command(context_settings=CONTEXT, epilog="""\b
+Examples:
+  lmap changes out/site                  (the latest walk against the earlier ones)
+  lmap changes out/site/map.lmap --json > changes.json
+  lmap changes out/site --since monday   (every walk after monday against monday and before)
+\b
+Which walk is judged: the latest walk added (the highest walk id: the last one `lmap build`
+was given, or the walks an `lmap extend` added), against every earlier walk, as the build
+judged it. --since LABEL judges again, from the evidence the map stores, the walks added
+after LABEL against LABEL and the walks before it.
+\b
+Statuses (one line per landmark that is not stable, then a count of each):
+  stable   found again where the judged walk expected it
+  gone     the judged walk looked at its place as its earlier views did (distance, angle,
+           not blocked by the map's points) and did not find it
+  new      found only by the judged walk, at a place the earlier walks looked at
+  moved    a gone and a new landmark that look alike (patches, descriptors); the line gives
+           the displacement and the other landmark's id
+  unknown  the judged walk did not look at its place (passed behind it, too far, or not at
+           all): never called gone for that
+expected: frames of the judged walk that looked at the place as the landmark's own views did;
+found: those of them that found it (its points matched, or its box and patch test passed).
+\b
+JSON keys: map, units, walks, judged, against, since, comparable, landmarks (id, status,
+walks: labels that saw it, center, expected, found, displacement [dx, dy, dz] and distance for
+moved, partner), summary (status -> count). A map of one walk has nothing to compare (exit 0).
+""")
+@click.argument("map_path", metavar="MAP", type=click.Path(exists=True))
+@click.option("--since", "since", default=None, metavar="LABEL",
+              help="Judge the walks added after LABEL (walk order) against LABEL and the walks before it "
+                   "(default: the latest walk against all earlier ones, as stored by the build).")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON document instead of text.")
+@user_errors
+def changes(map_path, since, as_json):
+    """What changed between the walks of a map: landmarks gone, new, moved, or not looked at.
+
+    MAP is a map file or a build folder (OUT, holding map.lmap). The map is checked first, like every
+    command that opens one.
+    """
+    from export.changes_view import UnknownWalkLabel, read_changes
+
+    if Path(map_path).is_dir():
+        from mapper.outdir import recover_if_needed
+
+        recover_if_needed(map_path)  # a publish cut between its renames is finished (or rolled back) first
+    try:
+        view = read_changes(map_path, since)
+    except UnknownWalkLabel as error:
+        raise click.BadParameter(str(error), param_hint="'--since'") from None
+    click.echo(json.dumps(view.to_dict(), indent=2) if as_json else view.format_text())
+
+
 @main.command("export", context_settings=CONTEXT, epilog="""\b
 Examples:
   lmap export out/demo/map.lmap --format glb -o demo.glb
