@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 FORMAT_NAME = "landmark-map"
 SCHEMA_MAJOR = 1
-SCHEMA_MINOR = 4
+SCHEMA_MINOR = 5
 SCHEMA_VERSION = f"{SCHEMA_MAJOR}.{SCHEMA_MINOR}"
 MAP_SUFFIX = ".lmap"
 
@@ -137,10 +137,12 @@ HISTOGRAM_SUM_TOLERANCE = 1e-3  # |sum - 1| of an HSV histogram (256 float32)
 GROUND_KIND = "ground"
 KINDS_WITH_NORMAL = ("planar", GROUND_KIND)  # landmark kinds that must have a normal
 ONE_WORD_TEXT = (("cameras", "model"), ("landmarks", "kind"), ("landmarks", "colour_name"), ("landmark_edges", "kind"),
-                 ("build_options", "section"), ("build_options", "name"), ("walks", "label"))
+                 ("build_options", "section"), ("build_options", "name"), ("walks", "label"),
+                 ("landmark_changes", "status"))
 NON_EMPTY_TEXT = (("keyframes", "name"), ("build_options", "value"), ("walks", "source"), *ONE_WORD_TEXT)
 NULLABLE = (("keyframes", "timestamp"), ("landmarks", "normal_x"), ("landmarks", "normal_y"), ("landmarks", "normal_z"),
-            ("walks", "source"))
+            ("walks", "source"), ("landmark_changes", "partner_id"), ("landmark_changes", "displacement_x"),
+            ("landmark_changes", "displacement_y"), ("landmark_changes", "displacement_z"))
 COLOUR_COLUMNS = (("landmark_points", "red"), ("landmark_points", "green"), ("landmark_points", "blue"))
 UNBOUNDED_REALS = (("keyframes", "timestamp"),)  # REALs that the magnitudes rule leaves alone (finite only)
 NON_NEGATIVE = (("landmarks", "extent_x"), ("landmarks", "extent_y"), ("landmarks", "extent_z"), ("landmarks", "size"),
@@ -149,8 +151,14 @@ UNIT_VECTORS = (("landmarks", ("normal_x", "normal_y", "normal_z")),
                 ("landmark_views", ("bearing_x", "bearing_y", "bearing_z")))
 BOXES = ("landmark_views", "patches")  # tables with box_x0, box_y0, box_x1, box_y1
 UNIQUE = (("keyframes", ("name",)), ("landmark_edges", ("kind", "landmark_a", "landmark_b")),
-          ("build_options", ("section", "name")), ("walks", ("label",)), ("landmark_walks", ("landmark_id", "walk_id")))
+          ("build_options", ("section", "name")), ("walks", ("label",)), ("landmark_walks", ("landmark_id", "walk_id")),
+          ("landmark_evidence", ("landmark_id", "walk_id")), ("landmark_changes", ("landmark_id",)))
 WALK_NAME_SEPARATOR = "/"  # a map of two or more walks names every keyframe LABEL/IMAGE; a label holds no "/"
+# landmark_changes.status (landmarks.types.CHANGE_STATUSES; docs/landmarks.md, Changes between walks)
+CHANGE_STATUSES = ("stable", "gone", "new", "moved", "unknown")
+MOVED_STATUS = "moved"
+# |displacement - (partner centre - own centre)| per component, relative: at most this x (1 + |own centre|)
+DISPLACEMENT_TOLERANCE = 1e-6
 
 # Every rule a map file obeys, in the order ``lmap validate`` checks them; the first broken one is reported as
 # "... (rule: NAME)". docs/map-format.md lists the same rules with the same words (tests/test_mapfuzz.py checks).
@@ -168,12 +176,13 @@ RULES: tuple[tuple[str, str], ...] = (
              "conventions), every key and value is text, `units` is `metres` or `unscaled`, and every convention "
              "has its fixed value"),
     ("types", "every value has its column's type (INTEGER: an integer; REAL: a real or an integer; TEXT: text; "
-              "BLOB: a blob), and NULL is only in `keyframes.timestamp`, `landmarks.normal_*` and `walks.source` "
-              "(SQLite stores NaN as NULL, so a NaN elsewhere is refused here)"),
+              "BLOB: a blob), and NULL is only in `keyframes.timestamp`, `landmarks.normal_*`, `walks.source`, "
+              "`landmark_changes.partner_id` and `landmark_changes.displacement_*` (SQLite stores NaN as NULL, so a "
+              "NaN elsewhere is refused here)"),
     ("text", "all text is valid UTF-8; outside `meta` it has no control characters, `keyframes.name`, "
              "`build_options.value` and `walks.source` are not empty, and `cameras.model`, `landmarks.kind`, "
-             "`landmarks.colour_name`, `landmark_edges.kind`, `build_options.section`, `build_options.name` and "
-             "`walks.label` are one word (not empty, no spaces)"),
+             "`landmarks.colour_name`, `landmark_edges.kind`, `build_options.section`, `build_options.name`, "
+             "`walks.label` and `landmark_changes.status` are one word (not empty, no spaces)"),
     ("blobs", "every blob has its exact size (Blob layouts below; `cameras.params` 8 bytes per parameter of the "
               "model)"),
     ("finite", "no REAL value and no element of a float blob is NaN or infinite"),
@@ -200,8 +209,8 @@ RULES: tuple[tuple[str, str], ...] = (
                 "image data inflates to exactly height x (1 + 3 x width) bytes with valid row filters (inflated "
                 "in bounded steps, never past that size)"),
     ("unique", "keyframe names are unique, and so is (`kind`, `landmark_a`, `landmark_b`) in `landmark_edges`, "
-               "(`section`, `name`) in `build_options`, `label` in `walks` and (`landmark_id`, `walk_id`) in "
-               "`landmark_walks`"),
+               "(`section`, `name`) in `build_options`, `label` in `walks`, (`landmark_id`, `walk_id`) in "
+               "`landmark_walks` and in `landmark_evidence`, and `landmark_id` in `landmark_changes`"),
     ("references", "every reference resolves (the arrows in the tables below) and no edge joins a landmark to "
                    "itself"),
     ("ground", "at most one landmark is of kind `ground`, and no view, patch or edge refers to it"),
@@ -212,15 +221,23 @@ RULES: tuple[tuple[str, str], ...] = (
     ("options", "every `build_options.value` is JSON text of at most 1000 characters holding one finite number, "
                 "`true`, `false` or a string; an option of the Build options table has its type there and lies in "
                 "its range (an unknown section or name is allowed)"),
+    ("changes", "no `landmark_evidence` or `landmark_changes` row is the ground's; in `landmark_evidence` `found` "
+                "<= `expected`; every `landmark_changes` row has the same `since_walk_id` and a `status` of "
+                "`stable`, `gone`, `new`, `moved` or `unknown`; a `moved` row has a `partner_id` (another "
+                "landmark, whose row is `moved` with this one as its partner) and a displacement equal to the "
+                "partner's centre minus its own (per component within 1e-6 x (1 + the length of its centre)); any "
+                "other row has neither"),
 )
 RULE_NAMES = tuple(name for name, _ in RULES)
 
 # Tables in dependency order (a table only references tables before it).
 TABLES = ("meta", "cameras", "walks", "keyframes", "landmarks", "landmark_points", "point_descriptors",
-          "landmark_views", "patches", "landmark_edges", "build_options", "landmark_walks")
+          "landmark_views", "patches", "landmark_edges", "build_options", "landmark_walks", "landmark_evidence",
+          "landmark_changes")
 
 # The minor version that added a table; a file of an older minor does not have it (and is still valid).
-TABLE_SINCE_MINOR: dict[str, int] = {"point_descriptors": 1, "build_options": 3, "walks": 4, "landmark_walks": 4}
+TABLE_SINCE_MINOR: dict[str, int] = {"point_descriptors": 1, "build_options": 3, "walks": 4, "landmark_walks": 4,
+                                     "landmark_evidence": 5, "landmark_changes": 5}
 # The minor version that added a column to a table older than it (a file of an older minor lacks the column).
 COLUMN_SINCE_MINOR: dict[tuple[str, str], int] = {("keyframes", "walk_id"): 4}
 
@@ -376,6 +393,27 @@ CREATE TABLE landmark_walks (
     UNIQUE (landmark_id, walk_id)
 );
 CREATE INDEX landmark_walks_by_walk ON landmark_walks (walk_id);
+
+CREATE TABLE landmark_evidence (
+    landmark_evidence_id INTEGER PRIMARY KEY,
+    landmark_id          INTEGER NOT NULL REFERENCES landmarks (landmark_id),
+    walk_id              INTEGER NOT NULL REFERENCES walks (walk_id),
+    expected             INTEGER NOT NULL CHECK (expected >= 0),
+    found                INTEGER NOT NULL CHECK (found >= 0 AND found <= expected),
+    UNIQUE (landmark_id, walk_id)
+);
+CREATE INDEX landmark_evidence_by_walk ON landmark_evidence (walk_id);
+
+CREATE TABLE landmark_changes (
+    landmark_change_id INTEGER PRIMARY KEY,
+    landmark_id        INTEGER NOT NULL UNIQUE REFERENCES landmarks (landmark_id),
+    since_walk_id      INTEGER NOT NULL REFERENCES walks (walk_id),
+    status             TEXT NOT NULL,
+    partner_id         INTEGER REFERENCES landmarks (landmark_id),
+    displacement_x     REAL,
+    displacement_y     REAL,
+    displacement_z     REAL
+);
 """
 
 PRIMARY_KEYS: dict[str, str] = {
@@ -391,6 +429,8 @@ PRIMARY_KEYS: dict[str, str] = {
     "build_options": "option_id",
     "walks": "walk_id",
     "landmark_walks": "landmark_walk_id",
+    "landmark_evidence": "landmark_evidence_id",
+    "landmark_changes": "landmark_change_id",
 }
 
 
@@ -418,6 +458,11 @@ REFERENCES: tuple[Reference, ...] = (
     Reference("keyframes", "walk_id", "walks", "walk_id"),
     Reference("landmark_walks", "landmark_id", "landmarks", "landmark_id"),
     Reference("landmark_walks", "walk_id", "walks", "walk_id"),
+    Reference("landmark_evidence", "landmark_id", "landmarks", "landmark_id"),
+    Reference("landmark_evidence", "walk_id", "walks", "walk_id"),
+    Reference("landmark_changes", "landmark_id", "landmarks", "landmark_id"),
+    Reference("landmark_changes", "since_walk_id", "walks", "walk_id"),
+    Reference("landmark_changes", "partner_id", "landmarks", "landmark_id"),
 )
 
 

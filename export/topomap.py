@@ -36,6 +36,8 @@ from landmarks.types import (
     Edge,
     Keyframe,
     Landmark,
+    LandmarkChange,
+    LandmarkEvidence,
     LandmarkMap,
     LandmarkPoint,
     LandmarkView,
@@ -43,6 +45,7 @@ from landmarks.types import (
     SINGLE_WALK_ID,
     MapWalk,
     Patch,
+    change_of_evidence,
     implicit_walk,
 )
 
@@ -75,6 +78,8 @@ class MapSummary:
     bytes_by_table: dict[str, int] | None  # pages per table incl. its indexes; None without SQLite's dbstat
     option_sections: list[str] = field(default_factory=list)  # build option sections recorded (schema 1.3+)
     walks: dict[str, int] = field(default_factory=dict)  # walk label -> its keyframes (one implicit walk before 1.4)
+    # landmarks per change status (schema 1.5+, table landmark_changes); {} before 1.5
+    changes: dict[str, int] = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -97,6 +102,9 @@ class MapSummary:
             shown = ", ".join(f"{label} {n}" for label, n in list(self.walks.items())[:10])
             more = f", ... {len(self.walks) - 10} more" if len(self.walks) > 10 else ""
             lines.append(f"  walks      {len(self.walks)} ({shown}{more} keyframes)")
+        if len(self.walks) >= 2 and self.changes:
+            lines.append("  changes    " + ", ".join(f"{n} {status}" for status, n in self.changes.items())
+                         + " (the last walk against the earlier ones)")
         if self.bytes_by_table:
             parts = ", ".join(f"{t} {format_bytes(n)}" for t, n in self.bytes_by_table.items())
             lines.append(f"  bytes by table: {parts}")
@@ -271,6 +279,9 @@ def _table_rows(landmark_map: LandmarkMap, meta: dict[str, str]) -> Iterator[tup
     yield "build_options", ((None, section, name, json.dumps(value, allow_nan=False))
                             for section, options in sorted(landmark_map.build_options.items())
                             for name, value in sorted(options.items()))
+    yield "landmark_evidence", ((None, e.landmark_id, e.walk_id, int(e.expected), int(e.found))
+                                for e in sorted(landmark_map.evidence, key=lambda e: (e.landmark_id, e.walk_id)))
+    yield "landmark_changes", (_change_row(c) for c in sorted(landmark_map.changes, key=lambda c: c.landmark_id))
     yield "meta", iter(sorted(meta.items()))
 
 
@@ -291,6 +302,12 @@ def _patch_row(p: Patch) -> tuple:
         raise ValueError(f"{what}: png is not a PNG file")
     return (p.patch_id, p.landmark_id, p.keyframe_id, *_vector(p.box, 4, f"{what} box"), *size, bytes(p.png),
             _encode(p.hsv_histogram, schema.blob_layout("patches", "hsv_histogram"), what), int(p.num_merged))
+
+
+def _change_row(c: LandmarkChange) -> tuple:
+    displacement = (None, None, None) if c.displacement is None else _vector(
+        c.displacement, 3, f"landmark {c.landmark_id} displacement")
+    return (None, c.landmark_id, min(c.judged_walk_ids), c.status, c.partner_id, *displacement)
 
 
 def _edge_row(edge_id: int, e: Edge, axes_a: np.ndarray) -> tuple:
@@ -369,6 +386,62 @@ def _check_map(landmark_map: LandmarkMap) -> None:
             raise ValueError(f"{edge.kind} edge {edge.landmark_a}-{edge.landmark_b}: landmark not in the map")
         if edge.landmark_a == edge.landmark_b:
             raise ValueError(f"{edge.kind} edge {edge.landmark_a}-{edge.landmark_b}: an edge joins two landmarks")
+    _check_changes(landmark_map, unique)
+
+
+def _check_changes(landmark_map: LandmarkMap, unique: Callable[[list, str], set]) -> None:
+    """Evidence and changes (rules ``unique``, ``references`` and ``changes``): objects and walks of the map, found <=
+    expected, one judged split that is a suffix of the walks (the walks from ``since_walk_id`` on), moved pairs."""
+    objects = {lm.landmark_id: lm for lm in landmark_map.objects}
+    walk_ids = sorted(w.walk_id for w in landmark_map.walks_or_implicit())
+    unique([(e.landmark_id, e.walk_id) for e in landmark_map.evidence], "evidence rows (landmark, walk)")
+    for e in landmark_map.evidence:
+        what = f"evidence of landmark {e.landmark_id} in walk {e.walk_id}"
+        if e.landmark_id not in objects or e.walk_id not in walk_ids:
+            raise ValueError(f"{what}: not a landmark (the ground has none) or not a walk of the map")
+        for name in ("expected", "found"):
+            value = getattr(e, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 0 <= value <= schema.INT_MAX:
+                raise ValueError(f"{what}: {name} {value!r} is not an integer 0..{schema.INT_MAX}")
+        if e.found > e.expected:
+            raise ValueError(f"{what}: found {e.found} > expected {e.expected} (a frame that found it also looked)")
+    unique([c.landmark_id for c in landmark_map.changes], "change rows (landmark)")
+    judged = {tuple(sorted(c.judged_walk_ids)) for c in landmark_map.changes}
+    if len(judged) > 1:
+        raise ValueError(f"changes judged for several sets of walks {sorted(judged)}: a map stores one judgement")
+    for walks in judged:
+        if not walks or list(walks) != [w for w in walk_ids if w >= walks[0]]:
+            raise ValueError(f"changes judged for walks {list(walks)}: the map file stores the walks from one walk "
+                             f"on (a suffix of {walk_ids}): judge_changes' default, or every walk added after a label")
+    change_of = {c.landmark_id: c for c in landmark_map.changes}
+    for c in landmark_map.changes:
+        what = f"change of landmark {c.landmark_id}"
+        if c.landmark_id not in objects:
+            raise ValueError(f"{what}: not a landmark of the map (the ground has no status)")
+        if c.status not in schema.CHANGE_STATUSES:
+            raise ValueError(f"{what}: status {c.status!r} is not one of {', '.join(schema.CHANGE_STATUSES)}")
+        moved = c.status == schema.MOVED_STATUS
+        if moved != (c.partner_id is not None) or moved != (c.displacement is not None):
+            raise ValueError(f"{what}: a moved landmark has a partner and a displacement, any other neither")
+        if moved:
+            partner = change_of.get(c.partner_id)
+            if partner is None or partner.status != schema.MOVED_STATUS or partner.partner_id != c.landmark_id:
+                raise ValueError(f"{what}: its partner {c.partner_id} is not a moved landmark paired with it")
+            problem = displacement_problem(objects[c.landmark_id].center, objects[c.partner_id].center,
+                                           c.displacement)
+            if problem:
+                raise ValueError(f"{what}: {problem}")
+
+
+def displacement_problem(center, partner_center, displacement) -> str | None:
+    """What is wrong with a moved landmark's displacement (partner's centre minus its own, rule ``changes``)."""
+    center = np.asarray(center, np.float64).reshape(3)
+    expected = np.asarray(partner_center, np.float64).reshape(3) - center
+    error = np.abs(np.asarray(displacement, np.float64).reshape(3) - expected).max()
+    if not error <= schema.DISPLACEMENT_TOLERANCE * (1 + np.linalg.norm(center)):
+        return (f"displacement {np.round(np.asarray(displacement, np.float64), 6).tolist()} is not its partner's "
+                f"centre minus its own ({np.round(expected, 6).tolist()})")
+    return None
 
 
 def _check_walks(landmark_map: LandmarkMap, unique: Callable[[list, str], set]) -> None:
@@ -729,7 +802,14 @@ class MapReader:
             edges_by_kind=dict(self._rows("SELECT kind, COUNT(*) FROM landmark_edges GROUP BY kind ORDER BY kind")),
             bytes_by_table=self._bytes_by_table(),
             option_sections=sorted(self.build_options()) if "build_options" in self.tables else [],
-            walks=self._keyframes_by_walk())
+            walks=self._keyframes_by_walk(), changes=self._changes_by_status())
+
+    def _changes_by_status(self) -> dict[str, int]:
+        """status -> landmarks (every status listed) from landmark_changes; {} before 1.5 or without rows."""
+        if "landmark_changes" not in self.tables or not self.count("landmark_changes"):
+            return {}
+        counts = dict(self._rows("SELECT status, COUNT(*) FROM landmark_changes GROUP BY status"))
+        return {status: int(counts.get(status, 0)) for status in schema.CHANGE_STATUSES}
 
     def _keyframes_by_walk(self) -> dict[str, int]:
         walks = self.walks()
@@ -892,11 +972,48 @@ class MapReader:
             recorded.setdefault(section, {})[name] = _option_value(value)[0]
         return recorded
 
+    def evidence(self) -> list[LandmarkEvidence]:
+        """Per landmark and walk, the frames that looked and that found it (schema 1.5+; [] in an older file),
+        by (landmark id, walk id)."""
+        if "landmark_evidence" not in self.tables:
+            return []
+        return [LandmarkEvidence(landmark_id=lid, walk_id=wid, expected=expected, found=found)
+                for lid, wid, expected, found in self._rows(
+                    "SELECT landmark_id, walk_id, expected, found FROM landmark_evidence ORDER BY landmark_id, walk_id")]
+
+    def changes(self, landmarks: list[Landmark] | None = None, evidence: list[LandmarkEvidence] | None = None,
+                walks: list[MapWalk] | None = None) -> list[LandmarkChange]:
+        """Each landmark's stored status (schema 1.5+; [] in an older file), by landmark id, with its counts and
+        walks from the evidence (``landmarks.changes.change_of_evidence``): the judged walks are those from
+        ``since_walk_id`` on. ``landmarks``, ``evidence``, ``walks``: what was already read (None: read here)."""
+        if "landmark_changes" not in self.tables:
+            return []
+        rows = self._rows("SELECT landmark_id, since_walk_id, status, partner_id, displacement_x, displacement_y, "
+                          "displacement_z FROM landmark_changes ORDER BY landmark_id")
+        if not rows:
+            return []
+        landmark_of = {lm.landmark_id: lm for lm in (self.landmarks() if landmarks is None else landmarks)}
+        walk_list = self.walks() if walks is None else walks
+        shell = LandmarkMap(units=self.units, cameras=[], keyframes=[], landmarks=[], points=[], views=[],
+                            patches=[], edges=[], meta=self.producer_meta, walks=walk_list)
+        rows_of: dict[int, list[LandmarkEvidence]] = defaultdict(list)
+        for row in self.evidence() if evidence is None else evidence:
+            rows_of[row.landmark_id].append(row)
+        out = []
+        for lid, since, status, partner, dx, dy, dz in rows:
+            later = {w.walk_id for w in walk_list if w.walk_id >= since}
+            displacement = None if dx is None else np.array([dx, dy, dz], dtype=np.float64)
+            out.append(change_of_evidence(shell, landmark_of[lid], status, rows_of.get(lid, []), later, partner,
+                                          displacement))
+        return out
+
     def read(self) -> LandmarkMap:
+        landmarks, walks, evidence = self.landmarks(), self.walks(), self.evidence()
         return LandmarkMap(units=self.units, cameras=self.cameras(), keyframes=self.keyframes(),
-                           landmarks=self.landmarks(), points=self.points(), views=self.views(),
+                           landmarks=landmarks, points=self.points(), views=self.views(),
                            patches=self.patches(), edges=self.edges(), meta=self.producer_meta,
-                           build_options=self.build_options(), walks=self.walks())
+                           build_options=self.build_options(), walks=walks, evidence=evidence,
+                           changes=self.changes(landmarks, evidence, walks))
 
     # -- validation
     def check(self) -> None:
@@ -919,7 +1036,7 @@ class MapReader:
                      "camera": self._rule_camera, "poses": self._rule_poses, "axes": self._rule_axes,
                      "histograms": self._rule_histograms, "patches": self._rule_patches, "unique": self._rule_unique,
                      "references": self._rule_references, "ground": self._rule_ground, "walks": self._rule_walks,
-                     "options": self._rule_options}
+                     "options": self._rule_options, "changes": self._rule_changes}
         for rule in schema.RULE_NAMES[schema.RULE_NAMES.index("types"):]:
             for index, check in enumerate(checks):
                 if check.rule == rule and first_bad.get(index) is not None:
@@ -1137,9 +1254,10 @@ class MapReader:
             if not schema.column_of_version(ref.table, ref.column, self.minor):
                 continue
             key = schema.PRIMARY_KEYS[ref.table]
+            # a NULL refers to nothing (landmark_changes.partner_id; the types rule allows NULL nowhere else)
             bad = self._rows(f"SELECT c.{key}, c.{ref.column} FROM {ref.table} c LEFT JOIN {ref.parent} p "
                              f"ON c.{ref.column} = p.{ref.parent_column} WHERE p.{ref.parent_column} IS NULL "
-                             f"ORDER BY c.{key} LIMIT 1")
+                             f"AND c.{ref.column} IS NOT NULL ORDER BY c.{key} LIMIT 1")
             if bad:
                 self._fail(f"{ref.table} row {key}={bad[0][0]}: {ref.column} {bad[0][1]} refers to no row of "
                            f"{ref.parent}", "references")
@@ -1195,6 +1313,54 @@ class MapReader:
             if derived.get((lid, wid), 0) != n:
                 self._fail(f"landmark_walks row landmark_walk_id={row_id}: num_views = {_show(n)}, but landmark {lid} "
                            f"has {derived.get((lid, wid), 0)} views in walk {wid}'s keyframes", "walks")
+
+    def _rule_changes(self) -> None:
+        if "landmark_changes" not in self.tables:
+            return  # a file before 1.5: no evidence, no statuses
+        for table, key in (("landmark_evidence", "landmark_evidence_id"), ("landmark_changes", "landmark_change_id")):
+            bad = self._rows(f"SELECT t.{key}, t.landmark_id FROM {table} t JOIN landmarks l USING (landmark_id) "
+                             f"WHERE l.kind = ? ORDER BY t.{key} LIMIT 1", (schema.GROUND_KIND,))
+            if bad:
+                self._fail(f"{table} row {key}={bad[0][0]}: landmark {bad[0][1]} is the ground, which has no "
+                           "evidence and no status", "changes")
+        bad = self._rows("SELECT landmark_evidence_id, expected, found FROM landmark_evidence WHERE found > expected "
+                         "ORDER BY landmark_evidence_id LIMIT 1")
+        if bad:
+            self._fail(f"landmark_evidence row landmark_evidence_id={bad[0][0]}: found = {_show(bad[0][2])} > "
+                       f"expected = {_show(bad[0][1])} (a frame that found the landmark also looked at it)", "changes")
+        since = self._rows("SELECT DISTINCT since_walk_id FROM landmark_changes ORDER BY since_walk_id LIMIT 2")
+        if len(since) > 1:
+            first = self._rows("SELECT landmark_change_id FROM landmark_changes WHERE since_walk_id = ? ORDER BY "
+                               "landmark_change_id LIMIT 1", (since[1][0],))[0][0]
+            self._fail(f"landmark_changes row landmark_change_id={first}: since_walk_id = {since[1][0]}, but other "
+                       f"rows judge the walks from {since[0][0]} on (a map stores one judgement)", "changes")
+        statuses = ", ".join(f"'{s}'" for s in schema.CHANGE_STATUSES)
+        bad = self._rows(f"SELECT landmark_change_id, status FROM landmark_changes WHERE status NOT IN ({statuses}) "
+                         "ORDER BY landmark_change_id LIMIT 1")
+        if bad:
+            self._fail(f"landmark_changes row landmark_change_id={bad[0][0]}: status {_show(bad[0][1])} is not one "
+                       f"of {', '.join(schema.CHANGE_STATUSES)}", "changes")
+        moved = schema.MOVED_STATUS
+        bad = self._rows("SELECT landmark_change_id, status FROM landmark_changes WHERE (status = ?) != "
+                         "(partner_id IS NOT NULL) OR (status = ?) != (displacement_x IS NOT NULL) OR "
+                         "(displacement_x IS NULL) != (displacement_y IS NULL) OR "
+                         "(displacement_y IS NULL) != (displacement_z IS NULL) ORDER BY landmark_change_id LIMIT 1",
+                         (moved, moved))
+        if bad:
+            self._fail(f"landmark_changes row landmark_change_id={bad[0][0]}: status {_show(bad[0][1])}, but a moved "
+                       "landmark has a partner_id and all three displacement_* and any other none", "changes")
+        for row_id, lid, partner, partner_status, partner_partner, dx, dy, dz, cx, cy, cz, px, py, pz in self._rows(
+                "SELECT c.landmark_change_id, c.landmark_id, c.partner_id, p.status, p.partner_id, c.displacement_x, "
+                "c.displacement_y, c.displacement_z, l.center_x, l.center_y, l.center_z, m.center_x, m.center_y, "
+                "m.center_z FROM landmark_changes c JOIN landmarks l ON l.landmark_id = c.landmark_id "
+                "JOIN landmarks m ON m.landmark_id = c.partner_id LEFT JOIN landmark_changes p "
+                "ON p.landmark_id = c.partner_id WHERE c.status = ? ORDER BY c.landmark_change_id", (moved,)):
+            if partner == lid or partner_status != moved or partner_partner != lid:
+                self._fail(f"landmark_changes row landmark_change_id={row_id}: landmark {lid} is moved with partner "
+                           f"{partner}, which is not a moved landmark paired with it", "changes")
+            problem = displacement_problem((cx, cy, cz), (px, py, pz), (dx, dy, dz))
+            if problem:
+                self._fail(f"landmark_changes row landmark_change_id={row_id}: landmark {lid}: {problem}", "changes")
 
     def _rule_options(self) -> None:
         if "build_options" not in self.tables:

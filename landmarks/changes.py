@@ -29,11 +29,12 @@ import numpy as np
 
 from landmarks.patches import crop, decode_png, histogram_intersection, hsv_histogram, ncc_vector
 from landmarks.types import (CHANGE_GONE, CHANGE_MOVED, CHANGE_NEW, CHANGE_STABLE, CHANGE_STATUSES, CHANGE_UNKNOWN,
-                             Landmark, LandmarkChange, LandmarkEvidence, LandmarkMap, MapCamera, PointMap)
+                             Landmark, LandmarkChange, LandmarkEvidence, LandmarkMap, MapCamera, PointMap,
+                             change_of_evidence)
 
 __all__ = ["CHANGE_GONE", "CHANGE_MOVED", "CHANGE_NEW", "CHANGE_STABLE", "CHANGE_STATUSES", "CHANGE_UNKNOWN",
            "ChangeOptions", "LandmarkChange", "LandmarkEvidence", "compute_evidence", "judge_changes",
-           "default_later_walks", "status_counts"]
+           "default_later_walks", "status_counts", "change_of_evidence"]
 
 Box = tuple[float, float, float, float]
 ImageReader = Callable[[str], "np.ndarray | None"]  # keyframe name -> its BGR image (None: not readable)
@@ -124,56 +125,47 @@ def judge_changes(landmark_map: LandmarkMap, evidence: list[LandmarkEvidence], l
                   options: ChangeOptions | None = None) -> list[LandmarkChange]:
     """Each landmark's status (not the ground's), the later walks judged against the earlier ones; pure (no images).
 
-    ``later_walk_ids`` None: :func:`default_later_walks` (the last walk added). Per landmark, summed over the later
-    walks (E_later expected, F_later found) and over the earlier ones (E_earlier, F_earlier); "there" means
-    found >= ``min_found``; a landmark's own views count as found (the evidence holds them):
+    ``later_walk_ids`` None: :func:`default_later_walks` (the last walk added); else a non-empty set of the map's
+    walk ids (ValueError otherwise). Per landmark, summed over the later walks (E_later expected, F_later found) and
+    over the earlier ones (E_earlier, F_earlier); "there" means found >= ``min_found``; a landmark's own views count
+    as found (the evidence holds them); a (landmark, walk) without an evidence row counts 0 and 0:
 
     * ``stable``: there in the earlier walks and there in the later walks;
     * ``gone``: there in the earlier walks, not in the later ones, and E_later >= ``min_expected`` (the later walks
       looked like the earlier ones did: never gone for want of a comparable view);
-    * ``new``: there only in the later walks, and E_earlier >= ``min_expected`` (the earlier walks looked, found
-      nothing);
+    * ``new``: there only in the later walks, F_earlier = 0 and E_earlier >= ``min_expected`` (the earlier walks
+      looked, found nothing);
     * ``moved``: a gone and a new landmark whose stored patches (HSV histogram + NCC) and point descriptors match
       (``moved_*``), paired greedily best first; both get ``moved``, each the other as ``partner_id`` and
       ``displacement`` = partner's centre - own centre (on the gone one: where the object went);
     * ``unknown``: the rest (the walks that would have to say did not look).
 
-    Returns [] when there is nothing to compare: fewer than two walks, or no earlier or no later walk.
+    With nothing to compare (one walk, or ``later_walk_ids`` holding every walk) every landmark is ``unknown``.
     """
     options = options or ChangeOptions()
     options.validate()
     walks = landmark_map.walks_or_implicit()
     walk_ids = {w.walk_id for w in walks}
-    later = set(default_later_walks(landmark_map) if later_walk_ids is None else later_walk_ids) & walk_ids
+    later = set(default_later_walks(landmark_map) if later_walk_ids is None else later_walk_ids)
+    if not later or not later <= walk_ids:
+        raise ValueError(f"the walks to judge ({sorted(later)}) must be a non-empty set of the map's walks "
+                         f"({sorted(walk_ids)})")
     earlier = walk_ids - later
-    if len(walks) < 2 or not later or not earlier:
-        return []
-    label_of = {w.walk_id: w.label for w in walks}
-    rows: dict[int, dict[int, LandmarkEvidence]] = {}
+    rows_of: dict[int, list[LandmarkEvidence]] = {}
     for row in evidence:
-        rows.setdefault(row.landmark_id, {})[row.walk_id] = row
-    judged = tuple(sorted(later))
-    changes = []
-    for lm in landmark_map.objects:
-        by_walk = rows.get(lm.landmark_id, {})
-        e_later = sum(r.expected for w, r in by_walk.items() if w in later)
-        f_later = sum(r.found for w, r in by_walk.items() if w in later)
-        e_earlier = sum(r.expected for w, r in by_walk.items() if w in earlier)
-        f_earlier = sum(r.found for w, r in by_walk.items() if w in earlier)
-        there_earlier, there_later = f_earlier >= options.min_found, f_later >= options.min_found
+        rows_of.setdefault(row.landmark_id, []).append(row)
+    changes = [change_of_evidence(landmark_map, lm, CHANGE_UNKNOWN, rows_of.get(lm.landmark_id, []), later)
+               for lm in landmark_map.objects]
+    if not earlier:
+        return changes
+    for change in changes:
+        there_earlier, there_later = change.earlier_found >= options.min_found, change.found >= options.min_found
         if there_earlier and there_later:
-            status = CHANGE_STABLE
-        elif there_earlier and e_later >= options.min_expected:
-            status = CHANGE_GONE
-        elif there_later and not there_earlier and f_earlier == 0 and e_earlier >= options.min_expected:
-            status = CHANGE_NEW
-        else:
-            status = CHANGE_UNKNOWN
-        changes.append(LandmarkChange(
-            landmark_id=lm.landmark_id, status=status,
-            walks=[label_of[w] for w in sorted(by_walk) if by_walk[w].found > 0 and w in label_of],
-            center=np.asarray(lm.center, np.float64).copy(), expected=e_later, found=f_later,
-            earlier_expected=e_earlier, earlier_found=f_earlier, judged_walk_ids=judged))
+            change.status = CHANGE_STABLE
+        elif there_earlier and change.expected >= options.min_expected:
+            change.status = CHANGE_GONE
+        elif there_later and change.earlier_found == 0 and change.earlier_expected >= options.min_expected:
+            change.status = CHANGE_NEW
     pair_moved(landmark_map, changes, options)
     return changes
 

@@ -289,3 +289,21 @@ class PointMap:
         """(point indices, pixel positions) observed in keyframe ``frame``."""
         mask = self.obs_frame == frame
         return self.obs_point[mask], self.obs_xy[mask]
+
+
+def change_of_evidence(landmark_map: LandmarkMap, landmark: Landmark, status: str, rows: list[LandmarkEvidence],
+                       later_walk_ids: set[int], partner_id: int | None = None,
+                       displacement: np.ndarray | None = None) -> LandmarkChange:
+    """A :class:`LandmarkChange` of ``status`` with its counts and walks from the landmark's evidence ``rows`` (what
+    the map file's reader rebuilds from the tables ``landmark_changes`` and ``landmark_evidence``)."""
+    label_of = {w.walk_id: w.label for w in landmark_map.walks_or_implicit()}
+    return LandmarkChange(
+        landmark_id=landmark.landmark_id, status=status,
+        walks=[label_of[r.walk_id] for r in sorted(rows, key=lambda r: r.walk_id) if r.found > 0 and r.walk_id in label_of],
+        center=np.asarray(landmark.center, np.float64).copy(),
+        expected=sum(r.expected for r in rows if r.walk_id in later_walk_ids),
+        found=sum(r.found for r in rows if r.walk_id in later_walk_ids),
+        displacement=displacement, partner_id=partner_id,
+        earlier_expected=sum(r.expected for r in rows if r.walk_id not in later_walk_ids),
+        earlier_found=sum(r.found for r in rows if r.walk_id not in later_walk_ids),
+        judged_walk_ids=tuple(sorted(later_walk_ids)))

@@ -34,6 +34,7 @@ from export.figures import figure_png, new_figure
 from export.files import write_bytes_atomic, write_text_atomic
 from export.style import kind_hex
 from landmarks.carry import carry_landmark_ids
+from landmarks.changes import ChangeOptions, compute_evidence, judge_changes, status_counts
 from landmarks.describe import (camera_centre, colour_name, covisibility_edges, landmark_view, max_baseline,
                                 oriented_box, route_edges)
 from landmarks.grouping import (Group, GroundPlane, Grouping, PointFilter, cluster_labelled_points, filter_point_map,
@@ -94,6 +95,10 @@ class LandmarkSummary:
     topdown_path: Path | None = None
     summary_path: Path | None = None
     filter_counts: dict[str, int] = field(default_factory=dict)
+    # landmarks per change status, the last walk against the others ({} for a map of one walk)
+    changes: dict[str, int] = field(default_factory=dict)
+    changes_judged: str = ""  # the judged walk's label ("" for one walk)
+    changes_seconds: float = 0.0  # the evidence and the judgement
 
     @property
     def points_kept_share(self) -> float:
@@ -120,6 +125,9 @@ class LandmarkSummary:
             f"patches: {self.patches} kept of {self.patches_in}; edges: {self.covisibility_edges} co-visibility, "
             f"{self.route_edges} route",
         ]
+        if self.changes:
+            lines.append(f"changes (walk {self.changes_judged} against the earlier walks): "
+                         + ", ".join(f"{n} {status}" for status, n in self.changes.items()))
         written = [p for p in (self.gallery_path, self.topdown_path, self.summary_path) if p]
         if written:
             lines.append("wrote: " + ", ".join(str(p) for p in written))
@@ -130,7 +138,8 @@ def build_landmarks(point_map: PointMap, traversal: Traversal, detections: list[
                     options: LandmarkOptions | None = None, out_dir: str | os.PathLike | None = None,
                     units: str = "unscaled", progress: bool = True, detector_options: DetectorOptions | None = None,
                     sift_options: dict | None = None, walks: list[dict] | None = None,
-                    carry_from: LandmarkMap | None = None) -> tuple[LandmarkMap, LandmarkSummary]:
+                    carry_from: LandmarkMap | None = None,
+                    change_options: ChangeOptions | None = None) -> tuple[LandmarkMap, LandmarkSummary]:
     """Landmarks of one walk or a site: (the landmark map, its summary); writes the gallery, top-down plot and summary.
 
     ``detections``: the records of ``detections.jsonl`` (``mapper.detect.read_detections``), frames named as in
@@ -142,6 +151,9 @@ def build_landmarks(point_map: PointMap, traversal: Traversal, detections: list[
     optionally ``"walk_id"``, else its position + 1), whose frames are named ``LABEL/IMAGE`` when there are two or
     more; None: one walk, the traversal (:func:`map_walks`). ``carry_from``: the earlier map of an ``lmap extend``,
     whose landmarks keep their ids (``landmarks.carry.carry_landmark_ids``, before the figures are drawn).
+    Every landmark gets its evidence per walk and its change status, the last walk against the others
+    (:func:`judge_walk_changes`; ``change_options`` None: the defaults); in a map of one walk every status is
+    "unknown" (nothing to compare).
     """
     started = time.perf_counter()
     map_walk_list = map_walks(walks, traversal)
@@ -161,8 +173,8 @@ def build_landmarks(point_map: PointMap, traversal: Traversal, detections: list[
         point_filter = filter_point_map(point_map, options)
     except ValueError as error:
         raise InputError(f"landmarks: {error}") from None
-    labelling = label_views(point_map, boxes_by_frame(detections), options.min_view_points, options.box_grow,
-                            point_filter.keep)
+    frame_boxes = boxes_by_frame(detections)
+    labelling = label_views(point_map, frame_boxes, options.min_view_points, options.box_grow, point_filter.keep)
     spacing = point_filter.spacing
     point_cluster = cluster_labelled_points(point_map.xyz, labelling.labelled_points(), options.cluster_eps * spacing,
                                             options.cluster_min_samples, options.max_landmark_size * spacing,
@@ -182,8 +194,12 @@ def build_landmarks(point_map: PointMap, traversal: Traversal, detections: list[
     if carry_from is not None:
         carry_landmark_ids(carry_from, landmark_map)
     landmark_map.build_options = recorded_build_options(options, detector_options, sift_options)
+    evidence_started = time.perf_counter()
+    judge_walk_changes(landmark_map, point_map, frame_boxes, traversal, change_options or ChangeOptions())
+    evidence_seconds = time.perf_counter() - evidence_started
     summary = summarize(landmark_map, point_map, point_filter, labelling, grouping, options, units,
                         patches_in=len(crops), seconds=time.perf_counter() - started)
+    summary.changes_seconds = evidence_seconds
     if out_dir is not None:
         out_dir = Path(out_dir)
         summary.gallery_path = out_dir / GALLERY_FILE
@@ -193,6 +209,28 @@ def build_landmarks(point_map: PointMap, traversal: Traversal, detections: list[
         write_bytes_atomic(summary.topdown_path, topdown_png(landmark_map, point_map, point_filter.keep))
         write_text_atomic(summary.summary_path, json.dumps(summary.to_dict(), indent=2) + "\n")
     return landmark_map, summary
+
+
+# ----------------------------------------------------------------------------------------- changes
+
+def judge_walk_changes(landmark_map: LandmarkMap, point_map: PointMap, frame_boxes: dict, traversal: Traversal,
+                       options: ChangeOptions) -> None:
+    """``landmark_map.evidence`` (every landmark and walk) and ``landmark_map.changes`` (the last walk judged
+    against the others), in place; the patch test reads the traversal's frames (``landmarks.changes``). A map of
+    one walk has nothing to compare: its evidence comes from the points alone (no frame read again) and every
+    landmark is "unknown"."""
+    frames = {frame.name: frame for frame in traversal.frames}
+
+    def read_image(name: str) -> np.ndarray | None:
+        return traversal.read(frames[name]) if name in frames else None
+
+    several = len(landmark_map.walks_or_implicit()) >= 2
+    try:
+        landmark_map.evidence = compute_evidence(landmark_map, point_map, frame_boxes,
+                                                 read_image if several else None, options)
+        landmark_map.changes = judge_changes(landmark_map, landmark_map.evidence, None, options)
+    except ValueError as error:  # an option out of range
+        raise InputError(str(error)) from None
 
 
 # ----------------------------------------------------------------------------------------- walks
@@ -446,7 +484,17 @@ def summarize(landmark_map: LandmarkMap, point_map: PointMap, point_filter: Poin
         filter_counts={"reprojection": point_filter.dropped_reprojection,
                        "short_track": point_filter.dropped_short_track,
                        "outliers": point_filter.dropped_outliers, "isolated": point_filter.dropped_isolated,
-                       "ground": point_filter.dropped_ground})
+                       "ground": point_filter.dropped_ground},
+        changes=status_counts(landmark_map.changes) if len(landmark_map.walks_or_implicit()) >= 2 else {},
+        changes_judged=judged_walk_label(landmark_map))
+
+
+def judged_walk_label(landmark_map: LandmarkMap) -> str:
+    """The label of the walk the map's changes were judged for ("" for one walk: nothing was compared)."""
+    if not landmark_map.changes or len(landmark_map.walks_or_implicit()) < 2:
+        return ""
+    label_of = {w.walk_id: w.label for w in landmark_map.walks_or_implicit()}
+    return ", ".join(label_of.get(w, str(w)) for w in landmark_map.changes[0].judged_walk_ids)
 
 
 # ----------------------------------------------------------------------------------------- figures

@@ -84,11 +84,17 @@ def test_the_default_split_is_the_last_walk_and_since_takes_any_set():
 
 
 def test_nothing_to_judge_with_one_walk_or_no_earlier_walk():
-    m = make_landmark_map(n_landmarks=2)  # one implicit walk
-    assert judge_changes(m, [LandmarkEvidence(10, 1, 5, 5)]) == []
+    m = make_landmark_map(n_landmarks=2)  # one implicit walk: every landmark unknown
+    one = judge_changes(m, [LandmarkEvidence(10, 1, 5, 5)])
+    assert statuses(one) == {10: CHANGE_UNKNOWN, 11: CHANGE_UNKNOWN}
+    assert (one[0].expected, one[0].found, one[0].walks, one[0].judged_walk_ids) == (5, 5, ["mapdata"], (1,))  # labelled from meta source
+    assert (one[1].expected, one[1].found, one[1].walks) == (0, 0, [])  # no evidence row: 0 and 0
     two = hand_map(2)
-    assert judge_changes(two, evidence({10: ((5, 5), (5, 5))}), later_walk_ids={1, 2}) == []
-    assert judge_changes(two, evidence({10: ((5, 5), (5, 5))}), later_walk_ids=set()) == []
+    rows = evidence({10: ((5, 5), (5, 5)), 11: ((5, 5), (5, 0))})
+    assert set(statuses(judge_changes(two, rows, later_walk_ids={1, 2})).values()) == {CHANGE_UNKNOWN}
+    for wrong in (set(), {3}):
+        with pytest.raises(ValueError, match="walks to judge"):
+            judge_changes(two, rows, later_walk_ids=wrong)
 
 
 def make_twins(m: LandmarkMap, a: int, b: int) -> None:

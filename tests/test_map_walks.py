@@ -159,7 +159,7 @@ def test_a_1_3_reader_reads_a_1_4_file_and_ignores_its_walks(tmp_path, monkeypat
     assert refusal(path).rule == "walks"
     monkeypatch.setattr(schema, "SCHEMA_MINOR", 3)
     summary = validate_map(path)
-    assert summary.schema_version == "1.4" and len(summary.walks) == 1
+    assert summary.schema_version == schema.SCHEMA_VERSION and len(summary.walks) == 1  # 1.4 or a later minor
     back = read_map(path)
     assert {k.walk_id for k in back.keyframes} == {1} and len(back.walks) == 1
     assert back.keyframes[0].name == "A/00003.jpg"
@@ -188,7 +188,7 @@ def test_the_1_3_code_itself_reads_a_1_4_file(tmp_path):
     result = subprocess.run([sys.executable, "-c", code], cwd=old_code, capture_output=True, text=True, timeout=120,
                             env={**os.environ, "PYTHONPATH": str(old_code)})
     assert result.returncode == 0, result.stderr[-2000:]
-    assert result.stdout.split() == ["1.3", "1.4", "8", "B/00007.jpg", "5"]
+    assert result.stdout.split() == ["1.3", schema.SCHEMA_VERSION, "8", "B/00007.jpg", "5"]  # 1.4 or later
 
 
 # -------------------------------------------------------------------------------------------- the writer
