@@ -40,6 +40,7 @@ from landmarks.landmark_options import LandmarkOptions
 from landmarks.options import DetectorOptions
 from mapper import __version__, outdir, sfm
 from mapper.camera import CameraModel, resolve_camera
+from mapper.cluster import ClusterOptions, open_executor
 from mapper.console import info, warn
 from mapper.detect import read_detections, read_tracks, run_detection
 from mapper.keyframes import KeyframeOptions, select_keyframes
@@ -77,6 +78,7 @@ class BuildOptions:
     camera_mount: str | None = None  # "X,Y,Z,QX,QY,QZ,QW" base_from_camera for align_to_topic (None: /tf_static)
     progress: bool = True  # progress bars on stderr
     fresh: bool = False  # reuse no step of an earlier run (--fresh); default: reuse every step whose fingerprint matches
+    cluster: ClusterOptions = field(default_factory=ClusterOptions)  # where the walks' steps run (embedded Dask cluster)
 
 
 @dataclass
@@ -109,15 +111,20 @@ class BuildProgress:
     context: dict = field(default_factory=dict)  # "input", "camera" once known
     record: Callable[["BuildProgress"], None] | None = None  # called at each start and finish (None: nothing)
     _started: float = 0.0
+    _running: list = field(default_factory=list)  # (stage, started) of each stage running now (walks run at once)
 
     def start(self, stage: str) -> None:
-        self.current, self._started = stage, time.perf_counter()
+        self._running.append((stage, time.perf_counter()))
+        self.current, self._started = self._running[-1]
         if self.record:
             self.record(self)
 
     def finish(self, stage: str, seconds: float, status: str = "ran", **figures) -> None:
         self.stages.append({"stage": stage, "seconds": round(seconds, 3), "figures": figures, "status": status})
-        self.current = None
+        at = next((k for k, (name, _) in enumerate(self._running) if name == stage), None)
+        if at is not None:
+            del self._running[at]
+        self.current, self._started = self._running[-1] if self._running else (None, 0.0)
         if self.record:
             self.record(self)
 
@@ -212,14 +219,44 @@ class WalkBuilt:
 def walk_input(runner: StepRunner, spec: WalkSpec, options: BuildOptions, staging: Path, progress: BuildProgress,
                site: bool = False) -> tuple:
     """A walk's input read and checked (:func:`read_input`), and its frames' digest: every walk's before any walk's
-    work. (traversal, camera, priors, priors' source, digest)"""
+    work; a task of the executor (a video's or a bag's frames decoded on a worker, into the walk's folder).
+    (traversal, camera, priors, priors' source, digest)"""
     walk = staging / WALKS_DIR / spec.label
+    *read, context = runner.call("read_input", read_walk, walk=spec.label, args=(spec, options, walk, site))
+    progress.context.update(context)
+    return tuple(read)
 
-    def read():
-        (traversal, camera, priors, priors_source), figures = read_input(spec, options, walk, progress, site)
-        return (traversal, camera, priors, priors_source, traversal.fingerprint()), figures  # every frame, hashed once
 
-    return runner.call("read_input", read, walk=spec.label)
+def read_walk(spec: WalkSpec, options: BuildOptions, walk: Path, site: bool) -> tuple:
+    """:func:`read_input` and the frames' digest (every frame, hashed once), with what the build's progress is told
+    (the input, the camera): ((traversal, camera, priors, priors' source, digest, context), figures)."""
+    (traversal, camera, priors, priors_source), figures, context = read_input(spec, options, walk, site)
+    return (traversal, camera, priors, priors_source, traversal.fingerprint(), context), figures
+
+
+WALK_STAGES = ("read_input", "detect_landmarks", "keyframes", "features", "matching", "mapping", "registration")
+
+
+def for_each_walk(executor, walks: list[WalkSpec], work: Callable[[WalkSpec], object]) -> list:
+    """``work(walk)`` for every walk, the results in the walks' order: one after the other here (serial), or each
+    walk's chain from a thread of its own, every thread blocking on its own tasks (a cluster: the walks' steps run
+    at once). The first failure stops the others (their running tasks are cancelled) and is raised."""
+    if not executor.distributed or len(walks) < 2:
+        return [work(spec) for spec in walks]
+    from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
+
+    with ThreadPoolExecutor(len(walks), thread_name_prefix="lmap-walk") as pool:
+        futures = [pool.submit(work, spec) for spec in walks]
+        try:
+            done, _ = wait(futures, return_when=FIRST_EXCEPTION)
+            failed = next((f for f in futures if f in done and f.exception() is not None), None)
+            if failed is not None:
+                executor.abort.set()
+                raise failed.exception()
+            return [f.result() for f in futures]
+        except BaseException:
+            executor.abort.set()  # Ctrl-C or a failure: every walk's thread gives up its wait
+            raise
 
 
 def walk_steps(runner: StepRunner, spec: WalkSpec, options: BuildOptions, staging: Path,
@@ -237,7 +274,7 @@ def walk_steps(runner: StepRunner, spec: WalkSpec, options: BuildOptions, stagin
 
     # The live detector first: its tracker's points choose the keyframes that SfM maps (mapper.keyframes).
     detection = runner.run(Step(
-        name="detect_landmarks", walk=label, out_dir=walk, run=detection_step, options=(options.detector, run),
+        name="detect_landmarks", walk=label, out_dir=walk, run=detection_step, options=(options.detector, run),  # 1 core
         key=options.detector, inputs={"frames": frames}, outputs=DETECTION_OUTPUTS))
     keyframes = runner.run(Step(
         name="keyframes", walk=label, out_dir=walk, run=keyframes_step, options=options.keyframes,
@@ -247,12 +284,12 @@ def walk_steps(runner: StepRunner, spec: WalkSpec, options: BuildOptions, stagin
     # decide the features; otherwise a change of keyframe options reuses them.
     by_keyframes = options.sfm.cheaper_frame_sift()
     features = runner.run(Step(
-        name="features", walk=label, out_dir=walk, run=features_step, options=(options.sfm, run),
+        name="features", walk=label, out_dir=walk, run=features_step, options=(options.sfm, run), cores=None,
         key=sfm_fields(options.sfm, SFM_FEATURE_FIELDS),
         inputs={"frames": frames, "camera": camera_input, **({"keyframes": keyframe_names} if by_keyframes else {})},
         after=("keyframes",) if by_keyframes else (), outputs=(FEATURES_DB,)))
     matching = runner.run(Step(
-        name="matching", walk=label, out_dir=walk, run=matching_step, options=(options.sfm, run),
+        name="matching", walk=label, out_dir=walk, run=matching_step, options=(options.sfm, run), cores=None,
         key=sfm_fields(options.sfm, SFM_MATCHING_FIELDS), inputs={"frames": frames, "keyframes": keyframe_names},
         after=("features", "keyframes"), outputs=(DATABASE,)))
     mapping = runner.run(Step(
@@ -260,10 +297,10 @@ def walk_steps(runner: StepRunner, spec: WalkSpec, options: BuildOptions, stagin
         key=sfm_fields(options.sfm), inputs={"frames": frames, "camera": camera_input, "keyframes": keyframe_names,
                                              "match_counts": matching["counts"]},
         after=("features", "matching", "keyframes"), outputs=(WALK_MODEL,)))
-    if mapping["sfm"].get("fallback") and runner.entries[-1]["status"] == "reused":
+    if mapping["sfm"].get("fallback") and runner.status[f"{label}/mapping"] == "reused":
         warn(mapping["sfm"]["fallback"]["message"])  # the weak start is said on every build that uses it
     registration = runner.run(Step(
-        name="registration", walk=label, out_dir=walk, run=registration_step,
+        name="registration", walk=label, out_dir=walk, run=registration_step, cores=None,
         options=(options.sfm, options.registration, run), key=(sfm_fields(options.sfm), options.registration),
         inputs={"frames": frames, "camera": camera_input, "keyframes": keyframe_names,
                 "model": Produced(walk / WALK_MODEL), "database": Produced(walk / DATABASE), "sfm": mapping["sfm"]},
@@ -289,20 +326,31 @@ def build_into(staging: Path, build_id: str, traversal_path: str | Path | list, 
     runner = StepRunner(staging, sources=sources or [], fresh=options.fresh and earlier is None, progress=progress,
                         versions=dependency_versions())
     runner.begin()  # what an earlier run left: reusable step outputs stay, everything else goes
+    runner.say_tasks = options.progress
     started = time.perf_counter()
     (staging / "logs").mkdir(exist_ok=True)
     # In label order: the same walks given in another order run the same steps in the same order.
     site = len(walks) > 1 or earlier is not None
     walks = sorted(walks, key=lambda w: w.label)
-    inputs = [walk_input(runner, spec, options, staging, progress, site) for spec in walks]
-    if site:  # the site's pose priors (and an extend's earlier walks) are checked before any walk's work
-        from mapper.site_steps import check_earlier_frames, site_into, site_priors_of
+    seen = [Path(w.path) for w in walks] + [Path(p) for w in walks for p in (w.calibration, w.align_to) if p]
+    with open_executor(options.cluster, staging, seen, quiet=not options.progress) as executor:
+        runner.executor = executor
+        for stage in WALK_STAGES:
+            runner.expect_tasks(stage, len(walks))
+        inputs = for_each_walk(executor, walks, lambda spec: walk_input(runner, spec, options, staging, progress,
+                                                                         site))
+        if site:  # the site's pose priors (and an extend's earlier walks) are checked before any walk's work
+            from mapper.site_steps import check_earlier_frames, site_priors_of
 
-        if earlier is not None:
-            check_earlier_frames(earlier, walks, [read[4] for read in inputs])
-        priors = site_priors_of(walks, [read[0] for read in inputs], [read[2] for read in inputs], options, earlier)
-    built = [walk_steps(runner, spec, options, staging, progress, read) for spec, read in zip(walks, inputs)]
+            if earlier is not None:
+                check_earlier_frames(earlier, walks, [read[4] for read in inputs])
+            priors = site_priors_of(walks, [read[0] for read in inputs], [read[2] for read in inputs], options,
+                                    earlier)
+        built = for_each_walk(executor, walks, lambda spec, reads=dict(zip((w.label for w in walks), inputs)):
+                              walk_steps(runner, spec, options, staging, progress, reads[spec.label]))
     if site:
+        from mapper.site_steps import site_into
+
         return site_into(runner, staging, build_id, built, options, progress, started, earlier, priors)
     (one,) = built
     traversal, camera, priors, priors_source, frames = one.traversal, one.camera, one.priors, one.priors_source, one.frames
@@ -458,9 +506,10 @@ class LandmarksStep:
     sift: dict = field(default_factory=dict)  # the SIFT options the map's descriptors had, recorded in the map
 
 
-def read_input(spec: WalkSpec, options: BuildOptions, walk: Path, progress: BuildProgress, site: bool = False):
+def read_input(spec: WalkSpec, options: BuildOptions, walk: Path, site: bool = False):
     """The walk's traversal (a video's or a bag's frames decoded into the walk's folder), camera and priors (its
-    own, by its bare names; in a ``site`` build only a bag topic's); every check that must hold before any work."""
+    own, by its bare names; in a ``site`` build only a bag topic's); every check that must hold before any work.
+    ((traversal, camera, priors, priors' source), figures, what the build's progress context is told)"""
     traversal = open_traversal(spec.path, spec.traversal, frames_dir=walk / "frames")
     camera = resolve_camera(spec.calibration or options.calibration, spec.camera or options.camera,
                             traversal.width, traversal.height, traversal.carried_camera)
@@ -477,15 +526,14 @@ def read_input(spec: WalkSpec, options: BuildOptions, walk: Path, progress: Buil
     if len(traversal.frames) < 3:
         raise InputError(f"a walk needs at least 3 frames, {traversal.source} gives {len(traversal.frames)}"
                          + (f" (walk {spec.label})" if spec.label != walk_label(spec.path) else ""))
-    progress.context.update(input={"source": str(traversal.source), "kind": traversal.kind,
-                                   "frames": len(traversal.frames), "width": traversal.width,
-                                   "height": traversal.height, "frame_names": traversal.names()},
-                            camera=camera.to_dict())
+    context = {"input": {"source": str(traversal.source), "kind": traversal.kind, "frames": len(traversal.frames),
+                         "width": traversal.width, "height": traversal.height, "frame_names": traversal.names()},
+               "camera": camera.to_dict()}
     info(f"{len(traversal.frames)} frames {traversal.width}x{traversal.height} from {traversal.source}; "
          f"camera {camera.describe()} ({camera.source})")
     figures = {"frames": len(traversal.frames), "size": f"{traversal.width}x{traversal.height}",
                "camera": camera.describe()}
-    return (traversal, camera, priors, priors_source), figures
+    return (traversal, camera, priors, priors_source), figures, context
 
 
 def features_step(options: tuple[sfm.SfmOptions, StepContext], inputs: dict, out: Path) -> dict:
@@ -565,6 +613,7 @@ def registration_step(options: tuple[sfm.SfmOptions, RegistrationOptions, StepCo
     report = sfm.SfmReport(**{**keyframe_report, "unregistered": [sfm.UnregisteredFrame(**u)
                                                                   for u in keyframe_report["unregistered"]]})
     scratch = out / "registration.db"
+    remove_path(scratch)  # an attempt cut short (a worker killed mid-step) left its copy
     clone_or_copy(inputs["database"], scratch)
     try:
         result = sfm.register_frames(scratch, reconstruction, inputs["frames"], inputs["camera"], inputs["keyframes"],

@@ -182,6 +182,36 @@ def camera_options(command):
     return command
 
 
+def cluster_options(command):
+    """--scheduler / --workers / --serial: where a build's per-walk and per-segment steps run (build, extend)."""
+    command = click.option("--serial", is_flag=True,
+                           help="No Dask: every step in this process, one walk after the other (long walks' segments "
+                                "still in 2 processes). The same map; for debugging, or a machine where a local "
+                                "cluster cannot start.")(command)
+    command = click.option("--workers", type=click.IntRange(min=1), default=None, metavar="N",
+                           help="Worker processes of the embedded Dask cluster (default: one per core). Tasks share "
+                                "the cores whatever N is: a step that runs pycolmap's threads takes the cores that "
+                                "are free, so N above the walks (or segments) run at once only adds idle "
+                                "processes.")(command)
+    command = click.option("--scheduler", default=None, metavar="ADDRESS",
+                           help="Run the walks' steps on an existing Dask cluster: its scheduler's address "
+                                "(tcp://HOST:8786, as `dask scheduler` prints it; workers join with `dask worker "
+                                "ADDRESS`). Every worker must see the inputs and OUT at the same paths as this "
+                                "machine (a shared file system, mounted at the same place): checked before any work. "
+                                "Default: an embedded cluster on this machine.")(command)
+    return command
+
+
+def make_cluster_options(scheduler, workers, serial):
+    from mapper.cluster import ClusterOptions
+
+    if serial and (scheduler or workers):
+        raise click.UsageError("--serial runs no Dask: give it without --scheduler and --workers")
+    if scheduler and workers:
+        raise click.UsageError("--workers sizes the embedded cluster; with --scheduler the cluster's own workers run")
+    return ClusterOptions(scheduler=scheduler, workers=workers, serial=serial)
+
+
 def make_traversal_options(frame_range, every, max_frames, max_pixels=MAX_IMAGE_PIXELS, topic=None, time_range=None):
     from mapper.bags import TimeRange
     from mapper.traversal import FrameRange, TraversalOptions
@@ -231,6 +261,16 @@ the build has finished. OUT.lock refuses a second build into the same OUT while 
 A build into the same OUT reuses every step whose inputs and options are unchanged, from the
 OUT.partial a failed or killed build left or from the finished OUT (it says what it reused);
 --fresh reuses nothing.
+
+Each walk's steps (reading, detector, keyframes, features, matching, mapping, registration; a long
+walk's segments) are tasks of a Dask cluster, the walks at once: an embedded one on this machine by
+default (--workers N), an existing one with --scheduler ADDRESS, none with --serial. A task that
+fails or whose worker dies runs again (twice); after that the build stops naming the walk and the
+step, and the same command resumes from the steps that finished. The map does not depend on where
+the steps ran.
+  dask scheduler &                       (prints tcp://HOST:8786)
+  dask worker tcp://HOST:8786 &          (on each machine that sees the inputs and OUT)
+  lmap build walkA/ walkB/ --calibration K.txt --scheduler tcp://HOST:8786 -o /shared/out/site
 """)
 @click.argument("traversal", nargs=-1, type=click.Path(exists=True))
 @click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False),
@@ -268,11 +308,12 @@ OUT.partial a failed or killed build left or from the finished OUT (it says what
               help="At most N frames from one keyframe to the next.")
 @click.option("--fresh", is_flag=True,
               help="Reuse nothing of an earlier build of OUT (its OUT.partial is deleted, OUT is replaced at the end).")
-@click.option("--quiet", is_flag=True, help="No progress bars.")
+@cluster_options
+@click.option("--quiet", is_flag=True, help="No progress bars (nor the tasks' done/total lines).")
 @user_errors
 def build(traversal, out_dir, site_file, calibration, camera, frame_range, every, max_frames, max_pixels, topic,
           time_range, align_to, align_to_topic, camera_mount, seed, init_min_inliers, init_min_angle, init_fallback,
-          keyframes, max_keyframe_gap, fresh, quiet):
+          keyframes, max_keyframe_gap, fresh, scheduler, workers, serial, quiet):
     """Reconstruct one or more recorded walks into one map.
 
     TRAVERSAL is an image folder (frames in natural name order: 2.png before 10.png), a video file, a TUM-style list file
@@ -295,6 +336,7 @@ def build(traversal, out_dir, site_file, calibration, camera, frame_range, every
 
     # Options are parsed before OUT is claimed: a typo must not cost the last run's OUT.partial and its report.
     selection = make_traversal_options(frame_range, every, max_frames, max_pixels, topic, time_range)
+    cluster = make_cluster_options(scheduler, workers, serial)
     if camera_mount:
         from mapper.bags import parse_mount
 
@@ -313,7 +355,7 @@ def build(traversal, out_dir, site_file, calibration, camera, frame_range, every
                                               init_min_angle_deg=init_min_angle, init_fallback=init_fallback),
                                calibration=calibration, camera=camera,
                                align_to=align_to, align_to_topic=align_to_topic, camera_mount=camera_mount,
-                               progress=not quiet, fresh=fresh)
+                               progress=not quiet, fresh=fresh, cluster=cluster)
         options.sfm.retrieval.seed = seed
         options.keyframes.enabled, options.keyframes.max_gap = keyframes, max_keyframe_gap
         run_build(traversal[0] if walks is None else None, Path(out_dir), options, claimed=claim, walks=walks)
@@ -378,10 +420,11 @@ them (their frames are cut again for the landmark patches).
                    "aligned to them (with OUT's own metric poses when OUT is metric).")
 @click.option("--fresh", is_flag=True,
               help="Reuse nothing of an earlier run of NEW_OUT (OUT's walks are still reused from OUT).")
-@click.option("--quiet", is_flag=True, help="No progress bars.")
+@cluster_options
+@click.option("--quiet", is_flag=True, help="No progress bars (nor the tasks' done/total lines).")
 @user_errors
 def extend(earlier, traversal, out_dir, site_file, calibration, camera, frame_range, every, max_frames, max_pixels,
-           topic, time_range, align_to, fresh, quiet):
+           topic, time_range, align_to, fresh, scheduler, workers, serial, quiet):
     """Add walks to an earlier build, into a new folder.
 
     OUT is a finished `lmap build` (of this lmap); TRAVERSAL as for `lmap build`. New walks' labels are made
@@ -399,6 +442,7 @@ def extend(earlier, traversal, out_dir, site_file, calibration, camera, frame_ra
         raise click.UsageError(f"-o {out_dir} is {'OUT itself' if old == new else 'inside OUT'}: extend never writes "
                                "into the earlier build; give a new folder")
     selection = make_traversal_options(frame_range, every, max_frames, max_pixels, topic, time_range)
+    cluster = make_cluster_options(scheduler, workers, serial)
     from mapper.extend import load_earlier
 
     earlier_site, options, old_walks = load_earlier(old)
@@ -416,6 +460,7 @@ def extend(earlier, traversal, out_dir, site_file, calibration, camera, frame_ra
         from mapper.build import build as run_build
 
         options.align_to, options.progress, options.fresh = align_to, not quiet, fresh
+        options.cluster = cluster  # where this run's steps run, not the earlier build's
         run_build(None, Path(out_dir), options, claimed=claim, walks=old_walks + walks, earlier=earlier_site)
 
 

@@ -33,6 +33,7 @@ import json
 import os
 import shutil
 import stat
+import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field, is_dataclass
@@ -79,7 +80,8 @@ class Step:
     inputs: dict[str, Any] = field(default_factory=dict)  # name -> Path (by content) | Content | Produced | JSON value
     after: tuple[str, ...] = ()  # the steps whose outputs it reads: their fingerprints enter its own
     outputs: tuple[str, ...] = ()  # what it writes, relative to out_dir: checked before a reuse, removed before a run
-    walk: str | None = None  # the walk it belongs to (None: the site)
+    walk: str | None = None  # the walk it belongs to (None: the site); a walk's steps run as the executor's tasks
+    cores: int | None = 1  # cores its run can use (None: every core: pycolmap's or OpenCV's thread pools)
 
     @property
     def qualified_name(self) -> str:
@@ -256,20 +258,55 @@ class StepRunner:
     """Runs a build's steps in the staging folder, reusing what matches (module docstring).
 
     ``sources``: finished earlier builds to copy matching step outputs from (the published OUT);
-    ``fresh``: reuse nothing; ``progress``: the build's ``BuildProgress`` (None: not recorded)."""
+    ``fresh``: reuse nothing; ``progress``: the build's ``BuildProgress`` (None: not recorded); ``executor``: where
+    a walk's steps run (``mapper.cluster``; None: here). Walks may run their steps from threads of their own at
+    once: what the runner shares (fingerprints, entries, progress) is kept under one lock, and its fingerprint,
+    reuse and record stay here whoever runs the step."""
 
     def __init__(self, staging: Path, *, sources: Iterable[Path] = (), fresh: bool = False, progress=None,
-                 versions: dict | None = None) -> None:
+                 versions: dict | None = None, executor=None) -> None:
         self.staging = Path(staging)
         self.sources = [Path(s) for s in sources]
         self.fresh = fresh
         self.progress = progress
         self.versions = versions or {}
+        self.executor = executor
         self.fingerprints: dict[str, str] = {}  # step name (and key) -> fingerprint, for the steps run so far
-        self.entries: list[dict] = []  # one per step, in order: what the manifest's "steps" holds
+        self._entries: list[tuple[tuple, dict]] = []  # (order, entry) per step: what the manifest's "steps" holds
+        self.status: dict[str, str] = {}  # qualified step name -> "ran" | "reused", this run
         self._digests: dict[Path, str] = {}
         self._records: set[Path] = set()  # records this run made or reused
         self._outputs: set[Path] = set()  # every output file of this run's steps
+        self._lock = threading.RLock()
+        self._counts: dict[str | None, int] = {}  # entries so far per walk (None: the site's)
+        self.tasks: dict[str, list[int]] = {}  # stage -> [done, total] of the executor's tasks (its console lines)
+        self.say_tasks = True  # those lines on the console (off: --quiet)
+
+    @property
+    def entries(self) -> list[dict]:
+        """One per step: every walk's reading first, then each walk's steps walk by walk in label order, then the
+        site's, each in the order it ran: the same whatever walk finished first."""
+        with self._lock:
+            return [entry for _order, entry in sorted(self._entries, key=lambda item: item[0])]
+
+    def _add_entry(self, entry: dict) -> None:
+        walk = entry["walk"]
+        count = self._counts[walk] = self._counts.get(walk, 0) + 1
+        group = 2 if walk is None else 0 if entry["step"] == "read_input" else 1
+        self._entries.append(((group, walk or "", count), entry))
+
+    def expect_tasks(self, stage: str, total: int) -> None:
+        """``total`` tasks of ``stage`` to come (one per walk): the console says ``stage: done/total tasks``."""
+        with self._lock:
+            self.tasks[stage] = [0, total]
+
+    def _task_done(self, stage: str, ran: bool) -> None:
+        counts = self.tasks.get(stage)
+        if counts is None or self.executor is None or not self.executor.distributed:
+            return
+        counts[0] += 1
+        if self.say_tasks:
+            info(f"{stage}: {counts[0]}/{counts[1]} tasks" + ("" if ran else " (reused)"))
 
     # ------------------------------------------------------------------------------------ the staging folder
 
@@ -338,34 +375,48 @@ class StepRunner:
                 inputs[name] = self._digests[value]
             else:
                 inputs[name] = canonical_json(value)
-        missing = [name for name in step.after if name not in self.fingerprints]
+        after = {}
+        with self._lock:  # a walk's own step first (LABEL/NAME): another walk's of that name may have run since
+            for name in step.after:
+                own = f"{step.walk}/{name}" if step.walk and "/" not in name else None
+                found = self.fingerprints.get(own) if own else None
+                after[name] = found if found is not None else self.fingerprints.get(name)
+        missing = [name for name, value in after.items() if value is None]
         if missing:
             raise RuntimeError(f"step {step.qualified_name} runs after {', '.join(missing)}, which have not run")
         text = canonical_json({"step": step.name, "walk": step.walk,
                                "options": step.options if step.key is None else step.key, "inputs": inputs,
-                               "after": {name: self.fingerprints[name] for name in step.after},
-                               "versions": self.versions})
+                               "after": after, "versions": self.versions})
         return hashlib.sha256(text.encode()).hexdigest()
 
     def run(self, step: Step) -> dict:
         """Run ``step`` (or reuse it); its record."""
         fingerprint = self.fingerprint(step)
         record_path = step.out_dir / RECORD_DIR / f"{step.name}.json"
-        if self.progress is not None:
-            self.progress.start(step.name)
-        started, cpu_started = time.perf_counter(), cpu_seconds()
+        with self._lock:
+            if self.progress is not None:
+                self.progress.start(step.name)
+        started, cpu_started, task_cpu = time.perf_counter(), cpu_seconds(), None
         found = None if self.fresh else self._find(step, fingerprint)
         if found is not None:
             source, stored = found
             if source != self.staging:
                 self._carry(step, source, stored, record_path)
             record, status, where = stored["record"], "reused", source
-            info(f"{step.name}: reused (fingerprint {fingerprint[:8]}…{'' if source == self.staging else f', from {source}'})")
+            info(f"{step.qualified_name if self._parallel() else step.name}: reused (fingerprint {fingerprint[:8]}…"
+                 f"{'' if source == self.staging else f', from {source}'})")
         else:
             self._remove_outputs(step, record_path)
             step.out_dir.mkdir(parents=True, exist_ok=True)
-            record = step.run(step.options, {k: v.value if isinstance(v, Content) else v.path if isinstance(v, Produced)
-                                             else v for k, v in step.inputs.items()}, step.out_dir)
+            inputs = {k: v.value if isinstance(v, Content) else v.path if isinstance(v, Produced) else v
+                      for k, v in step.inputs.items()}
+            if step.walk is not None and self.executor is not None:  # a walk's step: the executor's task
+                record, task_cpu = self.executor.run_step(
+                    step.run, step.options, inputs, step.out_dir, key=f"{step.name}-{step.walk}-{fingerprint[:8]}",
+                    label=f"walk {step.walk}, {step.name}", outputs=step.outputs, cores=step.cores)
+            else:
+                record = step.run(step.options, inputs, step.out_dir)
+            # Written here, after the task has succeeded: a worker lost mid-step leaves no record, the step runs again.
             outputs = list(step.outputs) + [o for o in record.get("outputs", []) if o not in step.outputs]
             stored = {"tool": TOOL, "format": RECORD_FORMAT, "step": step.name, "walk": step.walk,
                       "fingerprint": fingerprint, "seconds": round(time.perf_counter() - started, 3),
@@ -374,31 +425,50 @@ class StepRunner:
             write_text_atomic(record_path, json.dumps(stored, indent=1) + "\n")
             status, where = "ran", None
         seconds = time.perf_counter() - started
-        self.fingerprints[step.name] = self.fingerprints[step.qualified_name] = fingerprint
-        self._records.add(record_path)
-        self._outputs.update(step.out_dir / name for name in stored["files"])
-        entry = {"step": step.name, "walk": step.walk, "status": status, "fingerprint": fingerprint,
-                 "seconds": round(seconds, 3), "cpu_seconds": round(cpu_seconds() - cpu_started, 3)}
-        if status == "reused":
-            entry["seconds_when_run"] = stored.get("seconds")
-            entry["reused_from"] = "OUT.partial" if where == self.staging else "OUT"
-        self.entries.append(entry)
-        if self.progress is not None:
-            self.progress.finish(step.name, seconds, status=status, **record.get("figures", {}))
+        spent = cpu_seconds() - cpu_started if task_cpu is None else task_cpu  # a task's own, on its worker
+        with self._lock:
+            self.fingerprints[step.name] = self.fingerprints[step.qualified_name] = fingerprint
+            self.status[step.qualified_name] = status
+            self._records.add(record_path)
+            self._outputs.update(step.out_dir / name for name in stored["files"])
+            entry = {"step": step.name, "walk": step.walk, "status": status, "fingerprint": fingerprint,
+                     "seconds": round(seconds, 3), "cpu_seconds": round(spent, 3)}
+            if status == "reused":
+                entry["seconds_when_run"] = stored.get("seconds")
+                entry["reused_from"] = "OUT.partial" if where == self.staging else "OUT"
+            self._add_entry(entry)
+            if self.progress is not None:
+                self.progress.finish(step.name, seconds, status=status, **record.get("figures", {}))
+            if step.walk is not None:
+                self._task_done(step.name, status == "ran")
         return record
 
-    def call(self, name: str, work: Callable[[], tuple[Any, dict]], walk: str | None = None) -> Any:
-        """A stage that is not cached (reading the input itself, the report): ``work()`` returns (a value, its
-        figures); timed and recorded like a step, entry status "ran" without a fingerprint."""
-        if self.progress is not None:
-            self.progress.start(name)
+    def _parallel(self) -> bool:
+        return self.executor is not None and self.executor.distributed
+
+    def call(self, name: str, work: Callable[..., tuple[Any, dict]], walk: str | None = None,
+             args: tuple = (), cores: int | None = 1) -> Any:
+        """A stage that is not cached (reading the input itself, the report): ``work(*args)`` returns (a value, its
+        figures); timed and recorded like a step, entry status "ran" without a fingerprint. A walk's stage is the
+        executor's task (``work`` then a module-level function, ``args`` picklable)."""
+        with self._lock:
+            if self.progress is not None:
+                self.progress.start(name)
         started, cpu_started = time.perf_counter(), cpu_seconds()
-        value, figures = work()
+        if walk is not None and self._parallel():
+            (value, figures), spent = self.executor.run_step(
+                _call_work, work, args, None, key=f"{name}-{walk}", label=f"walk {walk}, {name}", cores=cores)
+        else:
+            (value, figures), spent = work(*args), None
         seconds = time.perf_counter() - started
-        self.entries.append({"step": name, "walk": walk, "status": "ran", "fingerprint": None,
-                             "seconds": round(seconds, 3), "cpu_seconds": round(cpu_seconds() - cpu_started, 3)})
-        if self.progress is not None:
-            self.progress.finish(name, seconds, **figures)
+        spent = cpu_seconds() - cpu_started if spent is None else spent
+        with self._lock:
+            self._add_entry({"step": name, "walk": walk, "status": "ran", "fingerprint": None,
+                             "seconds": round(seconds, 3), "cpu_seconds": round(spent, 3)})
+            if self.progress is not None:
+                self.progress.finish(name, seconds, **figures)
+            if walk is not None:
+                self._task_done(name, True)
         return value
 
     def _find(self, step: Step, fingerprint: str) -> tuple[Path, dict] | None:
@@ -419,9 +489,11 @@ class StepRunner:
         declared ones (occupancy.* of a metric map), so that no stale file is published with the new ones."""
         earlier = read_record(record_path)
         record_path.unlink(missing_ok=True)
+        with self._lock:
+            produced = set(self._outputs)
         for name in {*step.outputs, *more, *(earlier["outputs"] if earlier else [])}:
             path = step.out_dir / name
-            if name not in step.outputs and any(p == path or path in p.parents for p in self._outputs):
+            if name not in step.outputs and any(p == path or path in p.parents for p in produced):
                 continue  # an earlier step of this run writes it now (sparse/ moves to alignment with priors)
             remove_path(path)
 
@@ -433,3 +505,8 @@ class StepRunner:
             clone_or_copy(source_dir / name, step.out_dir / name)
         stored["files"] = list_outputs(step.out_dir, stored["outputs"], known=stored["files"])
         write_text_atomic(record_path, json.dumps(stored, indent=1) + "\n")
+
+
+def _call_work(work: Callable[..., tuple[Any, dict]], args: tuple, _out_dir) -> tuple[Any, dict]:
+    """``StepRunner.call``'s work as an executor's step (``run(options, inputs, out_dir)``)."""
+    return work(*args)

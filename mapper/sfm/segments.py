@@ -39,7 +39,16 @@ def run_tasks(function: Callable[..., Any], tasks: Sequence[tuple], workers: int
     ``workers`` > 1: that many processes (at most one per task and per core), started with ``spawn`` (a fork of a
     process whose native thread pools are running can deadlock); ``function`` must be importable by name and
     take and return picklable values (paths and small records). 1: in this process, one after the other.
-    ``on_done(index, result)`` runs here as each task finishes (progress)."""
+    ``on_done(index, result)`` runs here as each task finishes (progress). Inside a build on a Dask cluster
+    (``mapper.cluster.current()``: a step running as a task), the tasks are the cluster's, all at once, each holding
+    one core, ``workers`` not used."""
+    from mapper import cluster
+
+    executor = cluster.current()
+    if executor is not None and executor.distributed and tasks:
+        return executor.map_tasks(function, tasks, on_done, key=function.__name__.replace("_", "-"),
+                                  labels=[f"segment {k + 1} of {len(tasks)}" for k in range(len(tasks))],
+                                  workers=workers)
     workers = max(1, min(workers, len(tasks), os.cpu_count() or 1))
     results: list[Any] = [None] * len(tasks)
     if workers == 1:

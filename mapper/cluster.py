@@ -1,0 +1,516 @@
+"""Where a build's per-walk and per-segment steps run: in this process (``--serial``), on an embedded Dask
+``LocalCluster`` (the default), or on an existing Dask cluster (``--scheduler ADDRESS``).
+
+One interface for all three (:class:`Executor`): ``run_step`` runs one step's ``run(options, inputs, out_dir)``
+and returns its record; ``map_tasks`` runs independent tasks (a walk's segments) and returns their results in
+task order. The step runner (``mapper.steps``) keeps the fingerprint, the reuse and the record in the client:
+only the step's own work goes to a worker, and the record is written by the client after the task succeeded, so a
+worker that dies mid-step leaves no record and the step runs again (on a retry, or on the next build).
+
+Threads: a task holds cores of its machine for as long as it runs (:class:`CoreLease`, one lock file per core,
+shared by every lmap process of this user on the machine: local workers, ``dask worker`` processes, two builds).
+A step that runs pycolmap's or OpenCV's thread pools asks for every core and gets those that are free (at least
+one); a single-threaded step (the detector, mapping, a segment) asks for one. Its pycolmap ``num_threads`` and
+``cv2.setNumThreads`` are set to what it holds, so the tasks of all workers together never use more threads than
+the machine has cores, and a step running alone (one walk's features) still uses all of them. The share never
+enters a fingerprint: what comes out does not depend on the layout of workers and threads (docs/sfm.md).
+
+Nothing here imports Dask unless a Dask executor is opened; nothing here imports pycolmap.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import errno
+import fcntl
+import importlib.util
+import io
+import logging
+import os
+import secrets
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from mapper.console import info
+from mapper.errors import LmapError
+
+TOKEN_PREFIX = ".lmap-cluster-check-"  # the staging folder's file every worker must read before any work
+
+
+@dataclass(kw_only=True)
+class ClusterOptions:
+    """Where the per-walk and per-segment steps run (``lmap build --scheduler/--workers/--serial``). Never part of
+    a fingerprint: the map is the same whatever runs it."""
+
+    scheduler: str | None = None  # an existing Dask scheduler's address (tcp://HOST:PORT); None: an embedded one
+    workers: int | None = None  # embedded cluster's worker processes; None: one per core (cores // threads)
+    threads: int = 1  # threads per embedded worker: 1, since a task's native code sets process-wide thread counts
+    serial: bool = False  # no Dask at all: every step in this process, one after the other (as before Dask)
+    retries: int = 2  # runs again of a task whose worker died or that raised a non-input error, before the build stops
+    connect_timeout: float = 20.0  # seconds to reach --scheduler and to see a worker there
+
+
+def machine_cores() -> int:
+    """Cores this process may run on (the affinity mask: a container's or taskset's share, not the machine's)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def local_layout(options: ClusterOptions) -> tuple[int, int]:
+    """(workers, threads per worker) of the embedded cluster: workers x threads never above the cores."""
+    cores = machine_cores()
+    threads = max(1, min(options.threads, cores))
+    workers = options.workers if options.workers is not None else cores // threads
+    return max(1, min(workers, cores // threads)), threads
+
+
+# ----------------------------------------------------------------------------------------------- the cores held
+
+
+class CoreLease:
+    """Cores of this machine held by one task: an exclusive ``flock`` on one lock file per core (released by the
+    kernel when the process dies: a killed worker never keeps cores). ``want``: how many it can use; it waits for
+    the first one, then takes as many more as are free."""
+
+    def __init__(self, want: int, folder: Path | None = None) -> None:
+        self.want = max(1, want)
+        self.folder = folder or Path(tempfile.gettempdir()) / f"lmap-cores-{os.getuid()}"
+        self.handles: list[int] = []
+
+    def acquire(self) -> int:
+        self.folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+        cores = machine_cores()
+        delay = 0.01
+        while not self.handles:
+            self._take(cores, self.want)
+            if not self.handles:
+                time.sleep(delay)
+                delay = min(delay * 2, 0.2)
+        return len(self.handles)
+
+    def _take(self, cores: int, want: int) -> None:
+        for core in range(cores):
+            if len(self.handles) >= want:
+                return
+            handle = os.open(self.folder / f"core-{core}.lock", os.O_RDWR | os.O_CREAT, 0o600)
+            try:
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as error:
+                os.close(handle)
+                if error.errno not in (errno.EWOULDBLOCK, errno.EAGAIN):
+                    raise
+                continue
+            self.handles.append(handle)
+
+    def release(self) -> None:
+        for handle in self.handles:
+            os.close(handle)  # closing the only descriptor drops its flock
+        self.handles = []
+
+    @contextlib.contextmanager
+    def released(self) -> Iterator[None]:
+        """Give the cores back while the task only waits (a mapping task waiting for its segments), then take as
+        many again as it had."""
+        held = len(self.handles)
+        self.release()
+        try:
+            yield
+        finally:
+            self.want = held
+            self.acquire()
+
+
+# ------------------------------------------------------------------------------------- what runs on a worker
+
+
+class _ThreadConsole(io.TextIOBase):
+    """The console of a worker process: what a task's thread says (``mapper.console.info``/``warn``) goes into
+    that task's buffer, returned with its result and said again by the client (a worker of another machine has
+    no terminal the user sees); other threads' text goes where it went before."""
+
+    def __init__(self, fallback) -> None:
+        self.fallback = fallback
+        self.local = threading.local()
+
+    def write(self, text: str) -> int:
+        buffer = getattr(self.local, "buffer", None)
+        return (buffer if buffer is not None else self.fallback).write(text)
+
+    def flush(self) -> None:
+        if getattr(self.local, "buffer", None) is None:
+            self.fallback.flush()
+
+    def isatty(self) -> bool:
+        return False
+
+
+_install_lock = threading.Lock()
+_task = threading.local()  # the task this thread runs on a worker: its lease, its label
+
+
+def _capture() -> _ThreadConsole:
+    from mapper import console
+
+    with _install_lock:
+        if not isinstance(console._console, _ThreadConsole):
+            console._console = _ThreadConsole(console.console())
+        return console._console
+
+
+def for_worker(options: Any, share: int) -> Any:
+    """A step's options as a worker runs them: every dataclass among them with ``num_threads`` (SfmOptions) gets
+    the task's share, one with ``progress`` (StepContext) none (the client says the progress per stage)."""
+    if isinstance(options, tuple):
+        return tuple(for_worker(o, share) for o in options)
+    if dataclasses.is_dataclass(options) and not isinstance(options, type):
+        names = {f.name for f in dataclasses.fields(options)}
+        changes = {}
+        if "num_threads" in names:
+            changes["num_threads"] = share
+        if "progress" in names and isinstance(options.progress, bool):
+            changes["progress"] = False
+        return dataclasses.replace(options, **changes) if changes else options
+    return options
+
+
+@dataclass
+class TaskResult:
+    """What a task gives back: its value (or the input error it raised: not retried, the input's fault), what it
+    said on the console, its CPU seconds, where it ran."""
+
+    value: Any
+    error: tuple | None  # (type, args, attributes) of an LmapError: rebuilt as it was (InitialisationError's
+    console: str  # diagnosis), whatever its __init__ takes
+    cpu_seconds: float
+    worker: str
+
+    def raised(self) -> LmapError | None:
+        if self.error is None:
+            return None
+        kind, args, attributes = self.error
+        error = kind.__new__(kind)
+        error.args = args
+        error.__dict__.update(attributes)
+        return error
+
+
+def _cpu_seconds() -> float:
+    times = os.times()
+    return times.user + times.system + times.children_user + times.children_system
+
+
+def run_task(function: Callable, args: tuple, kwargs: dict, cores: int, label: str, retries: int,
+             clear: Sequence[str] = (), out_dir: str | None = None) -> TaskResult:
+    """One task on a worker: the cores it may use held, OpenCV's threads set to them, its console captured;
+    ``clear``: outputs under ``out_dir`` an earlier attempt (a worker killed mid-step) left, removed first."""
+    import cv2
+
+    from mapper.steps import remove_path
+
+    router = _capture()
+    lease = CoreLease(cores)
+    share = lease.acquire()
+    buffer = io.StringIO()
+    router.local.buffer = buffer
+    previous = getattr(_task, "state", None)
+    _task.state = (lease, label, retries)
+    started = _cpu_seconds()
+    try:
+        for name in clear:
+            remove_path(Path(out_dir) / name)
+        if out_dir is not None:
+            Path(out_dir).mkdir(parents=True, exist_ok=True)
+        cv2.setNumThreads(share)
+        if "options" in kwargs:
+            kwargs = {**kwargs, "options": for_worker(kwargs["options"], share)}
+        try:
+            value, error = function(*args, **kwargs), None
+        except LmapError as raised:
+            value, error = None, (type(raised), raised.args, dict(raised.__dict__))
+    finally:
+        router.local.buffer = None
+        _task.state = previous
+        lease.release()
+    try:
+        from distributed import get_worker
+
+        worker = get_worker().address
+    except (ImportError, ValueError):
+        worker = "this process"
+    return TaskResult(value, error, buffer.getvalue(), _cpu_seconds() - started, worker)
+
+
+def _step_call(run: Callable, options: Any, inputs: Any, out_dir: str | None) -> dict:
+    return run(options, inputs, None if out_dir is None else Path(out_dir))
+
+
+def check_worker(token_path: str, token: str, paths: Sequence[str]) -> str | None:
+    """On a worker: None when it reads ``token`` from ``token_path`` (the client wrote it into the staging folder)
+    and sees every path; else the first path it cannot see."""
+    try:
+        if Path(token_path).read_text(encoding="utf-8") != token:
+            return f"{token_path} (it holds another build's check)"
+    except OSError:
+        return token_path
+    for path in paths:
+        if not os.path.exists(path):
+            return path
+    return None
+
+
+# ---------------------------------------------------------------------------------------------- executors
+
+
+class Executor:
+    """Runs steps and independent tasks; see the module docstring."""
+
+    distributed = False
+    description = "serial"
+
+    def run_step(self, run: Callable, options: Any, inputs: dict, out_dir: Path, *, key: str, label: str,
+                 outputs: Sequence[str] = (), cores: int | None = None) -> tuple[dict, float | None]:
+        """``run(options, inputs, out_dir)`` -> (its record, CPU seconds it took or None: measured by the caller)."""
+        return run(options, inputs, out_dir), None
+
+    def map_tasks(self, function: Callable, tasks: Sequence[tuple], on_done: Callable[[int, Any], None], *,
+                  key: str, labels: Sequence[str], workers: int) -> list[Any]:
+        raise NotImplementedError
+
+
+class SerialExecutor(Executor):
+    """Everything in this process: the build as it ran before Dask (segments in ``segment_workers`` processes)."""
+
+
+def _failure(label: str, error: BaseException, retries: int) -> BaseException:
+    """A task's error as the build reports it: a dead worker (after the retries) as an LmapError naming the step
+    and its walk or segment; a bug keeps its own type and traceback, with the task named in a note."""
+    name = type(error).__name__
+    if name == "KilledWorker":
+        return LmapError(f"{label}: its worker died while running it ({retries + 1} tries); the steps that finished "
+                         "stay in OUT.partial: run the same build again to resume from them")
+    if name in ("CancelledError", "FutureCancelledError"):
+        return LmapError(f"{label}: the cluster cancelled it (its scheduler restarted or the client lost it); "
+                         "run the same build again to resume from the finished steps")
+    if isinstance(error, BaseException) and hasattr(error, "add_note"):
+        error.add_note(f"in the Dask task for {label}")
+    return error
+
+
+class DaskExecutor(Executor):
+    """Steps as Dask tasks through ``client`` (an embedded LocalCluster's or an existing scheduler's)."""
+
+    distributed = True
+
+    def __init__(self, client, options: ClusterOptions, description: str, abort: threading.Event | None = None):
+        self.client = client
+        self.options = options
+        self.description = description
+        self.abort = abort or threading.Event()
+
+    def _wait(self, future, label: str):
+        """The future's TaskResult; gives up (cancels it) when the build is stopping."""
+        from distributed import TimeoutError as DaskTimeout
+
+        while True:
+            if self.abort.is_set():
+                future.cancel()
+                raise LmapError(f"{label}: stopped, another task of the build failed")
+            try:
+                return future.result(timeout=0.5)
+            except (DaskTimeout, TimeoutError):
+                continue
+            except Exception as error:  # noqa: BLE001 - the task's own error, or the cluster's
+                raise _failure(label, error, self.options.retries) from None
+
+    def _say(self, result: TaskResult) -> TaskResult:
+        if result.console:
+            from mapper.console import console
+
+            console().write(result.console)
+            console().flush()
+        if result.error is not None:
+            raise result.raised()
+        return result
+
+    def run_step(self, run, options, inputs, out_dir, *, key, label, outputs=(), cores=None):
+        want = machine_cores() if cores is None else cores
+        folder = None if out_dir is None else str(out_dir)
+        future = self.client.submit(run_task, _step_call, (run,), {"options": options, "inputs": inputs,
+                                                                    "out_dir": folder},
+                                    want, label, self.options.retries, tuple(outputs), folder,
+                                    key=f"{key}-{secrets.token_hex(3)}", retries=self.options.retries, pure=False)
+        try:
+            result = self._say(self._wait(future, label))
+        except LmapError as error:
+            if label not in str(error):
+                error.args = (f"{label}: {error}",)
+            raise
+        return result.value, result.cpu_seconds
+
+    def map_tasks(self, function, tasks, on_done, *, key, labels, workers):
+        from distributed import as_completed
+
+        token = secrets.token_hex(3)
+        futures = {self.client.submit(run_task, function, tuple(task), {}, 1, labels[k], self.options.retries,
+                                      key=f"{key}-{k}-{token}",
+                                      retries=self.options.retries, pure=False): k for k, task in enumerate(tasks)}
+        results: list[Any] = [None] * len(tasks)
+        try:
+            for future in as_completed(list(futures)):
+                index = futures[future]
+                results[index] = self._say(self._wait(future, labels[index])).value
+                on_done(index, results[index])
+        except BaseException:
+            for future in futures:
+                future.cancel()
+            raise
+        return results
+
+
+class WorkerExecutor(DaskExecutor):
+    """Inside a task on a worker: more tasks (a walk's segments) through the worker's own client, this task's
+    cores given back while it waits for them."""
+
+    def map_tasks(self, function, tasks, on_done, *, key, labels, workers):
+        from distributed import worker_client
+
+        state = getattr(_task, "state", None)
+        lease = state[0] if state else None
+        labels = [f"{state[1]}, {label}" if state else label for label in labels]  # "walk A mapping, segment 2 of 3"
+        with contextlib.ExitStack() as stack:
+            if lease is not None:
+                stack.enter_context(lease.released())
+            client = stack.enter_context(worker_client())
+            outer, self.client = self.client, client
+            try:
+                return super().map_tasks(function, tasks, on_done, key=key, labels=labels, workers=workers)
+            finally:
+                self.client = outer
+
+
+_current: Executor | None = None  # the build's executor in the client (None: serial)
+
+
+def current() -> Executor | None:
+    """The executor tasks started here go to: on a worker, the cluster's (from within a task); in the client, the
+    build's; None: in this process."""
+    try:
+        from distributed import get_worker
+
+        worker = get_worker()
+    except (ImportError, ValueError):
+        return _current
+    state = getattr(_task, "state", None)
+    retries = state[2] if state else ClusterOptions().retries
+    return WorkerExecutor(None, ClusterOptions(retries=retries), f"worker {worker.address}")
+
+
+@contextlib.contextmanager
+def using(executor: Executor) -> Iterator[Executor]:
+    global _current
+    before, _current = _current, executor
+    try:
+        yield executor
+    finally:
+        _current = before
+
+
+# ------------------------------------------------------------------------------------------------- opening
+
+
+@contextlib.contextmanager
+def open_executor(options: ClusterOptions, staging: Path, paths: Sequence[Path], quiet: bool = False
+                  ) -> Iterator[Executor]:
+    """The build's executor for as long as the build runs: serial, or a Dask client on an embedded LocalCluster
+    or on ``options.scheduler``, its workers checked first (they must read a token written into ``staging`` and see
+    ``paths``: the inputs, at the same paths as here)."""
+    if options.serial:
+        with using(SerialExecutor()) as executor:
+            yield executor
+        return
+    import dask
+    from distributed import Client, LocalCluster
+
+    for name in ("distributed", "distributed.worker", "distributed.nanny", "distributed.scheduler",
+                 "distributed.core", "distributed.comm", "tornado", "bokeh"):
+        logging.getLogger(name).setLevel(logging.CRITICAL)  # the cluster's chatter is not the build's console
+    dashboard = importlib.util.find_spec("bokeh") is not None
+    with contextlib.ExitStack() as stack:
+        stack.enter_context(dask.config.set({"distributed.scheduler.allowed-failures": options.retries,
+                                             "distributed.worker.daemon": False,
+                                             "distributed.admin.system-monitor.gil.enabled": False}))
+        if options.scheduler is None:
+            workers, threads = local_layout(options)
+            cluster = stack.enter_context(LocalCluster(
+                n_workers=workers, threads_per_worker=threads, processes=True, memory_limit=0,
+                dashboard_address=":0" if dashboard else None, silence_logs=logging.CRITICAL,
+                scheduler_port=0, host="127.0.0.1"))
+            client = stack.enter_context(Client(cluster, set_as_default=False))
+            description = f"embedded Dask cluster, {workers} worker{'s' if workers > 1 else ''} x {threads} thread" \
+                          f"{'s' if threads > 1 else ''}"
+        else:
+            client = stack.enter_context(connect(options))
+            count = len(client.scheduler_info(n_workers=-1)["workers"])
+            description = f"Dask scheduler {options.scheduler}, {count} worker{'s' if count > 1 else ''}"
+        link = dashboard_link(client)
+        if not quiet:
+            info(f"tasks: {description}; " + (f"dashboard {link}" if link else
+                                               "dashboard off (bokeh not installed)" if not dashboard else
+                                               "no dashboard (the scheduler runs none)"))
+        check_workers(client, staging, paths, options)
+        with using(DaskExecutor(client, options, description)) as executor:
+            yield executor
+
+
+def dashboard_link(client) -> str | None:
+    try:
+        if "dashboard" not in client.scheduler_info(n_workers=0).get("services", {}):
+            return None
+        return client.dashboard_link
+    except Exception:  # noqa: BLE001 - a scheduler without the services table: no link to show
+        return None
+
+
+def connect(options: ClusterOptions):
+    """A client of ``options.scheduler`` with at least one worker, or one line saying why not."""
+    from distributed import Client
+
+    address = options.scheduler
+    try:
+        client = Client(address, timeout=options.connect_timeout, set_as_default=False)
+    except (OSError, TimeoutError, ValueError) as error:
+        raise LmapError(f"--scheduler {address}: no Dask scheduler answered within {options.connect_timeout:g} s "
+                        f"({type(error).__name__}: {str(error).splitlines()[0] if str(error) else 'no reply'}); start "
+                        "one with `dask scheduler` (it prints its tcp://HOST:PORT) or check the address") from None
+    try:
+        client.wait_for_workers(1, timeout=options.connect_timeout)
+    except (OSError, TimeoutError) as error:
+        client.close()
+        raise LmapError(f"--scheduler {address}: the scheduler has no worker after {options.connect_timeout:g} s; "
+                        f"start some with `dask worker {address}` ({type(error).__name__})") from None
+    return client
+
+
+def check_workers(client, staging: Path, paths: Sequence[Path], options: ClusterOptions) -> None:
+    """Every worker reads a token the client wrote into the staging folder and sees every input path, or one
+    line naming the first worker that cannot and the path."""
+    token = secrets.token_hex(16)
+    token_path = staging / f"{TOKEN_PREFIX}{token[:8]}"
+    token_path.write_text(token, encoding="utf-8")
+    try:
+        answers = client.run(check_worker, str(token_path), token, [os.fspath(p) for p in paths])
+    finally:
+        token_path.unlink(missing_ok=True)
+    for worker, missing in sorted(answers.items()):
+        if missing is not None:
+            raise LmapError(f"Dask worker {worker} cannot see {missing}: every worker must see the inputs and OUT's "
+                            "staging folder at the same paths as this machine (a shared file system mounted at the "
+                            "same place)")
