@@ -162,6 +162,10 @@ def changes_of_map(landmark_map: LandmarkMap, path: Path, since: str | None = No
                                "each landmark's evidence per walk")
     if since is None:
         view.changes = sorted(landmark_map.changes, key=lambda c: c.landmark_id)
+        judged_ids = set(view.changes[0].judged_walk_ids) if view.changes else set()
+        if judged_ids and judged_ids != {w.walk_id for w in view.judged}:  # the build judged another split
+            view.judged = [w for w in walks if w.walk_id in judged_ids]
+            view.earlier = [w for w in walks if w.walk_id not in judged_ids]
     else:
         view.changes = judge_changes(landmark_map, landmark_map.evidence, {w.walk_id for w in view.judged},
                                      recorded_options(landmark_map, path))

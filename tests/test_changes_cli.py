@@ -1,0 +1,404 @@
+"""``lmap changes`` and the report's changes section (issue 15, items 3 and 4), on build folders the tests make:
+real rendered frames of a wall with posters (each walk shows the posters it holds), a real map file with each
+landmark's evidence per walk and the statuses ``landmarks.changes.judge_changes`` gives, a real manifest.
+
+The evidence here is written down, not computed from the frames (``compute_evidence`` and its scenes are
+``tests/test_changes.py``'s): what these tests check is what the command and the report make of a map's evidence."""
+
+from __future__ import annotations
+
+import base64
+import json
+import re
+import shutil
+import sqlite3
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from export.changes_view import changes_of_map, read_changes
+from export.report import write_report
+from export.topomap import read_map, write_map
+from landmarks.changes import judge_changes
+from landmarks.patches import hsv_histogram
+from landmarks.types import (KIND_PLANAR, Keyframe, Landmark, LandmarkEvidence, LandmarkMap, LandmarkPoint,
+                             LandmarkView, MapCamera, MapWalk, Patch)
+from mapper.cli import main
+from tests.mapdata import make_landmark_map
+
+ROOT = Path(__file__).resolve().parents[1]
+MAP_1_4 = ROOT / "tests" / "data" / "two_walks_v1_4.lmap"  # two walks, written by the 1.4 writer (no evidence)
+
+WIDTH, HEIGHT, FOCAL = 320, 240, 250.0
+FRAMES_PER_WALK = 5
+WALL_Z = 4.0  # the posters hang on the wall z = 4 m; the cameras walk along x at z = 0, looking down +z
+POSTER_SIZE = (0.6, 0.45)  # metres
+# landmark id -> (centre x, centre y on the wall, the object it shows): 4 and 5 are one object in two places.
+POSTERS = {1: (-1.6, -0.6, "one"), 2: (0.0, -0.6, "two"), 3: (1.6, -0.6, "three"), 4: (-0.5, 0.6, "four"),
+           5: (0.5, 0.6, "four"), 6: (-1.6, 0.6, "six")}
+OBJECT_COLOURS = {"one": (40, 160, 230), "two": (200, 60, 60), "three": (60, 190, 60), "four": (30, 30, 210),
+                  "six": (180, 60, 180)}  # BGR
+
+
+def run(*args):
+    return CliRunner().invoke(main, [str(a) for a in args])
+
+
+@dataclass
+class Scene:
+    """Which posters each walk's frames show (``present``) and which places a walk did not look at (``blind``:
+    its evidence says 0 frames expected)."""
+
+    present: dict[str, set[int]]
+    blind: dict[str, set[int]] = field(default_factory=dict)
+
+
+# A: posters 1 2 4 6; B: 2 taken away, 3 put up, 4 moved to 5's place, 6 not looked at.
+CHANGED = Scene(present={"A": {1, 2, 4, 6}, "B": {1, 3, 5, 6}}, blind={"B": {6}})
+UNCHANGED = Scene(present={"A": {1, 2, 4}, "B": {1, 2, 4}})
+# C takes 1 away; B still had it: judged alone (default) 1 is gone, judged with B (--since A) it is stable.
+THREE_WALKS = Scene(present={"A": {1, 2, 4}, "B": {1, 2, 4}, "C": {2, 4}})
+
+
+def camera() -> MapCamera:  # COLMAP pixels: the top-left pixel centre at (0.5, 0.5)
+    return MapCamera(camera_id=1, model="PINHOLE", width=WIDTH, height=HEIGHT,
+                     params=np.array([FOCAL, FOCAL, WIDTH / 2 + 0.5, HEIGHT / 2 + 0.5]))
+
+
+def poster_texture(name: str) -> np.ndarray:
+    """A poster: its colour with a dark checker and a white bar (texture for NCC), 120 x 90 texels."""
+    texture = np.zeros((90, 120, 3), np.uint8)
+    texture[:] = OBJECT_COLOURS[name]
+    for row in range(6):
+        for col in range(8):
+            if (row + col) % 2:
+                texture[row * 15:(row + 1) * 15, col * 15:(col + 1) * 15] //= 3
+    texture[38:52, 10:110] = 255
+    return texture
+
+
+def poster_corners(landmark_id: int) -> np.ndarray:
+    x, y, _ = POSTERS[landmark_id]
+    half_w, half_h = POSTER_SIZE[0] / 2, POSTER_SIZE[1] / 2
+    return np.array([[x - half_w, y - half_h, WALL_Z], [x + half_w, y - half_h, WALL_Z],
+                     [x + half_w, y + half_h, WALL_Z], [x - half_w, y + half_h, WALL_Z]])
+
+
+def project(world_from_cam: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+    cam = (xyz - world_from_cam[:3, 3]) @ world_from_cam[:3, :3]
+    return cam[:, :2] / cam[:, 2:] * FOCAL + [WIDTH / 2, HEIGHT / 2]
+
+
+def walk_poses(walk_index: int) -> list[np.ndarray]:
+    poses = []
+    for x in np.linspace(-0.6, 0.6, FRAMES_PER_WALK):
+        pose = np.eye(4)
+        pose[:3, 3] = [x, 0.0, -0.1 * walk_index]  # B walks 0.1 m further from the wall
+        poses.append(pose)
+    return poses
+
+
+def render(world_from_cam: np.ndarray, posters: set[int], rng: np.random.Generator) -> np.ndarray:
+    image = np.clip(128 + rng.normal(0, 6, (HEIGHT, WIDTH, 3)), 0, 255).astype(np.uint8)
+    for landmark_id in sorted(posters):
+        texture = poster_texture(POSTERS[landmark_id][2])
+        h, w = texture.shape[:2]
+        source = np.float32([[0, 0], [w, 0], [w, h], [0, h]])
+        target = project(world_from_cam, poster_corners(landmark_id)).astype(np.float32)
+        homography = cv2.getPerspectiveTransform(source, target)
+        warped = cv2.warpPerspective(texture, homography, (WIDTH, HEIGHT))
+        mask = cv2.warpPerspective(np.full((h, w), 255, np.uint8), homography, (WIDTH, HEIGHT)) > 127
+        image[mask] = warped[mask]
+    return image
+
+
+def make_build(root: Path, scene: Scene, *, manifest_walks: bool = True) -> Path:
+    """A build folder ``root/out`` (manifest.json, map.lmap) of the scene's walks, their frames in ``root/LABEL``."""
+    rng = np.random.default_rng(7)
+    labels = list(scene.present)
+    walks = [MapWalk(walk_id=i + 1, label=label, source=str(root / label), frames=FRAMES_PER_WALK, component=0)
+             for i, label in enumerate(labels)]
+    keyframes, images = [], {}
+    for walk_index, walk in enumerate(walks):
+        folder = root / walk.label
+        folder.mkdir(parents=True)
+        for i, pose in enumerate(walk_poses(walk_index)):
+            name = f"{i:05d}.png"
+            image = render(pose, scene.present[walk.label], rng)
+            cv2.imwrite(str(folder / name), image)
+            keyframe = Keyframe(keyframe_id=len(keyframes) + 1, name=f"{walk.label}/{name}", index=i, camera_id=1,
+                                world_from_cam=pose, walk_id=walk.walk_id)
+            keyframes.append(keyframe)
+            images[keyframe.keyframe_id] = image
+    landmarks, points, views, patches = [], [], [], []
+    present_anywhere = sorted(set().union(*scene.present.values()))
+    for landmark_id in present_anywhere:
+        x, y, name = POSTERS[landmark_id]
+        centre = np.array([x, y, WALL_Z])
+        own = [k for k in keyframes if landmark_id in scene.present[labels[k.walk_id - 1]]
+               and landmark_id not in scene.blind.get(labels[k.walk_id - 1], set())]
+        object_rng = np.random.default_rng(sum(map(ord, name)))  # one object, one look: 4 and 5 share it
+        point_ids = []
+        for p in range(8):
+            local = object_rng.uniform(-0.5, 0.5, 2) * POSTER_SIZE
+            point_id = landmark_id * 100 + p
+            points.append(LandmarkPoint(point_id=point_id, landmark_id=landmark_id,
+                                        xyz=centre + [local[0], local[1], 0.0],
+                                        rgb=np.array(OBJECT_COLOURS[name][::-1], np.uint8),
+                                        descriptor=object_rng.integers(0, 256, 128).astype(np.uint8),
+                                        num_observations=len(own)))
+            point_ids.append(point_id)
+        for keyframe in own:
+            pixels = project(keyframe.world_from_cam, poster_corners(landmark_id))
+            box = (float(pixels[:, 0].min()), float(pixels[:, 1].min()), float(pixels[:, 0].max()),
+                   float(pixels[:, 1].max()))
+            in_cam = centre - keyframe.world_from_cam[:3, 3]
+            views.append(LandmarkView(landmark_id=landmark_id, keyframe_id=keyframe.keyframe_id, box=box,
+                                      num_points=8, bearing_cam=in_cam / np.linalg.norm(in_cam),
+                                      distance=float(np.linalg.norm(in_cam))))
+            if keyframe.index in (0, FRAMES_PER_WALK - 1):  # two patches per walk that saw it
+                x0, y0, x1, y1 = (int(round(v)) for v in box)
+                cut = images[keyframe.keyframe_id][y0:y1, x0:x1]
+                ok, png = cv2.imencode(".png", cut)
+                assert ok
+                patches.append(Patch(patch_id=len(patches) + 1, landmark_id=landmark_id,
+                                     keyframe_id=keyframe.keyframe_id, box=(x0, y0, x1, y1), png=png.tobytes(),
+                                     hsv_histogram=hsv_histogram(cut), num_merged=2))
+        mean_histogram = np.mean([p.hsv_histogram for p in patches if p.landmark_id == landmark_id], axis=0)
+        landmarks.append(Landmark(landmark_id=landmark_id, kind=KIND_PLANAR, center=centre, axes=np.eye(3),
+                                  extent=np.array([*POSTER_SIZE, 0.0]), normal=np.array([0.0, 0.0, -1.0]),
+                                  colour_name=name, hsv_histogram=mean_histogram.astype(np.float32),
+                                  size=POSTER_SIZE[0], num_views=len(own),
+                                  keyframe_ids=[k.keyframe_id for k in own], point_ids=point_ids))
+    evidence = []
+    for landmark_id in present_anywhere:  # every walk looked at every place, unless blind to it
+        for walk in walks:
+            expected = 0 if landmark_id in scene.blind.get(walk.label, set()) else FRAMES_PER_WALK
+            found = expected if landmark_id in scene.present[walk.label] else 0
+            evidence.append(LandmarkEvidence(landmark_id=landmark_id, walk_id=walk.walk_id, expected=expected,
+                                             found=found))
+    landmark_map = LandmarkMap(units="metres", cameras=[camera()], keyframes=keyframes, landmarks=landmarks,
+                               points=points, views=views, patches=patches, edges=[],
+                               meta={"tool_version": "0.1.0", "source": "tests/test_changes_cli.py"}, walks=walks,
+                               evidence=evidence)
+    landmark_map.changes = judge_changes(landmark_map, evidence)
+    out = root / "out"
+    out.mkdir()
+    write_map(landmark_map, out / "map.lmap")
+    manifest = {"tool": "landmark-mapper", "version": "0.1.0", "units": "metres",
+                "input": {"source": str(root), "frame_names": [k.name for k in keyframes]}}
+    if manifest_walks:
+        manifest["walks"] = [{"label": w.label, "folder": f"walks/{w.label}", "source": w.source, "kind": "images",
+                              "frames": FRAMES_PER_WALK, "registered": FRAMES_PER_WALK, "component": 0,
+                              "joined": True, "reason": "test scene"} for w in walks]
+    (out / "manifest.json").write_text(json.dumps(manifest), encoding="utf-8")
+    return out
+
+
+@pytest.fixture(scope="module")
+def changed(tmp_path_factory) -> Path:
+    return make_build(tmp_path_factory.mktemp("changed"), CHANGED)
+
+
+# ------------------------------------------------------------------------------------------- lmap changes
+
+
+def test_changes_lists_each_change_once_with_its_figures(changed):
+    result = run("changes", changed)
+    assert result.exit_code == 0, result.output
+    lines = result.output.splitlines()
+    assert lines[0] == f"{changed / 'map.lmap'}: B judged against A (the latest walk, as the build judged it)"
+    listed = {int(m.group(1)): m.group(2) for m in (re.match(r"\s+#(\d+)\s+(\w+)", line) for line in lines) if m}
+    assert listed == {2: "gone", 3: "new", 4: "moved", 5: "moved", 6: "unknown"}  # 1 is stable: not listed
+    gone = next(line for line in lines if line.lstrip().startswith("#2 "))
+    assert "walks A " in gone and "centre (0.00, -0.60, 4.00) m" in gone and "expected 5  found 0" in gone
+    old_place = next(line for line in lines if line.lstrip().startswith("#4 "))
+    assert old_place.endswith("moved 1.00 m to #5")
+    assert next(line for line in lines if line.lstrip().startswith("#5 ")).endswith("moved 1.00 m from #4")
+    assert lines[-1] == "summary: 1 stable, 1 gone, 1 new, 2 moved, 1 unknown"
+    # a map file gives the same lines as its build folder
+    assert run("changes", changed / "map.lmap").output == result.output
+
+
+def test_changes_json(changed):
+    result = run("changes", changed / "map.lmap", "--json")
+    assert result.exit_code == 0, result.output
+    document = json.loads(result.output)
+    assert document["walks"] == ["A", "B"] and document["judged"] == ["B"] and document["against"] == ["A"]
+    assert document["since"] is None and document["comparable"] is True and document["units"] == "metres"
+    assert document["summary"] == {"stable": 1, "gone": 1, "new": 1, "moved": 2, "unknown": 1}
+    by_id = {item["id"]: item for item in document["landmarks"]}
+    assert sorted(by_id) == [2, 3, 4, 5, 6]
+    keys = {"id", "status", "walks", "center", "expected", "found", "displacement"}
+    assert all(keys <= set(item) for item in by_id.values())
+    assert by_id[2] == {**by_id[2], "status": "gone", "walks": ["A"], "center": [0.0, -0.6, 4.0], "expected": 5,
+                        "found": 0, "displacement": None, "earlier_found": 5}
+    assert by_id[3]["status"] == "new" and by_id[3]["walks"] == ["B"] and by_id[3]["found"] == 5
+    assert by_id[4]["status"] == "moved" and by_id[4]["partner"] == 5 and by_id[4]["place"] == "old"
+    assert by_id[4]["displacement"] == pytest.approx([1.0, 0.0, 0.0]) and by_id[4]["distance"] == pytest.approx(1.0)
+    assert by_id[5]["displacement"] == pytest.approx([-1.0, 0.0, 0.0]) and by_id[5]["place"] == "new"
+    assert by_id[6]["status"] == "unknown" and by_id[6]["expected"] == 0
+
+
+def test_since_judges_the_later_walks_again(tmp_path):
+    out = make_build(tmp_path, THREE_WALKS)
+    stored = json.loads(run("changes", out, "--json").output)  # C against A, B: poster 1 is gone
+    assert stored["judged"] == ["C"] and {i["id"]: i["status"] for i in stored["landmarks"]} == {1: "gone"}
+    since_b = json.loads(run("changes", out, "--json", "--since", "B").output)
+    assert since_b["landmarks"] == stored["landmarks"] and since_b["since"] == "B"
+    since_a = run("changes", out, "--json", "--since", "A")
+    assert since_a.exit_code == 0, since_a.output
+    document = json.loads(since_a.output)  # B and C against A: B found poster 1, so it is not gone
+    assert document["judged"] == ["B", "C"] and document["against"] == ["A"]
+    assert document["landmarks"] == [] and document["summary"]["stable"] == 3
+    text = run("changes", out, "--since", "A")
+    assert "B, C judged against A (--since A)" in text.output and "no changes: every landmark is stable" in text.output
+
+
+def test_an_unknown_label_is_a_usage_error_listing_the_labels(changed):
+    result = run("changes", changed, "--since", "monday")
+    assert result.exit_code == 2
+    assert "'monday' is not a walk of this map; its walks are: A, B" in result.output
+    last = run("changes", changed, "--since", "B")  # nothing was added after the last walk
+    assert last.exit_code == 2 and "no walk was added after it; give one of: A" in last.output
+
+
+def test_a_one_walk_map_has_nothing_to_compare(tmp_path):
+    path = tmp_path / "one.lmap"
+    write_map(make_landmark_map(seed=3), path)
+    result = run("changes", path)
+    assert result.exit_code == 0, result.output
+    assert result.output.strip() == f"{path}: one walk (mapdata): nothing to compare (changes need a map of two or " \
+                                    "more walks)"
+    document = json.loads(run("changes", path, "--json").output)
+    assert document["comparable"] is False and document["landmarks"] == [] and document["summary"] == {}
+
+
+def test_a_1_4_map_says_it_predates_change_evidence(tmp_path):
+    result = run("changes", MAP_1_4)
+    assert result.exit_code == 1
+    assert result.output.startswith(f"error: {MAP_1_4}: this map predates change evidence (map file 1.4")
+    assert "rebuild it with this version of lmap" in result.output and len(result.output.splitlines()) == 1
+    # its walks are still there to name: a bad --since is a usage error first
+    assert run("changes", MAP_1_4, "--since", "Z").exit_code == 2
+
+
+def test_a_damaged_or_hostile_map_is_one_error_line(changed, tmp_path):
+    truncated = tmp_path / "cut.lmap"
+    data = (changed / "map.lmap").read_bytes()
+    truncated.write_bytes(data[:len(data) // 2])
+    not_a_map = tmp_path / "notes.lmap"
+    not_a_map.write_text("not a map\n")
+    hostile = tmp_path / "hostile.lmap"
+    shutil.copy(changed / "map.lmap", hostile)
+    with sqlite3.connect(hostile) as db:  # a status the format does not know
+        table = next(name for (name,) in db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")
+                     if name.startswith("landmark_change"))
+        db.execute(f"UPDATE {table} SET status = 'exploded'")
+    db.close()
+    for path in (truncated, not_a_map, hostile):
+        result = run("changes", path)
+        assert result.exit_code == 1, (path, result.output)
+        assert result.output.startswith("error: ") and len(result.output.splitlines()) == 1, result.output
+        assert "unexpected" not in result.output, result.output
+    folder = tmp_path / "no-map"
+    folder.mkdir()
+    result = run("changes", folder)
+    assert result.exit_code == 1
+    assert result.output == f"error: {folder} holds no map.lmap: give a map file or the folder `lmap build -o OUT` " \
+                            "wrote (a build without a landmark map has nothing to compare)\n"
+
+
+def test_changes_help_teaches_the_statuses():
+    result = run("changes", "--help")
+    assert result.exit_code == 0
+    for words in ("stable", "gone", "new", "moved", "unknown", "the latest walk added", "--since LABEL",
+                  "JSON keys", "lmap changes out/site --since monday"):
+        assert words in result.output, words
+
+
+def test_the_stored_judgement_is_what_judge_changes_gives(changed):
+    """Without --since the command prints what the map stores; judging the stored evidence again agrees."""
+    landmark_map = read_map(changed / "map.lmap")
+    stored = read_changes(changed)
+    again = changes_of_map(landmark_map, changed / "map.lmap", "A")  # --since A on two walks: the same split
+    assert [(c.landmark_id, c.status) for c in again.changes] == [(c.landmark_id, c.status) for c in stored.changes]
+
+
+# ------------------------------------------------------------------------------------------- the report
+
+
+def data_images(fragment: str) -> list[tuple[str, np.ndarray]]:
+    """(alt, decoded image) of every embedded image of an HTML fragment; each must decode."""
+    out = []
+    for _mime, payload, alt in re.findall(r'src="data:image/(png|jpeg);base64,([^"]+)" alt="([^"]*)"', fragment):
+        image = cv2.imdecode(np.frombuffer(base64.b64decode(payload), np.uint8), cv2.IMREAD_COLOR)
+        assert image is not None, alt
+        out.append((alt, image))
+    return out
+
+
+def section(page: str, anchor: str) -> str:
+    match = re.search(rf'<section id="{anchor}">(.*?)</section>', page, re.S)
+    assert match, f"no section {anchor}"
+    return match.group(1)
+
+
+def colour_share(image: np.ndarray, bgr: tuple[int, int, int]) -> float:
+    """Share of pixels within 40 grey levels of a poster's colour (its light checks)."""
+    return float(np.mean(np.all(np.abs(image.astype(int) - bgr) < 40, axis=2)))
+
+
+def test_report_shows_each_change_beside_the_latest_walks_view(changed):
+    page = write_report(changed).read_text(encoding="utf-8")
+    changes = section(page, "changes")
+    assert "Walk <b>B</b> judged against A" in changes
+    assert "1 stable, 1 gone, 1 new, 2 moved, 1 unknown" in changes
+    rows = {int(m.group(1)): m.group(0) for m in re.finditer(r'<div class="landmark"><b>#(\d+)</b>.*?</div>', changes,
+                                                             re.S)}
+    assert sorted(rows) == [2, 3, 4, 5]  # gone, new, moved twice; unknown and stable get no row
+    images = dict(data_images(changes))
+    assert any(alt == "changes from above" for alt in images)
+    # gone: A's patches show the red poster, B's frame at its place shows the bare wall
+    gone = data_images(rows[2])
+    crop = next(image for alt, image in gone if alt.startswith("B/"))
+    assert colour_share(crop, OBJECT_COLOURS["two"]) < 0.01
+    assert all(colour_share(image, OBJECT_COLOURS["two"]) > 0.2 for alt, image in gone if alt.startswith("patch"))
+    assert crop.shape[0] == 96  # downscaled: the page stays small
+    # new: A's frame at its place is bare (A never saw it), B's view holds the green poster
+    new = data_images(rows[3])
+    assert colour_share(next(image for alt, image in new if alt.startswith("A/")), OBJECT_COLOURS["three"]) < 0.01
+    assert colour_share(next(image for alt, image in new if alt.startswith("B/")), OBJECT_COLOURS["three"]) > 0.05
+    assert "moved 1.00 m to #5" in rows[4] and "moved 1.00 m from #4" in rows[5]
+    assert len(page.encode()) < 1_500_000
+
+
+def test_report_says_no_changes_in_one_line(tmp_path):
+    out = make_build(tmp_path, UNCHANGED)
+    changes = section(write_report(out).read_text(encoding="utf-8"), "changes")
+    assert re.fullmatch(r'<h2>Changes between walks</h2><p class="ok">No changes: walk B against A \(3 stable, 0 gone, '
+                        r'0 new, 0 moved, 0 unknown\)\.</p>', changes), changes
+
+
+def test_report_without_the_recording_still_renders(tmp_path):
+    """The frames moved away since the build: each place says so instead of a crop; the patches are in the map."""
+    out = make_build(tmp_path, CHANGED)
+    shutil.rmtree(tmp_path / "B")
+    changes = section(write_report(out).read_text(encoding="utf-8"), "changes")
+    assert re.search(r"\(B/\d{5}\.png: not found where the build read it\)", changes)
+    alts = [alt for alt, _ in data_images(changes)]
+    assert not any(alt.startswith("B/") for alt in alts)  # no crop of the judged walk
+    assert any(alt.startswith("A/") for alt in alts) and any(alt.startswith("patch") for alt in alts)
+
+
+def test_report_of_a_1_4_map_of_two_walks_says_it_predates_the_evidence(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    shutil.copy(MAP_1_4, out / "map.lmap")
+    (out / "manifest.json").write_text(json.dumps({"tool": "landmark-mapper"}), encoding="utf-8")
+    changes = section(write_report(out).read_text(encoding="utf-8"), "changes")
+    assert "predates change evidence" in changes
