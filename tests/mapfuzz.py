@@ -211,7 +211,8 @@ class BaseMap:
             pngs = dict(connection.execute("SELECT patch_id, png FROM patches"))
             referenced: dict[str, set[int]] = defaultdict(set)
             for r in schema.REFERENCES:
-                referenced[r.parent] |= {i for (i,) in connection.execute(f"SELECT {r.column} FROM {r.table}")}
+                referenced[r.parent] |= {i for (i,) in connection.execute(f"SELECT {r.column} FROM {r.table}")
+                                         if i is not None}  # a NULL (landmark_changes.partner_id) refers to nothing
         finally:
             connection.close()
         return cls(path=path, columns=_schema_columns(), keys=dict(schema.PRIMARY_KEYS), ids=ids, kinds=kinds,
@@ -303,6 +304,9 @@ NON_NEGATIVE = {"landmarks.extent_x", "landmarks.extent_y", "landmarks.extent_z"
 COLOURS = {"landmark_points.red", "landmark_points.green", "landmark_points.blue"}
 UNIT = {"landmarks.normal_x", "landmarks.normal_y", "landmarks.normal_z", "landmark_views.bearing_x",
         "landmark_views.bearing_y", "landmark_views.bearing_z"}
+# REALs where a NULL (what SQLite stores for a NaN) is allowed and the base map's value is NULL or may be
+NULL_REALS = {"keyframes.timestamp", "landmark_changes.displacement_x", "landmark_changes.displacement_y",
+              "landmark_changes.displacement_z"}
 BOXES = {"landmark_views.box_x0": "box_x1", "landmark_views.box_y0": "box_y1", "patches.box_x0": "box_x1",
          "patches.box_y0": "box_y1"}
 
@@ -428,7 +432,7 @@ def out_of_range(base: BaseMap, table: str, column: str, declared: str, row: int
             out.append(("a new kind word", update_sql(table, "kind = 'tree'", base.landmark_of_kind("compact"), key),
                         "accept"))
         if name in ("landmarks.kind", "landmarks.colour_name", "landmark_edges.kind", "build_options.section",
-                    "build_options.name", "walks.label"):
+                    "build_options.name", "walks.label", "landmark_changes.status"):
             out.append(("two words", "big red", "text"))
         if name == "keyframes.name":
             out.append(("with spaces", "frame 0001 left.jpg", "accept"))
@@ -511,15 +515,16 @@ def nan_inf(table: str, column: str, declared: str, null_expect: str):
     name = f"{table}.{column}"
     nan = float("nan")
     if declared == "REAL":
-        stored_nan = "accept" if name == "keyframes.timestamp" else ("normals" if name.startswith("landmarks.normal")
-                                                                       else "types")
+        stored_nan = "accept" if name in NULL_REALS else ("normals" if name.startswith("landmarks.normal")
+                                                            else "types")
         # SQLite stores a NaN as NULL: the validator sees a NULL
         return [("NaN", nan, stored_nan), ("+inf", float("inf"), "finite"), ("-inf", float("-inf"), "finite")]
     if declared == "INTEGER":
         return [("NaN (stored as NULL)", nan, null_expect), ("+inf", float("inf"), "types")]
     if declared == "TEXT":
         # a build option's value is JSON text, and NaN is not JSON (Python's json reads it unless told not to)
-        expect = {"cameras.model": "camera", "build_options.value": "options"}.get(name, "accept")
+        expect = {"cameras.model": "camera", "build_options.value": "options",
+                  "landmark_changes.status": "changes"}.get(name, "accept")
         return [("the word NaN", "NaN", expect)]
     sizes = {"cameras.params": 4, "keyframes.world_from_cam": 16, "landmarks.axes": 9}
     if name in sizes:
@@ -621,7 +626,8 @@ def structural_variants(base: BaseMap) -> list[Variant]:
                                  f"box_y1, num_points, bearing_x, bearing_y, bearing_z, distance) VALUES ({ground}, "
                                  f"{keyframe}, 1, 1, 5, 5, 1, 0, 0, 1, 2)"], "ground", "out-of-range",
         "landmark_views.landmark_id")
-    add("empty map", [f"DELETE FROM {t}" for t in ("landmark_walks", "landmark_edges", "patches", "landmark_views",
+    add("empty map", [f"DELETE FROM {t}" for t in ("landmark_changes", "landmark_evidence", "landmark_walks",
+                                                    "landmark_edges", "patches", "landmark_views",
                                                     "point_descriptors", "landmark_points", "landmarks", "keyframes",
                                                     "walks", "cameras")],
         "accept", "control")
@@ -704,6 +710,107 @@ def walks_variants(base: BaseMap) -> list[Variant]:
          "ALTER TABLE keyframes DROP COLUMN walk_id", *as_1_3], "accept", "control", "")
     add("a 1.3 file that still holds damaged walks (ignored)",
         ["UPDATE walks SET label = 'a/b'", "DELETE FROM landmark_walks", *as_1_3], "accept", "control", "")
+    return out
+
+
+# Two landmarks (the smallest non-ground ids) made a moved pair: statuses, partners and displacements consistent.
+MOVED_PAIR = (
+    "UPDATE landmark_changes SET status = 'moved', partner_id = (SELECT MAX(landmark_id) FROM (SELECT landmark_id "
+    "FROM landmark_changes ORDER BY landmark_id LIMIT 2)) WHERE landmark_id = (SELECT MIN(landmark_id) FROM "
+    "landmark_changes)",
+    "UPDATE landmark_changes SET status = 'moved', partner_id = (SELECT MIN(landmark_id) FROM landmark_changes) "
+    "WHERE landmark_id = (SELECT MAX(landmark_id) FROM (SELECT landmark_id FROM landmark_changes ORDER BY "
+    "landmark_id LIMIT 2))",
+    "UPDATE landmark_changes SET displacement_x = (SELECT p.center_x - l.center_x FROM landmarks l, landmarks p "
+    "WHERE l.landmark_id = landmark_changes.landmark_id AND p.landmark_id = landmark_changes.partner_id), "
+    "displacement_y = (SELECT p.center_y - l.center_y FROM landmarks l, landmarks p WHERE l.landmark_id = "
+    "landmark_changes.landmark_id AND p.landmark_id = landmark_changes.partner_id), displacement_z = (SELECT "
+    "p.center_z - l.center_z FROM landmarks l, landmarks p WHERE l.landmark_id = landmark_changes.landmark_id AND "
+    "p.landmark_id = landmark_changes.partner_id) WHERE status = 'moved'",
+)
+FIRST_CHANGE = "(SELECT MIN(landmark_change_id) FROM landmark_changes)"
+FIRST_EVIDENCE = "(SELECT MIN(landmark_evidence_id) FROM landmark_evidence)"
+
+
+def changes_variants(base: BaseMap) -> list[Variant]:
+    """The evidence and statuses of schema 1.5 (tables landmark_evidence and landmark_changes): found above
+    expected, rows of the ground, two judgements in one file, unknown statuses, moved rows without or with a wrong
+    partner or displacement, duplicates, missing tables, and the same file as a 1.4 file. The generic column damage
+    (NULL, types, ranges, dangling ids) is in sql_variants."""
+    out = []
+
+    def add(label, statements, expect, category="out-of-range", target="landmark_changes.status"):
+        out.append(Variant(name=f"changes:{category}:{label}", category=category, target=target,
+                           damage=relaxed_damage(statements), expect=expect))
+
+    ground = base.landmark_of_kind("ground")
+    walk = base.ids["walks"][0]
+    add("found = expected + 1", [f"UPDATE landmark_evidence SET found = expected + 1 WHERE landmark_evidence_id = "
+                                 f"{FIRST_EVIDENCE}"], "changes", target="landmark_evidence.found")
+    add("found = expected", [f"UPDATE landmark_evidence SET found = expected WHERE landmark_evidence_id = "
+                             f"{FIRST_EVIDENCE}"], "accept", "control", "landmark_evidence.found")
+    add("an evidence row for the ground", [f"INSERT INTO landmark_evidence (landmark_id, walk_id, expected, found) "
+                                           f"VALUES ({ground}, {walk}, 3, 1)"], "changes",
+        target="landmark_evidence.landmark_id")
+    add("a status for the ground", [f"INSERT INTO landmark_changes (landmark_id, since_walk_id, status) VALUES "
+                                    f"({ground}, {walk}, 'unknown')"], "changes", target="landmark_changes.landmark_id")
+    add("status 'vanished'", [f"UPDATE landmark_changes SET status = 'vanished' WHERE landmark_change_id = "
+                              f"{FIRST_CHANGE}"], "changes")
+    for status in ("stable", "gone", "new"):
+        add(f"status {status}", [f"UPDATE landmark_changes SET status = '{status}' WHERE landmark_change_id = "
+                                 f"{FIRST_CHANGE}"], "accept", "control")
+    add("moved without a partner", [f"UPDATE landmark_changes SET status = 'moved' WHERE landmark_change_id = "
+                                    f"{FIRST_CHANGE}"], "changes")
+    add("unknown with a partner", [*MOVED_PAIR, "UPDATE landmark_changes SET status = 'unknown' WHERE "
+                                                f"landmark_change_id = {FIRST_CHANGE}"], "changes",
+        target="landmark_changes.partner_id")
+    add("a moved pair", list(MOVED_PAIR), "accept", "control", "landmark_changes.partner_id")
+    add("a moved pair, one displacement_y NULL", [*MOVED_PAIR, "UPDATE landmark_changes SET displacement_y = NULL "
+                                                               f"WHERE landmark_change_id = {FIRST_CHANGE}"],
+        "changes", target="landmark_changes.displacement_y")
+    add("a moved pair, a displacement 1 off", [*MOVED_PAIR, "UPDATE landmark_changes SET displacement_x = "
+                                                            f"displacement_x + 1 WHERE landmark_change_id = "
+                                                            f"{FIRST_CHANGE}"], "changes",
+        target="landmark_changes.displacement_x")
+    add("a moved pair, the displacement's sign flipped", [*MOVED_PAIR, "UPDATE landmark_changes SET displacement_x = "
+                                                                       "-displacement_x, displacement_y = "
+                                                                       "-displacement_y, displacement_z = "
+                                                                       "-displacement_z WHERE landmark_change_id = "
+                                                                       f"{FIRST_CHANGE}"], "changes",
+        target="landmark_changes.displacement_x")
+    add("a moved landmark its own partner", [*MOVED_PAIR, "UPDATE landmark_changes SET partner_id = landmark_id, "
+                                                          "displacement_x = 0, displacement_y = 0, displacement_z = 0"],
+        "changes", target="landmark_changes.partner_id")
+    add("a moved partner not paired back", [*MOVED_PAIR, "UPDATE landmark_changes SET status = 'gone', partner_id = "
+                                                         "NULL, displacement_x = NULL, displacement_y = NULL, "
+                                                         "displacement_z = NULL WHERE landmark_change_id = "
+                                                         f"{FIRST_CHANGE}"], "changes",
+        target="landmark_changes.partner_id")
+    add("two judgements (since_walk_id differs)",
+        [ADD_SECOND_WALK, PREFIX_NAMES, "UPDATE landmark_changes SET since_walk_id = (SELECT MAX(walk_id) FROM walks) "
+                                        f"WHERE landmark_change_id = {FIRST_CHANGE}"], "changes",
+        target="landmark_changes.since_walk_id")
+    add("a second walk judged", [ADD_SECOND_WALK, PREFIX_NAMES, "UPDATE landmark_changes SET since_walk_id = "
+                                                                "(SELECT MAX(walk_id) FROM walks)"],
+        "accept", "control", "landmark_changes.since_walk_id")
+    add("an evidence row twice", [(drop_unique, "landmark_evidence"), "INSERT INTO landmark_evidence (landmark_id, "
+                                  "walk_id, expected, found) SELECT landmark_id, walk_id, expected, found FROM "
+                                  "landmark_evidence LIMIT 1"], "unique", target="landmark_evidence.landmark_id")
+    add("a status row twice", [(drop_unique, "landmark_changes"), "INSERT INTO landmark_changes (landmark_id, "
+                               "since_walk_id, status) SELECT landmark_id, since_walk_id, status FROM "
+                               "landmark_changes LIMIT 1"], "unique", target="landmark_changes.landmark_id")
+    add("no evidence, no statuses", ["DELETE FROM landmark_evidence", "DELETE FROM landmark_changes"], "accept",
+        "control", "")
+    add("table landmark_evidence dropped", ["DROP TABLE landmark_evidence"], "tables",
+        target="landmark_evidence.landmark_evidence_id")
+    add("table landmark_changes dropped", ["DROP TABLE landmark_changes"], "tables",
+        target="landmark_changes.landmark_change_id")
+    as_1_4 = ["UPDATE meta SET value = '1.4' WHERE key = 'schema_version'", "PRAGMA user_version = 1004"]
+    add("a 1.4 file (no evidence, no statuses)", ["DROP TABLE landmark_changes", "DROP TABLE landmark_evidence",
+                                                  *as_1_4], "accept", "control", "")
+    add("a 1.4 file that still holds damaged evidence and statuses (ignored)",
+        ["UPDATE landmark_evidence SET found = expected + 5", "UPDATE landmark_changes SET status = 'vanished'",
+         *as_1_4], "accept", "control", "")
     return out
 
 
@@ -900,7 +1007,7 @@ def make_variants(base_map: Path, seed: int = 0) -> list[Variant]:
     rng = random.Random(seed)
     base = BaseMap.read(base_map)
     variants = (file_variants(base_map, rng) + sql_variants(base, rng) + png_variants(base) + extreme_variants(base)
-                + options_variants() + walks_variants(base))
+                + options_variants() + walks_variants(base) + changes_variants(base))
     names = Counter(v.name for v in variants)
     for v in variants:  # unique names (two out-of-range labels may coincide)
         if names[v.name] > 1:
