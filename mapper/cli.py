@@ -581,10 +581,11 @@ Examples:
   lmap changes out/site/map.lmap --json > changes.json
   lmap changes out/site --since monday   (every walk after monday against monday and before)
 \b
-Which walk is judged: the latest walk added (the highest walk id: the last one `lmap build`
-was given, or the walks an `lmap extend` added), against every earlier walk, as the build
-judged it. --since LABEL judges again, from the evidence the map stores, the walks added
-after LABEL against LABEL and the walks before it.
+Which walk is judged: the latest walk added (the highest walk id: the last walk of an
+`lmap build`, or the last one an `lmap extend` added), against every earlier walk, as the
+build judged it. --since LABEL judges again, from the evidence the map stores, the walks
+added after LABEL against LABEL and the walks before it (after an extend that added several
+walks: --since the earlier map's last walk judges them all).
 \b
 Statuses (one line per landmark that is not stable, then a count of each):
   stable   found again where the judged walk expected it
@@ -599,8 +600,10 @@ expected: frames of the judged walk that looked at the place as the landmark's o
 found: those of them that found it (its points matched, or its box and patch test passed).
 \b
 JSON keys: map, units, walks, judged, against, since, comparable, landmarks (id, status,
-walks: labels that saw it, center, expected, found, displacement [dx, dy, dz] and distance for
-moved, partner), summary (status -> count). A map of one walk has nothing to compare (exit 0).
+walks: labels that found it, center, expected, found, earlier_expected, earlier_found,
+displacement [dx, dy, dz] towards the partner's centre, distance, partner, place: old or new,
+the last four null unless moved), summary (status -> count). A map of one walk has nothing to
+compare (exit 0); a map file before 1.5 holds no evidence (exit 1: rebuild it).
 """)
 @click.argument("map_path", metavar="MAP", type=click.Path(exists=True))
 @click.option("--since", "since", default=None, metavar="LABEL",
