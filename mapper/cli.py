@@ -777,10 +777,13 @@ console.
               help="SIFT passes, coarse to fine: the query resized by each factor in turn until one localizes it "
                    "(0.6,1.0,2.0 adds the map's upsampled octave: more queries localized, ~400 ms for one that "
                    "fails every pass). [default: 0.6,1.0]")
+@click.option("--keep-gone", "keep_gone", is_flag=True,
+              help="Also match the landmarks the map's last walk judged gone (lmap changes); by default they are "
+                   "left out, their points describing what is no longer there.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @user_errors
 def localize(map_path, queries, results_path, calibration, camera, against, guided, height_offset, no_height_check,
-             max_pixels, topic, sequence, recheck, query_scales, quiet):
+             max_pixels, topic, sequence, recheck, query_scales, keep_gone, quiet):
     """Localize query images against a prebuilt map.
 
     QUERIES are image files, image folders, videos or ROS bags (frames named SEC.NANOSEC). The camera defaults to the map's; give
@@ -804,7 +807,7 @@ def localize(map_path, queries, results_path, calibration, camera, against, guid
     if against == "full" and (height_offset or no_height_check):
         raise click.UsageError("--height-offset and --no-height-check apply to the landmark map's height check; "
                                "--against full has none (its point map holds no ground)")
-    options = LocalizeOptions(height_offset=height_offset, height_check=not no_height_check)
+    options = LocalizeOptions(height_offset=height_offset, height_check=not no_height_check, keep_gone=keep_gone)
     if query_scales is not None:
         try:
             options.query_scales = tuple(float(v) for v in query_scales.split(","))

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -45,7 +45,7 @@ from landmarks.options import DetectorOptions
 from landmarks.labeling import inside
 from landmarks.patches import (crop, decode_png, histogram_intersection, hsv_histogram, ncc_vector,
                                patch_distance)
-from landmarks.types import Keyframe, LandmarkMap, MapCamera
+from landmarks.types import CHANGE_GONE, Keyframe, LandmarkMap, MapCamera
 from mapper import sfm
 from mapper.errors import InputError
 from mapper.outdir import read_manifest_tool
@@ -122,6 +122,9 @@ class LocalizeOptions:
     patch_ncc_size: int = 32
     min_image_std: float = 2.0  # grey-level standard deviation under which an image is "blank" (black, white)
     seed: int = 0  # RANSAC seed
+    # Landmarks the map's last walk judged "gone" (map file 1.5, landmark_changes) are left out: their points
+    # describe what is no longer there. True (--keep-gone) matches them like every other landmark.
+    keep_gone: bool = False
 
 
 @dataclass
@@ -249,6 +252,11 @@ class Localizer:
 
         if not landmark_map.points:
             raise InputError("the map holds no landmark points: rebuild it, or localize --against full")
+        if not (options or LocalizeOptions()).keep_gone:
+            landmark_map = without_gone_landmarks(landmark_map)
+            if not landmark_map.points:
+                raise InputError("every landmark point of the map belongs to a landmark its last walk judged gone: "
+                                 "localize --keep-gone to use them anyway, or --against full")
         options, detector_options = query_options_from_map(landmark_map.build_options, options or LocalizeOptions(),
                                                            detector_options, map_options)
         xyz = np.array([p.xyz for p in landmark_map.points])
@@ -652,6 +660,19 @@ def landmark_patch_vectors(landmark_map: LandmarkMap, ncc_size: int) -> dict[int
             by_landmark.setdefault(patch.landmark_id, []).append((patch.hsv_histogram, ncc_vector(image, ncc_size)))
     return {lid: (np.array([h for h, _ in rows], dtype=np.float32), np.array([v for _, v in rows]))
             for lid, rows in by_landmark.items()}
+
+
+def without_gone_landmarks(landmark_map: LandmarkMap) -> LandmarkMap:
+    """The map without the landmarks whose stored status is "gone" (their points, views and patches); the map itself
+    when it has none."""
+    gone = {c.landmark_id for c in landmark_map.changes if c.status == CHANGE_GONE}
+    if not gone:
+        return landmark_map
+    return replace(
+        landmark_map, landmarks=[lm for lm in landmark_map.landmarks if lm.landmark_id not in gone],
+        points=[p for p in landmark_map.points if p.landmark_id not in gone],
+        views=[v for v in landmark_map.views if v.landmark_id not in gone],
+        patches=[p for p in landmark_map.patches if p.landmark_id not in gone])
 
 
 def walks_by_keyframe_name(map_path: Path) -> dict[str, str]:

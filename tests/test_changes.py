@@ -3,6 +3,12 @@ two-walk scene (looked / did not look / blocked), and the map file's evidence an
 
 from __future__ import annotations
 
+import os
+import re
+import shutil
+import sqlite3
+import subprocess
+import sys
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -10,13 +16,21 @@ import cv2
 import numpy as np
 import pytest
 
+from export.errors import MapFormatError
+from export.topomap import read_map, validate_map, write_map
 from landmarks.changes import (CHANGE_GONE, CHANGE_MOVED, CHANGE_NEW, CHANGE_STABLE, CHANGE_UNKNOWN, ChangeOptions,
                                LandmarkEvidence, compute_evidence, default_later_walks, judge_changes, status_counts)
 from landmarks.types import Keyframe, LandmarkMap, MapWalk, PointMap
+from mapper.errors import InputError
 from mapper.landmark_step import build_landmarks
+from mapper.localize import Localizer, LocalizeOptions
 from mapper.traversal import open_traversal
 from tests.landmark_scenes import HEIGHT, WIDTH, Scene, make_scene, project, render_frames, walk
 from tests.mapdata import make_landmark_map
+from tests.mapfuzz import drop_unique, execute, relax_schema
+
+ROOT = Path(__file__).resolve().parents[1]
+LAST_1_4_COMMIT = "2afe60d"  # the last commit whose writer and reader were schema 1.4
 
 # ------------------------------------------------------------------------------------------- judging
 
@@ -316,3 +330,183 @@ def test_a_view_unlike_the_landmarks_own_is_not_expected(site):
     # A's and B's REMOVED frames share poses: an angle of 1 degree still takes them, B's turned frames never
     removed = b_frames(site, REMOVED)
     assert seen[0].comparable[removed].sum() > 0
+
+
+# ------------------------------------------------------------------------------------------- the map file
+
+def judged_map() -> LandmarkMap:
+    """hand_map with evidence and the statuses judge_changes gives: 10 stable, 11 + 12 moved (twins), 13 gone,
+    14 unknown; 15 and 16 have no evidence row in walk B."""
+    m = hand_map(7)
+    make_twins(m, 11, 12)
+    m.evidence = evidence({10: ((8, 7), (6, 5)), 11: ((8, 8), (6, 0)), 12: ((7, 0), (5, 5)), 13: ((8, 8), (6, 0)),
+                           14: ((0, 0), (0, 0))})
+    m.evidence += [LandmarkEvidence(15, 1, 4, 4), LandmarkEvidence(16, 1, 3, 0)]
+    m.changes = judge_changes(m, m.evidence)
+    return m
+
+
+def test_evidence_and_changes_round_trip_through_the_map_file(tmp_path):
+    m = judged_map()
+    assert statuses(m.changes) == {10: CHANGE_STABLE, 11: CHANGE_MOVED, 12: CHANGE_MOVED, 13: CHANGE_GONE,
+                                   14: CHANGE_UNKNOWN, 15: CHANGE_UNKNOWN, 16: CHANGE_UNKNOWN}
+    path = tmp_path / "map.lmap"
+    summary = write_map(m, path)
+    assert summary.changes == {"stable": 1, "gone": 1, "new": 0, "moved": 2, "unknown": 3}
+    assert "changes    1 stable, 1 gone, 0 new, 2 moved, 3 unknown" in summary.format_text()
+    back = read_map(path)
+    assert back.evidence == sorted(m.evidence, key=lambda e: (e.landmark_id, e.walk_id))
+    assert len(back.changes) == len(m.changes)
+    for got, want in zip(back.changes, sorted(m.changes, key=lambda c: c.landmark_id)):
+        assert (got.landmark_id, got.status, got.walks, got.expected, got.found, got.earlier_expected,
+                got.earlier_found, got.partner_id, got.judged_walk_ids) == (
+            want.landmark_id, want.status, want.walks, want.expected, want.found, want.earlier_expected,
+            want.earlier_found, want.partner_id, want.judged_walk_ids)
+        np.testing.assert_allclose(got.center, want.center)
+        if want.displacement is None:
+            assert got.displacement is None
+        else:
+            np.testing.assert_allclose(got.displacement, want.displacement)
+    # the stored evidence judges any split again: the same statuses as the build's
+    assert statuses(judge_changes(back, back.evidence)) == statuses(m.changes)
+    connection = sqlite3.connect(path)
+    assert connection.execute("SELECT DISTINCT since_walk_id FROM landmark_changes").fetchall() == [(2,)]
+    connection.close()
+
+
+def test_a_one_walk_map_and_a_map_without_evidence(tmp_path):
+    m = make_landmark_map(n_landmarks=3)
+    path = tmp_path / "none.lmap"
+    summary = write_map(m, path)  # no evidence, no statuses: valid, and read back as such
+    assert summary.changes == {} and "  changes  " not in summary.format_text()
+    back = read_map(path)
+    assert back.evidence == [] and back.changes == []
+    m.evidence = [LandmarkEvidence(lm.landmark_id, 1, 4, 3) for lm in m.objects]
+    m.changes = judge_changes(m, m.evidence)
+    summary = write_map(m, tmp_path / "one.lmap")
+    assert summary.changes["unknown"] == 3 and "  changes  " not in summary.format_text()  # one walk: nothing compared
+    assert [c.status for c in read_map(tmp_path / "one.lmap").changes] == [CHANGE_UNKNOWN] * 3
+
+
+@pytest.mark.parametrize("case, message", [
+    ("found above expected", "found 5 > expected 4"),
+    ("evidence of the ground", "not a landmark"),
+    ("evidence of a walk not in the map", "not a landmark (the ground has none) or not a walk"),
+    ("evidence twice", "duplicate evidence rows"),
+    ("status of the ground", "not a landmark of the map"),
+    ("unknown status", "status 'vanished'"),
+    ("moved without partner", "a moved landmark has a partner and a displacement"),
+    ("partner not paired back", "is not a moved landmark paired with it"),
+    ("wrong displacement", "is not its partner's centre minus its own"),
+    ("not a suffix of the walks", "the map file stores the walks from one walk on"),
+    ("two judgements", "judged for several sets of walks"),
+])
+def test_the_writer_refuses_inconsistent_evidence_and_changes(tmp_path, case, message):
+    m = judged_map()
+    from landmarks.types import KIND_GROUND, Landmark
+    m.landmarks.append(Landmark(landmark_id=99, kind=KIND_GROUND, center=np.zeros(3), axes=np.eye(3),
+                                extent=np.ones(3), normal=np.array([0.0, 0.0, 1.0]), colour_name="grey",
+                                hsv_histogram=np.full(256, 1 / 256, np.float32), size=1.0, num_views=0))
+    change = {c.landmark_id: c for c in m.changes}
+    if case == "found above expected":
+        m.evidence.append(LandmarkEvidence(15, 2, 4, 5))
+    elif case == "evidence of the ground":
+        m.evidence.append(LandmarkEvidence(99, 1, 4, 1))
+    elif case == "evidence of a walk not in the map":
+        m.evidence.append(LandmarkEvidence(15, 7, 4, 1))
+    elif case == "evidence twice":
+        m.evidence.append(LandmarkEvidence(10, 1, 4, 1))
+    elif case == "status of the ground":
+        m.changes.append(replace(change[10], landmark_id=99))
+    elif case == "unknown status":
+        change[10].status = "vanished"
+    elif case == "moved without partner":
+        change[10].status = CHANGE_MOVED
+    elif case == "partner not paired back":
+        change[12].partner_id = 10
+    elif case == "wrong displacement":
+        change[11].displacement = change[11].displacement + 0.01
+    elif case == "not a suffix of the walks":
+        for c in m.changes:
+            c.judged_walk_ids = (1,)
+    elif case == "two judgements":
+        change[10].judged_walk_ids = (1, 2)
+    with pytest.raises(ValueError, match=re.escape(message)):
+        write_map(m, tmp_path / "map.lmap")
+    assert not (tmp_path / "map.lmap").exists()
+
+
+@pytest.mark.parametrize("statements, rule, words", [
+    (["UPDATE landmark_evidence SET found = expected + 1 WHERE landmark_id = 10 AND walk_id = 2"], "changes",
+     "found = 7 > expected = 6"),
+    (["UPDATE landmark_changes SET status = 'vanished' WHERE landmark_id = 10"], "changes", "status 'vanished'"),
+    (["UPDATE landmark_changes SET since_walk_id = 1 WHERE landmark_id = 10"], "changes", "a map stores one judgement"),
+    (["UPDATE landmark_changes SET partner_id = NULL WHERE landmark_id = 11"], "changes",
+     "a moved landmark has a partner_id"),
+    (["UPDATE landmark_changes SET displacement_z = displacement_z + 0.5 WHERE landmark_id = 12"], "changes",
+     "is not its partner's centre minus its own"),
+    (["UPDATE landmark_changes SET status = 'gone', partner_id = NULL, displacement_x = NULL, displacement_y = NULL, "
+      "displacement_z = NULL WHERE landmark_id = 12"], "changes", "which is not a moved landmark paired with it"),
+    (["UPDATE landmark_changes SET partner_id = 77 WHERE landmark_id = 11"], "references",
+     "partner_id 77 refers to no row of landmarks"),
+    (["UPDATE landmark_evidence SET walk_id = 9 WHERE landmark_evidence_id = 1"], "references",
+     "walk_id 9 refers to no row of walks"),
+    (["INSERT INTO landmark_changes (landmark_id, since_walk_id, status) VALUES (10, 2, 'stable')"], "unique",
+     "have the same landmark_id (10)"),
+    (["DROP TABLE landmark_evidence"], "tables", "table landmark_evidence is missing"),
+])
+def test_the_validator_refuses_damaged_evidence_and_changes(tmp_path, statements, rule, words):
+    path = tmp_path / "map.lmap"
+    write_map(judged_map(), path)
+    relax_schema(path)
+    if rule == "unique":
+        drop_unique(path, "landmark_changes")
+    execute(path, *statements)
+    with pytest.raises(MapFormatError) as raised:
+        validate_map(path)
+    assert raised.value.rule == rule and words in str(raised.value)
+
+
+def test_a_1_4_file_reads_with_no_evidence_and_the_1_4_code_reads_a_1_5_file(tmp_path):
+    path = tmp_path / "map.lmap"
+    write_map(judged_map(), path)
+    older = tmp_path / "older.lmap"
+    shutil.copy(path, older)
+    execute(older, "DROP TABLE landmark_changes", "DROP TABLE landmark_evidence",
+            "UPDATE meta SET value = '1.4' WHERE key = 'schema_version'", "PRAGMA user_version = 1004")
+    back = read_map(older)
+    assert back.evidence == [] and back.changes == [] and validate_map(older).changes == {}
+    if shutil.which("git") is None:
+        pytest.skip("git is not installed: the 1.4 code comes from the repository's history")
+    old_code = tmp_path / "code-1.4"
+    old_code.mkdir()
+    archive = subprocess.run(["git", "-C", str(ROOT), "archive", LAST_1_4_COMMIT, "export", "landmarks"],
+                             capture_output=True, timeout=60)
+    if archive.returncode != 0:
+        pytest.skip(f"commit {LAST_1_4_COMMIT} is not in this checkout's history (a shallow clone?)")
+    subprocess.run(["tar", "-x", "-C", str(old_code)], input=archive.stdout, check=True, timeout=60)
+    code = ("from export import schema; from export.topomap import read_map, validate_map; "
+            f"m = read_map({str(path)!r}); s = validate_map({str(path)!r}); "
+            "print(schema.SCHEMA_VERSION, s.schema_version, len(m.landmarks), len(m.walks))")
+    result = subprocess.run([sys.executable, "-c", code], cwd=old_code, capture_output=True, text=True, timeout=120,
+                            env={**os.environ, "PYTHONPATH": str(old_code)})
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.split() == ["1.4", "1.5", "7", "2"]
+
+
+# ------------------------------------------------------------------------------------------- localization
+
+def test_localization_leaves_out_gone_landmarks_unless_kept():
+    m = judged_map()
+    gone = {c.landmark_id for c in m.changes if c.status == CHANGE_GONE}
+    assert gone == {13}
+    default = Localizer.from_landmark_map(m)
+    assert gone.isdisjoint(set(default.point_landmark.tolist()))
+    assert set(default.point_landmark.tolist()) == {p.landmark_id for p in m.points} - gone
+    kept = Localizer.from_landmark_map(m, LocalizeOptions(keep_gone=True))
+    assert gone <= set(kept.point_landmark.tolist()) and len(kept.point_xyz) == len(m.points)
+    for c in m.changes:
+        c.status = CHANGE_GONE if c.landmark_id in {lm.landmark_id for lm in m.objects} else c.status
+        c.partner_id = c.displacement = None
+    with pytest.raises(InputError, match="--keep-gone"):
+        Localizer.from_landmark_map(m)
