@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from export.errors import MapFileError
-from export.topomap import open_map
+from export.topomap import open_map, png_size
 from landmarks.changes import ChangeOptions, judge_changes, status_counts
 from landmarks.types import (CHANGE_GONE, CHANGE_MOVED, CHANGE_NEW, CHANGE_STABLE, CHANGE_STATUSES, LandmarkChange,
                              LandmarkMap, MapWalk)
@@ -56,6 +57,7 @@ class ChangesView:
     changes: list[LandmarkChange] = field(default_factory=list)  # one per landmark (ground excluded), by id
     since: str | None = None
     units: str = "unscaled"
+    notes: list[str] = field(default_factory=list)  # what the statuses cannot show (a walk without frames in the map)
 
     @property
     def comparable(self) -> bool:
@@ -72,7 +74,7 @@ class ChangesView:
     def to_dict(self) -> dict:
         return {"map": str(self.path), "units": self.units, "walks": [w.label for w in self.walks],
                 "judged": [w.label for w in self.judged], "against": [w.label for w in self.earlier],
-                "since": self.since, "comparable": self.comparable,
+                "since": self.since, "comparable": self.comparable, "notes": list(self.notes),
                 "landmarks": [change_dict(c) for c in self.listed()],
                 "summary": self.summary() if self.comparable else {}}
 
@@ -83,7 +85,7 @@ class ChangesView:
         unit = "m" if self.units == "metres" else "units"
         judged, earlier = ", ".join(w.label for w in self.judged), ", ".join(w.label for w in self.earlier)
         how = f"--since {self.since}" if self.since else "the latest walk, as the build judged it"
-        lines = [f"{self.path}: {judged} judged against {earlier} ({how})"]
+        lines = [f"{self.path}: {judged} judged against {earlier} ({how})"] + [f"  note: {n}" for n in self.notes]
         for change in self.listed():
             centre = ", ".join(f"{float(v):.2f}" for v in change.center)
             line = (f"  #{change.landmark_id:<5d} {change.status:<8s} walks {','.join(change.walks) or '-':<12s} "
@@ -160,6 +162,7 @@ def changes_of_map(landmark_map: LandmarkMap, path: Path, since: str | None = No
                                "evidence is stored from 1.5 on), so it cannot say what changed between its walks; "
                                "rebuild it with this version of lmap (`lmap build` of the same walks), which stores "
                                "each landmark's evidence per walk")
+    frames_of = Counter(k.walk_id for k in landmark_map.keyframes)
     if since is None:
         view.changes = sorted(landmark_map.changes, key=lambda c: c.landmark_id)
         judged_ids = set(view.changes[0].judged_walk_ids) if view.changes else set()
@@ -169,6 +172,8 @@ def changes_of_map(landmark_map: LandmarkMap, path: Path, since: str | None = No
     else:
         view.changes = judge_changes(landmark_map, landmark_map.evidence, {w.walk_id for w in view.judged},
                                      recorded_options(landmark_map, path))
+    view.notes = [f"walk {w.label} has no frames in the map (component {w.component}: not joined to the map), so it "
+                  "looked at nothing here" for w in view.judged + view.earlier if not frames_of.get(w.walk_id)]
     return view
 
 
@@ -288,22 +293,53 @@ def frame_file(dirs: dict[str, list[Path]], keyframe_name: str, label: str) -> P
     return None
 
 
-def place_crop(image_path: Path, landmark, keyframe, camera) -> bytes | None:
-    """JPEG of the part of a frame where the landmark's box projects (padded, its outline drawn, downscaled to
-    ``CROP_HEIGHT_PX``), or None when the frame cannot be read or the box is not in it."""
+def header_size(path: Path) -> tuple[int, int] | None:
+    """(width, height) from a PNG's or a JPEG's header (read before decoding: a small file can declare a huge
+    image); None for another format or a header that does not say."""
+    try:
+        with open(path, "rb") as handle:
+            head = handle.read(65536)
+    except OSError:
+        return None
+    if head.startswith(b"\x89PNG"):
+        return png_size(head[:33])
+    if not head.startswith(b"\xff\xd8"):
+        return None
+    at = 2
+    while at + 9 <= len(head) and head[at] == 0xFF:
+        marker, length = head[at + 1], int.from_bytes(head[at + 2:at + 4], "big")
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # a start of frame: its size
+            return int.from_bytes(head[at + 7:at + 9], "big"), int.from_bytes(head[at + 5:at + 7], "big")
+        at += 2 + length
+    return None
+
+
+def read_frame(path: Path, camera) -> np.ndarray | None:
+    """A walk's frame as BGR, only when its header says the camera's size (a PNG or a JPEG: anything else only
+    when the file is small enough that its pixels are bounded); None when it is not that frame or not readable."""
     import cv2
 
     try:
-        if image_path.stat().st_size > MAX_FRAME_BYTES:
+        if not path.is_file() or path.stat().st_size > MAX_FRAME_BYTES:
             return None
     except OSError:
         return None
-    image = cv2.imread(str(image_path), cv2.IMREAD_COLOR)
-    if image is None:
+    size = header_size(path)
+    if size is not None and size != (camera.width, camera.height):
+        return None  # replaced since the build (or never the frame the map was made from)
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None or image.shape[:2] != (camera.height, camera.width):
         return None
+    return image
+
+
+def place_crop(image: np.ndarray, landmark, keyframe, camera) -> bytes | None:
+    """JPEG of the part of a frame (BGR, the camera's size) where the landmark's box projects (padded, its outline
+    drawn, downscaled to ``CROP_HEIGHT_PX``), or None when the box is not in front of the camera or in the frame."""
+    import cv2
+
     height, width = image.shape[:2]
-    K = camera.opencv_K() * [[width / camera.width], [height / camera.height], [1.0]]  # the file's own size
-    pixels, depth = project(keyframe.world_from_cam, K, box_corners(landmark))
+    pixels, depth = project(keyframe.world_from_cam, camera.opencv_K(), box_corners(landmark))
     if not np.all(depth > 0) or not np.all(np.isfinite(pixels)):
         return None
     low, high = pixels.min(0), pixels.max(0)

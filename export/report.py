@@ -616,11 +616,13 @@ def changes_section(build: BuildFolder) -> str:
     judged, earlier = ", ".join(w.label for w in view.judged), ", ".join(w.label for w in view.earlier)
     changed = [c for c in view.changes if c.status in CHANGED]
     figures = ", ".join(f"{counts[s]} {s}" for s in CHANGE_STATUSES)
+    notes = "".join(note_html(n) for n in view.notes)
     if not changed:
-        return section_html("changes", title, ok_html(f"No changes: walk {judged} against {earlier} ({figures})."))
+        return section_html("changes", title,
+                            ok_html(f"No changes: walk {judged} against {earlier} ({figures}).") + notes)
     body = (f"<p>Walk <b>{esc(judged)}</b> judged against {esc(earlier)} (the latest walk against the earlier ones; "
             f"<code>lmap changes OUT --since LABEL</code> judges others): {esc(figures)}. <i>unknown</i>: the judged "
-            "walk did not look at the place as the earlier views did (never called gone for that).</p>")
+            "walk did not look at the place as the earlier views did (never called gone for that).</p>") + notes
     body += figure_html(changes_topdown_png(build, view), "changes from above",
                         "The walks and the landmarks from above: gone red, new green, moved orange (arrow from the "
                         "old place to the new), unknown blue, stable grey; the judged walk's path black, earlier "
@@ -670,7 +672,7 @@ def change_row_html(build: BuildFolder, view, change) -> str:
 
 def place_html(build: BuildFolder, lm, walk_ids: set[int]) -> str:
     """A crop of the frame of ``walk_ids`` that looks at the landmark's place most like its views, or why none."""
-    from export.changes_view import best_frame, frame_file, place_crop, walk_image_dirs
+    from export.changes_view import best_frame, frame_file, place_crop, read_frame, walk_image_dirs
 
     landmark_map = build.landmark_map
     keyframe = best_frame(landmark_map, lm, walk_ids)
@@ -680,10 +682,13 @@ def place_html(build: BuildFolder, lm, walk_ids: set[int]) -> str:
     if len(landmark_map.walks_or_implicit()) < 2:
         label = ""
     path = frame_file(walk_image_dirs(build.folder, build.manifest), keyframe.name, label)
-    camera = next((c for c in landmark_map.cameras if c.camera_id == keyframe.camera_id), None)
-    jpeg = place_crop(path, lm, keyframe, camera) if path is not None and camera is not None else None
+    camera = next(c for c in landmark_map.cameras if c.camera_id == keyframe.camera_id)  # the map checked that
+    image = read_frame(path, camera) if path is not None else None
+    jpeg = place_crop(image, lm, keyframe, camera) if image is not None else None
     if jpeg is None:
-        why = "not found where the build read it" if path is None else "its place is not in it"
+        why = ("not found where the build read it" if path is None else
+               f"{path} is not a readable {camera.width}x{camera.height} image" if image is None else
+               "its place is outside the frame")
         return esc(f"({keyframe.name}: {why})")
     return (f'<img src="data:image/jpeg;base64,{base64.b64encode(jpeg).decode("ascii")}" '
             f'alt="{esc(keyframe.name)} at landmark {lm.landmark_id}" title="{esc(keyframe.name)}">')

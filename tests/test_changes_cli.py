@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from export.changes_view import changes_of_map, read_changes
+from export.changes_view import changes_of_map, frame_file, read_changes, walk_image_dirs
 from export.report import write_report
 from export.topomap import read_map, write_map
 from landmarks.changes import judge_changes
@@ -55,6 +55,7 @@ class Scene:
 
     present: dict[str, set[int]]
     blind: dict[str, set[int]] = field(default_factory=dict)
+    unjoined: set[str] = field(default_factory=set)  # walks of their own component: no frames in the map
 
 
 # A: posters 1 2 4 6; B: 2 taken away, 3 put up, 4 moved to 5's place, 6 not looked at.
@@ -120,8 +121,8 @@ def make_build(root: Path, scene: Scene, *, manifest_walks: bool = True) -> Path
     """A build folder ``root/out`` (manifest.json, map.lmap) of the scene's walks, their frames in ``root/LABEL``."""
     rng = np.random.default_rng(7)
     labels = list(scene.present)
-    walks = [MapWalk(walk_id=i + 1, label=label, source=str(root / label), frames=FRAMES_PER_WALK, component=0)
-             for i, label in enumerate(labels)]
+    walks = [MapWalk(walk_id=i + 1, label=label, source=str(root / label), frames=FRAMES_PER_WALK,
+                     component=int(label in scene.unjoined)) for i, label in enumerate(labels)]
     keyframes, images = [], {}
     for walk_index, walk in enumerate(walks):
         folder = root / walk.label
@@ -130,6 +131,8 @@ def make_build(root: Path, scene: Scene, *, manifest_walks: bool = True) -> Path
             name = f"{i:05d}.png"
             image = render(pose, scene.present[walk.label], rng)
             cv2.imwrite(str(folder / name), image)
+            if walk.label in scene.unjoined:
+                continue
             keyframe = Keyframe(keyframe_id=len(keyframes) + 1, name=f"{walk.label}/{name}", index=i, camera_id=1,
                                 world_from_cam=pose, walk_id=walk.walk_id)
             keyframes.append(keyframe)
@@ -177,7 +180,8 @@ def make_build(root: Path, scene: Scene, *, manifest_walks: bool = True) -> Path
     evidence = []
     for landmark_id in present_anywhere:  # every walk looked at every place, unless blind to it
         for walk in walks:
-            expected = 0 if landmark_id in scene.blind.get(walk.label, set()) else FRAMES_PER_WALK
+            blind = landmark_id in scene.blind.get(walk.label, set()) or walk.label in scene.unjoined
+            expected = 0 if blind else FRAMES_PER_WALK
             found = expected if landmark_id in scene.present[walk.label] else 0
             evidence.append(LandmarkEvidence(landmark_id=landmark_id, walk_id=walk.walk_id, expected=expected,
                                              found=found))
@@ -189,7 +193,7 @@ def make_build(root: Path, scene: Scene, *, manifest_walks: bool = True) -> Path
     out = root / "out"
     out.mkdir()
     write_map(landmark_map, out / "map.lmap")
-    manifest = {"tool": "landmark-mapper", "version": "0.1.0", "units": "metres",
+    manifest = {"tool": "landmark-mapper", "version": "0.1.0", "units": "metres",  # what the report reads
                 "input": {"source": str(root), "frame_names": [k.name for k in keyframes]}}
     if manifest_walks:
         manifest["walks"] = [{"label": w.label, "folder": f"walks/{w.label}", "source": w.source, "kind": "images",
@@ -265,6 +269,17 @@ def test_an_unknown_label_is_a_usage_error_listing_the_labels(changed):
     assert "'monday' is not a walk of this map; its walks are: A, B" in result.output
     last = run("changes", changed, "--since", "B")  # nothing was added after the last walk
     assert last.exit_code == 2 and "no walk was added after it; give one of: A" in last.output
+
+
+def test_a_judged_walk_without_frames_in_the_map_says_so(tmp_path):
+    out = make_build(tmp_path, Scene(present={"A": {1, 2}, "B": {1, 2}, "C": {1}}, unjoined={"C"}))
+    result = run("changes", out)
+    assert result.exit_code == 0, result.output
+    assert result.output.splitlines()[1] == "  note: walk C has no frames in the map (component 1: not joined to the " \
+                                            "map), so it looked at nothing here"
+    assert result.output.splitlines()[-1] == "summary: 0 stable, 0 gone, 0 new, 0 moved, 2 unknown"
+    assert json.loads(run("changes", out, "--json").output)["notes"] == [result.output.splitlines()[1][8:]]
+    assert "not joined to the map" in section(write_report(out).read_text(encoding="utf-8"), "changes")
 
 
 def test_a_one_walk_map_has_nothing_to_compare(tmp_path):
@@ -402,3 +417,19 @@ def test_report_of_a_1_4_map_of_two_walks_says_it_predates_the_evidence(tmp_path
     (out / "manifest.json").write_text(json.dumps({"tool": "landmark-mapper"}), encoding="utf-8")
     changes = section(write_report(out).read_text(encoding="utf-8"), "changes")
     assert "predates change evidence" in changes
+
+
+def test_report_reads_only_the_frames_the_map_was_made_from(tmp_path):
+    """A frame replaced by an image of another size is not cropped; a keyframe name that climbs out of its walk's
+    folder is never read."""
+    out = make_build(tmp_path, CHANGED)
+    for name in (tmp_path / "B").iterdir():
+        cv2.imwrite(str(name), np.zeros((HEIGHT // 2, WIDTH // 2, 3), np.uint8))
+    changes = section(write_report(out).read_text(encoding="utf-8"), "changes")
+    assert re.search(rf"\(B/\d{{5}}\.png: {re.escape(str(tmp_path / 'B'))}/\d{{5}}\.png is not a readable 320x240 "
+                     r"image\)", changes), changes
+    assert not any(alt.startswith("B/") for alt, _ in data_images(changes))
+    dirs = walk_image_dirs(out, json.loads((out / "manifest.json").read_text()))
+    assert frame_file(dirs, "A/00001.png", "A") == tmp_path / "A" / "00001.png"
+    (tmp_path / "secret.png").write_bytes((tmp_path / "A" / "00001.png").read_bytes())
+    assert frame_file(dirs, "A/../secret.png", "A") is None and frame_file(dirs, "A//etc/passwd", "A") is None
