@@ -484,6 +484,9 @@ def glance_html(build: BuildFolder) -> str:
         items.append(("landmarks", f"{len(build.landmark_map.objects)} ({planar} planar)"))
     if build.map_summary is not None:
         items.append(("map file", format_bytes(build.map_summary.bytes)))
+    changed = changed_counts(build)
+    if changed is not None:
+        items.append(("changed landmarks", ", ".join(f"{n} {s}" for s, n in changed.items() if n) or "none"))
     if isinstance(sfm.get("mean_reprojection_error_px"), (int, float)):
         items.append(("reprojection error", f"{sfm['mean_reprojection_error_px']:.2f} px"))
     if m.get("alignment"):
@@ -595,6 +598,18 @@ CHANGE_COLOURS = {CHANGE_STABLE: "#b0b0b0", CHANGE_GONE: "#d62728", CHANGE_NEW: 
 def schema_at_least(summary: MapSummary | None, minor: int) -> bool:
     match = re.fullmatch(r"(\d+)\.(\d+)", summary.schema_version) if summary is not None else None
     return bool(match) and (int(match.group(1)), int(match.group(2))) >= (1, minor)
+
+
+def changed_counts(build: BuildFolder) -> dict[str, int] | None:
+    """gone / new / moved counts of the stored judgement (None: one walk, or a map before change evidence)."""
+    landmark_map = build.landmark_map
+    if landmark_map is None or len(landmark_map.walks_or_implicit()) < 2 or not schema_at_least(build.map_summary, 5):
+        return None
+    counts = {status: 0 for status in (CHANGE_GONE, CHANGE_NEW, CHANGE_MOVED)}
+    for change in landmark_map.changes:
+        if change.status in counts:
+            counts[change.status] += 1
+    return counts
 
 
 def changes_section(build: BuildFolder) -> str:

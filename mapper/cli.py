@@ -471,7 +471,10 @@ Examples:
 \b
 Writes OUT/report.html: one self-contained page (figures embedded, no network, no script) with the
 trajectory and landmarks from above, the landmark gallery, seconds per stage, detector statistics,
-SfM diagnostics (registered frames, gaps and why, reprojection error) and the map file's figures.
+SfM diagnostics (registered frames, gaps and why, reprojection error) and the map file's figures;
+for a map of several walks, what changed (as `lmap changes OUT` lists it): each changed landmark's
+patches from the earlier walks beside the latest walk's frame at its place (read from the walk's
+recording, where the build read it), and the changes from above.
 """)
 @click.argument("out_dir", metavar="OUT", type=click.Path(file_okay=False))  # may be missing: a cut publish
 @user_errors

@@ -370,6 +370,7 @@ def colour_share(image: np.ndarray, bgr: tuple[int, int, int]) -> float:
 
 def test_report_shows_each_change_beside_the_latest_walks_view(changed):
     page = write_report(changed).read_text(encoding="utf-8")
+    assert "<div><b>1 gone, 1 new, 2 moved</b>changed landmarks</div>" in page  # at a glance, at the top
     changes = section(page, "changes")
     assert "Walk <b>B</b> judged against A" in changes
     assert "1 stable, 1 gone, 1 new, 2 moved, 1 unknown" in changes
@@ -394,7 +395,9 @@ def test_report_shows_each_change_beside_the_latest_walks_view(changed):
 
 def test_report_says_no_changes_in_one_line(tmp_path):
     out = make_build(tmp_path, UNCHANGED)
-    changes = section(write_report(out).read_text(encoding="utf-8"), "changes")
+    page = write_report(out).read_text(encoding="utf-8")
+    assert "<div><b>none</b>changed landmarks</div>" in page
+    changes = section(page, "changes")
     assert re.fullmatch(r'<h2>Changes between walks</h2><p class="ok">No changes: walk B against A \(3 stable, 0 gone, '
                         r'0 new, 0 moved, 0 unknown\)\.</p>', changes), changes
 
