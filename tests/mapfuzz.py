@@ -68,6 +68,7 @@ COMMANDS: dict[str, list[str]] = {
                       "--quiet"],
     "evaluate-map": ["evaluate", "{results}", "--gt", "{gt}", "--map", "{map}"],
     "report": ["report", "{dir}"],
+    "changes": ["changes", "{dir}", "--json"],
     "read_map": ["<read_map>", "{map}"],  # the Python reader, export.topomap.read_map
 }
 
@@ -79,6 +80,7 @@ DECLINES: dict[str, tuple[str, ...]] = {
     "export-pcd": ("the map has no points",),
     "export-occupancy": ("the map has no ground landmark", "the map has neither ground points nor keyframes",
                          "the occupancy grid would be"),
+    "changes": ("this map predates change evidence",),  # a 1.4 file of two or more walks
 }
 
 
