@@ -10,10 +10,10 @@ is asked, per landmark:
   [min / r, max * r] of the own views' distances, the ray within an angle of the nearest own view's ray, and not
   blocked (few of the frame's observed points in a narrow cone in front of it);
 * **found** -- of those, did it find it? At least ``found_min_points`` of the landmark's points observed by the
-  frame (the site model's tracks run across walks), or a detector box of that frame over the projected box that
-  passes the patch test (HSV-histogram intersection + NCC, paper 3.2) against one of the landmark's stored
-  patches. A frame that found it also counts as expected (so ``found <= expected``), and a frame holding one of
-  its own views both.
+  frame (the site model's tracks run across walks), or a detector box of that frame over the projected box (with
+  no such box: the box around its projected points) that passes the patch test (HSV-histogram intersection +
+  NCC, paper 3.2) against one of the landmark's stored patches. A frame that found it also counts as expected (so
+  ``found <= expected``), and a frame holding one of its own views both.
 
 :func:`judge_changes` then judges the later walks against the earlier ones from the evidence alone (no images):
 stable / gone / new / moved / unknown (the rules are in its docstring and docs/landmarks.md). Pure numpy,
@@ -67,6 +67,14 @@ class ChangeOptions:
     box_min_overlap: float = 0.5
     found_histogram_min: float = 0.5  # HSV-histogram intersection at least this ...
     found_ncc_min: float = 0.5  # ... and NCC at least this with one stored patch
+    # A frame with no detector box over the landmark: the box around its projected points (clipped to the frame) is
+    # cut and tested the same way (the detector does not box every object in every frame). False = detector boxes
+    # only.
+    projected_patch_test: bool = True
+    min_patch_side: float = 8.0  # px: a projected box smaller than this on a side is not tested (too few pixels)
+    # ... that box grown by this share of its size on every side: detector boxes (what the stored patches were cut
+    # from) hold a margin around the object, and NCC needs the same framing
+    projected_box_grow: float = 0.08
     patch_ncc_size: int = 32  # patches resized to this square (grey) for NCC (LandmarkOptions.patch_ncc_size)
     # Frames per landmark and walk patch-tested at most (evenly spaced): reading images is the expensive part.
     max_patch_frames: int = 12
@@ -94,7 +102,9 @@ class ChangeOptions:
                   ("min_found", self.min_found >= 1), ("moved_histogram_min", 0 <= self.moved_histogram_min <= 1),
                   ("moved_ncc_min", -1 <= self.moved_ncc_min <= 1), ("moved_min_matches", self.moved_min_matches >= 1),
                   ("moved_ratio", 0 < self.moved_ratio <= 1),
-                  ("moved_max_distance", self.moved_max_distance is None or self.moved_max_distance > 0))
+                  ("moved_max_distance", self.moved_max_distance is None or self.moved_max_distance > 0),
+                  ("min_patch_side", self.min_patch_side >= 1),
+                  ("projected_box_grow", 0 <= self.projected_box_grow <= 1))
         for name, ok in checks:
             if not ok:
                 raise ValueError(f"ChangeOptions.{name} = {getattr(self, name)!r} is out of range "
@@ -429,10 +439,10 @@ def _sightings(landmark_map: LandmarkMap, point_map: PointMap, frame_of_keyframe
     found_by_points = _found_by_points(landmark_map, point_map, objects, options) & same_component
     blocked = _blocked(point_map, objects, comparable & ~found_by_points & ~own_view, cam, pixel, distance, options)
     found_by_patch = np.zeros_like(comparable)
-    if boxes_by_frame and read_image is not None and options.max_patch_frames > 0:
+    if read_image is not None and options.max_patch_frames > 0 and (boxes_by_frame or options.projected_patch_test):
         wanted = comparable & ~blocked & ~found_by_points & ~own_view
-        found_by_patch = _found_by_patch(landmark_map, frames, frame_walk, objects, wanted, rect, boxes_by_frame,
-                                         read_image, options)
+        found_by_patch = _found_by_patch(landmark_map, frames, frame_walk, objects, wanted, rect, boxes_by_frame or {},
+                                         read_image, options, size)
     return Sightings(comparable=comparable, blocked=blocked, found_by_points=found_by_points,
                      found_by_patch=found_by_patch, own_view=own_view, boxes=rect)
 
@@ -483,6 +493,8 @@ def _blocked(point_map: PointMap, objects: list[Landmark], asked: np.ndarray, ca
     order = np.argsort(point_map.obs_frame, kind="stable")
     bounds = np.searchsorted(point_map.obs_frame[order], np.arange(len(point_map.keyframes) + 1))
     half_diagonal = np.array([np.linalg.norm(lm.extent) / 2 + options.box_grow * lm.size for lm in objects])
+    cameras = _camera_arrays(point_map)
+    default_K = point_map.camera.opencv_K()
     for f in np.flatnonzero(asked.any(axis=1)):
         rows = order[bounds[f]:bounds[f + 1]]
         if len(rows) < options.occlusion_min_points:
@@ -493,7 +505,7 @@ def _blocked(point_map: PointMap, objects: list[Landmark], asked: np.ndarray, ca
         depth = np.linalg.norm(xyz - keyframe.world_from_cam[:3, 3], axis=1)  # (n,)
         xy = point_map.obs_xy[rows].astype(np.float64)  # (n, 2)
         # The cone as a pixel radius around the projected centre: focal length x tan(cone) (pinhole part).
-        focal = _camera_arrays(point_map).get(keyframe.camera_id, (point_map.camera.opencv_K(),))[0][0, 0]
+        focal = cameras.get(keyframe.camera_id, (default_K,))[0][0, 0]
         radius = focal * tan_cone
         offsets = xy[:, None, :] - pixel[f, landmarks_asked][None, :, :]  # (n, a, 2)
         near_ray = (offsets ** 2).sum(-1) <= radius ** 2
@@ -508,6 +520,34 @@ def _blocked(point_map: PointMap, objects: list[Landmark], asked: np.ndarray, ca
     return out
 
 
+# The share of a landmark's projected points left out on each side of the box the projected patch test cuts: the
+# box of the middle 96 % (a stray point does not widen it), as tight as a detector box around the object.
+PROJECTED_BOX_PERCENTILE = 2.0
+
+
+def _projected_points_box(xyz: np.ndarray, keyframe, cameras: dict[int, np.ndarray], size: np.ndarray,
+                          grow: float) -> tuple[float, float, float, float] | None:
+    """The box around the projections of the points in front of the camera, grown by ``grow`` x its size on every
+    side and clipped to the frame, or None."""
+    K = cameras.get(keyframe.camera_id)
+    if K is None or len(xyz) < 3:
+        return None
+    world_from_cam = keyframe.world_from_cam
+    cam = (xyz - world_from_cam[:3, 3]) @ world_from_cam[:3, :3]
+    cam = cam[cam[:, 2] > 1e-9]
+    if len(cam) < 3:
+        return None
+    u = K[0, 0] * cam[:, 0] / cam[:, 2] + K[0, 2]
+    v = K[1, 1] * cam[:, 1] / cam[:, 2] + K[1, 2]
+    low, high = PROJECTED_BOX_PERCENTILE, 100 - PROJECTED_BOX_PERCENTILE
+    width, height = float(size[0]), float(size[1])
+    (x0, x1), (y0, y1) = np.percentile(u, [low, high]), np.percentile(v, [low, high])
+    dx, dy = grow * (x1 - x0), grow * (y1 - y0)
+    x0, x1 = np.clip([x0 - dx, x1 + dx], -0.5, width - 0.5)
+    y0, y1 = np.clip([y0 - dy, y1 + dy], -0.5, height - 0.5)
+    return (float(x0), float(y0), float(x1), float(y1))
+
+
 def _overlap(box: np.ndarray, rect: np.ndarray) -> float:
     """Intersection of two (x0, y0, x1, y1) rectangles over the smaller one's area."""
     w = min(box[2], rect[2]) - max(box[0], rect[0])
@@ -520,13 +560,26 @@ def _overlap(box: np.ndarray, rect: np.ndarray) -> float:
 
 def _found_by_patch(landmark_map: LandmarkMap, frames: list, frame_walk: np.ndarray, objects: list[Landmark],
                     wanted: np.ndarray, rect: np.ndarray, boxes_by_frame: dict[str, list[Box]],
-                    read_image: ImageReader, options: ChangeOptions) -> np.ndarray:
-    """(F, L) bool: a detector box of the frame over the projected box passes the patch test against one of the
-    landmark's stored patches; at most ``max_patch_frames`` frames per landmark and walk (evenly spaced), each
-    image read once."""
+                    read_image: ImageReader, options: ChangeOptions, frame_sizes: np.ndarray) -> np.ndarray:
+    """(F, L) bool: a detector box of the frame over the projected box (or, with ``projected_patch_test`` and no
+    such box, the projected box itself) passes the patch test against one of the landmark's stored patches; at
+    most ``max_patch_frames`` frames per landmark and walk (evenly spaced), each image read once."""
     out = np.zeros_like(wanted)
     looks = _Appearance(landmark_map, options)
     tests: dict[int, list[tuple[int, tuple]]] = {}  # frame -> [(landmark column, box)]
+    sizes = frame_sizes
+    cameras = {c.camera_id: c.opencv_K() for c in landmark_map.cameras}
+    core: dict[int, np.ndarray] = {}
+    points_of: dict[int, list] = {}
+    for point in landmark_map.points:
+        points_of.setdefault(point.landmark_id, []).append(point.xyz)
+
+    def core_points(j: int) -> np.ndarray:
+        """The landmark's stored points inside its grown box (its own, not the surroundings)."""
+        if j not in core:
+            xyz = np.array(points_of.get(objects[j].landmark_id, [])).reshape(-1, 3)
+            core[j] = xyz[in_box(objects[j], xyz, options.box_grow)]
+        return core[j]
     for j, lm in enumerate(objects):
         if not len(looks.looks(lm.landmark_id)[0]):
             continue
@@ -535,6 +588,11 @@ def _found_by_patch(landmark_map: LandmarkMap, frames: list, frame_walk: np.ndar
             for f in np.flatnonzero(wanted[:, j] & (frame_walk == walk_id)):
                 overlapping = [b for b in boxes_by_frame.get(frames[f].name, ())
                                if _overlap(np.asarray(b, np.float64), rect[f, j]) >= options.box_min_overlap]
+                if not overlapping and options.projected_patch_test:
+                    box = _projected_points_box(core_points(j), frames[f], cameras, sizes[f],
+                                                options.projected_box_grow)
+                    if box is not None and min(box[2] - box[0], box[3] - box[1]) >= options.min_patch_side:
+                        overlapping = [box]
                 if overlapping:
                     chosen.append((f, overlapping))
             if len(chosen) > options.max_patch_frames:

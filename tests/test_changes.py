@@ -510,3 +510,20 @@ def test_localization_leaves_out_gone_landmarks_unless_kept():
         c.partner_id = c.displacement = None
     with pytest.raises(InputError, match="--keep-gone"):
         Localizer.from_landmark_map(m)
+
+
+def test_without_detector_boxes_the_projected_box_is_patch_tested(site):
+    column = {lm.landmark_id: j for j, lm in enumerate(site.landmark_map.objects)}
+    poster, crate = column[site.landmark_of[POSTER]], column[site.landmark_of[CRATE]]
+    untracked, removed = b_frames(site, range(0, 6)), b_frames(site, REMOVED)
+    seen = []
+    rows = compute_evidence(site.landmark_map, site.point_map, None, site.read_image, ChangeOptions(), seen)
+    s = seen[0]
+    comparable = s.comparable[untracked, poster]
+    assert comparable.sum() >= 4 and s.found_by_patch[untracked, poster][comparable].all()
+    assert not s.found[removed, crate].any()  # the background where the crate stood does not pass for it
+    assert statuses(judge_changes(site.landmark_map, rows))[site.landmark_of[CRATE]] == CHANGE_GONE
+    off = []
+    compute_evidence(site.landmark_map, site.point_map, None, site.read_image,
+                     ChangeOptions(projected_patch_test=False), off)
+    assert not off[0].found_by_patch.any()
