@@ -35,6 +35,7 @@ from export.glb import export_glb
 from export.occupancy import occupancy_grid, write_occupancy
 from export.pcd import write_pcd
 from export.report import write_report
+from export.schema import SCHEMA_VERSION
 from export.topomap import write_map
 from landmarks.landmark_options import LandmarkOptions
 from landmarks.options import DetectorOptions
@@ -504,6 +505,9 @@ class LandmarksStep:
     source_sha256: str  # the frames' fingerprint, as the map file's meta says
     detector: DetectorOptions = field(default_factory=DetectorOptions)  # recorded in the map for the localizer
     sift: dict = field(default_factory=dict)  # the SIFT options the map's descriptors had, recorded in the map
+    # The map file's format: a newer one runs the step again (reused, a rebuild into the same OUT kept the older file,
+    # e.g. a 1.4 map without the change evidence of 1.5)
+    map_schema: str = SCHEMA_VERSION
 
 
 def read_input(spec: WalkSpec, options: BuildOptions, walk: Path, site: bool = False):
