@@ -158,10 +158,10 @@ def changes_of_map(landmark_map: LandmarkMap, path: Path, since: str | None = No
     if not view.comparable:
         return view
     if not has_evidence:
-        raise NoChangeEvidence(f"{path}: this map predates change evidence (map file {version}, "
-                               "evidence is stored from 1.5 on), so it cannot say what changed between its walks; "
-                               "rebuild it with this version of lmap (`lmap build` of the same walks), which stores "
-                               "each landmark's evidence per walk")
+        raise NoChangeEvidence(f"{path}: this map predates change evidence (map file {version}, evidence is stored "
+                               "from 1.5 on), so it cannot say what changed between its walks; rebuild it with this "
+                               "version of lmap (the same `lmap build` or `lmap extend` command into the same folder: "
+                               "only the landmark step runs again), which stores each landmark's evidence per walk")
     frames_of = Counter(k.walk_id for k in landmark_map.keyframes)
     if since is None:
         view.changes = sorted(landmark_map.changes, key=lambda c: c.landmark_id)
@@ -184,8 +184,6 @@ def read_changes(path: str | Path, since: str | None = None) -> ChangesView:
         landmark_map = reader.read()
         has_evidence, version = EVIDENCE_TABLE in reader.tables, reader.meta.get("schema_version", "?")
     return changes_of_map(landmark_map, map_path, since, has_evidence=has_evidence, version=version)
-
-
 
 
 # ------------------------------------------------------------------------------- the place in a walk's frames

@@ -625,7 +625,8 @@ def changes_section(build: BuildFolder) -> str:
     if not schema_at_least(build.map_summary, 5):
         return section_html("changes", title, note_html(
             f"The map file ({build.map_summary.schema_version}) predates change evidence (stored from 1.5 on): "
-            "rebuild with this version of lmap to see what changed between the walks."))
+            "rebuild with this version of lmap (the same `lmap build` or `lmap extend` command into the same folder: "
+            "only the landmark step runs again) to see what changed between the walks."))
     view = changes_of_map(landmark_map, build.folder / "map.lmap")
     counts = view.summary()
     judged, earlier = ", ".join(w.label for w in view.judged), ", ".join(w.label for w in view.earlier)
