@@ -92,7 +92,8 @@ class ChangesView:
                     f"centre ({centre}) {unit}  expected {change.expected}  found {change.found}")
             if change.status == CHANGE_MOVED and change.displacement is not None:
                 direction = "to" if moved_from_here(change) else "from"
-                line += f"  moved {float(np.linalg.norm(change.displacement)):.2f} {unit} {direction} #{change.partner_id}"
+                distance = float(np.linalg.norm(change.displacement))
+                line += f"  moved {distance:.2f} {unit} {direction} #{change.partner_id}"
             lines.append(line)
         if not self.listed():
             lines.append("  no changes: every landmark is stable")

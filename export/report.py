@@ -664,8 +664,9 @@ def change_row_html(build: BuildFolder, view, change) -> str:
     patches = sorted(patches_by_landmark(landmark_map).get(lm.landmark_id, []), key=lambda p: -p.num_merged)
 
     def patch_images(walk_ids: set[int]) -> str:
+        chosen = [p for p in patches if walk_of.get(p.keyframe_id) in walk_ids][:MAX_PATCHES_SHOWN]
         return "".join(f'<img src="{data_uri(p.png)}" alt="patch {p.patch_id}" title="{esc(names.get(p.keyframe_id))}">'
-                       for p in [p for p in patches if walk_of.get(p.keyframe_id) in walk_ids][:MAX_PATCHES_SHOWN])
+                       for p in chosen)
 
     judged, earlier = ", ".join(w.label for w in view.judged), ", ".join(w.label for w in view.earlier)
     earlier_cell = patch_images(earlier_ids) or place_html(build, lm, earlier_ids)
@@ -731,7 +732,7 @@ def changes_topdown_png(build: BuildFolder, view) -> bytes:
         axis.scatter(background[:, 0], background[:, 1], s=0.3, c="0.85", linewidths=0, rasterized=True)
         extents.append(np.percentile(background, [2, 98], axis=0))
     for walk in view.walks:
-        path = to_plane(np.array([k.world_from_cam[:3, 3] for k in keyframes if k.walk_id == walk.walk_id]).reshape(-1, 3))
+        path = to_plane(np.array([k.world_from_cam[:3, 3] for k in keyframes if k.walk_id == walk.walk_id]))
         if len(path):
             judged = walk.walk_id in judged_ids
             axis.plot(path[:, 0], path[:, 1], "-", color="black" if judged else "0.55", lw=1.4 if judged else 1.0,
