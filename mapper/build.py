@@ -52,7 +52,7 @@ from export.files import write_text_atomic
 from export.style import format_bytes
 from mapper.poses import common_centres, format_pose_lines, match_priors, read_pose_file, robust_umeyama
 from mapper.steps import Content, Produced, Step, StepRunner, canonical_json, clone_or_copy, remove_path
-from mapper.traversal import Traversal, TraversalOptions, longest_missing_run, open_traversal
+from mapper.traversal import LIST_EXTENSIONS, Traversal, TraversalOptions, longest_missing_run, open_traversal
 
 if TYPE_CHECKING:
     from mapper.site_steps import EarlierSite
@@ -223,9 +223,19 @@ def walk_input(runner: StepRunner, spec: WalkSpec, options: BuildOptions, stagin
     work; a task of the executor (a video's or a bag's frames decoded on a worker, into the walk's folder).
     (traversal, camera, priors, priors' source, digest)"""
     walk = staging / WALKS_DIR / spec.label
-    *read, context = runner.call("read_input", read_walk, walk=spec.label, args=(spec, options, walk, site))
+    *read, context = runner.call("read_input", read_walk, walk=spec.label, args=(spec, options, walk, site),
+                                 task=decodes_frames(spec.path))
     progress.context.update(context)
     return tuple(read)
+
+
+def decodes_frames(path: str | Path) -> bool:
+    """Whether reading the walk decodes its frames (a video, a bag: a task of its own) rather than reading an image
+    folder's or a list's headers (quicker here than a task)."""
+    from mapper.bags import is_bag
+
+    path = Path(path)
+    return is_bag(path) or (path.is_file() and path.suffix.lower() not in LIST_EXTENSIONS)
 
 
 def read_walk(spec: WalkSpec, options: BuildOptions, walk: Path, site: bool) -> tuple:
@@ -334,10 +344,12 @@ def build_into(staging: Path, build_id: str, traversal_path: str | Path | list, 
     site = len(walks) > 1 or earlier is not None
     walks = sorted(walks, key=lambda w: w.label)
     seen = [Path(w.path) for w in walks] + [Path(p) for w in walks for p in (w.calibration, w.align_to) if p]
-    with open_executor(options.cluster, staging, seen, quiet=not options.progress) as executor:
+    own = sum(1 for w in walks if earlier is None or w.label not in earlier.frame_digests)  # an extend's: reused
+    with open_executor(options.cluster, staging, seen, quiet=not options.progress, walks=own) as executor:
         runner.executor = executor
-        for stage in WALK_STAGES:
-            runner.expect_tasks(stage, len(walks))
+        for stage in WALK_STAGES:  # the console's "stage: done/total tasks"
+            runner.expect_tasks(stage, sum(1 for w in walks if decodes_frames(w.path)) if stage == "read_input"
+                                else len(walks))
         inputs = for_each_walk(executor, walks, lambda spec: walk_input(runner, spec, options, staging, progress,
                                                                          site))
         if site:  # the site's pose priors (and an extend's earlier walks) are checked before any walk's work

@@ -53,7 +53,7 @@ class ClusterOptions:
     threads: int = 1  # threads per embedded worker: 1, since a task's native code sets process-wide thread counts
     serial: bool = False  # no Dask at all: every step in this process, one after the other (as before Dask)
     retries: int = 2  # runs again of a task whose worker died or that raised a non-input error, before the build stops
-    connect_timeout: float = 20.0  # seconds to reach --scheduler and to see a worker there
+    connect_timeout: float = 10.0  # seconds to reach --scheduler and to see a worker there (a LAN answers in ms)
 
 
 def machine_cores() -> int:
@@ -310,10 +310,30 @@ class DaskExecutor(Executor):
     distributed = True
 
     def __init__(self, client, options: ClusterOptions, description: str, abort: threading.Event | None = None):
-        self.client = client
+        self._client = client
         self.options = options
         self.description = description
         self.abort = abort or threading.Event()
+        self.start: Callable[[], Any] | None = None  # makes the client at the first task (None: given)
+        self._starting = threading.Lock()
+
+    @property
+    def client(self):
+        with self._starting:  # walks' threads ask at once: one cluster, one try
+            if self._client is None and self.start is not None:
+                start, self.start = self.start, None
+                try:
+                    self._client = start()
+                except BaseException as error:
+                    self._failed = error
+                    raise
+            if self._client is None and getattr(self, "_failed", None) is not None:
+                raise LmapError(f"the Dask cluster did not start ({self._failed})")
+            return self._client
+
+    @client.setter
+    def client(self, client) -> None:
+        self._client = client
 
     def _wait(self, future, label: str):
         """The future's TaskResult; gives up (cancels it) when the build is stopping."""
@@ -427,52 +447,68 @@ def using(executor: Executor) -> Iterator[Executor]:
 
 
 @contextlib.contextmanager
-def open_executor(options: ClusterOptions, staging: Path, paths: Sequence[Path], quiet: bool = False
-                  ) -> Iterator[Executor]:
-    """The build's executor for as long as the build runs: serial, or a Dask client on an embedded LocalCluster
-    or on ``options.scheduler``, its workers checked first (they must read a token written into ``staging`` and see
-    ``paths``: the inputs, at the same paths as here)."""
-    if options.serial:
+def open_executor(options: ClusterOptions, staging: Path, paths: Sequence[Path], quiet: bool = False,
+                  walks: int = 2) -> Iterator[Executor]:
+    """The build's executor for as long as the build runs: serial, or Dask through an embedded LocalCluster or
+    ``options.scheduler``. The cluster starts at the first task (a build whose walks' steps are all reused starts
+    none), its workers checked first: they must read a token written into ``staging`` and see ``paths`` (the
+    inputs) at the same paths as here. ``walks``: how many walks have steps of their own to run; with fewer than
+    two and neither a scheduler nor a worker count given, serial: a lone walk's chain has nothing to run beside it
+    (its segments still run in processes), and the cluster would only cost its start."""
+    alone = walks < 2 and options.scheduler is None and options.workers is None
+    if options.serial or alone:
         with using(SerialExecutor()) as executor:
             yield executor
         return
-    import dask
-    from distributed import Client, LocalCluster
-
-    for name in ("distributed", "distributed.worker", "distributed.nanny", "distributed.scheduler",
-                 "distributed.core", "distributed.comm", "tornado", "bokeh"):
-        logging.getLogger(name).setLevel(logging.CRITICAL)  # the cluster's chatter is not the build's console
-    dashboard = importlib.util.find_spec("bokeh") is not None
     with contextlib.ExitStack() as stack:
-        stack.enter_context(dask.config.set({"distributed.scheduler.allowed-failures": options.retries,
-                                             "distributed.worker.daemon": False,
-                                             "distributed.admin.system-monitor.gil.enabled": False}))
-        if options.scheduler is None:
-            workers, threads = local_layout(options)
-            cluster = stack.enter_context(LocalCluster(
-                n_workers=workers, threads_per_worker=threads, processes=True, memory_limit=0,
-                dashboard_address=":0" if dashboard else None, silence_logs=logging.CRITICAL,
-                scheduler_port=0, host="127.0.0.1"))
-            client = stack.enter_context(Client(cluster, set_as_default=False))
-            description = f"embedded Dask cluster, {workers} worker{'s' if workers > 1 else ''} x {threads} thread" \
-                          f"{'s' if threads > 1 else ''}"
-        else:
-            client = stack.enter_context(connect(options))
-            count = len(client.scheduler_info(n_workers=-1)["workers"])
-            description = f"Dask scheduler {options.scheduler}, {count} worker{'s' if count > 1 else ''}"
-        link = dashboard_link(client)
-        if not quiet:
-            info(f"tasks: {description}; " + (f"dashboard {link}" if link else
-                                               "dashboard off (bokeh not installed)" if not dashboard else
-                                               "no dashboard (the scheduler runs none)"))
-        check_workers(client, staging, paths, options)
-        with using(DaskExecutor(client, options, description)) as executor:
+        executor = DaskExecutor(None, options, "Dask")
+        executor.start = lambda: _start(stack, executor, options, staging, paths, quiet)
+        if options.scheduler is not None:
+            executor.client  # noqa: B018 - an existing cluster is reached (and checked) before any work
+        with using(executor):
             yield executor
 
 
+def _start(stack: contextlib.ExitStack, executor: DaskExecutor, options: ClusterOptions, staging: Path,
+           paths: Sequence[Path], quiet: bool):
+    """The client of the build's cluster (started now, closed with ``stack``), its workers checked."""
+    import dask
+    from distributed import Client, LocalCluster
+
+    for name in ("distributed", "tornado", "bokeh"):
+        logging.getLogger(name).setLevel(logging.CRITICAL)  # the cluster's chatter is not the build's console
+    stack.enter_context(dask.config.set({"distributed.scheduler.allowed-failures": options.retries,
+                                         "distributed.admin.system-monitor.gil.enabled": False}))
+    if options.scheduler is None:
+        workers, threads = local_layout(options)
+        cluster = stack.enter_context(LocalCluster(
+            n_workers=workers, threads_per_worker=threads, processes=True, memory_limit=0,
+            dashboard_address=":0", silence_logs=logging.CRITICAL, scheduler_port=0,
+            host="127.0.0.1"))
+        client = stack.enter_context(Client(cluster, set_as_default=False))
+        executor.description = (f"embedded Dask cluster, {workers} worker{'s' if workers > 1 else ''} x {threads} "
+                                f"thread{'s' if threads > 1 else ''}")
+    else:
+        client = stack.enter_context(connect(options))
+        count = len(client.scheduler_info()["workers"])
+        executor.description = f"Dask scheduler {options.scheduler}, {count} worker{'s' if count > 1 else ''}"
+    if not quiet:
+        link = dashboard_link(client)
+        info(f"tasks: {executor.description}; " + (f"dashboard {link}" if link else
+                                                    "dashboard off (bokeh not installed where the scheduler runs: "
+                                                    "pip install bokeh for it)"))
+    check_workers(client, staging, paths)
+    return client
+
+
+def _has_bokeh() -> bool:
+    return importlib.util.find_spec("bokeh") is not None
+
+
 def dashboard_link(client) -> str | None:
+    """The scheduler's dashboard, when it runs one (its HTTP server runs without bokeh too, with no dashboard)."""
     try:
-        if "dashboard" not in client.scheduler_info(n_workers=0).get("services", {}):
+        if "dashboard" not in client.scheduler_info().get("services", {}) or not client.run_on_scheduler(_has_bokeh):
             return None
         return client.dashboard_link
     except Exception:  # noqa: BLE001 - a scheduler without the services table: no link to show
@@ -499,7 +535,7 @@ def connect(options: ClusterOptions):
     return client
 
 
-def check_workers(client, staging: Path, paths: Sequence[Path], options: ClusterOptions) -> None:
+def check_workers(client, staging: Path, paths: Sequence[Path]) -> None:
     """Every worker reads a token the client wrote into the staging folder and sees every input path, or one
     line naming the first worker that cannot and the path."""
     token = secrets.token_hex(16)

@@ -447,15 +447,15 @@ class StepRunner:
         return self.executor is not None and self.executor.distributed
 
     def call(self, name: str, work: Callable[..., tuple[Any, dict]], walk: str | None = None,
-             args: tuple = (), cores: int | None = 1) -> Any:
+             args: tuple = (), cores: int | None = 1, task: bool = False) -> Any:
         """A stage that is not cached (reading the input itself, the report): ``work(*args)`` returns (a value, its
-        figures); timed and recorded like a step, entry status "ran" without a fingerprint. A walk's stage is the
-        executor's task (``work`` then a module-level function, ``args`` picklable)."""
+        figures); timed and recorded like a step, entry status "ran" without a fingerprint. ``task``: a walk's stage
+        that is the executor's task (``work`` then a module-level function, ``args`` picklable)."""
         with self._lock:
             if self.progress is not None:
                 self.progress.start(name)
         started, cpu_started = time.perf_counter(), cpu_seconds()
-        if walk is not None and self._parallel():
+        if task and walk is not None and self._parallel():
             (value, figures), spent = self.executor.run_step(
                 _call_work, work, args, None, key=f"{name}-{walk}", label=f"walk {walk}, {name}", cores=cores)
         else:
@@ -467,7 +467,7 @@ class StepRunner:
                              "seconds": round(seconds, 3), "cpu_seconds": round(spent, 3)})
             if self.progress is not None:
                 self.progress.finish(name, seconds, **figures)
-            if walk is not None:
+            if task and walk is not None:
                 self._task_done(name, True)
         return value
 

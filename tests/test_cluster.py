@@ -1,0 +1,207 @@
+"""A build's per-walk steps as Dask tasks (mapper/cluster.py): an embedded LocalCluster, a real `dask scheduler`
+with two `dask worker` processes on the loopback address, a worker killed in the middle of a build; each compared
+with the serial build of the same two walks (the same registered frames, poses within 1 cm after Sim3).
+
+The walks are two overlapping stretches of one small rendered walk (tests/scenes.py), so every build is seconds.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mapper.poses import read_pose_file, robust_umeyama
+from tests.scenes import write_room_walk
+
+REPO = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "PYTHONPATH": str(REPO)}
+BIN = Path(sys.executable).parent
+
+
+@pytest.fixture(scope="module")
+def walks(tmp_path_factory) -> dict:
+    root = tmp_path_factory.mktemp("cluster-walks")
+    K, truth = write_room_walk(root / "room", num_frames=18, size=(256, 192), focal=205.0)
+    names = sorted(truth)
+    for label, frames in (("A", range(0, 11)), ("B", range(7, 18))):  # four frames in common
+        (root / label).mkdir()
+        for i in frames:
+            shutil.copy(root / "room" / names[i], root / label / names[i])
+    np.savetxt(root / "K.txt", K)
+    return {"root": root, "truth": truth, "K": root / "K.txt"}
+
+
+def build_args(walks: dict, out: Path, *more: str) -> list[str]:
+    root = walks["root"]
+    return [sys.executable, "-m", "mapper.cli", "build", str(root / "A"), str(root / "B"), "--calibration",
+            str(walks["K"]), "-o", str(out), *more]
+
+
+def lmap_build(walks: dict, out: Path, *more: str, check: bool = True) -> subprocess.CompletedProcess:
+    result = subprocess.run(build_args(walks, out, *more), capture_output=True, text=True, env=ENV, timeout=600)
+    if check and result.returncode != 0:
+        raise AssertionError(f"lmap build {' '.join(more)} failed ({result.returncode}):\n{result.stderr[-3000:]}")
+    return result
+
+
+@pytest.fixture(scope="module")
+def serial(walks, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("serial") / "out"
+    lmap_build(walks, out, "--serial", "--quiet")
+    return out
+
+
+def assert_same_map(out: Path, reference: Path, truth: dict) -> None:
+    """The same registered frames; camera centres within 1 cm of the reference's after a Sim3 (metres: the
+    reference is first put onto the rendered truth)."""
+    mine, theirs = read_pose_file(out / "keyframes.txt"), read_pose_file(reference / "keyframes.txt")
+    assert sorted(mine) == sorted(theirs)
+    names = sorted(theirs)
+    reference_centres = np.array([theirs[n][:3, 3] for n in names])
+    to_truth, _ = robust_umeyama(reference_centres, np.array([truth[n.split("/", 1)[1]][:3, 3] for n in names]))
+    metric = to_truth.apply(reference_centres)
+    centres = np.array([mine[n][:3, 3] for n in names])
+    onto, _ = robust_umeyama(centres, metric)
+    error = np.linalg.norm(onto.apply(centres) - metric, axis=1)
+    assert error.max() < 0.01, f"max {error.max():.4f} m (frame {names[int(error.argmax())]})"
+
+
+def steps_of(out: Path) -> list[tuple]:
+    manifest = json.loads((out / "manifest.json").read_text())
+    return [(s["walk"], s["step"], s["status"]) for s in manifest["steps"]]
+
+
+@pytest.mark.slow  # the default suite's multi-walk builds (test_site_build, test_walks) run on the embedded cluster
+def test_embedded_cluster_gives_the_serial_map(walks, serial, tmp_path):
+    result = lmap_build(walks, tmp_path / "out", "--workers", "2")
+    assert "tasks: embedded Dask cluster, 2 workers x 1 thread" in result.stderr
+    assert "features: 2/2 tasks" in result.stderr and "mapping: 2/2 tasks" in result.stderr
+    assert_same_map(tmp_path / "out", serial, walks["truth"])
+    # the manifest's steps in the serial build's order (walk by walk, in label order), whatever finished first
+    assert steps_of(tmp_path / "out") == steps_of(serial)
+    # every walk step's record was written by the client after its task; a rebuild reuses them all
+    again = lmap_build(walks, tmp_path / "out", "--workers", "2")
+    assert "tasks: embedded" not in again.stderr  # nothing to run: no cluster started
+    assert all(status == "reused" for walk, step, status in steps_of(tmp_path / "out") if walk and step != "read_input")
+
+
+def test_a_worker_that_cannot_see_the_staging_folder_is_named(tmp_path):
+    from mapper.cluster import check_worker
+
+    token = tmp_path / "token"
+    token.write_text("abc", encoding="utf-8")
+    assert check_worker(str(token), "abc", [str(tmp_path)]) is None
+    assert check_worker(str(tmp_path / "elsewhere" / "token"), "abc", []) == str(tmp_path / "elsewhere" / "token")
+    assert check_worker(str(token), "abc", [str(tmp_path / "walk")]) == str(tmp_path / "walk")
+    assert "another build" in check_worker(str(token), "xyz", [])
+
+
+def test_a_bad_scheduler_address_is_one_error_line(walks, tmp_path):
+    port = free_port()  # nothing listens there
+    started = time.monotonic()
+    result = lmap_build(walks, tmp_path / "out", "--scheduler", f"tcp://127.0.0.1:{port}", "--quiet", check=False)
+    assert result.returncode == 1, result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert lines[-1].startswith(f"error: --scheduler tcp://127.0.0.1:{port}: no Dask scheduler answered"), lines
+    assert "Traceback" not in result.stderr
+    assert time.monotonic() - started < 60
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def start(*args: str, log: Path) -> subprocess.Popen:
+    """A process in a group of its own (killed as a group), its output into ``log``."""
+    with open(log, "wb") as handle:
+        return subprocess.Popen(args, stdout=handle, stderr=subprocess.STDOUT, env=ENV, cwd=REPO,
+                                start_new_session=True)
+
+
+def kill(process: subprocess.Popen) -> None:
+    try:
+        os.killpg(process.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    process.wait(timeout=30)
+
+
+def dask_command(name: str) -> list[str]:
+    script = BIN / "dask"
+    return [str(script), name] if script.exists() else [sys.executable, "-m", f"distributed.cli.dask_{name}"]
+
+
+@pytest.fixture(scope="module")
+def scheduler(tmp_path_factory):
+    """`dask scheduler` and two `dask worker` processes (one thread each, no nanny: a killed worker stays dead) on
+    127.0.0.1; (address, {worker address: process}). The test that kills one comes last."""
+    tmp_path = tmp_path_factory.mktemp("dask")
+    port = free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    processes = [start(*dask_command("scheduler"), "--host", "127.0.0.1", "--port", str(port),
+                       "--dashboard-address", ":0", log=tmp_path / "scheduler.log")]
+    workers = {}
+    try:
+        for k in range(2):
+            worker_port = free_port()
+            workers[f"tcp://127.0.0.1:{worker_port}"] = start(
+                *dask_command("worker"), address, "--nthreads", "1", "--no-nanny", "--host", "127.0.0.1",
+                "--worker-port", str(worker_port), "--dashboard-address", ":0", "--name", f"w{k}",
+                log=tmp_path / f"worker-{k}.log")
+        processes += workers.values()
+        from distributed import Client
+
+        with Client(address, timeout=60) as client:
+            client.wait_for_workers(2, timeout=60)
+        yield address, workers
+    finally:
+        for process in reversed(processes):
+            kill(process)
+
+
+def test_scheduler_and_two_worker_processes_give_the_serial_map(walks, serial, scheduler, tmp_path):
+    address, _workers = scheduler
+    result = lmap_build(walks, tmp_path / "out", "--scheduler", address)
+    assert f"tasks: Dask scheduler {address}, 2 workers" in result.stderr
+    assert_same_map(tmp_path / "out", serial, walks["truth"])
+
+
+def test_a_worker_killed_mid_build_the_build_still_finishes(walks, serial, scheduler, tmp_path):
+    address, workers = scheduler
+    build = subprocess.Popen(build_args(walks, tmp_path / "out", "--scheduler", address, "--quiet"),
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV,
+                             start_new_session=True)
+    from distributed import Client
+
+    killed = None
+    try:
+        with Client(address, timeout=30) as client:  # the test's own client: who runs what
+            deadline = time.monotonic() + 300
+            while killed is None and build.poll() is None and time.monotonic() < deadline:
+                for worker, keys in client.processing().items():
+                    if any(str(key).startswith(("features-", "matching-")) for key in keys):
+                        kill(workers[worker])
+                        killed = worker
+                        break
+                time.sleep(0.05)
+        _out, err = build.communicate(timeout=600)
+    finally:
+        if build.poll() is None:
+            os.killpg(build.pid, signal.SIGKILL)
+            build.wait()
+    assert killed is not None, "no worker was seen running features or matching"
+    assert build.returncode == 0, err[-3000:]
+    assert_same_map(tmp_path / "out", serial, walks["truth"])
+    assert steps_of(tmp_path / "out") == steps_of(serial)
