@@ -125,11 +125,14 @@ def change_dict(change: LandmarkChange) -> dict:
 
 
 def walks_after(walks: list[MapWalk], since: str) -> tuple[list[MapWalk], list[MapWalk]]:
-    """(earlier, later): ``since`` and the walks before it (walk_id order), and those after it."""
+    """(earlier, later): ``since`` and the walks before it (walk_id order), and those after it (none on a map of
+    one walk)."""
     labels = [w.label for w in walks]
     if since not in labels:
         raise UnknownWalkLabel(f"{since!r} is not a walk of this map; its walks are: {', '.join(labels)}")
     index = labels.index(since)
+    if len(walks) == 1:
+        return walks, []  # the map's one walk: nothing to compare, as without --since
     if index == len(walks) - 1:
         raise UnknownWalkLabel(f"{since!r} is the map's last walk: no walk was added after it; give one of: "
                                f"{', '.join(labels[:-1])}")

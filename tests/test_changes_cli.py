@@ -291,6 +291,9 @@ def test_a_one_walk_map_has_nothing_to_compare(tmp_path):
                                     "more walks)"
     document = json.loads(run("changes", path, "--json").output)
     assert document["comparable"] is False and document["landmarks"] == [] and document["summary"] == {}
+    assert run("changes", path, "--since", "mapdata").output == result.output  # its one walk: the same answer
+    other = run("changes", path, "--since", "monday")
+    assert other.exit_code == 2 and "its walks are: mapdata" in other.output
 
 
 def test_a_1_4_map_says_it_predates_change_evidence(tmp_path):
