@@ -308,7 +308,6 @@ class Sightings:
     found_by_points: np.ndarray  # bool: at least found_min_points of its points observed
     found_by_patch: np.ndarray  # bool: a detector box there passed the patch test
     own_view: np.ndarray  # bool: the frame holds one of the landmark's own views
-    boxes: np.ndarray  # (F, L, 4) float: the projected oriented box's rectangle (pixels; NaN when not in front)
 
     @property
     def expected(self) -> np.ndarray:
@@ -359,92 +358,101 @@ def _camera_arrays(point_map: PointMap) -> dict[int, tuple[np.ndarray, int, int]
     return {c.camera_id: (c.opencv_K(), c.width, c.height) for c in cameras}
 
 
+class _FrameGeometry:
+    """Every frame's pose and pinhole camera as arrays, for projecting one landmark into all frames at once."""
+
+    def __init__(self, point_map: PointMap) -> None:
+        cameras = _camera_arrays(point_map)
+        default = cameras.get(point_map.camera.camera_id, next(iter(cameras.values())))
+        of_frame = [cameras.get(k.camera_id, default) for k in point_map.keyframes]
+        self.K = np.array([c[0] for c in of_frame]).reshape(-1, 3, 3)
+        self.size = np.array([[c[1], c[2]] for c in of_frame], np.float64).reshape(-1, 2)  # width, height
+        world_from_cam = np.array([k.world_from_cam for k in point_map.keyframes]).reshape(-1, 4, 4)
+        self.rotation, self.centre = world_from_cam[:, :3, :3], world_from_cam[:, :3, 3]
+
+    def to_camera(self, xyz: np.ndarray, frames: np.ndarray | slice = slice(None)) -> np.ndarray:
+        """(F, ..., 3) camera coordinates of world points (..., 3) in the frames."""
+        rotation, centre = self.rotation[frames], self.centre[frames]
+        shifted = xyz[None] - centre.reshape((len(centre),) + (1,) * (xyz.ndim - 1) + (3,))
+        return np.einsum("fji,f...j->f...i", rotation, shifted)
+
+    def to_pixels(self, cam: np.ndarray, frames: np.ndarray | slice = slice(None)) -> np.ndarray:
+        """(F, ..., 2) pixels (OpenCV convention) of camera points (F, ..., 3); NaN behind the camera."""
+        K = self.K[frames]
+        z = np.where(cam[..., 2] > 1e-9, cam[..., 2], np.nan)
+        shape = (len(K),) + (1,) * (cam.ndim - 2)
+        fx, fy, cx, cy = (K[:, r, c].reshape(shape) for r, c in ((0, 0), (1, 1), (0, 2), (1, 2)))
+        return np.stack([fx * cam[..., 0] / z + cx, fy * cam[..., 1] / z + cy], axis=-1)
+
+    def box_rectangles(self, landmark: Landmark, frames: np.ndarray | slice = slice(None)) -> np.ndarray:
+        """(F, 4) the rectangle around the landmark's 8 box corners in each frame; NaN when a corner is behind."""
+        corners = landmark.center + (BOX_CORNERS * np.asarray(landmark.extent)) @ np.asarray(landmark.axes).T
+        pixels = self.to_pixels(self.to_camera(corners, frames), frames)  # (F, 8, 2); NaN propagates
+        return np.concatenate([pixels.min(axis=1), pixels.max(axis=1)], axis=-1)
+
+
 def _sightings(landmark_map: LandmarkMap, point_map: PointMap, frame_of_keyframe: dict[int, int],
                frame_walk: np.ndarray, boxes_by_frame: dict[str, list[Box]] | None, read_image: ImageReader | None,
                options: ChangeOptions) -> Sightings:
     objects = landmark_map.objects
     frames = point_map.keyframes
     num_frames, num_landmarks = len(frames), len(objects)
-    cameras = _camera_arrays(point_map)
-    default_camera = cameras.get(point_map.camera.camera_id, next(iter(cameras.values())))
-    camera_of = [cameras.get(k.camera_id, default_camera) for k in frames]
-    K = np.array([c[0] for c in camera_of])  # (F, 3, 3)
-    size = np.array([[c[1], c[2]] for c in camera_of], np.float64)  # (F, 2) width, height
-    world_from_cam = np.array([k.world_from_cam for k in frames])
-    rotation, centre = world_from_cam[:, :3, :3], world_from_cam[:, :3, 3]
-    lm_centre = np.array([lm.center for lm in objects])  # (L, 3)
-
-    def to_camera(xyz: np.ndarray) -> np.ndarray:
-        """(F, L, ..., 3) camera coordinates of (L, ..., 3) world points in every frame."""
-        shifted = xyz[None] - centre.reshape((num_frames,) + (1,) * (xyz.ndim - 1) + (3,))
-        return np.einsum("fji,f...j->f...i", rotation, shifted)
-
-    def to_pixels(cam: np.ndarray) -> np.ndarray:
-        z = np.where(cam[..., 2] > 1e-9, cam[..., 2], np.nan)
-        fx = K[:, 0, 0].reshape((num_frames,) + (1,) * (cam.ndim - 2))
-        fy = K[:, 1, 1].reshape(fx.shape)
-        cx = K[:, 0, 2].reshape(fx.shape)
-        cy = K[:, 1, 2].reshape(fx.shape)
-        return np.stack([fx * cam[..., 0] / z + cx, fy * cam[..., 1] / z + cy], axis=-1)
-
-    cam = to_camera(lm_centre)  # (F, L, 3)
-    distance = np.linalg.norm(cam, axis=-1)
-    pixel = to_pixels(cam)
-    width, height = size[:, 0][:, None], size[:, 1][:, None]
+    geometry = _FrameGeometry(point_map)
+    width, height = geometry.size[:, 0], geometry.size[:, 1]
     margin_x, margin_y = options.frame_margin * width, options.frame_margin * height
-    with np.errstate(invalid="ignore"):
-        centre_inside = ((cam[..., 2] > 0) & (pixel[..., 0] >= margin_x - 0.5) & (pixel[..., 0] < width - 0.5 - margin_x)
-                         & (pixel[..., 1] >= margin_y - 0.5) & (pixel[..., 1] < height - 0.5 - margin_y))
-    # The projected oriented box: the rectangle around its 8 corners (all in front), and its share inside the frame.
-    corners = lm_centre[:, None, :] + np.einsum("ck,lk,ljk->lcj", BOX_CORNERS, np.array([lm.extent for lm in objects]),
-                                                np.array([lm.axes for lm in objects]))
-    corner_cam = to_camera(corners)  # (F, L, 8, 3)
-    corner_pixel = to_pixels(corner_cam)
-    all_in_front = np.all(corner_cam[..., 2] > 1e-9, axis=-1)
-    # NaN (a corner behind the camera) propagates: such a rectangle is NaN, and masked below.
-    rect = np.concatenate([corner_pixel.min(axis=2), corner_pixel.max(axis=2)], axis=-1)
-    rect[~all_in_front] = np.nan
-    clipped_w = np.clip(rect[..., 2], -0.5, width - 0.5) - np.clip(rect[..., 0], -0.5, width - 0.5)
-    clipped_h = np.clip(rect[..., 3], -0.5, height - 0.5) - np.clip(rect[..., 1], -0.5, height - 0.5)
-    area = np.maximum(rect[..., 2] - rect[..., 0], 1e-9) * np.maximum(rect[..., 3] - rect[..., 1], 1e-9)
-    with np.errstate(invalid="ignore"):
-        box_share = np.where(all_in_front, np.maximum(clipped_w, 0) * np.maximum(clipped_h, 0) / area, 0.0)
-
-    # Like its own views: distance range and the nearest own view's ray.
-    own_view = np.zeros((num_frames, num_landmarks), bool)
-    like_views = np.zeros((num_frames, num_landmarks), bool)
-    views_of: dict[int, list] = {}
-    for view in landmark_map.views:
-        views_of.setdefault(view.landmark_id, []).append(view)
-    ray = (lm_centre[None] - centre[:, None, :]) / np.maximum(distance[..., None], 1e-12)  # (F, L, 3) world
     cos_max = np.cos(np.radians(options.max_angle_deg))
     walk_component = {w.walk_id: w.component for w in landmark_map.walks_or_implicit()}
     frame_component = np.array([walk_component.get(int(w), 0) for w in frame_walk])
+    views_of: dict[int, list] = {}
+    for view in landmark_map.views:
+        views_of.setdefault(view.landmark_id, []).append(view)
+    own_view = np.zeros((num_frames, num_landmarks), bool)
+    comparable = np.zeros((num_frames, num_landmarks), bool)
     same_component = np.zeros((num_frames, num_landmarks), bool)
+    # One landmark at a time over every frame: memory in O(frames), whatever the number of landmarks.
     for j, lm in enumerate(objects):
-        own_frames = np.array([frame_of_keyframe[v.keyframe_id] for v in views_of.get(lm.landmark_id, [])
-                               if v.keyframe_id in frame_of_keyframe], np.int64)
+        own_frames = np.unique(np.array([frame_of_keyframe[v.keyframe_id] for v in views_of.get(lm.landmark_id, [])
+                                         if v.keyframe_id in frame_of_keyframe], np.int64))
         if not len(own_frames):
             continue
         own_view[own_frames, j] = True
+        same_component[:, j] = frame_component == np.bincount(frame_component[own_frames]).argmax()
+        cam = geometry.to_camera(np.asarray(lm.center, np.float64))  # (F, 3)
+        distance = np.linalg.norm(cam, axis=1)
+        pixel = geometry.to_pixels(cam)
+        with np.errstate(invalid="ignore"):
+            centre_inside = ((cam[:, 2] > 0) & (pixel[:, 0] >= margin_x - 0.5) & (pixel[:, 0] < width - 0.5 - margin_x)
+                             & (pixel[:, 1] >= margin_y - 0.5) & (pixel[:, 1] < height - 0.5 - margin_y))
+        # Like its own views: the distance range, and the ray's angle to the nearest own view's ray.
         own_distance = np.array([v.distance for v in views_of[lm.landmark_id]])
         low, high = own_distance.min() / options.distance_ratio, own_distance.max() * options.distance_ratio
-        own_rays = ray[np.unique(own_frames), j]  # (n, 3): from each own view's camera to the centre
-        nearest = (ray[:, j] @ own_rays.T).max(axis=1)
-        like_views[:, j] = (distance[:, j] >= low) & (distance[:, j] <= high) & (nearest >= cos_max)
-        components = frame_component[own_frames]
-        same_component[:, j] = frame_component == np.bincount(components).argmax()
-    comparable = centre_inside & (box_share >= options.min_box_inside) & like_views & same_component
+        ray = (lm.center - geometry.centre) / np.maximum(distance, 1e-12)[:, None]  # (F, 3) world
+        own_rays = ray[own_frames]
+        nearest = np.full(num_frames, -1.0)
+        step = max(1, (1 << 22) // max(len(own_rays), 1))  # (F, views) dot products in bounded blocks
+        for start in range(0, num_frames, step):
+            nearest[start:start + step] = (ray[start:start + step] @ own_rays.T).max(axis=1)
+        candidates = np.flatnonzero(centre_inside & (distance >= low) & (distance <= high) & (nearest >= cos_max)
+                                    & same_component[:, j])
+        # The projected oriented box's share inside the frame, for the frames that passed the rest.
+        rect = geometry.box_rectangles(lm, candidates)  # (n, 4)
+        w, h = width[candidates], height[candidates]
+        clipped_w = np.clip(rect[:, 2], -0.5, w - 0.5) - np.clip(rect[:, 0], -0.5, w - 0.5)
+        clipped_h = np.clip(rect[:, 3], -0.5, h - 0.5) - np.clip(rect[:, 1], -0.5, h - 0.5)
+        area = np.maximum(rect[:, 2] - rect[:, 0], 1e-9) * np.maximum(rect[:, 3] - rect[:, 1], 1e-9)
+        with np.errstate(invalid="ignore"):
+            box_share = np.nan_to_num(np.maximum(clipped_w, 0) * np.maximum(clipped_h, 0) / area, nan=0.0)
+        comparable[candidates[box_share >= options.min_box_inside], j] = True
 
     found_by_points = _found_by_points(landmark_map, point_map, objects, options) & same_component
-    blocked = _blocked(point_map, objects, comparable & ~found_by_points & ~own_view, cam, pixel, distance, options)
+    blocked = _blocked(point_map, objects, comparable & ~found_by_points & ~own_view, geometry, options)
     found_by_patch = np.zeros_like(comparable)
     if read_image is not None and options.max_patch_frames > 0 and (boxes_by_frame or options.projected_patch_test):
         wanted = comparable & ~blocked & ~found_by_points & ~own_view
-        found_by_patch = _found_by_patch(landmark_map, frames, frame_walk, objects, wanted, rect, boxes_by_frame or {},
-                                         read_image, options, size)
+        found_by_patch = _found_by_patch(landmark_map, frames, frame_walk, objects, wanted, geometry,
+                                         boxes_by_frame or {}, read_image, options)
     return Sightings(comparable=comparable, blocked=blocked, found_by_points=found_by_points,
-                     found_by_patch=found_by_patch, own_view=own_view, boxes=rect)
+                     found_by_patch=found_by_patch, own_view=own_view)
 
 
 def _found_by_points(landmark_map: LandmarkMap, point_map: PointMap, objects: list[Landmark],
@@ -477,12 +485,14 @@ def _found_by_points(landmark_map: LandmarkMap, point_map: PointMap, objects: li
     observed = csr_matrix((np.ones(len(point_map.obs_frame)), (point_map.obs_frame, point_map.obs_point)),
                           shape=(num_frames, num_points))
     observed.data[:] = 1.0  # a point observed twice in one frame counts once
-    counts = (observed @ membership).toarray()
-    return counts >= options.found_min_points
+    counts = (observed @ membership).tocoo()  # sparse: (frames, landmarks) would be dense only where observed
+    hit = counts.data >= options.found_min_points
+    out[counts.row[hit], counts.col[hit]] = True
+    return out
 
 
-def _blocked(point_map: PointMap, objects: list[Landmark], asked: np.ndarray, cam: np.ndarray, pixel: np.ndarray,
-             distance: np.ndarray, options: ChangeOptions) -> np.ndarray:
+def _blocked(point_map: PointMap, objects: list[Landmark], asked: np.ndarray, geometry: _FrameGeometry,
+             options: ChangeOptions) -> np.ndarray:
     """(F, L) bool, for the asked pairs: at least ``occlusion_min_points`` of the frame's observed points lie within
     ``occlusion_cone_deg`` of the ray to the centre, nearer than ``occlusion_depth_share`` x the distance and than
     the landmark's near side, outside its grown box. The frame's observed points are what it really saw."""
@@ -493,8 +503,7 @@ def _blocked(point_map: PointMap, objects: list[Landmark], asked: np.ndarray, ca
     order = np.argsort(point_map.obs_frame, kind="stable")
     bounds = np.searchsorted(point_map.obs_frame[order], np.arange(len(point_map.keyframes) + 1))
     half_diagonal = np.array([np.linalg.norm(lm.extent) / 2 + options.box_grow * lm.size for lm in objects])
-    cameras = _camera_arrays(point_map)
-    default_K = point_map.camera.opencv_K()
+    lm_centre = np.array([lm.center for lm in objects]).reshape(-1, 3)
     for f in np.flatnonzero(asked.any(axis=1)):
         rows = order[bounds[f]:bounds[f + 1]]
         if len(rows) < options.occlusion_min_points:
@@ -504,13 +513,15 @@ def _blocked(point_map: PointMap, objects: list[Landmark], asked: np.ndarray, ca
         xyz = point_map.xyz[point_map.obs_point[rows]]
         depth = np.linalg.norm(xyz - keyframe.world_from_cam[:3, 3], axis=1)  # (n,)
         xy = point_map.obs_xy[rows].astype(np.float64)  # (n, 2)
+        frame = np.array([f])
+        cam = geometry.to_camera(lm_centre[landmarks_asked], frame)  # (1, a, 3)
+        pixel = geometry.to_pixels(cam, frame)[0]  # (a, 2): in front (asked pairs are comparable)
+        distance = np.linalg.norm(cam[0], axis=1)
         # The cone as a pixel radius around the projected centre: focal length x tan(cone) (pinhole part).
-        focal = cameras.get(keyframe.camera_id, (default_K,))[0][0, 0]
-        radius = focal * tan_cone
-        offsets = xy[:, None, :] - pixel[f, landmarks_asked][None, :, :]  # (n, a, 2)
+        radius = geometry.K[f, 0, 0] * tan_cone
+        offsets = xy[:, None, :] - pixel[None, :, :]  # (n, a, 2)
         near_ray = (offsets ** 2).sum(-1) <= radius ** 2
-        limit = np.minimum(options.occlusion_depth_share * distance[f, landmarks_asked],
-                           distance[f, landmarks_asked] - half_diagonal[landmarks_asked])
+        limit = np.minimum(options.occlusion_depth_share * distance, distance - half_diagonal[landmarks_asked])
         in_front = depth[:, None] < limit[None, :]
         candidates = near_ray & in_front
         for a in np.flatnonzero(candidates.sum(0) >= options.occlusion_min_points):
@@ -525,12 +536,11 @@ def _blocked(point_map: PointMap, objects: list[Landmark], asked: np.ndarray, ca
 PROJECTED_BOX_PERCENTILE = 2.0
 
 
-def _projected_points_box(xyz: np.ndarray, keyframe, cameras: dict[int, np.ndarray], size: np.ndarray,
+def _projected_points_box(xyz: np.ndarray, keyframe, K: np.ndarray, size: np.ndarray,
                           grow: float) -> tuple[float, float, float, float] | None:
-    """The box around the projections of the points in front of the camera, grown by ``grow`` x its size on every
-    side and clipped to the frame, or None."""
-    K = cameras.get(keyframe.camera_id)
-    if K is None or len(xyz) < 3:
+    """The box around the projections of the points in front of the camera (OpenCV ``K``), grown by ``grow`` x
+    its size on every side and clipped to the frame, or None."""
+    if len(xyz) < 3:
         return None
     world_from_cam = keyframe.world_from_cam
     cam = (xyz - world_from_cam[:3, 3]) @ world_from_cam[:3, :3]
@@ -559,16 +569,14 @@ def _overlap(box: np.ndarray, rect: np.ndarray) -> float:
 
 
 def _found_by_patch(landmark_map: LandmarkMap, frames: list, frame_walk: np.ndarray, objects: list[Landmark],
-                    wanted: np.ndarray, rect: np.ndarray, boxes_by_frame: dict[str, list[Box]],
-                    read_image: ImageReader, options: ChangeOptions, frame_sizes: np.ndarray) -> np.ndarray:
+                    wanted: np.ndarray, geometry: _FrameGeometry, boxes_by_frame: dict[str, list[Box]],
+                    read_image: ImageReader, options: ChangeOptions) -> np.ndarray:
     """(F, L) bool: a detector box of the frame over the projected box (or, with ``projected_patch_test`` and no
     such box, the projected box itself) passes the patch test against one of the landmark's stored patches; at
     most ``max_patch_frames`` frames per landmark and walk (evenly spaced), each image read once."""
     out = np.zeros_like(wanted)
     looks = _Appearance(landmark_map, options)
     tests: dict[int, list[tuple[int, tuple]]] = {}  # frame -> [(landmark column, box)]
-    sizes = frame_sizes
-    cameras = {c.camera_id: c.opencv_K() for c in landmark_map.cameras}
     core: dict[int, np.ndarray] = {}
     points_of: dict[int, list] = {}
     for point in landmark_map.points:
@@ -580,16 +588,19 @@ def _found_by_patch(landmark_map: LandmarkMap, frames: list, frame_walk: np.ndar
             xyz = np.array(points_of.get(objects[j].landmark_id, [])).reshape(-1, 3)
             core[j] = xyz[in_box(objects[j], xyz, options.box_grow)]
         return core[j]
+
     for j, lm in enumerate(objects):
-        if not len(looks.looks(lm.landmark_id)[0]):
+        if not len(looks.looks(lm.landmark_id)[0]) or not wanted[:, j].any():
             continue
+        candidates = np.flatnonzero(wanted[:, j])
+        rect = dict(zip(candidates.tolist(), geometry.box_rectangles(lm, candidates)))
         for walk_id in np.unique(frame_walk):
             chosen = []
             for f in np.flatnonzero(wanted[:, j] & (frame_walk == walk_id)):
                 overlapping = [b for b in boxes_by_frame.get(frames[f].name, ())
-                               if _overlap(np.asarray(b, np.float64), rect[f, j]) >= options.box_min_overlap]
+                               if _overlap(np.asarray(b, np.float64), rect[int(f)]) >= options.box_min_overlap]
                 if not overlapping and options.projected_patch_test:
-                    box = _projected_points_box(core_points(j), frames[f], cameras, sizes[f],
+                    box = _projected_points_box(core_points(j), frames[f], geometry.K[f], geometry.size[f],
                                                 options.projected_box_grow)
                     if box is not None and min(box[2] - box[0], box[3] - box[1]) >= options.min_patch_side:
                         overlapping = [box]
