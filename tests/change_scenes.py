@@ -127,6 +127,7 @@ class ChangeScene:
     poses: dict[str, dict[str, np.ndarray]]  # label -> frame name -> world_from_cam
     priors: Path  # every frame's pose as LABEL/NAME + 16 numbers (the truth: --align-to makes the map metric)
     truth: list[ObjectTruth] = field(default_factory=list)
+    boards: dict[str, list[Board]] = field(default_factory=dict)  # label -> the boards on the wall in that walk
 
     def by_name(self) -> dict[str, ObjectTruth]:
         return {t.name: t for t in self.truth}
@@ -373,6 +374,14 @@ WALKS = {  # label -> walk_poses arguments: the same route, B 0.12 m farther fro
 }
 
 
+def render_frames(change: str, label: str, indices: list[int], num_frames: int = 40, seed: int = 0) -> list[np.ndarray]:
+    """Frames ``indices`` of walk ``label`` as :func:`write_change_scene` draws them (BGR): the same pixels."""
+    room, cabinets = room_panels(seed), cabinet_panels(seed)
+    boards = [board_panel(b) for b in boards_of_walk(change, label)]
+    poses = walk_poses(num_frames, **WALKS[label])
+    return [render([room, boards], camera_matrix(), poses[i], cabinets) for i in indices]
+
+
 def write_change_scene(root: Path, change: str = "none", num_frames: int = 40, seed: int = 0) -> ChangeScene:
     """Render walks A and B into ``root/A`` and ``root/B`` (PNG ``00000.png`` ...), with ``root/K.txt`` and
     ``root/priors.txt`` (every frame's true pose, ``LABEL/NAME`` + 16 numbers). ``seed`` draws the room."""
@@ -394,4 +403,62 @@ def write_change_scene(root: Path, change: str = "none", num_frames: int = 40, s
     np.savetxt(root / "K.txt", K)
     (root / "priors.txt").write_text("\n".join(lines) + "\n")
     return ChangeScene(root=root, change=change, walks={label: root / label for label in WALKS}, K=K,
-                       calibration=root / "K.txt", poses=poses, priors=root / "priors.txt", truth=scene_truth(change))
+                       calibration=root / "K.txt", poses=poses, priors=root / "priors.txt", truth=scene_truth(change),
+                       boards={label: boards_of_walk(change, label) for label in WALKS})
+
+
+def project_board(board: Board, K: np.ndarray, world_from_cam: np.ndarray) -> np.ndarray | None:
+    """(4, 2) pixels of the board's corners (OpenCV convention), None when a corner is behind the camera."""
+    origin, u_axis, v_axis = board.rectangle()
+    corners = np.array([origin, origin + u_axis, origin + u_axis + v_axis, origin + v_axis])
+    cam_from_world = np.linalg.inv(world_from_cam)
+    cam = corners @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+    if cam[:, 2].min() <= 0.05:
+        return None
+    projected = cam @ K.T
+    return projected[:, :2] / projected[:, 2:3]
+
+
+def frames_seeing(point: np.ndarray, K: np.ndarray, poses: dict[str, np.ndarray], margin: float = 0.1) -> list[str]:
+    """Frames whose view holds ``point`` (world) at least ``margin`` of the frame inside its borders."""
+    names = []
+    for name, world_from_cam in sorted(poses.items()):
+        cam = np.linalg.inv(world_from_cam)[:3] @ np.append(point, 1.0)
+        if cam[2] <= 0.1:
+            continue
+        x, y = (K @ cam)[:2] / cam[2]
+        if margin * WIDTH <= x < (1 - margin) * WIDTH and margin * HEIGHT <= y < (1 - margin) * HEIGHT:
+            names.append(name)
+    return names
+
+
+@dataclass
+class LandmarkOfBoard:
+    landmark_id: int
+    board: str | None  # the board whose centre (in either walk) is nearest, within ``near`` metres; None: no board
+    walk: str | None  # the walk whose board place it is (A or B), None for no board
+    distance: float  # metres from that centre
+    center: np.ndarray
+    views: dict[str, int]  # walk label -> its views in that walk
+
+
+def landmarks_of_boards(map_path: Path, scene: ChangeScene, near: float = 0.2) -> list[LandmarkOfBoard]:
+    """Every landmark of the map but the ground, with the board place (board, walk) its centre is nearest to. The
+    map is in the priors' frame (metric, the truth's world), so centres compare with the truth directly."""
+    from export.topomap import MapReader
+
+    places = [(b.name, label, b.centre()) for label, boards in scene.boards.items() for b in boards]
+    out = []
+    with MapReader(map_path) as reader:
+        label_of = {w.walk_id: w.label for w in reader.walks()}
+        views = reader.landmark_walks()
+        for lm in reader.landmarks():
+            if lm.kind == "ground":
+                continue
+            distance, name, label = min((float(np.linalg.norm(lm.center - c)), n, w) for n, w, c in places)
+            if distance > near:
+                name = label = None
+            out.append(LandmarkOfBoard(landmark_id=lm.landmark_id, board=name, walk=label, distance=distance,
+                                       center=np.asarray(lm.center, float),
+                                       views={label_of[w]: n for w, n in views.get(lm.landmark_id, {}).items()}))
+    return out
