@@ -439,3 +439,44 @@ def test_report_reads_only_the_frames_the_map_was_made_from(tmp_path):
     assert frame_file(dirs, "A/00001.png", "A") == tmp_path / "A" / "00001.png"
     (tmp_path / "secret.png").write_bytes((tmp_path / "A" / "00001.png").read_bytes())
     assert frame_file(dirs, "A/../secret.png", "A") is None and frame_file(dirs, "A//etc/passwd", "A") is None
+
+
+# ------------------------------------------------------------------------------------------- a real build
+
+
+@pytest.mark.slow
+def test_a_real_two_walk_build_reports_what_lmap_changes_lists(tmp_path):
+    """The rendered room of tests/change_scenes.py (one board moved, one taken away, one put up), built with
+    ``lmap build A B``: the report's changes section shows exactly the landmarks ``lmap changes`` lists as gone,
+    new or moved, and finds every walk's frames where the build read them (a real manifest's walks)."""
+    from export.report import load_build, place_html
+    from tests.change_scenes import write_change_scene
+
+    scene = write_change_scene(tmp_path / "scene", change="three")
+    out = tmp_path / "out"
+    built = CliRunner().invoke(main, ["build", str(scene.walks["A"]), str(scene.walks["B"]), "--calibration",
+                                      str(scene.calibration), "--align-to", str(scene.priors), "-o", str(out),
+                                      "--serial", "--quiet"])
+    assert built.exit_code == 0, built.output
+    listed = run("changes", out, "--json")
+    assert listed.exit_code == 0, listed.output
+    document = json.loads(listed.output)
+    landmark_map = read_map(out / "map.lmap")
+    assert document["judged"] == ["B"] and document["against"] == ["A"] and document["notes"] == []
+    assert sum(document["summary"].values()) == len(landmark_map.objects)
+    changed = sorted(item["id"] for item in document["landmarks"] if item["status"] in ("gone", "new", "moved"))
+    page = (out / "report.html").read_text(encoding="utf-8")  # the build's own report
+    changes = section(page, "changes")
+    shown = sorted(int(i) for i in re.findall(r'<div class="landmark"><b>#(\d+)</b>', changes))
+    assert shown == changed
+    if not changed:
+        assert '<p class="ok">No changes: walk B against A' in changes
+    assert all(image is not None for _, image in data_images(changes))
+    build = load_build(out)
+    crops = 0
+    for lm in landmark_map.objects:  # the places are cropped from the walks' recordings, where the build read them
+        for walk_id, label in ((1, "A"), (2, "B")):
+            crop = place_html(build, lm, {walk_id})
+            assert "not found where the build read it" not in crop and "not a readable" not in crop, crop
+            crops += crop.startswith('<img src="data:image/jpeg;base64,') and f'alt="{label}/' in crop
+    assert crops >= len(landmark_map.objects)
