@@ -396,6 +396,16 @@ def test_report_shows_each_change_beside_the_latest_walks_view(changed):
     assert len(page.encode()) < 1_500_000
 
 
+def test_report_with_changes_renders_in_chromium(changed, tmp_path):
+    from tests.test_report import open_in_chromium
+
+    data, _ = open_in_chromium(write_report(changed), tmp_path)
+    changes = section((changed / "report.html").read_text(encoding="utf-8"), "changes")
+    assert len(data_images(changes)) > 10  # the plot, 4 rows of patches and crops
+    assert json.loads(data["broken"]) == [], "images that did not render"
+    assert json.loads(data["errors"]) == [] and json.loads(data["external"]) == []
+
+
 def test_report_says_no_changes_in_one_line(tmp_path):
     out = make_build(tmp_path, UNCHANGED)
     page = write_report(out).read_text(encoding="utf-8")
