@@ -1,0 +1,41 @@
+"""A long walk's segments as Dask tasks started from the mapping step's own task (mapper.sfm.segments.run_tasks
+through mapper.cluster's worker client): the same map, bit for bit, as the segments mapped in this process."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from mapper import cluster, sfm
+from mapper.camera import parse_camera_string
+from mapper.traversal import open_traversal
+from tests.test_sfm import CAMERA, synthetic_scene
+
+OPTIONS = dict(seed=0, init_min_inliers=50, segment_frames=7, segment_overlap=3, segment_workers=1)
+
+
+def map_walk(options: dict, inputs: dict, out_dir: Path) -> dict:
+    """The mapping of a step (on a worker, as a task): world_from_cam by name, how many segments, and whether its
+    segments went to the cluster."""
+    traversal = open_traversal(inputs["images"])
+    model, report = sfm.reconstruct_walk(Path(inputs["database"]), traversal, parse_camera_string(CAMERA), out_dir,
+                                         sfm.SfmOptions(**options), None, progress=False)
+    return {"poses": {n: p.tolist() for n, p in sfm.world_from_cam_poses(model).items()},
+            "segments": report.counts["segments"],
+            "on_cluster": isinstance(cluster.current(), cluster.WorkerExecutor)}
+
+
+def test_segments_of_a_task_run_as_tasks_and_map_the_same(tmp_path):
+    _truth, images, database_path = synthetic_scene(tmp_path, frames=15, points=250, with_database=True)
+    inputs = {"images": str(images), "database": str(database_path)}
+    here = map_walk(OPTIONS, inputs, tmp_path / "here")
+    assert here["segments"] == 3 and not here["on_cluster"]
+    options = cluster.ClusterOptions(workers=2)
+    with cluster.open_executor(options, tmp_path, [images], quiet=True, walks=2) as executor:
+        record, cpu = executor.run_step(map_walk, OPTIONS, inputs, tmp_path / "task", key="mapping-test",
+                                        label="walk test, mapping")
+    assert record["on_cluster"] and record["segments"] == 3 and cpu is not None
+    assert record["poses"].keys() == here["poses"].keys() and len(here["poses"]) == 15
+    for name, pose in here["poses"].items():
+        np.testing.assert_array_equal(np.array(record["poses"][name]), np.array(pose))
