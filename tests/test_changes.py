@@ -3,6 +3,7 @@ two-walk scene (looked / did not look / blocked), and the map file's evidence an
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -24,7 +25,7 @@ from landmarks.types import Keyframe, LandmarkMap, MapWalk, PointMap
 from mapper.errors import InputError
 from mapper.landmark_step import build_landmarks
 from mapper.localize import Localizer, LocalizeOptions
-from mapper.traversal import open_traversal
+from mapper.traversal import Frame, Traversal, open_traversal
 from tests.landmark_scenes import HEIGHT, WIDTH, Scene, make_scene, project, render_frames, walk
 from tests.mapdata import make_landmark_map
 from tests.mapfuzz import drop_unique, execute, relax_schema
@@ -527,3 +528,29 @@ def test_without_detector_boxes_the_projected_box_is_patch_tested(site):
     compute_evidence(site.landmark_map, site.point_map, None, site.read_image,
                      ChangeOptions(projected_patch_test=False), off)
     assert not off[0].found_by_patch.any()
+
+
+def test_the_landmark_step_of_two_walks_stores_evidence_and_changes(site, tmp_path):
+    """build_landmarks on both walks at once (landmarks clustered over A and B): the crate that only A saw is gone,
+    every other object stable; the counts reach the summary and the map file."""
+    frames = [Frame(index=i, name=k.name, source_index=i, timestamp=None)
+              for i, k in enumerate(site.point_map.keyframes)]
+    traversal = Traversal(source=site.folder, kind="images", image_dir=site.folder, frames=frames, width=WIDTH,
+                          height=HEIGHT)
+    detections = [{"frame": name, "index": i, "detected": True, "points": 0, "boxes": [list(b) for b in boxes]}
+                  for i, (name, boxes) in enumerate(site.boxes.items())]
+    walks = [{"label": "A", "frames": NUM_FRAMES}, {"label": "B", "frames": NUM_FRAMES}]
+    landmark_map, summary = build_landmarks(site.point_map, traversal, detections, out_dir=tmp_path, units="metres",
+                                            progress=False, walks=walks)
+    by_status = {}
+    for change in landmark_map.changes:
+        by_status.setdefault(change.status, []).append(change)
+    assert sorted(by_status) == [CHANGE_GONE, CHANGE_STABLE] and len(by_status[CHANGE_GONE]) == 1
+    crate = np.asarray(site.scene.objects[CRATE].centre)
+    assert np.linalg.norm(by_status[CHANGE_GONE][0].center - crate) < 0.2
+    assert summary.changes == {"stable": len(landmark_map.objects) - 1, "gone": 1, "new": 0, "moved": 0, "unknown": 0}
+    assert summary.changes_judged == "B" and "changes (walk B against the earlier walks): " in summary.format_summary()
+    assert json.loads((tmp_path / "landmarks_summary.json").read_text())["changes"] == summary.changes
+    assert len(landmark_map.evidence) == 2 * len(landmark_map.objects)
+    write_map(landmark_map, tmp_path / "map.lmap")
+    assert read_map(tmp_path / "map.lmap").evidence == landmark_map.evidence
