@@ -19,8 +19,8 @@ import numpy as np
 from export.errors import MapFileError
 from export.topomap import open_map, png_size
 from landmarks.changes import ChangeOptions, judge_changes, status_counts
-from landmarks.types import (CHANGE_GONE, CHANGE_MOVED, CHANGE_NEW, CHANGE_STABLE, CHANGE_STATUSES, LandmarkChange,
-                             LandmarkMap, MapWalk)
+from landmarks.types import (CHANGE_GONE, CHANGE_MOVED, CHANGE_NEW, CHANGE_STABLE, CHANGE_STATUSES, CHANGE_UNKNOWN,
+                             LandmarkChange, LandmarkMap, MapWalk)
 
 MAP_FILE = "map.lmap"  # the map in a build folder
 EVIDENCE_TABLE = "landmark_evidence"  # map file 1.5+: what each walk said about each landmark
@@ -58,6 +58,7 @@ class ChangesView:
     since: str | None = None
     units: str = "unscaled"
     notes: list[str] = field(default_factory=list)  # what the statuses cannot show (a walk without frames in the map)
+    looks: dict[int, str] = field(default_factory=dict)  # landmark id -> "planar blue 0.47 m": what people recognise
 
     @property
     def comparable(self) -> bool:
@@ -65,8 +66,14 @@ class ChangesView:
         return bool(self.judged and self.earlier)
 
     def listed(self) -> list[LandmarkChange]:
-        """The landmarks that are not stable, by id."""
-        return [c for c in self.changes if c.status != CHANGE_STABLE]
+        """The landmarks that are not stable: gone, new, moved (each pair together), then unknown; by id within."""
+        order = {status: i for i, status in enumerate((*CHANGED, CHANGE_UNKNOWN))}
+
+        def key(change: LandmarkChange) -> tuple:
+            pair = min(change.landmark_id, change.partner_id) if change.partner_id is not None else change.landmark_id
+            return order.get(change.status, len(order)), pair, change.landmark_id
+
+        return sorted((c for c in self.changes if c.status != CHANGE_STABLE), key=key)
 
     def summary(self) -> dict[str, int]:
         return status_counts(self.changes)
@@ -86,10 +93,12 @@ class ChangesView:
         judged, earlier = ", ".join(w.label for w in self.judged), ", ".join(w.label for w in self.earlier)
         how = f"--since {self.since}" if self.since else "the latest walk, as the build judged it"
         lines = [f"{self.path}: {judged} judged against {earlier} ({how})"] + [f"  note: {n}" for n in self.notes]
+        width = max((len(self.looks.get(c.landmark_id, "")) for c in self.listed()), default=0)
         for change in self.listed():
             centre = ", ".join(f"{float(v):.2f}" for v in change.center)
-            line = (f"  #{change.landmark_id:<5d} {change.status:<8s} walks {','.join(change.walks) or '-':<12s} "
-                    f"centre ({centre}) {unit}  expected {change.expected}  found {change.found}")
+            line = (f"  #{change.landmark_id:<5d} {change.status:<8s} {self.looks.get(change.landmark_id, ''):<{width}s}  "
+                    f"walks {','.join(change.walks) or '-':<12s} centre ({centre}) {unit}  expected {change.expected}  "
+                    f"found {change.found}")
             if change.status == CHANGE_MOVED and change.displacement is not None:
                 direction = "to" if moved_from_here(change) else "from"
                 distance = float(np.linalg.norm(change.displacement))
@@ -155,8 +164,11 @@ def changes_of_map(landmark_map: LandmarkMap, path: Path, since: str | None = No
                    has_evidence: bool = True, version: str = "before 1.5") -> ChangesView:
     """The changes of an open map: the stored ones (``since`` None) or judged again for the walks after ``since``."""
     walks = sorted(landmark_map.walks_or_implicit(), key=lambda w: w.walk_id)
+    unit = "m" if landmark_map.units == "metres" else "units"
     view = ChangesView(path=path, walks=walks, judged=walks[-1:], earlier=walks[:-1], since=since,
-                       units=landmark_map.units)
+                       units=landmark_map.units,
+                       looks={lm.landmark_id: f"{lm.kind} {lm.colour_name} {lm.size:.2f} {unit}"
+                              for lm in landmark_map.objects})
     if since is not None:
         view.earlier, view.judged = walks_after(walks, since)  # a bad label is refused even on a one-walk map
     if not view.comparable:

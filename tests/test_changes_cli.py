@@ -228,6 +228,14 @@ def test_changes_lists_each_change_once_with_its_figures(changed):
     assert run("changes", changed / "map.lmap").output == result.output
 
 
+def test_changes_come_before_the_landmarks_not_looked_at(tmp_path):
+    out = make_build(tmp_path, Scene(present={"A": {1, 2}, "B": {1}}, blind={"B": {1}}))
+    lines = run("changes", out).output.splitlines()
+    assert [line.split()[:3] for line in lines[1:3]] == [["#2", "gone", "planar"], ["#1", "unknown", "planar"]]
+    assert "planar two 0.60 m" in lines[1]  # what it looks like: kind, colour, size
+    assert [item["id"] for item in json.loads(run("changes", out, "--json").output)["landmarks"]] == [2, 1]
+
+
 def test_changes_json(changed):
     result = run("changes", changed / "map.lmap", "--json")
     assert result.exit_code == 0, result.output
