@@ -591,6 +591,7 @@ MAX_SHARED_SHOWN = 12  # landmarks seen from several walks drawn in the report (
 
 MAX_CHANGES_SHOWN = 24  # changed landmarks drawn with their patches and crops (the count says how many in all)
 MAX_PATCHES_SHOWN = 4  # stored patches per landmark and side (earlier walks, judged walk), largest group first
+MAX_UNKNOWN_LISTED = 60  # ids of the landmarks the judged walk did not look at, listed (the count says how many)
 CHANGE_COLOURS = {CHANGE_STABLE: "#b0b0b0", CHANGE_GONE: "#d62728", CHANGE_NEW: "#2ca02c", CHANGE_MOVED: "#ff7f0e",
                   CHANGE_UNKNOWN: "#6baed6"}
 
@@ -647,6 +648,11 @@ def changes_section(build: BuildFolder) -> str:
     if len(changed) > MAX_CHANGES_SHOWN:
         body += note_html(f"{len(changed) - MAX_CHANGES_SHOWN} more changed landmarks are not drawn; "
                           "`lmap changes OUT` lists every one.")
+    unknown = [c.landmark_id for c in view.changes if c.status == CHANGE_UNKNOWN]
+    if unknown:
+        listed = ", ".join(f"#{i}" for i in unknown[:MAX_UNKNOWN_LISTED])
+        more = f" and {len(unknown) - MAX_UNKNOWN_LISTED} more" if len(unknown) > MAX_UNKNOWN_LISTED else ""
+        body += f"<p>Not looked at by {esc(judged)} (unknown, {len(unknown)}): {esc(listed + more)}.</p>"
     return section_html("changes", title, body)
 
 

@@ -401,6 +401,7 @@ def test_report_shows_each_change_beside_the_latest_walks_view(changed):
     assert colour_share(next(image for alt, image in new if alt.startswith("A/")), OBJECT_COLOURS["three"]) < 0.01
     assert colour_share(next(image for alt, image in new if alt.startswith("B/")), OBJECT_COLOURS["three"]) > 0.05
     assert "moved 1.00 m to #5" in rows[4] and "moved 1.00 m from #4" in rows[5]
+    assert "<p>Not looked at by B (unknown, 1): #6.</p>" in changes
     assert len(page.encode()) < 1_500_000
 
 
