@@ -88,12 +88,19 @@ class CoreLease:
     def acquire(self) -> int:
         self.folder.mkdir(mode=0o700, parents=True, exist_ok=True)
         cores = machine_cores()
-        delay = 0.01
-        while not self.handles:
-            self._take(cores, self.want)
-            if not self.handles:
-                time.sleep(delay)
-                delay = min(delay * 2, 0.2)
+        # Tasks waiting for cores line up on one more lock: the next freed core goes to the first in line, not to
+        # whichever task started last (a step asking for every core would otherwise starve one waiting for one).
+        queue = os.open(self.folder / "queue.lock", os.O_RDWR | os.O_CREAT, 0o600)
+        try:
+            fcntl.flock(queue, fcntl.LOCK_EX)
+            delay = 0.01
+            while not self.handles:
+                self._take(cores, self.want)
+                if not self.handles:
+                    time.sleep(delay)
+                    delay = min(delay * 2, 0.1)
+        finally:
+            os.close(queue)
         return len(self.handles)
 
     def _take(self, cores: int, want: int) -> None:

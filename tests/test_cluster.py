@@ -95,6 +95,36 @@ def test_embedded_cluster_gives_the_serial_map(walks, serial, tmp_path):
     assert all(status == "reused" for walk, step, status in steps_of(tmp_path / "out") if walk and step != "read_input")
 
 
+def test_tasks_never_hold_more_cores_than_the_machine_has(tmp_path):
+    import threading
+
+    from mapper.cluster import CoreLease, for_worker, machine_cores
+    from mapper.sfm import SfmOptions
+
+    cores = machine_cores()
+    wide = CoreLease(cores + 4, tmp_path)
+    assert wide.acquire() == cores  # alone: every core, never more
+    narrow, got = CoreLease(1, tmp_path), []
+    waiter = threading.Thread(target=lambda: got.append(narrow.acquire()))
+    waiter.start()
+    waiter.join(0.3)
+    assert waiter.is_alive() and not got  # every core is held: it waits
+    wide.release()
+    waiter.join(10)
+    assert got == [1]
+    if cores > 1:
+        rest = CoreLease(cores, tmp_path)
+        assert rest.acquire() == cores - 1  # what is free beside the narrow one
+        rest.release()
+    narrow.release()
+    # a task's options: pycolmap's threads are its share; that never enters a fingerprint (SFM_NOT_OUTPUTS)
+    options = for_worker((SfmOptions(num_threads=-1), 3), 2)
+    assert options[0].num_threads == 2 and options[1] == 3
+    from mapper.build import sfm_fields
+
+    assert sfm_fields(options[0]) == sfm_fields(SfmOptions())
+
+
 def test_a_worker_that_cannot_see_the_staging_folder_is_named(tmp_path):
     from mapper.cluster import check_worker
 
