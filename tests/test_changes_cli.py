@@ -499,3 +499,24 @@ def test_a_real_two_walk_build_reports_what_lmap_changes_lists(tmp_path):
             assert "not found where the build read it" not in crop and "not a readable" not in crop, crop
             crops += crop.startswith('<img src="data:image/jpeg;base64,') and f'alt="{label}/' in crop
     assert crops >= len(landmark_map.objects)
+
+
+def test_frames_are_looked_up_where_each_kind_of_walk_keeps_them(tmp_path):
+    """An image folder's frames in the folder, a list file's beside it, a video's or a bag's decoded into the
+    build's walks/LABEL/frames/."""
+    out = tmp_path / "out"
+    (out / "walks" / "V" / "frames").mkdir(parents=True)
+    (out / "walks" / "V" / "frames" / "000001.png").write_bytes(b"png")
+    (tmp_path / "lists" / "rgb").mkdir(parents=True)
+    (tmp_path / "lists" / "rgb" / "1.png").write_bytes(b"png")
+    (tmp_path / "images").mkdir()
+    (tmp_path / "images" / "a.jpg").write_bytes(b"jpg")
+    manifest = {"walks": [{"label": "V", "folder": "walks/V", "source": str(tmp_path / "run.mp4"), "kind": "video"},
+                          {"label": "L", "folder": "walks/L", "source": str(tmp_path / "lists" / "rgb.txt"),
+                           "kind": "list"},
+                          {"label": "I", "folder": "walks/I", "source": str(tmp_path / "images"), "kind": "images"}]}
+    dirs = walk_image_dirs(out, manifest)
+    assert frame_file(dirs, "V/000001.png", "V") == out / "walks" / "V" / "frames" / "000001.png"
+    assert frame_file(dirs, "L/rgb/1.png", "L") == tmp_path / "lists" / "rgb" / "1.png"
+    assert frame_file(dirs, "I/a.jpg", "I") == tmp_path / "images" / "a.jpg"
+    assert frame_file(dirs, "I/missing.jpg", "I") is None
