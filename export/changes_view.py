@@ -151,8 +151,21 @@ def walks_after(walks: list[MapWalk], since: str) -> tuple[list[MapWalk], list[M
 def recorded_options(landmark_map: LandmarkMap, path: Path) -> ChangeOptions:
     """The change options the map was built with (its build options' "changes" section), defaults for the rest."""
     recorded = landmark_map.build_options.get("changes") or {}
-    known = {f.name for f in dataclasses.fields(ChangeOptions)}
-    options = ChangeOptions(**{k: v for k, v in recorded.items() if k in known})
+    defaults = ChangeOptions()
+    values = {}
+    for name in (f.name for f in dataclasses.fields(ChangeOptions)):
+        if name not in recorded:
+            continue
+        value, default = recorded[name], getattr(defaults, name)
+        number = isinstance(value, (int, float)) and not isinstance(value, bool)
+        fits = (isinstance(value, bool) if isinstance(default, bool) else
+                number and not isinstance(value, float) if isinstance(default, int) else
+                number if isinstance(default, float) or default is None else isinstance(value, type(default)))
+        if not fits:
+            raise MapFileError(f"{path}: the change option {name} it records is {value!r}, not a value of its type "
+                               f"(like the default {default!r}); rebuild the map")
+        values[name] = float(value) if isinstance(default, float) or default is None else value
+    options = ChangeOptions(**values)
     try:
         options.validate()
     except ValueError as error:

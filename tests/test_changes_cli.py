@@ -271,6 +271,25 @@ def test_since_judges_the_later_walks_again(tmp_path):
     assert "B, C judged against A (--since A)" in text.output and "no changes: every landmark is stable" in text.output
 
 
+def test_since_uses_the_change_options_the_map_records(tmp_path):
+    out = make_build(tmp_path, THREE_WALKS)
+    landmark_map = read_map(out / "map.lmap")
+    for recorded, words in (({"min_expected": 11}, None),  # C's 5 expected frames no longer say gone: unknown
+                            ({"distance_ratio": 0.5}, "ChangeOptions.distance_ratio = 0.5 is out of range"),
+                            ({"min_found": "two"}, "the change option min_found it records is 'two', not a value"),
+                            ({"min_found": 2.5}, "the change option min_found it records is 2.5")):
+        landmark_map.build_options = {"changes": recorded}
+        write_map(landmark_map, tmp_path / "options.lmap")
+        result = run("changes", tmp_path / "options.lmap", "--since", "B", "--json")
+        if words is None:
+            assert result.exit_code == 0, result.output
+            assert {i["id"]: i["status"] for i in json.loads(result.output)["landmarks"]} == {1: "unknown"}
+        else:
+            assert result.exit_code == 1 and result.output.startswith("error: ") and words in result.output, \
+                result.output
+            assert len(result.output.splitlines()) == 1
+
+
 def test_an_unknown_label_is_a_usage_error_listing_the_labels(changed):
     result = run("changes", changed, "--since", "monday")
     assert result.exit_code == 2
