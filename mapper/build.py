@@ -248,6 +248,21 @@ def read_walk(spec: WalkSpec, options: BuildOptions, walk: Path, site: bool) -> 
 WALK_STAGES = ("read_input", "detect_landmarks", "keyframes", "features", "matching", "mapping", "registration")
 
 
+@contextlib.contextmanager
+def small_in_process(executor, cluster: ClusterOptions, frames: int):
+    """The executor of the walks' steps: in this process when the walks to build hold fewer than
+    ``cluster.min_frames`` frames together and the embedded cluster has not started (nor been asked for by a worker
+    count): its start would cost more than running the walks at once saves."""
+    from mapper.cluster import SerialExecutor, using
+
+    if (executor.distributed and not executor.started and cluster.scheduler is None and cluster.workers is None
+            and frames < cluster.min_frames):
+        with using(SerialExecutor()) as serial:
+            yield serial
+    else:
+        yield executor
+
+
 def for_each_walk(executor, walks: list[WalkSpec], work: Callable[[WalkSpec], object]) -> list:
     """``work(walk)`` for every walk, the results in the walks' order: one after the other here (serial), or each
     walk's chain from a thread of its own, every thread blocking on its own tasks (a cluster: the walks' steps run
@@ -359,8 +374,12 @@ def build_into(staging: Path, build_id: str, traversal_path: str | Path | list, 
                 check_earlier_frames(earlier, walks, [read[4] for read in inputs])
             priors = site_priors_of(walks, [read[0] for read in inputs], [read[2] for read in inputs], options,
                                     earlier)
-        built = for_each_walk(executor, walks, lambda spec, reads=dict(zip((w.label for w in walks), inputs)):
-                              walk_steps(runner, spec, options, staging, progress, reads[spec.label]))
+        frames = sum(len(read[0].frames) for spec, read in zip(walks, inputs)
+                     if earlier is None or spec.label not in earlier.frame_digests)
+        with small_in_process(executor, options.cluster, frames) as executor:
+            runner.executor = executor
+            built = for_each_walk(executor, walks, lambda spec, reads=dict(zip((w.label for w in walks), inputs)):
+                                  walk_steps(runner, spec, options, staging, progress, reads[spec.label]))
     if site:
         from mapper.site_steps import site_into
 

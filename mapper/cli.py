@@ -189,9 +189,10 @@ def cluster_options(command):
                                 "still in 2 processes). The same map; for debugging, or a machine where a local "
                                 "cluster cannot start.")(command)
     command = click.option("--workers", type=click.IntRange(min=1), default=None, metavar="N",
-                           help="Worker processes of the embedded Dask cluster (default: one per core). Tasks share "
-                                "the cores whatever N is: a step that runs pycolmap's threads takes the cores that "
-                                "are free, so N above the walks (or segments) run at once only adds idle "
+                           help="Worker processes of the embedded Dask cluster (default: one per core, started "
+                                "for two or more walks of 100 frames or more together; given, always started). "
+                                "Tasks share the cores whatever N is: a step that runs pycolmap's threads takes the "
+                                "cores that are free, so N above the walks (or segments) run at once only adds idle "
                                 "processes.")(command)
     command = click.option("--scheduler", default=None, metavar="ADDRESS",
                            help="Run the walks' steps on an existing Dask cluster: its scheduler's address "

@@ -54,6 +54,10 @@ class ClusterOptions:
     serial: bool = False  # no Dask at all: every step in this process, one after the other (as before Dask)
     retries: int = 2  # runs again of a task whose worker died or that raised a non-input error, before the build stops
     connect_timeout: float = 10.0  # seconds to reach --scheduler and to see a worker there (a LAN answers in ms)
+    # Fewer frames in the walks to build, all together: in-process, unless --workers or --scheduler asks for Dask.
+    # The embedded cluster's start costs ~7 s CPU (two workers and their nannies importing distributed and lmap; two
+    # rendered walks of 11 frames: 27 s CPU against 20 serial), more than two short walks at once save.
+    min_frames: int = 100
 
 
 def machine_cores() -> int:
@@ -323,6 +327,10 @@ class DaskExecutor(Executor):
         self.abort = abort or threading.Event()
         self.start: Callable[[], Any] | None = None  # makes the client at the first task (None: given)
         self._starting = threading.Lock()
+
+    @property
+    def started(self) -> bool:
+        return self._client is not None
 
     @property
     def client(self):
