@@ -192,7 +192,8 @@ def test_report_with_zero_landmarks(small_build, tmp_path):
     folder = copy_build(small_build, tmp_path / "empty")
     landmark_map = read_map(folder / "map.lmap")
     (folder / "map.lmap").unlink()
-    write_map(replace(landmark_map, landmarks=[], points=[], views=[], patches=[], edges=[]), folder / "map.lmap")
+    write_map(replace(landmark_map, landmarks=[], points=[], views=[], patches=[], edges=[], evidence=[], changes=[]),
+              folder / "map.lmap")
     page = write_report(folder).read_text(encoding="utf-8")
     assert "The landmark map holds no landmarks" in page and "No landmarks: no detector box" in page
     assert '<div class="landmark">' not in page and "0 (0 planar)</b>landmarks" in page
