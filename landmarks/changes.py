@@ -301,12 +301,12 @@ BOX_CORNERS = np.array([[sx, sy, sz] for sx in (-0.5, 0.5) for sy in (-0.5, 0.5)
 @dataclass
 class Sightings:
     """Per (frame, landmark): what :func:`compute_evidence` counted (arrays (F, L), frames in ``point_map`` order,
-    landmarks in ``landmark_map.objects`` order); kept for tests and for the report's choice of frames."""
+    landmarks in ``landmark_map.objects`` order), for tests and for a caller that wants the frames themselves."""
 
     comparable: np.ndarray  # bool: in front, in the frame, distance and angle like its own views
     blocked: np.ndarray  # bool: comparable but something stands in front
     found_by_points: np.ndarray  # bool: at least found_min_points of its points observed
-    found_by_patch: np.ndarray  # bool: a detector box there passed the patch test
+    found_by_patch: np.ndarray  # bool: a detector box there (or its projected points' box) passed the patch test
     own_view: np.ndarray  # bool: the frame holds one of the landmark's own views
 
     @property
@@ -326,7 +326,8 @@ def compute_evidence(landmark_map: LandmarkMap, point_map: PointMap, boxes_by_fr
 
     ``point_map``: the model the landmarks were built from (its keyframes are ``landmark_map.keyframes``, by
     keyframe id). ``boxes_by_frame``: keyframe name -> detector boxes (``landmarks.labeling.boxes_by_frame``);
-    ``read_image``: keyframe name -> BGR image, for the patch test (None, or no boxes: found by points alone).
+    ``read_image``: keyframe name -> BGR image, for the patch test (None: found by points alone; no boxes: the
+    projected points' box alone, ``ChangeOptions.projected_patch_test``).
     A landmark is only asked of the walks of its own component (walks that share its map frame).
     ``sightings``: when a list, the :class:`Sightings` are appended to it.
     """
