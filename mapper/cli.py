@@ -230,6 +230,7 @@ Examples:
   lmap localize out/demo/map.lmap queries/ -o results.jsonl
   lmap build walkA/ walkB/ --calibration K.txt -o out/site     (two walks, one site map)
   lmap extend out/site walkC/ -o out/site2
+  lmap changes out/site2  (landmarks gone, new or moved in walkC against the earlier walks)
   lmap COMMAND --help     (every command has its own examples)
 """)
 @click.version_option(__version__, prog_name="lmap")
