@@ -231,6 +231,8 @@ def judge_walk_changes(landmark_map: LandmarkMap, point_map: PointMap, frame_box
         landmark_map.changes = judge_changes(landmark_map, landmark_map.evidence, None, options)
     except ValueError as error:  # an option out of range
         raise InputError(str(error)) from None
+    if several:  # what lmap changes --since judges again with (build_options section "changes"; None: not set)
+        landmark_map.build_options["changes"] = {k: v for k, v in options.to_dict().items() if v is not None}
 
 
 # ----------------------------------------------------------------------------------------- walks

@@ -552,5 +552,9 @@ def test_the_landmark_step_of_two_walks_stores_evidence_and_changes(site, tmp_pa
     assert summary.changes_judged == "B" and "changes (walk B against the earlier walks): " in summary.format_summary()
     assert json.loads((tmp_path / "landmarks_summary.json").read_text())["changes"] == summary.changes
     assert len(landmark_map.evidence) == 2 * len(landmark_map.objects)
+    # the options it was judged with, for lmap changes --since (None, moved_max_distance's default, is not recorded)
+    recorded = {k: v for k, v in ChangeOptions().to_dict().items() if v is not None}
+    assert landmark_map.build_options["changes"] == recorded
     write_map(landmark_map, tmp_path / "map.lmap")
-    assert read_map(tmp_path / "map.lmap").evidence == landmark_map.evidence
+    back = read_map(tmp_path / "map.lmap")
+    assert back.evidence == landmark_map.evidence and back.build_options["changes"] == recorded
