@@ -29,6 +29,7 @@ import io
 import logging
 import os
 import secrets
+import sys
 import tempfile
 import threading
 import time
@@ -437,11 +438,13 @@ _current: Executor | None = None  # the build's executor in the client (None: se
 def current() -> Executor | None:
     """The executor tasks started here go to: on a worker, the cluster's (from within a task); in the client, the
     build's; None: in this process."""
-    try:
-        from distributed import get_worker
+    if "distributed" not in sys.modules:  # serial: Dask never imported
+        return _current
+    from distributed import get_worker
 
+    try:
         worker = get_worker()
-    except (ImportError, ValueError):
+    except ValueError:
         return _current
     state = getattr(_task, "state", None)
     retries = state[2] if state else ClusterOptions().retries

@@ -235,3 +235,6 @@ def test_a_worker_killed_mid_build_the_build_still_finishes(walks, serial, sched
     assert build.returncode == 0, err[-3000:]
     assert_same_map(tmp_path / "out", serial, walks["truth"])
     assert steps_of(tmp_path / "out") == steps_of(serial)
+    # the fingerprints do not depend on where the steps ran: the same build, serial, reuses every step
+    lmap_build(walks, tmp_path / "out", "--serial", "--quiet")
+    assert all(status == "reused" for walk, step, status in steps_of(tmp_path / "out") if step != "read_input")
