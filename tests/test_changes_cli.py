@@ -23,7 +23,7 @@ from click.testing import CliRunner
 from export.changes_view import changes_of_map, frame_file, read_changes, walk_image_dirs
 from export.report import write_report
 from export.topomap import read_map, write_map
-from landmarks.changes import judge_changes
+from landmarks.changes import ChangeOptions, judge_changes
 from landmarks.patches import hsv_histogram
 from landmarks.types import (KIND_PLANAR, Keyframe, Landmark, LandmarkEvidence, LandmarkMap, LandmarkPoint,
                              LandmarkView, MapCamera, MapWalk, Patch)
@@ -274,7 +274,8 @@ def test_since_judges_the_later_walks_again(tmp_path):
 def test_since_uses_the_change_options_the_map_records(tmp_path):
     out = make_build(tmp_path, THREE_WALKS)
     landmark_map = read_map(out / "map.lmap")
-    for recorded, words in (({"min_expected": 11}, None),  # C's 5 expected frames no longer say gone: unknown
+    as_built = {k: v for k, v in ChangeOptions().to_dict().items() if v is not None}  # what the landmark step records
+    for recorded, words in (({**as_built, "min_expected": 11}, None),  # C's 5 expected frames no longer say gone
                             ({"distance_ratio": 0.5}, "ChangeOptions.distance_ratio = 0.5 is out of range"),
                             ({"min_found": "two"}, "the change option min_found it records is 'two', not a value"),
                             ({"min_found": 2.5}, "the change option min_found it records is 2.5")):
