@@ -196,7 +196,8 @@ def for_worker(options: Any, share: int) -> Any:
 @dataclass
 class TaskResult:
     """What a task gives back: its value (or the input error it raised: not retried, the input's fault), what it
-    said on the console, its CPU seconds, where it ran."""
+    said on the console, the CPU seconds of its worker process while it ran (with its native threads and child
+    processes), where it ran."""
 
     value: Any
     error: tuple | None  # (type, args, attributes) of an LmapError: rebuilt as it was (InitialisationError's

@@ -9,7 +9,9 @@ returns a small JSON-able record. The runner, for every step:
 * reuses it when a record of a finished run with the same fingerprint exists and every output it listed is
   intact, first in the staging folder itself (a failed or killed run of this OUT, kept by ``mapper.outdir``),
   then in the published OUT (copied in, never linked: OUT must stay as it is until the new build publishes);
-* otherwise removes whatever an earlier run left under its output names and runs it;
+* otherwise removes whatever an earlier run left under its output names and runs it: a walk's step as a task of
+  the build's executor (``mapper.cluster``: a Dask worker runs ``run`` alone; the fingerprint, the reuse and the
+  record stay here, the record written only once the task has succeeded);
 * times it, records it into the build's ``BuildProgress`` (what a failed build's manifest and report show), says
   on the console what it reused, and keeps a manifest entry per step: ``ran`` or ``reused``, fingerprint, seconds.
 
