@@ -933,6 +933,9 @@ def print_summary(out_dir: Path, manifest: dict) -> None:
         for walk in walks:
             lines.append(f"    {walk['label']:<18}{walk['registered']}/{walk['frames']} frames, component "
                          f"{walk['component']}: {walk['reason']}")
+    if landmarks and landmarks.get("changes"):  # issue 15: the last walk judged against the others (lmap changes)
+        lines.append(f"  changes             walk {landmarks['changes_judged']}: "
+                     + ", ".join(f"{n} {status}" for status, n in landmarks["changes"].items()) + " (lmap changes)")
     lines.append("  seconds             " + ", ".join(f"{k} {v:.1f}" for k, v in manifest["seconds"].items()))
     reused = [s for s in manifest.get("steps", []) if s.get("status") == "reused"]
     if reused:
