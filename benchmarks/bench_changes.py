@@ -51,6 +51,7 @@ MARKER = ".bench-changes"  # marks a work folder as this script's: only then are
 DISTANCE_RATIO = 1.5  # ChangeOptions.distance_ratio: "looked like its views" for the listing of frames
 MAX_ANGLE_DEG = 30.0  # ChangeOptions.max_angle_deg
 FRAME_MARGIN = 0.05  # ChangeOptions.frame_margin
+MIN_COMPARABLE = 5  # frames of B that look at the painted landmark like A's views (ChangeOptions.min_expected 3)
 
 
 # ---------------------------------------------------------------- preparation
@@ -114,6 +115,29 @@ class SiteMap:
         signs = np.array([[sx, sy, sz] for sx in (-0.5, 0.5) for sy in (-0.5, 0.5) for sz in (-0.5, 0.5)])
         return lm.center + (signs * lm.extent) @ lm.axes.T
 
+    def clipped_box(self, keyframe, corners: np.ndarray, near: float = 0.05) -> tuple[np.ndarray, float, bool] | None:
+        """The oriented box's part in front of the camera's near plane in a keyframe: (pixels of its vertices: the
+        corners in front and the edges' crossings of the plane, the nearest depth, whether it was clipped); None when
+        the whole box is behind."""
+        cam_from_world = np.linalg.inv(keyframe.world_from_cam)
+        cam = corners @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+        front = cam[:, 2] > near
+        if not front.any():
+            return None
+        vertices = list(cam[front])
+        for i in range(8):
+            for bit in (1, 2, 4):
+                j = i | bit
+                if j != i and front[i] != front[j]:  # an edge through the near plane
+                    a, b = cam[i], cam[j]
+                    vertices.append(a + (b - a) * (near - a[2]) / (b[2] - a[2]))
+        vertices = np.array(vertices)
+        K = self.cameras[keyframe.camera_id].opencv_K()
+        pixels = (vertices @ K.T)[:, :2] / vertices[:, 2:3]
+        camera = self.cameras[keyframe.camera_id]
+        limit = 3 * max(camera.width, camera.height)  # a vertex near the plane projects far out: keep fill sane
+        return np.clip(pixels, -limit, limit), float(vertices[:, 2].min()), not front.all()
+
     def project(self, keyframe, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(pixels (n, 2), depths (n,)) of world points in a keyframe (OpenCV pixels)."""
         cam_from_world = np.linalg.inv(keyframe.world_from_cam)
@@ -123,12 +147,13 @@ class SiteMap:
             pixels = (cam @ K.T)[:, :2] / cam[:, 2:3]
         return pixels, cam[:, 2]
 
-    def looked(self, landmark_id: int, label: str) -> list[str]:
+    def looked(self, landmark_id: int, label: str, like_walk: str | None = None) -> list[str]:
         """Frames of walk ``label`` that looked at the landmark's place like its own views (centre in the frame,
-        distance within DISTANCE_RATIO of its views' range, ray within MAX_ANGLE_DEG of an own view's); no
-        occlusion test."""
+        distance within DISTANCE_RATIO of its views' range, ray within MAX_ANGLE_DEG of an own view's; only the
+        views of walk ``like_walk`` when given); no occlusion test."""
         lm = self.landmarks[landmark_id]
-        views = self.views.get(landmark_id, [])
+        views = [v for v in self.views.get(landmark_id, [])
+                 if like_walk is None or self.label(self.keyframes[v.keyframe_id]) == like_walk]
         if not views:
             return []
         distances = np.array([v.distance for v in views])
@@ -200,28 +225,33 @@ def flagged_details(out: Path, report: dict) -> list[dict]:
 
 
 def choose_landmark(out: Path, report: dict) -> dict | None:
-    """The landmark of a no-change build both walks saw from the most similar distances: stable, views in A and in
-    B (at least 5 each), the ratio of their median view distances nearest 1 (within DISTANCE_RATIO), ties broken
-    by more views in the fewer-viewed walk."""
+    """The landmark of a no-change build both walks saw from similar distances, and that B will be asked about
+    once it is painted out: stable, views in A and in B (at least 3 each), the ratio of their median view distances
+    within DISTANCE_RATIO, and the most frames of B that look at it like A's own views did (what B would be
+    expected to see of an object only A boxed; at least MIN_COMPARABLE), then the nearest ratio."""
     site = SiteMap(out)
     flagged = {entry["id"] for entry in report.get("landmarks", [])}
     candidates = []
     for lid in site.landmarks:
         views = site.views_by_walk(lid)
-        if lid in flagged or len(views.get("A", [])) < 5 or len(views.get("B", [])) < 5:
+        if lid in flagged or len(views.get("A", [])) < 3 or len(views.get("B", [])) < 3:
             continue
         median = {label: float(np.median([v.distance for v in views[label]])) for label in ("A", "B")}
         ratio = max(median.values()) / min(median.values())
-        if ratio <= DISTANCE_RATIO:
-            candidates.append((ratio, -min(len(views["A"]), len(views["B"])), lid, median))
+        comparable = site.looked(lid, "B", like_walk="A")
+        if ratio <= DISTANCE_RATIO and len(comparable) >= MIN_COMPARABLE:
+            candidates.append((-len(comparable), ratio, lid, median, comparable))
     if not candidates:
         return None
-    ratio, _, lid, median = min(candidates)
+    _, ratio, lid, median, comparable = min(candidates)
     lm = site.landmarks[lid]
     views = site.views_by_walk(lid)
     return {"id": lid, "kind": lm.kind, "colour": lm.colour_name, "size": round(float(lm.size), 3),
             "center": [round(float(c), 3) for c in lm.center], "distance_ratio": round(ratio, 3),
             "median_distance": {k: round(v, 2) for k, v in median.items()},
+            "comparable_b_frames": frame_ranges(comparable),
+            "candidates": [{"id": c[2], "size": round(float(site.landmarks[c[2]].size), 3),
+                            "distance_ratio": round(c[1], 3), "comparable": -c[0]} for c in sorted(candidates)],
             "views": {label: frame_ranges([site.keyframes[v.keyframe_id].name for v in views[label]])
                       for label in ("A", "B")}}
 
@@ -282,14 +312,12 @@ def paint_landmark(out: Path, landmark_id: int, walk_b: Path, target: Path, marg
         if keyframe is None:
             unregistered.append(name)
         else:
-            pixels, depth = site.project(keyframe, corners)
+            clipped = site.clipped_box(keyframe, corners)
             camera = site.cameras[keyframe.camera_id]
             if lm.normal is not None and float(lm.normal @ (keyframe.world_from_cam[:3, 3] - lm.center)) <= 0:
                 pass  # a planar landmark seen from behind: not there to see
-            elif (depth <= 0.05).any():
-                if (depth > 0.05).any():
-                    behind.append(name)
-            else:
+            elif clipped is not None:
+                pixels, nearest, cut = clipped
                 hull = cv2.convexHull(np.round(pixels).astype(np.float32)).reshape(-1, 2)
                 x0, y0 = hull.min(axis=0)
                 x1, y1 = hull.max(axis=0)
@@ -297,8 +325,8 @@ def paint_landmark(out: Path, landmark_id: int, walk_b: Path, target: Path, marg
                     grow = int(round(max(6.0, margin * float(np.hypot(x1 - x0, y1 - y0)))))
                     mask = np.zeros((camera.height, camera.width), np.uint8)
                     cv2.fillConvexPoly(mask, np.round(hull).astype(np.int32), 1)
-                    share, count = occluded_share(reconstruction, keyframe, mask.astype(bool), float(depth.min()),
-                                                  site, landmark_points)
+                    share, count = occluded_share(reconstruction, keyframe, mask.astype(bool), nearest, site,
+                                                  landmark_points)
                     if share > 0.3 and count >= 8:
                         occluded.append(name)
                     else:
@@ -311,6 +339,8 @@ def paint_landmark(out: Path, landmark_id: int, walk_b: Path, target: Path, marg
                         frame[cover > 0] = colour.astype(np.uint8)
                         pairs[name] = (original, frame, float(cover.mean()))
                         painted.append(name)
+                        if cut:
+                            behind.append(name)
         if frame is not None:
             jpeg = source.suffix.lower() in (".jpg", ".jpeg")
             cv2.imwrite(str(target / source.name), frame, [cv2.IMWRITE_JPEG_QUALITY, 98] if jpeg else [])
@@ -327,7 +357,7 @@ def paint_landmark(out: Path, landmark_id: int, walk_b: Path, target: Path, marg
                     0.6, (255, 255, 255), 2)
         cv2.imwrite(str(figure), side)
     return {"landmark": landmark_id, "painted": painted, "painted_frames": frame_ranges(painted),
-            "occluded": frame_ranges(occluded), "partly_behind": frame_ranges(behind),
+            "occluded": frame_ranges(occluded), "clipped": frame_ranges(behind),
             "unregistered": frame_ranges(unregistered), "figure": str(figure) if figure else None}
 
 
@@ -414,10 +444,13 @@ def main(argv: list[str] | None = None) -> None:
                   f"{chosen['center']}), median view distance A {chosen['median_distance']['A']} m, "
                   f"B {chosen['median_distance']['B']} m; its views A: {chosen['views']['A']}; B: "
                   f"{chosen['views']['B']}", flush=True)
+            print(f"   frames of B that look at it like A's views: {chosen['comparable_b_frames']}; candidates (id, "
+                  "size m, distance ratio, such frames): " + "; ".join(
+                      f"#{c['id']} {c['size']} {c['distance_ratio']} {c['comparable']}" for c in chosen["candidates"]))
             paint = paint_landmark(same_out, chosen["id"], walks["B"], work / "painted" / "B", args.margin)
-            print(f"   painted {len(paint['painted'])} frames of B: {paint['painted_frames']}; left alone: occluded "
-                  f"{paint['occluded']}, partly behind the camera {paint['partly_behind']}, unregistered "
-                  f"{paint['unregistered']}; figure {paint['figure']}", flush=True)
+            print(f"   painted {len(paint['painted'])} frames of B: {paint['painted_frames']}; of them partly behind the "
+                  f"camera (the box clipped at its near plane) {paint['clipped']}; left alone: occluded "
+                  f"{paint['occluded']}, unregistered {paint['unregistered']}; figure {paint['figure']}", flush=True)
             out = work / "runs" / "painted" / "out"
             result = run_one("painted", build_arguments(walks["A"], work / "painted" / "B", out, prepared, args.seed),
                              work)
