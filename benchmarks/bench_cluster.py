@@ -108,7 +108,9 @@ def figures(result: dict, truth_path: Path) -> None:
     errors = [np.linalg.norm(c - gt[n][:3, 3]) for n, c in truth.items()]
     result.update(registered=manifest["counts"]["registered_frames"], frames=manifest["counts"]["frames"],
                   ate_m=round(float(np.sqrt(np.mean(np.square(errors)))), 4),
-                  stage_seconds={s["stage"]: s["seconds"] for s in manifest.get("stages", [])})
+                  stage_seconds=manifest.get("seconds", {}),
+                  step_seconds={f"{s['walk']}/{s['step']}" if s.get("walk") else s["step"]: s["seconds"]
+                                for s in manifest.get("steps", [])})
 
 
 def compare(result: dict, serial: dict, truth_path: Path) -> None:
@@ -150,7 +152,7 @@ def main(argv: list[str] | None = None) -> None:
     if any(work.iterdir()) and not (work / MARKER).exists():
         raise SystemExit(f"--work {work} holds files this script did not write; give an empty or new folder")
     (work / MARKER).write_text("bench_cluster.py work folder: its runs/ are replaced by the next run\n")
-    print(f"cores: {len(os.sched_getaffinity(0))}; load average before: {os.getloadavg()[0]:.2f}")
+    print(f"cores: {len(os.sched_getaffinity(0))}; load average before: {os.getloadavg()[0]:.2f}", flush=True)
     results = []
     for part in (("walks", "sample") if args.part == "all" else (args.part,)):
         done: dict[str, dict] = {}
