@@ -61,6 +61,10 @@ class ChangeOptions:
     box_grow: float = 0.1  # the landmark's oriented box grown by this share of its size on every side (its points)
     # --- found -----------------------------------------------------------------------------------------------
     found_min_points: int = 3  # the frame observes at least this many of the landmark's points (tracks across walks)
+    # ... and at least this share of what its own views observe of them (median): the few points of the wall
+    # around a board that was taken away are not the board (rendered scene: 3 stray points against ~100 a view;
+    # hololens-000's walk B sees one of A's landmarks with 11-13 of its own points against A's ~100)
+    found_min_share: float = 0.1
     # A detector box of the frame over the projected box (intersection / the smaller area at least this) is cut and
     # patch-tested against the landmark's stored patches (stricter than the paper's 0.3 / 0.4 combination: another
     # object of the same colours must not pass for it).
@@ -96,6 +100,7 @@ class ChangeOptions:
                   ("occlusion_min_points", self.occlusion_min_points >= 1),
                   ("occlusion_depth_share", 0 < self.occlusion_depth_share <= 1), ("box_grow", self.box_grow >= 0),
                   ("found_min_points", self.found_min_points >= 1), ("box_min_overlap", 0 < self.box_min_overlap <= 1),
+                  ("found_min_share", 0 <= self.found_min_share <= 1),
                   ("found_histogram_min", 0 <= self.found_histogram_min <= 1),
                   ("found_ncc_min", -1 <= self.found_ncc_min <= 1), ("patch_ncc_size", 4 <= self.patch_ncc_size <= 64),
                   ("max_patch_frames", self.max_patch_frames >= 0), ("min_expected", self.min_expected >= 1),
@@ -445,7 +450,7 @@ def _sightings(landmark_map: LandmarkMap, point_map: PointMap, frame_of_keyframe
             box_share = np.nan_to_num(np.maximum(clipped_w, 0) * np.maximum(clipped_h, 0) / area, nan=0.0)
         comparable[candidates[box_share >= options.min_box_inside], j] = True
 
-    found_by_points = _found_by_points(landmark_map, point_map, objects, options) & same_component
+    found_by_points = _found_by_points(landmark_map, point_map, objects, own_view, options) & same_component
     blocked = _blocked(point_map, objects, comparable & ~found_by_points & ~own_view, geometry, options)
     found_by_patch = np.zeros_like(comparable)
     if read_image is not None and options.max_patch_frames > 0 and (boxes_by_frame or options.projected_patch_test):
@@ -456,10 +461,11 @@ def _sightings(landmark_map: LandmarkMap, point_map: PointMap, frame_of_keyframe
                      found_by_patch=found_by_patch, own_view=own_view)
 
 
-def _found_by_points(landmark_map: LandmarkMap, point_map: PointMap, objects: list[Landmark],
+def _found_by_points(landmark_map: LandmarkMap, point_map: PointMap, objects: list[Landmark], own_view: np.ndarray,
                      options: ChangeOptions) -> np.ndarray:
     """(F, L) bool: the frame observes at least ``found_min_points`` of the landmark's stored points inside its
-    grown box (its own points, not the surroundings stored for matching)."""
+    grown box (its own points, not the surroundings stored for matching), and at least ``found_min_share`` of the
+    median its own views' frames observe."""
     num_frames = len(point_map.keyframes)
     out = np.zeros((num_frames, len(objects)), bool)
     index_of = {int(pid): i for i, pid in enumerate(point_map.point_ids.tolist())}
@@ -487,7 +493,17 @@ def _found_by_points(landmark_map: LandmarkMap, point_map: PointMap, objects: li
                           shape=(num_frames, num_points))
     observed.data[:] = 1.0  # a point observed twice in one frame counts once
     counts = (observed @ membership).tocoo()  # sparse: (frames, landmarks) would be dense only where observed
-    hit = counts.data >= options.found_min_points
+    own_counts: dict[int, list[float]] = {}
+    for row, col, value in zip(counts.row.tolist(), counts.col.tolist(), counts.data.tolist()):
+        if own_view[row, col]:
+            own_counts.setdefault(col, []).append(value)
+    typical = np.zeros(len(objects))
+    for col, values in own_counts.items():
+        # an own view's frame that observes none of them is not in the sparse counts: pad with its zeros
+        values = values + [0.0] * (int(own_view[:, col].sum()) - len(values))
+        typical[col] = float(np.median(values))
+    threshold = np.maximum(options.found_min_points, options.found_min_share * typical)
+    hit = counts.data >= threshold[counts.col]
     out[counts.row[hit], counts.col[hit]] = True
     return out
 

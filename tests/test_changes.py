@@ -558,3 +558,27 @@ def test_the_landmark_step_of_two_walks_stores_evidence_and_changes(site, tmp_pa
     write_map(landmark_map, tmp_path / "map.lmap")
     back = read_map(tmp_path / "map.lmap")
     assert back.evidence == landmark_map.evidence and back.build_options["changes"] == recorded
+
+
+def test_a_few_stray_points_of_a_removed_object_do_not_find_it(site):
+    """Walk B's REMOVED frames observe 3 of the crate's points (what the wall around a board that was taken away
+    gives: points of the old cluster's edge): fewer than found_min_share of what its own views observe."""
+    pm = site.point_map
+    crate_points = np.flatnonzero(site.scene.object_of_point == CRATE)[:3]
+    frames, points, pixels = [pm.obs_frame], [pm.obs_point], [pm.obs_xy]
+    for k in REMOVED:
+        f = NUM_FRAMES + k
+        xy, visible = project(pm.keyframes[f].world_from_cam, pm.xyz[crate_points])
+        frames.append(np.full(len(crate_points), f, np.int32))
+        points.append(crate_points.astype(np.int32))
+        pixels.append(np.clip(xy, 0, [WIDTH - 1, HEIGHT - 1]).astype(np.float32))
+    strays = replace(pm, obs_frame=np.concatenate(frames), obs_point=np.concatenate(points),
+                     obs_xy=np.concatenate(pixels))
+    column = {lm.landmark_id: j for j, lm in enumerate(site.landmark_map.objects)}
+    crate, removed = column[site.landmark_of[CRATE]], b_frames(site, REMOVED)
+    for options, expect_found in ((ChangeOptions(), False), (ChangeOptions(found_min_share=0.0), True)):
+        seen = []
+        rows = compute_evidence(site.landmark_map, strays, None, None, options, seen)
+        assert seen[0].found_by_points[removed, crate].any() == expect_found
+        status = statuses(judge_changes(site.landmark_map, rows, options=options))[site.landmark_of[CRATE]]
+        assert status == (CHANGE_STABLE if expect_found else CHANGE_GONE)
