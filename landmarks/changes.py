@@ -10,7 +10,8 @@ is asked, per landmark:
   [min / r, max * r] of the own views' distances, the ray within an angle of the nearest own view's ray, and not
   blocked (few of the frame's observed points in a narrow cone in front of it);
 * **found** -- of those, did it find it? At least ``found_min_points`` of the landmark's points observed by the
-  frame (the site model's tracks run across walks), or a detector box of that frame over the projected box (with
+  frame, and ``found_min_share`` of what its own views observe (a walk sees its own points of an object, or the
+  other walk's where the site join merged their tracks), or a detector box of that frame over the projected box (with
   no such box: the box around its projected points) that passes the patch test (HSV-histogram intersection +
   NCC, paper 3.2) against one of the landmark's stored patches. A frame that found it also counts as expected (so
   ``found <= expected``), and a frame holding one of its own views both.
