@@ -5,16 +5,21 @@ walls, surveyed twice along the same route, with or without changes between the 
     scene = write_change_scene(root, change="three")   # root/A, root/B (PNG), root/K.txt, root/priors.txt
     scene.truth                                          # per board: centre in A and in B, the expected status
 
-The room is a box (x across, y down, z along; metres), its walls, floor and ceiling textured with faint 1/f colour
-noise and soft blobs: plenty of SIFT features for SfM and for joining the walks, but contrast well under the
-detector's FAST threshold (30 grey levels), so the walls are not salient. The **boards** are the objects: posters
-and notice boards a few centimetres in front of a wall, vivid colours with dark glyph rows, bars and discs: dense
-FAST corners, so the paper's saliency detector boxes them, and their SfM points make one landmark each.
+The room is a box 5 m wide (x across, y down, z along; metres). Its floor, ceiling and far walls carry faint 1/f
+colour noise and soft blobs (SIFT features for SfM and for joining the walks, contrast well under the detector's
+FAST threshold of 30 grey levels: not salient); the left wall, where the boards hang, is painted nearly plain (few
+SfM points of its own: a board's landmark is the board), and four low cabinets stand against it (depth: a wall
+alone is one plane, a degenerate start for two-view geometry). The **boards** are the objects: posters 0.55 m wide,
+3 cm in front of the wall, at least 1.55 m apart, each a light field of its own hue with dark glyph rows, bars and
+discs: dense FAST corners, so the paper's saliency detector boxes each alone, and one landmark each.
 
-Both walks go down the middle of the room, swaying sideways and sweeping the gaze from one side wall to the other;
-walk B keeps 0.12 m to the other side of A's line, with its own sweep phase and hand-held jitter. Rendering is the
-exact homography of each textured rectangle (a mip level chosen by distance), walls first, boards on top: the room
-is convex and every board is flat on a wall, so nothing else can hide anything. Same arguments, same bytes.
+Both walks go along the room 3 m from the left wall, looking at it 70 degrees left of the walking direction with a
++-8 degree sweep, the camera tilted 11 degrees down, about 0.19 m a frame (40 frames of 540x360, focal 495 px, as
+hololens-000); walk B keeps 0.12 m further from the wall, with its own sweep phase and hand-held jitter. Rendering is
+the exact homography of each textured rectangle (a mip level chosen by distance): the room, the cabinets farthest
+first (faces turned away skipped), the boards last (nothing stands between the camera and a board). Same arguments,
+same pixels. Both builds (``lmap build A B --calibration K.txt --align-to priors.txt``) take ~45 s of CPU here;
+every board is one landmark within 3 cm of its true centre, both walks join in one model (ATE 2-3 mm).
 
 ``change="none"``: B sees the room A saw. ``change="three"``: between A and B one board is taken away (``gone``),
 one is put up on a stretch of wall that A looked at and saw bare (``new``), and one is moved by exactly
@@ -318,8 +323,9 @@ def render(layers: list[list[Panel]], K: np.ndarray, world_from_cam: np.ndarray,
 def walk_poses(num_frames: int, *, start: float = -1.8, length: float = 7.6, lateral: float = 0.5,
                sweep_phase: float = 0.0, seed: int = 0) -> list[np.ndarray]:
     """world_from_cam poses along the room, 3 m from the left wall, looking at it 70 degrees left of the walking
-    direction (+z): a +-10 degree sweep of the gaze, a little sway towards the wall and back, the camera tilted
-    6 degrees down (the floor in view), hand-held jitter (seeded). About 0.17 m a frame: the wall moves ~30 px."""
+    direction (+z): a +-8 degree sweep of the gaze, a little sway towards the wall and back, the camera tilted
+    8-14 degrees down (the floor and the cabinets in view), hand-held jitter (seeded). About 0.19 m a frame: the
+    wall moves ~30 px a frame (the detector's LK tracking holds its points on the boards)."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, 3]))
     poses = []
     for i in range(num_frames):
