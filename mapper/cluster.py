@@ -509,7 +509,7 @@ def _start(stack: contextlib.ExitStack, executor: DaskExecutor, options: Cluster
                                 f"thread{'s' if threads > 1 else ''}")
     else:
         client = stack.enter_context(connect(options))
-        count = len(client.scheduler_info()["workers"])
+        count = len(client.nthreads())  # every worker (scheduler_info lists a few)
         executor.description = f"Dask scheduler {options.scheduler}, {count} worker{'s' if count > 1 else ''}"
     if not quiet:
         link = dashboard_link(client)

@@ -136,6 +136,14 @@ def test_a_worker_that_cannot_see_the_staging_folder_is_named(tmp_path):
     assert "another build" in check_worker(str(token), "xyz", [])
 
 
+def test_cluster_options_that_contradict_each_other_are_usage_errors(walks, tmp_path):
+    for flags, says in ((("--serial", "--workers", "2"), "--serial runs no Dask"),
+                        (("--scheduler", "tcp://127.0.0.1:1", "--workers", "2"), "--workers sizes the embedded")):
+        result = lmap_build(walks, tmp_path / "out", *flags, check=False)
+        assert result.returncode == 2 and says in result.stderr, result.stderr
+    assert not (tmp_path / "out.partial").exists()  # refused before OUT was claimed
+
+
 def test_a_bad_scheduler_address_is_one_error_line(walks, tmp_path):
     port = free_port()  # nothing listens there
     started = time.monotonic()
