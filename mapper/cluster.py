@@ -502,8 +502,7 @@ def _start(stack: contextlib.ExitStack, executor: DaskExecutor, options: Cluster
         workers, threads = local_layout(options)
         cluster = stack.enter_context(LocalCluster(
             n_workers=workers, threads_per_worker=threads, processes=True, memory_limit=0,
-            dashboard_address=":0", silence_logs=logging.CRITICAL, scheduler_port=0,
-            host="127.0.0.1"))
+            dashboard_address=":0", silence_logs=logging.CRITICAL, scheduler_port=0, host="127.0.0.1"))
         client = stack.enter_context(Client(cluster, set_as_default=False))
         executor.description = (f"embedded Dask cluster, {workers} worker{'s' if workers > 1 else ''} x {threads} "
                                 f"thread{'s' if threads > 1 else ''}")
