@@ -257,7 +257,7 @@ def small_in_process(executor, cluster: ClusterOptions, frames: int):
 
     if (executor.distributed and not executor.started and cluster.scheduler is None and cluster.workers is None
             and frames < cluster.min_frames):
-        with using(SerialExecutor()) as serial:
+        with using(SerialExecutor(processes=True)) as serial:
             yield serial
     else:
         yield executor

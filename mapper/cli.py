@@ -185,9 +185,9 @@ def camera_options(command):
 def cluster_options(command):
     """--scheduler / --workers / --serial: where a build's per-walk and per-segment steps run (build, extend)."""
     command = click.option("--serial", is_flag=True,
-                           help="No Dask: every step in this process, one walk after the other (long walks' segments "
-                                "still in 2 processes). The same map; for debugging, or a machine where a local "
-                                "cluster cannot start.")(command)
+                           help="No Dask, no worker processes: every step (and a long walk's every segment) in "
+                                "this process, one after the other. The same map; for debugging, or a machine where "
+                                "a local cluster cannot start.")(command)
     command = click.option("--workers", type=click.IntRange(min=1), default=None, metavar="N",
                            help="Worker processes of the embedded Dask cluster (default: one per core, started "
                                 "for two or more walks of 100 frames or more together; given, always started). "

@@ -299,7 +299,12 @@ class Executor:
 
 
 class SerialExecutor(Executor):
-    """Everything in this process: the build as it ran before Dask (segments in ``segment_workers`` processes)."""
+    """Everything in this process, one step after the other. ``processes``: a long walk's segments still in
+    ``segment_workers`` processes, as before Dask (a build too small for the cluster); False (``--serial``): they
+    too one after the other, here."""
+
+    def __init__(self, processes: bool = False) -> None:
+        self.processes = processes
 
 
 def _failure(label: str, error: BaseException, retries: int) -> BaseException:
@@ -476,7 +481,7 @@ def open_executor(options: ClusterOptions, staging: Path, paths: Sequence[Path],
     (its segments still run in processes), and the cluster would only cost its start."""
     alone = walks < 2 and options.scheduler is None and options.workers is None
     if options.serial or alone:
-        with using(SerialExecutor()) as executor:
+        with using(SerialExecutor(processes=not options.serial)) as executor:
             yield executor
         return
     with contextlib.ExitStack() as stack:

@@ -39,3 +39,12 @@ def test_segments_of_a_task_run_as_tasks_and_map_the_same(tmp_path):
     assert record["poses"].keys() == here["poses"].keys() and len(here["poses"]) == 15
     for name, pose in here["poses"].items():
         np.testing.assert_array_equal(np.array(record["poses"][name]), np.array(pose))
+
+
+def test_serial_runs_segments_in_this_process():
+    import os
+
+    from mapper.sfm import run_tasks
+
+    with cluster.using(cluster.SerialExecutor(processes=False)):  # --serial
+        assert run_tasks(os.getpid, [(), (), ()], workers=2) == [os.getpid()] * 3

@@ -41,7 +41,8 @@ def run_tasks(function: Callable[..., Any], tasks: Sequence[tuple], workers: int
     take and return picklable values (paths and small records). 1: in this process, one after the other.
     ``on_done(index, result)`` runs here as each task finishes (progress). Inside a build on a Dask cluster
     (``mapper.cluster.current()``: a step running as a task), the tasks are the cluster's, all at once, each holding
-    one core, ``workers`` not used."""
+    one core, ``workers`` not used; with ``--serial`` (a serial executor without processes), one after the other
+    here."""
     from mapper import cluster
 
     executor = cluster.current()
@@ -49,6 +50,8 @@ def run_tasks(function: Callable[..., Any], tasks: Sequence[tuple], workers: int
         return executor.map_tasks(function, tasks, on_done, key=function.__name__.replace("_", "-"),
                                   labels=[f"segment {k + 1} of {len(tasks)}" for k in range(len(tasks))],
                                   workers=workers)
+    if executor is not None and not getattr(executor, "processes", True):
+        workers = 1  # --serial: one process
     workers = max(1, min(workers, len(tasks), os.cpu_count() or 1))
     results: list[Any] = [None] * len(tasks)
     if workers == 1:
