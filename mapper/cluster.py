@@ -204,6 +204,7 @@ class TaskResult:
     console: str  # diagnosis), whatever its __init__ takes
     cpu_seconds: float
     worker: str
+    cores: int  # the cores it held (its pycolmap, OpenCV, OpenMP and BLAS threads)
 
     def raised(self) -> LmapError | None:
         if self.error is None:
@@ -225,6 +226,7 @@ def run_task(function: Callable, args: tuple, kwargs: dict, cores: int, label: s
     """One task on a worker: the cores it may use held, OpenCV's threads set to them, its console captured;
     ``clear``: outputs under ``out_dir`` an earlier attempt (a worker killed mid-step) left, removed first."""
     import cv2
+    from threadpoolctl import threadpool_limits
 
     from mapper.steps import remove_path
 
@@ -244,10 +246,13 @@ def run_task(function: Callable, args: tuple, kwargs: dict, cores: int, label: s
         cv2.setNumThreads(share)
         if "options" in kwargs:
             kwargs = {**kwargs, "options": for_worker(kwargs["options"], share)}
-        try:
-            value, error = function(*args, **kwargs), None
-        except LmapError as raised:
-            value, error = None, (type(raised), raised.args, dict(raised.__dict__))
+        # OpenMP (pycolmap's verification) and BLAS to the share as well: a Dask nanny starts its workers with
+        # OMP_NUM_THREADS=1, which made the sample's matching and registration run on one core of two.
+        with threadpool_limits(limits=share):
+            try:
+                value, error = function(*args, **kwargs), None
+            except LmapError as raised:
+                value, error = None, (type(raised), raised.args, dict(raised.__dict__))
     finally:
         router.local.buffer = None
         _task.state = previous
@@ -258,7 +263,7 @@ def run_task(function: Callable, args: tuple, kwargs: dict, cores: int, label: s
         worker = get_worker().address
     except (ImportError, ValueError):
         worker = "this process"
-    return TaskResult(value, error, buffer.getvalue(), _cpu_seconds() - started, worker)
+    return TaskResult(value, error, buffer.getvalue(), _cpu_seconds() - started, worker, share)
 
 
 def _step_call(run: Callable, options: Any, inputs: Any, out_dir: str | None) -> dict:
@@ -289,8 +294,9 @@ class Executor:
     description = "serial"
 
     def run_step(self, run: Callable, options: Any, inputs: dict, out_dir: Path, *, key: str, label: str,
-                 outputs: Sequence[str] = (), cores: int | None = None) -> tuple[dict, float | None]:
-        """``run(options, inputs, out_dir)`` -> (its record, CPU seconds it took or None: measured by the caller)."""
+                 outputs: Sequence[str] = (), cores: int | None = None) -> tuple[dict, dict | None]:
+        """``run(options, inputs, out_dir)`` -> (its record, where it ran as a task: ``cpu_seconds``, ``cores`` it
+        held, ``worker``; None: here, measured by the caller)."""
         return run(options, inputs, out_dir), None
 
     def map_tasks(self, function: Callable, tasks: Sequence[tuple], on_done: Callable[[int, Any], None], *,
@@ -395,7 +401,7 @@ class DaskExecutor(Executor):
             if label not in str(error):
                 error.args = (f"{label}: {error}",)
             raise
-        return result.value, result.cpu_seconds
+        return result.value, {"cpu_seconds": result.cpu_seconds, "cores": result.cores, "worker": result.worker}
 
     def map_tasks(self, function, tasks, on_done, *, key, labels, workers):
         from distributed import as_completed

@@ -398,7 +398,7 @@ class StepRunner:
         with self._lock:
             if self.progress is not None:
                 self.progress.start(step.name)
-        started, cpu_started, task_cpu = time.perf_counter(), cpu_seconds(), None
+        started, cpu_started, task = time.perf_counter(), cpu_seconds(), None
         found = None if self.fresh else self._find(step, fingerprint)
         if found is not None:
             source, stored = found
@@ -413,7 +413,7 @@ class StepRunner:
             inputs = {k: v.value if isinstance(v, Content) else v.path if isinstance(v, Produced) else v
                       for k, v in step.inputs.items()}
             if step.walk is not None and self.executor is not None:  # a walk's step: the executor's task
-                record, task_cpu = self.executor.run_step(
+                record, task = self.executor.run_step(
                     step.run, step.options, inputs, step.out_dir, key=f"{step.name}-{step.walk}-{fingerprint[:8]}",
                     label=f"walk {step.walk}, {step.name}", outputs=step.outputs, cores=step.cores)
             else:
@@ -427,7 +427,7 @@ class StepRunner:
             write_text_atomic(record_path, json.dumps(stored, indent=1) + "\n")
             status, where = "ran", None
         seconds = time.perf_counter() - started
-        spent = cpu_seconds() - cpu_started if task_cpu is None else task_cpu  # a task's own, on its worker
+        spent = cpu_seconds() - cpu_started if task is None else task["cpu_seconds"]  # a task's own, on its worker
         with self._lock:
             self.fingerprints[step.name] = self.fingerprints[step.qualified_name] = fingerprint
             self.status[step.qualified_name] = status
@@ -435,6 +435,8 @@ class StepRunner:
             self._outputs.update(step.out_dir / name for name in stored["files"])
             entry = {"step": step.name, "walk": step.walk, "status": status, "fingerprint": fingerprint,
                      "seconds": round(seconds, 3), "cpu_seconds": round(spent, 3)}
+            if task is not None:  # where it ran: a cluster's worker, with how many cores
+                entry.update(worker=task["worker"], cores=task["cores"])
             if status == "reused":
                 entry["seconds_when_run"] = stored.get("seconds")
                 entry["reused_from"] = "OUT.partial" if where == self.staging else "OUT"
@@ -458,15 +460,16 @@ class StepRunner:
                 self.progress.start(name)
         started, cpu_started = time.perf_counter(), cpu_seconds()
         if task and walk is not None and self._parallel():
-            (value, figures), spent = self.executor.run_step(
+            (value, figures), task = self.executor.run_step(
                 _call_work, work, args, None, key=f"{name}-{walk}", label=f"walk {walk}, {name}", cores=cores)
         else:
-            (value, figures), spent = work(*args), None
+            (value, figures), task = work(*args), None
         seconds = time.perf_counter() - started
-        spent = cpu_seconds() - cpu_started if spent is None else spent
+        spent = cpu_seconds() - cpu_started if task is None else task["cpu_seconds"]
         with self._lock:
             self._add_entry({"step": name, "walk": walk, "status": "ran", "fingerprint": None,
-                             "seconds": round(seconds, 3), "cpu_seconds": round(spent, 3)})
+                             "seconds": round(seconds, 3), "cpu_seconds": round(spent, 3),
+                             **({"worker": task["worker"], "cores": task["cores"]} if task else {})})
             if self.progress is not None:
                 self.progress.finish(name, seconds, **figures)
             if task and walk is not None:

@@ -33,9 +33,11 @@ def test_segments_of_a_task_run_as_tasks_and_map_the_same(tmp_path):
     assert here["segments"] == 3 and not here["on_cluster"]
     options = cluster.ClusterOptions(workers=2)
     with cluster.open_executor(options, tmp_path, [images], quiet=True, walks=2) as executor:
-        record, cpu = executor.run_step(map_walk, OPTIONS, inputs, tmp_path / "task", key="mapping-test",
-                                        label="walk test, mapping")
-    assert record["on_cluster"] and record["segments"] == 3 and cpu is not None
+        record, task = executor.run_step(map_walk, OPTIONS, inputs, tmp_path / "task", key="mapping-test",
+                                         label="walk test, mapping")
+    assert record["on_cluster"] and record["segments"] == 3
+    assert task["worker"].startswith("tcp://127.0.0.1:") and 1 <= task["cores"] <= cluster.machine_cores()
+    assert task["cpu_seconds"] > 0
     assert record["poses"].keys() == here["poses"].keys() and len(here["poses"]) == 15
     for name, pose in here["poses"].items():
         np.testing.assert_array_equal(np.array(record["poses"][name]), np.array(pose))
