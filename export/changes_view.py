@@ -86,6 +86,10 @@ class ChangesView:
                 "summary": self.summary() if self.comparable else {}}
 
     def format_text(self) -> str:
+        if not self.comparable and len(self.walks) >= 2:  # a stored judgement of every walk: none before them
+            return (f"{self.path}: {len(self.walks)} walks, but its stored judgement judges all of them "
+                    f"({', '.join(w.label for w in self.judged)}) against no earlier walk: nothing to compare; "
+                    "--since LABEL judges the walks after LABEL")
         if not self.comparable:
             label = self.walks[0].label if self.walks else "one walk"
             return f"{self.path}: one walk ({label}): nothing to compare (changes need a map of two or more walks)"
@@ -198,6 +202,8 @@ def changes_of_map(landmark_map: LandmarkMap, path: Path, since: str | None = No
         if judged_ids and judged_ids != {w.walk_id for w in view.judged}:  # the build judged another split
             view.judged = [w for w in walks if w.walk_id in judged_ids]
             view.earlier = [w for w in walks if w.walk_id not in judged_ids]
+            if not view.earlier:  # every walk judged, none to judge against: no status says anything
+                view.changes = []
     else:
         view.changes = judge_changes(landmark_map, landmark_map.evidence, {w.walk_id for w in view.judged},
                                      recorded_options(landmark_map, path))

@@ -602,9 +602,13 @@ def schema_at_least(summary: MapSummary | None, minor: int) -> bool:
 
 
 def changed_counts(build: BuildFolder) -> dict[str, int] | None:
-    """gone / new / moved counts of the stored judgement (None: one walk, or a map before change evidence)."""
+    """gone / new / moved counts of the stored judgement (None: one walk, a map before change evidence, or a
+    stored judgement of every walk, against none)."""
     landmark_map = build.landmark_map
     if landmark_map is None or len(landmark_map.walks_or_implicit()) < 2 or not schema_at_least(build.map_summary, 5):
+        return None
+    judged = set(landmark_map.changes[0].judged_walk_ids) if landmark_map.changes else set()
+    if judged >= {w.walk_id for w in landmark_map.walks_or_implicit()}:  # every walk judged: nothing compared
         return None
     counts = {status: 0 for status in (CHANGE_GONE, CHANGE_NEW, CHANGE_MOVED)}
     for change in landmark_map.changes:
@@ -629,6 +633,10 @@ def changes_section(build: BuildFolder) -> str:
             "rebuild with this version of lmap (the same `lmap build` or `lmap extend` command into the same folder: "
             "only the landmark step runs again) to see what changed between the walks."))
     view = changes_of_map(landmark_map, build.folder / "map.lmap")
+    if not view.comparable:  # the stored judgement judges every walk: none before them to compare with
+        return section_html("changes", title, note_html(
+            f"The map's stored judgement judges every walk ({', '.join(w.label for w in view.judged)}) against no "
+            "earlier walk: nothing to compare; `lmap changes OUT --since LABEL` judges the walks after LABEL."))
     counts = view.summary()
     judged, earlier = ", ".join(w.label for w in view.judged), ", ".join(w.label for w in view.earlier)
     changed = [c for c in view.changes if c.status in CHANGED]

@@ -540,3 +540,29 @@ def test_frames_are_looked_up_where_each_kind_of_walk_keeps_them(tmp_path):
     assert frame_file(dirs, "L/rgb/1.png", "L") == tmp_path / "lists" / "rgb" / "1.png"
     assert frame_file(dirs, "I/a.jpg", "I") == tmp_path / "images" / "a.jpg"
     assert frame_file(dirs, "I/missing.jpg", "I") is None
+
+
+def test_a_stored_judgement_of_every_walk_compares_nothing(changed, tmp_path):
+    """A valid map whose landmark_changes judge the walks from the first one on (since_walk_id 1): no walk is
+    earlier, so its stored statuses say nothing; the command and the report say so instead of listing them as
+    changes of a map of "one walk"."""
+    out = tmp_path / "out"
+    shutil.copytree(changed, out)
+    with sqlite3.connect(out / "map.lmap") as db:
+        db.execute("UPDATE landmark_changes SET since_walk_id = 1")
+    db.close()
+    assert run("validate", out / "map.lmap").exit_code == 0  # the format allows it
+    result = run("changes", out)
+    assert result.exit_code == 0, result.output
+    assert result.output.strip() == (f"{out / 'map.lmap'}: 2 walks, but its stored judgement judges all of them "
+                                     "(A, B) against no earlier walk: nothing to compare; --since LABEL judges the "
+                                     "walks after LABEL")
+    document = json.loads(run("changes", out, "--json").output)
+    assert document["comparable"] is False and document["landmarks"] == [] and document["summary"] == {}
+    assert document["judged"] == ["A", "B"] and document["against"] == []
+    assert run("changes", out, "--since", "A").output.splitlines()[-1] == \
+        "summary: 1 stable, 1 gone, 1 new, 2 moved, 1 unknown"  # judged again from the evidence
+    page = write_report(out).read_text(encoding="utf-8")
+    changes = section(page, "changes")
+    assert "against no earlier walk: nothing to compare" in changes and '<div class="landmark">' not in changes
+    assert "changed landmarks</div>" not in page
