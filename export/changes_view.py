@@ -25,6 +25,7 @@ from landmarks.types import (CHANGE_GONE, CHANGE_MOVED, CHANGE_NEW, CHANGE_STABL
 MAP_FILE = "map.lmap"  # the map in a build folder
 EVIDENCE_TABLE = "landmark_evidence"  # map file 1.5+: what each walk said about each landmark
 CHANGED = (CHANGE_GONE, CHANGE_NEW, CHANGE_MOVED)  # what the report shows side by side (unknown: did not look)
+MAX_WALK_NOTES = 10  # walks without frames in the map named one by one (the rest counted)
 
 
 class NoChangeEvidence(MapFileError):
@@ -207,8 +208,11 @@ def changes_of_map(landmark_map: LandmarkMap, path: Path, since: str | None = No
     else:
         view.changes = judge_changes(landmark_map, landmark_map.evidence, {w.walk_id for w in view.judged},
                                      recorded_options(landmark_map, path))
+    absent = [w for w in view.judged + view.earlier if not frames_of.get(w.walk_id)]
     view.notes = [f"walk {w.label} has no frames in the map (component {w.component}: not joined to the map), so it "
-                  "looked at nothing here" for w in view.judged + view.earlier if not frames_of.get(w.walk_id)]
+                  "looked at nothing here" for w in absent[:MAX_WALK_NOTES]]
+    if len(absent) > MAX_WALK_NOTES:  # a map may list any number of walks: the output stays a screen
+        view.notes.append(f"{len(absent) - MAX_WALK_NOTES} more walks have no frames in the map either")
     return view
 
 

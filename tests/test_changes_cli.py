@@ -566,3 +566,21 @@ def test_a_stored_judgement_of_every_walk_compares_nothing(changed, tmp_path):
     changes = section(page, "changes")
     assert "against no earlier walk: nothing to compare" in changes and '<div class="landmark">' not in changes
     assert "changed landmarks</div>" not in page
+
+
+def test_many_walks_without_frames_are_named_ten_at_most(changed, tmp_path):
+    """A map may list any number of walks (a damaged or hostile one a million): walks without frames in the map are
+    named ten at most, then counted, so the output stays a screen whatever the file holds."""
+    path = tmp_path / "walks.lmap"
+    shutil.copy(changed / "map.lmap", path)
+    with sqlite3.connect(path) as db:
+        db.executemany("INSERT INTO walks (walk_id, label, source, frames, component) VALUES (?, ?, NULL, 0, 0)",
+                       [(i, f"W{i}") for i in range(3, 503)])
+        db.execute("UPDATE landmark_changes SET since_walk_id = 502")
+    db.close()
+    result = run("changes", path)
+    assert result.exit_code == 0, result.output
+    notes = [line for line in result.output.splitlines() if line.startswith("  note: ")]
+    assert len(notes) == 11 and notes[0].startswith("  note: walk W502 has no frames in the map")
+    assert notes[-1] == "  note: 490 more walks have no frames in the map either"
+    assert len(json.loads(run("changes", path, "--json").output)["notes"]) == 11
