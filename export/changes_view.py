@@ -299,20 +299,31 @@ def walk_image_dirs(folder: Path, manifest: dict) -> dict[str, list[Path]]:
         walk_folder = walk.get("folder")
         if isinstance(walk_folder, str) and ".." not in Path(walk_folder).parts and not Path(walk_folder).is_absolute():
             candidates.append(folder / walk_folder / "frames")
-        source = walk.get("source")
-        if isinstance(source, str) and source:
-            candidates.append(Path(source) if walk.get("kind") == "images" else Path(source).parent)
-            candidates.append(Path(source))
+        candidates += source_dirs(walk.get("source"), walk.get("kind"))
         dirs[walk["label"]] = candidates
     one = (manifest.get("input") or {}).get("source") if isinstance(manifest.get("input"), dict) else None
+    kind = manifest["input"].get("kind") if isinstance(manifest.get("input"), dict) else None
     outputs = manifest.get("outputs") if isinstance(manifest.get("outputs"), dict) else {}
     frames = outputs.get("frames")
     extra = [folder / frames.strip("/")] if isinstance(frames, str) and ".." not in Path(frames).parts \
         and not Path(frames).is_absolute() else []
-    if isinstance(one, str) and one:
-        extra += [Path(one), Path(one).parent]
+    extra += source_dirs(one, kind)
     dirs.setdefault("", extra)  # a one-walk map's bare frame names
     return dirs
+
+
+def source_dirs(source, kind) -> list[Path]:
+    """Where a recording's own frames are: an image folder itself, a list file's folder (its names are relative
+    to it); no kind (an older manifest): either. None for a video or a bag (their frames were decoded into the
+    build's folder: the folder holding the file is none of the build's inputs) nor a site (``input.source`` joins
+    its walks' sources; each walk has its own entry)."""
+    if not isinstance(source, str) or not source:
+        return []
+    if kind == "images":
+        return [Path(source)]
+    if kind == "list":
+        return [Path(source).parent]
+    return [Path(source), Path(source).parent] if kind is None else []
 
 
 def frame_file(dirs: dict[str, list[Path]], keyframe_name: str, label: str) -> Path | None:

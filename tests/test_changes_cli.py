@@ -584,3 +584,26 @@ def test_many_walks_without_frames_are_named_ten_at_most(changed, tmp_path):
     assert len(notes) == 11 and notes[0].startswith("  note: walk W502 has no frames in the map")
     assert notes[-1] == "  note: 490 more walks have no frames in the map either"
     assert len(json.loads(run("changes", path, "--json").output)["notes"]) == 11
+
+
+def test_frames_are_never_looked_up_beside_a_video_or_a_bag(tmp_path, monkeypatch):
+    """A video's or a bag's frames exist only where the build decoded them (walks/LABEL/frames): an image of the
+    frame's name in the recording's folder is none of the build's inputs, nor is the working folder that a site's
+    joined source text ("A; B") names."""
+    out = tmp_path / "out"
+    out.mkdir()
+    for name in ("000001.png", "1700000000.100000000.jpg"):
+        (tmp_path / name).write_bytes(b"not this frame")
+    manifest = {"walks": [{"label": "V", "folder": "walks/V", "source": str(tmp_path / "run.mp4"), "kind": "video"},
+                          {"label": "R", "folder": "walks/R", "source": str(tmp_path / "run.bag"), "kind": "bag"}],
+                "input": {"source": "A; B", "kind": "site"}}
+    monkeypatch.chdir(tmp_path)  # "A; B" is relative: its folder is the working one
+    dirs = walk_image_dirs(out, manifest)
+    assert frame_file(dirs, "V/000001.png", "V") is None
+    assert frame_file(dirs, "R/1700000000.100000000.jpg", "R") is None
+    one = walk_image_dirs(out, {"input": {"source": str(tmp_path / "run.mp4"), "kind": "video"},
+                                "outputs": {"frames": "frames/"}})
+    assert frame_file(one, "000001.png", "") is None
+    (out / "frames").mkdir()
+    (out / "frames" / "000001.png").write_bytes(b"png")
+    assert frame_file(one, "000001.png", "") == out / "frames" / "000001.png"
