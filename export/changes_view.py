@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
+import struct
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -341,30 +343,74 @@ def frame_file(dirs: dict[str, list[Path]], keyframe_name: str, label: str) -> P
     return None
 
 
+MAX_HEADER_SEGMENTS = 10_000  # JPEG segments walked to its frame header at most (EXIF, ICC, thumbnails come first)
+
+
 def header_size(path: Path) -> tuple[int, int] | None:
-    """(width, height) from a PNG's or a JPEG's header (read before decoding: a small file can declare a huge
-    image); None for another format or a header that does not say."""
+    """(width, height) from an image file's header, read before decoding (a small file can declare a huge image):
+    PNG, JPEG (its segments walked to the frame header, however far into the file), BMP, TIFF (the first image
+    directory), PGM/PPM -- the formats a traversal reads; None for anything else or a header that does not say."""
     try:
         with open(path, "rb") as handle:
             head = handle.read(65536)
-    except OSError:
+            if head.startswith(b"\x89PNG"):
+                return png_size(head[:33])
+            if head.startswith(b"\xff\xd8"):
+                return _jpeg_size(handle)
+            if head.startswith(b"BM") and len(head) >= 26:
+                width, height = (struct.unpack("<HH", head[18:22]) if struct.unpack("<I", head[14:18])[0] == 12
+                                 else struct.unpack("<ii", head[18:26]))
+                return width, abs(height)
+            if head[:4] in (b"II*\x00", b"MM\x00*"):
+                return _tiff_size(handle, head)
+            if head[:1] == b"P" and head[1:2] in (b"1", b"2", b"3", b"4", b"5", b"6"):
+                fields = re.sub(rb"#[^\n]*", b" ", head[2:4096]).split()
+                return int(fields[0]), int(fields[1])
+    except (OSError, struct.error, ValueError, IndexError):
         return None
-    if head.startswith(b"\x89PNG"):
-        return png_size(head[:33])
-    if not head.startswith(b"\xff\xd8"):
-        return None
-    at = 2
-    while at + 9 <= len(head) and head[at] == 0xFF:
-        marker, length = head[at + 1], int.from_bytes(head[at + 2:at + 4], "big")
-        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # a start of frame: its size
-            return int.from_bytes(head[at + 7:at + 9], "big"), int.from_bytes(head[at + 5:at + 7], "big")
-        at += 2 + length
     return None
 
 
+def _jpeg_size(handle) -> tuple[int, int] | None:
+    handle.seek(2)
+    for _ in range(MAX_HEADER_SEGMENTS):
+        segment = handle.read(4)
+        if len(segment) < 4 or segment[0] != 0xFF:
+            return None
+        marker = segment[1]
+        if marker == 0xFF:  # a fill byte
+            handle.seek(-3, 1)
+            continue
+        if marker == 0x01 or 0xD0 <= marker <= 0xD8:  # no length
+            handle.seek(-2, 1)
+            continue
+        length = int.from_bytes(segment[2:4], "big")
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # a start of frame: its size
+            body = handle.read(5)
+            return (int.from_bytes(body[3:5], "big"), int.from_bytes(body[1:3], "big")) if len(body) == 5 else None
+        if marker == 0xDA or length < 2:  # image data before any frame header, or a damaged length
+            return None
+        handle.seek(length - 2, 1)
+    return None
+
+
+def _tiff_size(handle, head: bytes) -> tuple[int, int] | None:
+    order = "<" if head[:2] == b"II" else ">"
+    handle.seek(struct.unpack(order + "I", head[4:8])[0])
+    count = struct.unpack(order + "H", handle.read(2))[0]
+    entries = handle.read(12 * count)
+    values = {}
+    for i in range(count):
+        tag, kind = struct.unpack(order + "HH", entries[12 * i:12 * i + 4])
+        if tag in (256, 257):
+            value = entries[12 * i + 8:12 * i + 12]
+            values[tag] = struct.unpack(order + ("H" if kind == 3 else "I"), value[:2] if kind == 3 else value)[0]
+    return (values[256], values[257]) if 256 in values and 257 in values else None
+
+
 def read_frame(path: Path, camera) -> np.ndarray | None:
-    """A walk's frame as BGR, only when its header says the camera's size (a PNG or a JPEG: anything else only
-    when the file is small enough that its pixels are bounded); None when it is not that frame or not readable."""
+    """A walk's frame as BGR, only when its header says the camera's size (nothing is decoded whose header does not
+    say its size: its pixels would be unbounded); None when it is not that frame or not readable."""
     import cv2
 
     try:
@@ -372,9 +418,8 @@ def read_frame(path: Path, camera) -> np.ndarray | None:
             return None
     except OSError:
         return None
-    size = header_size(path)
-    if size is not None and size != (camera.width, camera.height):
-        return None  # replaced since the build (or never the frame the map was made from)
+    if header_size(path) != (camera.width, camera.height):
+        return None  # replaced since the build (or never the frame the map was made from), or not an image
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if image is None or image.shape[:2] != (camera.height, camera.width):
         return None

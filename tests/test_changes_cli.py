@@ -607,3 +607,37 @@ def test_frames_are_never_looked_up_beside_a_video_or_a_bag(tmp_path, monkeypatc
     (out / "frames").mkdir()
     (out / "frames" / "000001.png").write_bytes(b"png")
     assert frame_file(one, "000001.png", "") == out / "frames" / "000001.png"
+
+
+def test_a_frame_is_decoded_only_when_its_header_says_the_cameras_size(tmp_path):
+    """The report crops a frame only after its header said the camera's size, in every format a traversal reads
+    (a JPEG's frame header after 128 kB of other segments too); a 130 kB JPEG that declares 12000 x 12000 pixels
+    behind such segments is never decoded (it took 0.8 GB), nor is a file whose header does not say its size."""
+    import resource
+    import struct
+
+    from export.changes_view import header_size, read_frame
+
+    class Camera:
+        width, height = 64, 48
+
+    image = np.random.default_rng(0).integers(0, 255, (48, 64, 3), np.uint8)
+    for suffix in (".png", ".jpg", ".bmp", ".tif", ".ppm", ".pgm"):
+        path = tmp_path / f"frame{suffix}"
+        assert cv2.imwrite(str(path), image[:, :, 0] if suffix == ".pgm" else image)
+        assert header_size(path) == (64, 48), suffix
+        assert read_frame(path, Camera) is not None, suffix
+    jpeg = (tmp_path / "frame.jpg").read_bytes()
+    padding = b"".join(b"\xff\xef" + struct.pack(">H", 65535) + bytes(65533) for _ in range(2))  # APP15 x 2
+    far = tmp_path / "far.jpg"
+    far.write_bytes(jpeg[:2] + padding + jpeg[2:])
+    assert header_size(far) == (64, 48) and read_frame(far, Camera) is not None
+    bomb = bytearray(jpeg[:2] + padding + jpeg[2:])
+    at = bomb.find(b"\xff\xc0")
+    bomb[at + 5:at + 9] = struct.pack(">HH", 12000, 12000)
+    (tmp_path / "bomb.jpg").write_bytes(bytes(bomb))
+    (tmp_path / "frame.gif").write_bytes(b"GIF89a" + bytes(100))
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    assert header_size(tmp_path / "bomb.jpg") == (12000, 12000)
+    assert read_frame(tmp_path / "bomb.jpg", Camera) is None and read_frame(tmp_path / "frame.gif", Camera) is None
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 100_000  # kB: nothing near 0.4 GB
