@@ -207,12 +207,21 @@ def changes_of_map(landmark_map: LandmarkMap, path: Path, since: str | None = No
             view.earlier = [w for w in walks if w.walk_id not in judged_ids]
             if not view.earlier:  # every walk judged, none to judge against: no status says anything
                 view.changes = []
+        stored = {c.landmark_id for c in view.changes}
+        missing = [lm for lm in landmark_map.objects if lm.landmark_id not in stored]
+        if view.earlier and missing:  # a status missing is not "stable": judge the stored split again, all of it
+            view.changes = judge_changes(landmark_map, landmark_map.evidence, {w.walk_id for w in view.judged},
+                                         recorded_options(landmark_map, path))
     else:
         view.changes = judge_changes(landmark_map, landmark_map.evidence, {w.walk_id for w in view.judged},
                                      recorded_options(landmark_map, path))
+        missing = []
     absent = [w for w in view.judged + view.earlier if not frames_of.get(w.walk_id)]
     view.notes = [f"walk {w.label} has no frames in the map (component {w.component}: not joined to the map), so it "
                   "looked at nothing here" for w in absent[:MAX_WALK_NOTES]]
+    if view.earlier and missing:
+        view.notes.insert(0, f"the map stores no status for {len(missing)} of its {len(landmark_map.objects)} "
+                             "landmarks: every status judged again from its evidence")
     if len(absent) > MAX_WALK_NOTES:  # a map may list any number of walks: the output stays a screen
         view.notes.append(f"{len(absent) - MAX_WALK_NOTES} more walks have no frames in the map either")
     return view

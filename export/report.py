@@ -607,14 +607,13 @@ def changed_counts(build: BuildFolder) -> dict[str, int] | None:
     landmark_map = build.landmark_map
     if landmark_map is None or len(landmark_map.walks_or_implicit()) < 2 or not schema_at_least(build.map_summary, 5):
         return None
-    judged = set(landmark_map.changes[0].judged_walk_ids) if landmark_map.changes else set()
-    if judged >= {w.walk_id for w in landmark_map.walks_or_implicit()}:  # every walk judged: nothing compared
+    from export.changes_view import CHANGED, changes_of_map
+
+    view = changes_of_map(landmark_map, build.folder / "map.lmap")  # what the changes section shows
+    if not view.comparable:  # every walk judged: nothing compared
         return None
-    counts = {status: 0 for status in (CHANGE_GONE, CHANGE_NEW, CHANGE_MOVED)}
-    for change in landmark_map.changes:
-        if change.status in counts:
-            counts[change.status] += 1
-    return counts
+    counts = view.summary()
+    return {status: counts[status] for status in CHANGED}
 
 
 def changes_section(build: BuildFolder) -> str:

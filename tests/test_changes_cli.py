@@ -641,3 +641,26 @@ def test_a_frame_is_decoded_only_when_its_header_says_the_cameras_size(tmp_path)
     assert header_size(tmp_path / "bomb.jpg") == (12000, 12000)
     assert read_frame(tmp_path / "bomb.jpg", Camera) is None and read_frame(tmp_path / "frame.gif", Camera) is None
     assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 100_000  # kB: nothing near 0.4 GB
+
+
+def test_a_landmark_without_a_stored_status_is_not_called_stable(changed, tmp_path):
+    """landmark_changes emptied (or some rows deleted: the format allows a map without statuses): the command said
+    "no changes: every landmark is stable" with a summary of 0 stable; now the stored split is judged again from
+    the evidence, with a note, and the report's glance and section agree with it."""
+    stored = json.loads(run("changes", changed, "--json").output)
+    for where in ("", " WHERE status = 'gone'"):
+        out = tmp_path / f"out{len(where)}"
+        shutil.copytree(changed, out)
+        with sqlite3.connect(out / "map.lmap") as db:
+            db.execute(f"DELETE FROM landmark_changes{where}")
+        db.close()
+        assert run("validate", out / "map.lmap").exit_code == 0
+        document = json.loads(run("changes", out, "--json").output)
+        assert document["landmarks"] == stored["landmarks"] and document["summary"] == stored["summary"]
+        missing = 6 if not where else 1
+        assert document["notes"] == [f"the map stores no status for {missing} of its 6 landmarks: every status "
+                                     "judged again from its evidence"]
+        page = write_report(out).read_text(encoding="utf-8")
+        assert "<div><b>1 gone, 1 new, 2 moved</b>changed landmarks</div>" in page
+        assert sorted(int(i) for i in re.findall(r'<div class="landmark"><b>#(\d+)</b>', section(page, "changes"))) \
+            == [2, 3, 4, 5]
