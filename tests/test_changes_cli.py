@@ -507,9 +507,8 @@ def test_a_real_two_walk_build_reports_what_lmap_changes_lists(tmp_path):
     page = (out / "report.html").read_text(encoding="utf-8")  # the build's own report
     changes = section(page, "changes")
     shown = sorted(int(i) for i in re.findall(r'<div class="landmark"><b>#(\d+)</b>', changes))
-    assert shown == changed
-    if not changed:
-        assert '<p class="ok">No changes: walk B against A' in changes
+    # the scene's gone, new and moved pair (tests/test_changes_scene.py): an empty list would compare nothing
+    assert len(changed) == 4 and shown == changed, document["landmarks"]
     assert all(image is not None for _, image in data_images(changes))
     build = load_build(out)
     crops = 0
