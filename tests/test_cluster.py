@@ -209,6 +209,40 @@ def scheduler(tmp_path_factory):
             kill(process)
 
 
+def can_hide_folders() -> bool:
+    """A private mount namespace for a worker (root, util-linux's unshare): the way to give it another view."""
+    try:
+        return subprocess.run(["unshare", "--mount", "--propagation", "private", "true"], capture_output=True,
+                              timeout=30).returncode == 0
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+
+
+@pytest.mark.skipif(not can_hide_folders(), reason="needs root and unshare --mount to hide a folder from a worker")
+def test_a_worker_that_does_not_see_out_is_named_before_any_work(walks, tmp_path):
+    site = tmp_path / "site"  # OUT's parent: an empty tmpfs in the worker's own mount namespace
+    site.mkdir()
+    port = free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    worker_port = free_port()
+    hidden = " ".join([*dask_command("worker"), address, "--nthreads", "1", "--no-nanny", "--host", "127.0.0.1",
+                       "--worker-port", str(worker_port), "--dashboard-address", ":0"])
+    processes = [start(*dask_command("scheduler"), "--host", "127.0.0.1", "--port", str(port),
+                       "--dashboard-address", ":0", log=tmp_path / "scheduler.log")]
+    try:
+        processes.append(start("unshare", "--mount", "--propagation", "private", "sh", "-c",
+                               f"mount -t tmpfs none {site} && exec {hidden}", log=tmp_path / "worker.log"))
+        result = lmap_build(walks, site / "out", "--scheduler", address, "--quiet", check=False)
+    finally:
+        for process in reversed(processes):
+            kill(process)
+    assert result.returncode == 1, result.stderr
+    line = [line for line in result.stderr.splitlines() if line.startswith("error:")][-1]
+    assert f"Dask worker tcp://127.0.0.1:{worker_port} cannot see {site}/out.partial/" in line, line
+    assert "same paths" in line
+    assert not (site / "out.partial" / "walks").exists()  # before any work
+
+
 def test_scheduler_and_two_worker_processes_give_the_serial_map(walks, serial, scheduler, tmp_path):
     address, _workers = scheduler
     result = lmap_build(walks, tmp_path / "out", "--scheduler", address)
