@@ -224,26 +224,28 @@ def flagged_details(out: Path, report: dict) -> list[dict]:
 # ---------------------------------------------------------------- painting a landmark out of walk B
 
 
-def choose_landmark(out: Path, report: dict) -> dict | None:
+def choose_landmark(out: Path, report: dict, only: int | None = None) -> dict | None:
     """The landmark of a no-change build both walks saw from similar distances, and that B will be asked about
     once it is painted out: stable, views in A and in B (at least 3 each), the ratio of their median view distances
-    within DISTANCE_RATIO, and the most frames of B that look at it like A's own views did (what B would be
-    expected to see of an object only A boxed; at least MIN_COMPARABLE), then the nearest ratio."""
+    nearest 1 (within DISTANCE_RATIO), with at least MIN_COMPARABLE frames of B that look at it like A's own views
+    did (what B would be expected to see of an object only A boxed), ties broken by more such frames. ``only``: that
+    landmark (it must still pass those tests)."""
     site = SiteMap(out)
     flagged = {entry["id"] for entry in report.get("landmarks", [])}
     candidates = []
     for lid in site.landmarks:
         views = site.views_by_walk(lid)
-        if lid in flagged or len(views.get("A", [])) < 3 or len(views.get("B", [])) < 3:
+        if (only is not None and lid != only) or lid in flagged or len(views.get("A", [])) < 3 \
+                or len(views.get("B", [])) < 3:
             continue
         median = {label: float(np.median([v.distance for v in views[label]])) for label in ("A", "B")}
         ratio = max(median.values()) / min(median.values())
         comparable = site.looked(lid, "B", like_walk="A")
         if ratio <= DISTANCE_RATIO and len(comparable) >= MIN_COMPARABLE:
-            candidates.append((-len(comparable), ratio, lid, median, comparable))
+            candidates.append((ratio, -len(comparable), lid, median, comparable))
     if not candidates:
         return None
-    _, ratio, lid, median, comparable = min(candidates)
+    ratio, _, lid, median, comparable = min(candidates)
     lm = site.landmarks[lid]
     views = site.views_by_walk(lid)
     return {"id": lid, "kind": lm.kind, "colour": lm.colour_name, "size": round(float(lm.size), 3),
@@ -251,7 +253,7 @@ def choose_landmark(out: Path, report: dict) -> dict | None:
             "median_distance": {k: round(v, 2) for k, v in median.items()},
             "comparable_b_frames": frame_ranges(comparable),
             "candidates": [{"id": c[2], "size": round(float(site.landmarks[c[2]].size), 3),
-                            "distance_ratio": round(c[1], 3), "comparable": -c[0]} for c in sorted(candidates)],
+                            "distance_ratio": round(c[0], 3), "comparable": -c[1]} for c in sorted(candidates)],
             "views": {label: frame_ranges([site.keyframes[v.keyframe_id].name for v in views[label]])
                       for label in ("A", "B")}}
 
@@ -415,6 +417,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--margin", type=float, default=0.1,
                         help="the painted cover grows by this share of the hull's diagonal (at least 6 px)")
+    parser.add_argument("--landmark", type=int, default=None,
+                        help="paint this landmark of the same run's map (it must pass the choice's tests)")
     parser.add_argument("--json", type=Path, default=None, help="write every figure into this file")
     args = parser.parse_args(argv)
     runs = [r for r in args.runs.split(",") if r]
@@ -436,9 +440,10 @@ def main(argv: list[str] | None = None) -> None:
         results["same"] = {"reused": str(same_out), "changes": lmap_changes(same_out)}
     if "painted" in runs:
         report = results["same"]["changes"]
-        chosen = choose_landmark(same_out, report)
+        chosen = choose_landmark(same_out, report, args.landmark)
         if chosen is None:
-            print("painted: no landmark both walks saw from similar distances (views >= 5 in each)")
+            print("painted: no landmark both walks saw from similar distances (views >= 3 in each, distance ratio "
+                  f"<= {DISTANCE_RATIO}, >= {MIN_COMPARABLE} frames of B looking at it like A's views)")
         else:
             print(f"painted: landmark #{chosen['id']} ({chosen['kind']} {chosen['colour']} {chosen['size']} m at "
                   f"{chosen['center']}), median view distance A {chosen['median_distance']['A']} m, "
