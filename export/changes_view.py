@@ -28,6 +28,7 @@ MAP_FILE = "map.lmap"  # the map in a build folder
 EVIDENCE_TABLE = "landmark_evidence"  # map file 1.5+: what each walk said about each landmark
 CHANGED = (CHANGE_GONE, CHANGE_NEW, CHANGE_MOVED)  # what the report shows side by side (unknown: did not look)
 MAX_WALK_NOTES = 10  # walks without frames in the map named one by one (the rest counted)
+MAX_LABELS_SHOWN = 20  # walk labels in a line of text (the rest counted; the JSON lists every one)
 
 
 class NoChangeEvidence(MapFileError):
@@ -91,13 +92,13 @@ class ChangesView:
     def format_text(self) -> str:
         if not self.comparable and len(self.walks) >= 2:  # a stored judgement of every walk: none before them
             return (f"{self.path}: {len(self.walks)} walks, but its stored judgement judges all of them "
-                    f"({', '.join(w.label for w in self.judged)}) against no earlier walk: nothing to compare; "
+                    f"({walk_labels(self.judged)}) against no earlier walk: nothing to compare; "
                     "--since LABEL judges the walks after LABEL")
         if not self.comparable:
             label = self.walks[0].label if self.walks else "one walk"
             return f"{self.path}: one walk ({label}): nothing to compare (changes need a map of two or more walks)"
         unit = "m" if self.units == "metres" else "units"
-        judged, earlier = ", ".join(w.label for w in self.judged), ", ".join(w.label for w in self.earlier)
+        judged, earlier = walk_labels(self.judged), walk_labels(self.earlier)
         how = f"--since {self.since}" if self.since else "the latest walk, as the build judged it"
         lines = [f"{self.path}: {judged} judged against {earlier} ({how})"] + [f"  note: {n}" for n in self.notes]
         width = max((len(self.looks.get(c.landmark_id, "")) for c in self.listed()), default=0)
@@ -116,6 +117,12 @@ class ChangesView:
         counts = self.summary()
         lines.append("summary: " + ", ".join(f"{counts[s]} {s}" for s in CHANGE_STATUSES))
         return "\n".join(lines)
+
+
+def walk_labels(walks: list[MapWalk], limit: int = MAX_LABELS_SHOWN) -> str:
+    """The walks' labels for a line of text: the first ``limit``, then how many more (a map may list any number)."""
+    shown = ", ".join(w.label for w in walks[:limit])
+    return shown + (f" and {len(walks) - limit} more" if len(walks) > limit else "")
 
 
 def moved_from_here(change: LandmarkChange) -> bool:

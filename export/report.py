@@ -620,7 +620,7 @@ def changes_section(build: BuildFolder) -> str:
     """What changed between the walks (a map of two or more walks): the statuses of the walk judged (the latest)
     against the earlier ones, a plot from above with the changes marked, and each changed landmark's stored patches
     from the earlier walks beside the judged walk's view of the same place. Nothing for a one-walk map."""
-    from export.changes_view import CHANGED, changes_of_map
+    from export.changes_view import CHANGED, changes_of_map, walk_labels
 
     landmark_map = build.landmark_map
     if landmark_map is None or len(landmark_map.walks_or_implicit()) < 2:
@@ -634,10 +634,10 @@ def changes_section(build: BuildFolder) -> str:
     view = changes_of_map(landmark_map, build.folder / "map.lmap")
     if not view.comparable:  # the stored judgement judges every walk: none before them to compare with
         return section_html("changes", title, note_html(
-            f"The map's stored judgement judges every walk ({', '.join(w.label for w in view.judged)}) against no "
+            f"The map's stored judgement judges every walk ({walk_labels(view.judged)}) against no "
             "earlier walk: nothing to compare; `lmap changes OUT --since LABEL` judges the walks after LABEL."))
     counts = view.summary()
-    judged, earlier = ", ".join(w.label for w in view.judged), ", ".join(w.label for w in view.earlier)
+    judged, earlier = walk_labels(view.judged), walk_labels(view.earlier)
     changed = [c for c in view.changes if c.status in CHANGED]
     figures = ", ".join(f"{counts[s]} {s}" for s in CHANGE_STATUSES)
     notes = "".join(note_html(n) for n in view.notes)
@@ -666,7 +666,7 @@ def changes_section(build: BuildFolder) -> str:
 def change_row_html(build: BuildFolder, view, change) -> str:
     """One changed landmark: its stored patches from the earlier walks (or, when they never saw it, an earlier
     walk's frame at its place), the judged walk's frame at its place, and the judged walk's own patches."""
-    from export.changes_view import moved_from_here
+    from export.changes_view import moved_from_here, walk_labels
 
     landmark_map = build.landmark_map
     lm = next(x for x in landmark_map.landmarks if x.landmark_id == change.landmark_id)
@@ -681,7 +681,7 @@ def change_row_html(build: BuildFolder, view, change) -> str:
         return "".join(f'<img src="{data_uri(p.png)}" alt="patch {p.patch_id}" title="{esc(names.get(p.keyframe_id))}">'
                        for p in chosen)
 
-    judged, earlier = ", ".join(w.label for w in view.judged), ", ".join(w.label for w in view.earlier)
+    judged, earlier = walk_labels(view.judged), walk_labels(view.earlier)
     earlier_cell = patch_images(earlier_ids) or place_html(build, lm, earlier_ids)
     cells = [f"<td><b>{esc(earlier)}</b> (earlier)<br>{earlier_cell}</td>",
              f"<td><b>{esc(judged)}</b> at its place<br>{place_html(build, lm, judged_ids)}</td>"]
@@ -744,9 +744,12 @@ def changes_topdown_png(build: BuildFolder, view) -> bytes:
         background = to_plane(build.points_xyz[chosen])
         axis.scatter(background[:, 0], background[:, 1], s=0.3, c="0.85", linewidths=0, rasterized=True)
         extents.append(np.percentile(background, [2, 98], axis=0))
+    centres_of: dict[int, list[np.ndarray]] = {}  # walk id -> its camera centres (once over the keyframes)
+    for k in keyframes:
+        centres_of.setdefault(k.walk_id, []).append(k.world_from_cam[:3, 3])
     for walk in view.walks:
-        path = to_plane(np.array([k.world_from_cam[:3, 3] for k in keyframes if k.walk_id == walk.walk_id]))
-        if len(path):
+        if walk.walk_id in centres_of:  # a walk without frames in the map has no path to draw
+            path = to_plane(np.array(centres_of[walk.walk_id]))
             judged = walk.walk_id in judged_ids
             axis.plot(path[:, 0], path[:, 1], "-", color="black" if judged else "0.55", lw=1.4 if judged else 1.0,
                       label=f"walk {walk.label}" + (" (judged)" if judged else ""))

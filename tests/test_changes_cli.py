@@ -663,3 +663,23 @@ def test_a_landmark_without_a_stored_status_is_not_called_stable(changed, tmp_pa
         assert "<div><b>1 gone, 1 new, 2 moved</b>changed landmarks</div>" in page
         assert sorted(int(i) for i in re.findall(r'<div class="landmark"><b>#(\d+)</b>', section(page, "changes"))) \
             == [2, 3, 4, 5]
+
+
+def test_many_walks_are_counted_not_listed_in_lines_and_the_report(changed, tmp_path):
+    """500 walks (without frames: a damaged or hostile map may list a million): the first line and the report name
+    20 labels and count the rest (the report's changes section was 44 MB for a million walks); --json still lists
+    every one."""
+    out = tmp_path / "out"
+    shutil.copytree(changed, out)
+    with sqlite3.connect(out / "map.lmap") as db:
+        db.executemany("INSERT INTO walks (walk_id, label, source, frames, component) VALUES (?, ?, NULL, 0, 0)",
+                       [(i, f"W{i}") for i in range(3, 503)])
+        db.execute("UPDATE landmark_changes SET since_walk_id = 502")
+    db.close()
+    first = run("changes", out).output.splitlines()[0]
+    assert first.endswith(": W502 judged against A, B, W3, W4, W5, W6, W7, W8, W9, W10, W11, W12, W13, W14, W15, "
+                          "W16, W17, W18, W19, W20 and 481 more (the latest walk, as the build judged it)"), first
+    assert len(json.loads(run("changes", out, "--json").output)["against"]) == 501
+    changes = section(write_report(out).read_text(encoding="utf-8"), "changes")
+    assert "W20 and 481 more" in changes and "W21," not in changes
+    assert len(re.sub(r"data:image/[a-z]+;base64,[^\"]+", "", changes)) < 20_000
