@@ -17,10 +17,14 @@ Runs (``--runs``, in this order):
            not repeated here), so that each can be explained by eye.
   painted  picks a landmark of ``same``'s map that both walks saw from similar distances (views in each walk, the
            ratio of their median view distances nearest 1), and writes ``WORK/painted/B/``: walk B's frames, those
-           where the landmark appears covered with a flat colour (its oriented box's 8 corners projected with that
-           frame's pose from the map, the convex hull filled, grown by ``--margin``; the colour is the median of a
-           ring around it; a frame where the map's points inside the hull are mostly nearer than the landmark is
-           occluded there and left alone), every other frame a symlink of the original. Then
+           where the landmark appears covered with a flat colour: the landmark's own 3-D points (the map's
+           landmark points, those within 5-95 % of their spread along its axes: no stray match stretches the hull)
+           projected with that frame's pose from the map; a frame with at least 3 of them inside the image and in
+           front is one where it appears (not only the frames with detector views); the convex hull of those is
+           filled, grown by ``--margin`` of its diagonal; the colour is the median of a ring around it; a frame where
+           the map's points inside the hull are mostly nearer than the landmark is occluded there and left alone; a
+           frame without a pose in the map is left unpainted and listed), every other frame a symlink of the
+           original. ``--same-out`` reuses an earlier no-change build (another work folder's). Then
            ``lmap build A WORK/painted/B -o WORK/runs/painted/out`` and ``lmap changes``: the painted landmark (the
            new map's landmark nearest its old centre) must be ``gone``, nothing else flagged. Prints which landmark
            and which frames were painted; ``WORK/painted/side_by_side.png`` shows one painted frame beside its original.
@@ -52,6 +56,9 @@ DISTANCE_RATIO = 1.5  # ChangeOptions.distance_ratio: "looked like its views" fo
 MAX_ANGLE_DEG = 30.0  # ChangeOptions.max_angle_deg
 FRAME_MARGIN = 0.05  # ChangeOptions.frame_margin
 MIN_COMPARABLE = 5  # frames of B that look at the painted landmark like A's views (ChangeOptions.min_expected 3)
+CORE_PERCENTILES = (5.0, 95.0)  # the painted points: within these percentiles along each of the landmark's axes
+NEAR = 0.05  # metres: a landmark point nearer the camera than this (or behind it) is not painted from
+MIN_PAINT_POINTS = 3  # a frame with fewer of the landmark's points inside and in front has no hull to paint
 
 
 # ---------------------------------------------------------------- preparation
@@ -109,34 +116,13 @@ class SiteMap:
             out.setdefault(self.label(self.keyframes[view.keyframe_id]), []).append(view)
         return out
 
-    def corners(self, landmark_id: int) -> np.ndarray:
-        """(8, 3) corners of the landmark's oriented box."""
+    def core_points(self, landmark_id: int, xyz: np.ndarray) -> np.ndarray:
+        """The landmark's own 3-D points without its outliers: those within the CORE_PERCENTILES of the points'
+        spread along each of the landmark's axes (a stray match far off would stretch the painted hull)."""
         lm = self.landmarks[landmark_id]
-        signs = np.array([[sx, sy, sz] for sx in (-0.5, 0.5) for sy in (-0.5, 0.5) for sz in (-0.5, 0.5)])
-        return lm.center + (signs * lm.extent) @ lm.axes.T
-
-    def clipped_box(self, keyframe, corners: np.ndarray, near: float = 0.05) -> tuple[np.ndarray, float, bool] | None:
-        """The oriented box's part in front of the camera's near plane in a keyframe: (pixels of its vertices: the
-        corners in front and the edges' crossings of the plane, the nearest depth, whether it was clipped); None when
-        the whole box is behind."""
-        cam_from_world = np.linalg.inv(keyframe.world_from_cam)
-        cam = corners @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
-        front = cam[:, 2] > near
-        if not front.any():
-            return None
-        vertices = list(cam[front])
-        for i in range(8):
-            for bit in (1, 2, 4):
-                j = i | bit
-                if j != i and front[i] != front[j]:  # an edge through the near plane
-                    a, b = cam[i], cam[j]
-                    vertices.append(a + (b - a) * (near - a[2]) / (b[2] - a[2]))
-        vertices = np.array(vertices)
-        K = self.cameras[keyframe.camera_id].opencv_K()
-        pixels = (vertices @ K.T)[:, :2] / vertices[:, 2:3]
-        camera = self.cameras[keyframe.camera_id]
-        limit = 3 * max(camera.width, camera.height)  # a vertex near the plane projects far out: keep fill sane
-        return np.clip(pixels, -limit, limit), float(vertices[:, 2].min()), not front.all()
+        local = (xyz - lm.center) @ lm.axes
+        low, high = np.percentile(local, CORE_PERCENTILES, axis=0)
+        return xyz[np.all((local >= low) & (local <= high), axis=1)]
 
     def project(self, keyframe, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(pixels (n, 2), depths (n,)) of world points in a keyframe (OpenCV pixels)."""
@@ -298,51 +284,53 @@ def paint_landmark(out: Path, landmark_id: int, walk_b: Path, target: Path, marg
     if np.abs(np.linalg.inv(model_pose) - sample.world_from_cam).max() > 1e-3:
         raise SystemExit(f"{out}/sparse is not in the map's frame ({sample.name}'s pose differs)")
     with MapReader(out / "map.lmap") as reader:
-        landmark_points = {p.point_id for p in reader.points(landmark_id)}
-    corners = site.corners(landmark_id)
+        own = reader.points(landmark_id)
+    landmark_points = {p.point_id for p in own}
+    core = site.core_points(landmark_id, np.array([p.xyz for p in own]))
     lm = site.landmarks[landmark_id]
     if target.exists():
         for entry in target.iterdir():  # this script's own earlier copy (the work folder carries its marker)
             entry.unlink()
     target.mkdir(parents=True, exist_ok=True)
-    painted, occluded, behind, unregistered = [], [], [], []
-    pairs = {}
+    painted, occluded, partial, unregistered = [], [], [], []
+    pairs, cover_share = {}, {}
     for source in sorted(walk_b.iterdir()):
         name = f"B/{source.name}"
         keyframe = site.by_name.get(name)
         frame = None
         if keyframe is None:
-            unregistered.append(name)
+            unregistered.append(name)  # no pose in the map: left unpainted (said in the output)
+        elif lm.normal is not None and float(lm.normal @ (keyframe.world_from_cam[:3, 3] - lm.center)) <= 0:
+            pass  # a planar landmark seen from behind: not there to see
         else:
-            clipped = site.clipped_box(keyframe, corners)
             camera = site.cameras[keyframe.camera_id]
-            if lm.normal is not None and float(lm.normal @ (keyframe.world_from_cam[:3, 3] - lm.center)) <= 0:
-                pass  # a planar landmark seen from behind: not there to see
-            elif clipped is not None:
-                pixels, nearest, cut = clipped
-                hull = cv2.convexHull(np.round(pixels).astype(np.float32)).reshape(-1, 2)
+            pixels, depth = site.project(keyframe, core)
+            inside = (depth > NEAR) & (pixels[:, 0] >= 0) & (pixels[:, 0] < camera.width) & (pixels[:, 1] >= 0) \
+                & (pixels[:, 1] < camera.height)
+            if inside.sum() >= MIN_PAINT_POINTS:
+                hull = cv2.convexHull(pixels[inside].astype(np.float32)).reshape(-1, 2)
                 x0, y0 = hull.min(axis=0)
                 x1, y1 = hull.max(axis=0)
-                if x1 >= 0 and y1 >= 0 and x0 < camera.width and y0 < camera.height:
-                    grow = int(round(max(6.0, margin * float(np.hypot(x1 - x0, y1 - y0)))))
-                    mask = np.zeros((camera.height, camera.width), np.uint8)
-                    cv2.fillConvexPoly(mask, np.round(hull).astype(np.int32), 1)
-                    share, count = occluded_share(reconstruction, keyframe, mask.astype(bool), nearest, site,
-                                                  landmark_points)
-                    if share > 0.3 and count >= 8:
-                        occluded.append(name)
-                    else:
-                        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1))
-                        cover = cv2.dilate(mask, kernel)
-                        ring = cv2.dilate(cover, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (17, 17))) & ~cover & 1
-                        frame = cv2.imread(str(source))
-                        original = frame.copy()
-                        colour = np.median(frame[ring > 0], axis=0) if ring.any() else np.array([128, 128, 128])
-                        frame[cover > 0] = colour.astype(np.uint8)
-                        pairs[name] = (original, frame, float(cover.mean()))
-                        painted.append(name)
-                        if cut:
-                            behind.append(name)
+                grow = int(round(max(3.0, margin * float(np.hypot(x1 - x0, y1 - y0)))))
+                mask = np.zeros((camera.height, camera.width), np.uint8)
+                cv2.fillConvexPoly(mask, np.round(hull).astype(np.int32), 1)
+                share, count = occluded_share(reconstruction, keyframe, mask.astype(bool),
+                                              float(depth[inside].min()), site, landmark_points)
+                if share > 0.3 and count >= 8:
+                    occluded.append(name)
+                else:
+                    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1))
+                    cover = cv2.dilate(mask, kernel)
+                    ring = cv2.dilate(cover, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (17, 17))) & ~cover & 1
+                    frame = cv2.imread(str(source))
+                    original = frame.copy()
+                    colour = np.median(frame[ring > 0], axis=0) if ring.any() else np.array([128, 128, 128])
+                    frame[cover > 0] = colour.astype(np.uint8)
+                    cover_share[name] = round(float(cover.mean()), 4)
+                    pairs[name] = (original, frame, cover_share[name])
+                    painted.append(name)
+                    if inside.sum() < len(core):
+                        partial.append(name)
         if frame is not None:
             jpeg = source.suffix.lower() in (".jpg", ".jpeg")
             cv2.imwrite(str(target / source.name), frame, [cv2.IMWRITE_JPEG_QUALITY, 98] if jpeg else [])
@@ -358,8 +346,9 @@ def paint_landmark(out: Path, landmark_id: int, walk_b: Path, target: Path, marg
         cv2.putText(side, f"painted (landmark {landmark_id})", (original.shape[1] + 16, 22), cv2.FONT_HERSHEY_SIMPLEX,
                     0.6, (255, 255, 255), 2)
         cv2.imwrite(str(figure), side)
-    return {"landmark": landmark_id, "painted": painted, "painted_frames": frame_ranges(painted),
-            "occluded": frame_ranges(occluded), "clipped": frame_ranges(behind),
+    return {"landmark": landmark_id, "points": len(own), "core_points": len(core), "painted": painted,
+            "painted_frames": frame_ranges(painted), "cover_share": cover_share,
+            "occluded": frame_ranges(occluded), "partial": frame_ranges(partial),
             "unregistered": frame_ranges(unregistered), "figure": str(figure) if figure else None}
 
 
@@ -415,8 +404,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--work", type=Path, required=True, help="a folder for the walks, the painted walk and the runs")
     parser.add_argument("--runs", default=",".join(RUNS), help=f"comma-separated runs of {', '.join(RUNS)}")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--margin", type=float, default=0.1,
-                        help="the painted cover grows by this share of the hull's diagonal (at least 6 px)")
+    parser.add_argument("--margin", type=float, default=0.05,
+                        help="the painted cover (the hull of the landmark's points) grows by this share of the hull's "
+                             "diagonal (at least 3 px)")
+    parser.add_argument("--same-out", type=Path, default=None,
+                        help="the painted run reuses this no-change build (an earlier run same's runs/same/out, same "
+                             "walks, seed and options) instead of WORK/runs/same/out")
     parser.add_argument("--landmark", type=int, default=None,
                         help="paint this landmark of the same run's map (it must pass the choice's tests)")
     parser.add_argument("--json", type=Path, default=None, help="write every figure into this file")
@@ -425,14 +418,16 @@ def main(argv: list[str] | None = None) -> None:
     if any(r not in RUNS for r in runs):
         parser.error(f"unknown runs in {args.runs} (known: {', '.join(RUNS)})")
     work = args.work.resolve()
-    if "painted" in runs and "same" not in runs and not (work / "runs" / "same" / "out" / "map.lmap").is_file():
-        parser.error("the painted run needs run same (its map picks the landmark) first")
+    same_out = args.same_out.resolve() if args.same_out else work / "runs" / "same" / "out"
+    if args.same_out and "same" in runs:
+        parser.error("--same-out reuses a no-change build: give --runs painted")
+    if "painted" in runs and "same" not in runs and not (same_out / "map.lmap").is_file():
+        parser.error(f"the painted run needs run same (its map picks the landmark) first: no {same_out / 'map.lmap'}")
     prepared = prepare(args.data.resolve(), work)
     walks = prepared["walks"]
     print(f"walks: A = {SPLIT['A'][0]:05d}..{SPLIT['A'][1]:05d}, B = {SPLIT['B'][0]:05d}..{SPLIT['B'][1]:05d} "
           f"({work / 'walks'})", flush=True)
     results: dict = {}
-    same_out = work / "runs" / "same" / "out"
     if "same" in runs:
         result = run_one("same", build_arguments(walks["A"], walks["B"], same_out, prepared, args.seed), work)
         results["same"] = finish(result, same_out)
@@ -451,11 +446,16 @@ def main(argv: list[str] | None = None) -> None:
                   f"{chosen['views']['B']}", flush=True)
             print(f"   frames of B that look at it like A's views: {chosen['comparable_b_frames']}; candidates (id, "
                   "size m, distance ratio, such frames): " + "; ".join(
-                      f"#{c['id']} {c['size']} {c['distance_ratio']} {c['comparable']}" for c in chosen["candidates"]))
+                      f"#{c['id']} {c['size']} {c['distance_ratio']} {c['comparable']}" for c in chosen["candidates"])
+                  + f"; chosen #{chosen['id']}: its distance ratio is the nearest 1 of those with >= {MIN_COMPARABLE}"
+                  " such frames", flush=True)
             paint = paint_landmark(same_out, chosen["id"], walks["B"], work / "painted" / "B", args.margin)
-            print(f"   painted {len(paint['painted'])} frames of B: {paint['painted_frames']}; of them partly behind the "
-                  f"camera (the box clipped at its near plane) {paint['clipped']}; left alone: occluded "
-                  f"{paint['occluded']}, unregistered {paint['unregistered']}; figure {paint['figure']}", flush=True)
+            print(f"   painted from {paint['core_points']} of its {paint['points']} points (5-95 % along its axes): "
+                  f"{len(paint['painted'])} frames of B: {paint['painted_frames']}; of them with part of the points "
+                  f"outside the frame or behind the camera {paint['partial']}; left alone: occluded "
+                  f"{paint['occluded']}, not in the map (no pose) {paint['unregistered']}; share of each frame "
+                  f"covered: median {np.median(list(paint['cover_share'].values())) if paint['painted'] else 0:.3f}, "
+                  f"max {max(paint['cover_share'].values(), default=0):.3f}; figure {paint['figure']}", flush=True)
             out = work / "runs" / "painted" / "out"
             result = run_one("painted", build_arguments(walks["A"], work / "painted" / "B", out, prepared, args.seed),
                              work)
