@@ -357,10 +357,25 @@ def nearest_landmark(out: Path, center: list[float]) -> dict | None:
     site = SiteMap(out)
     if not site.landmarks:
         return None
-    lid = min(site.landmarks, key=lambda i: np.linalg.norm(site.landmarks[i].center - np.asarray(center)))
-    views = site.views_by_walk(lid)
-    return {"id": lid, "offset": round(float(np.linalg.norm(site.landmarks[lid].center - np.asarray(center))), 3),
-            "views": {label: len(v) for label, v in sorted(views.items())}}
+    from export.topomap import MapReader
+
+    with MapReader(out / "map.lmap") as reader:
+        status = {c.landmark_id: c.status for c in reader.changes()}
+        evidence: dict[int, dict] = {}
+        for row in reader.evidence():
+            evidence.setdefault(row.landmark_id, {})[site.walks.get(row.walk_id, "?")] = f"{row.expected}/{row.found}"
+    offset = {i: float(np.linalg.norm(lm.center - np.asarray(center))) for i, lm in site.landmarks.items()}
+    near = sorted(offset, key=offset.get)[:3]
+
+    def entry(lid: int) -> dict:
+        lm = site.landmarks[lid]
+        views = site.views_by_walk(lid)
+        return {"id": lid, "offset": round(offset[lid], 3), "size": round(float(lm.size), 3),
+                "status": status.get(lid), "expected/found": evidence.get(lid, {}),
+                "views": {label: frame_ranges([site.keyframes[v.keyframe_id].name for v in vs])
+                          for label, vs in sorted(views.items())}}
+
+    return {**entry(near[0]), "next": [entry(i) for i in near[1:]]}
 
 
 # ---------------------------------------------------------------- printing
@@ -470,6 +485,9 @@ def main(argv: list[str] | None = None) -> None:
                 print(f"   the painted landmark in this map: #{match['id'] if match else None} "
                       f"({match['offset'] if match else '-'} m from its old centre, views {match['views'] if match else '-'}"
                       f"): {status}; others flagged: {len(others)} {others}")
+                for near in [match, *match["next"]] if match else []:
+                    print(f"      near its old centre: #{near['id']} {near['offset']} m off, {near['size']} m, "
+                          f"{near['status']}, expected/found per walk {near['expected/found']}, views {near['views']}")
             results["painted"] = result
     if args.json:
         args.json.write_text(json.dumps(results, indent=2, default=str), encoding="utf-8")
