@@ -462,8 +462,9 @@ def main(argv: list[str] | None = None) -> None:
             print(f"   frames of B that look at it like A's views: {chosen['comparable_b_frames']}; candidates (id, "
                   "size m, distance ratio, such frames): " + "; ".join(
                       f"#{c['id']} {c['size']} {c['distance_ratio']} {c['comparable']}" for c in chosen["candidates"])
-                  + f"; chosen #{chosen['id']}: its distance ratio is the nearest 1 of those with >= {MIN_COMPARABLE}"
-                  " such frames", flush=True)
+                  + (f"; chosen #{chosen['id']}: given by --landmark (it passes the tests)" if args.landmark is not None
+                     else f"; chosen #{chosen['id']}: its distance ratio is the nearest 1 of those with >= "
+                          f"{MIN_COMPARABLE} such frames"), flush=True)
             paint = paint_landmark(same_out, chosen["id"], walks["B"], work / "painted" / "B", args.margin)
             print(f"   painted from {paint['core_points']} of its {paint['points']} points (5-95 % along its axes): "
                   f"{len(paint['painted'])} frames of B: {paint['painted_frames']}; of them with part of the points "
