@@ -549,6 +549,7 @@ def connect(options: ClusterOptions):
     from distributed import Client
 
     address = options.scheduler
+    check_address(address)  # before Client(): a client that failed to parse one waits 20 s at exit, then a traceback
     try:
         client = Client(address, timeout=options.connect_timeout, set_as_default=False)
     except (OSError, TimeoutError, ValueError) as error:
@@ -562,6 +563,33 @@ def connect(options: ClusterOptions):
         raise LmapError(f"--scheduler {address}: the scheduler has no worker after {options.connect_timeout:g} s; "
                         f"start some with `dask worker {address}` ({type(error).__name__})") from None
     return client
+
+
+def check_address(address: str) -> None:
+    """One line for a --scheduler value that cannot be a scheduler's address (no port, an unknown scheme, TLS with no
+    TLS settings here), before any connection is tried."""
+    from distributed.comm import get_address_host_port, parse_address
+    from distributed.comm.registry import get_backend
+
+    try:
+        scheme, _location = parse_address(address)
+        if scheme == "inproc":
+            raise ValueError("inproc:// is a scheduler inside this very process")
+        get_backend(scheme)
+        if scheme in ("tcp", "tls"):
+            _host, port = get_address_host_port(address)
+            if not 0 < port < 65536:
+                raise ValueError(f"port {port} is not in 1-65535")
+    except ValueError as error:
+        raise LmapError(f"--scheduler {address}: not a Dask scheduler address ({error}); give it as `dask scheduler` "
+                        "prints it: tcp://HOST:PORT") from None
+    if scheme in ("tls", "wss"):
+        from distributed.security import Security
+
+        if Security().get_connection_args("client").get("ssl_context") is None:
+            raise LmapError(f"--scheduler {address}: a {scheme}:// scheduler needs Dask's TLS settings on this machine "
+                            "(distributed.comm.tls.ca-file, .client.cert and .client.key in ~/.config/dask/*.yaml, or "
+                            "their DASK_DISTRIBUTED__COMM__TLS__* variables)")
 
 
 def check_workers(client, staging: Path, paths: Sequence[Path]) -> None:

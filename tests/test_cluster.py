@@ -155,6 +155,19 @@ def test_a_bad_scheduler_address_is_one_error_line(walks, tmp_path):
     assert time.monotonic() - started < 60
 
 
+@pytest.mark.parametrize("address, says", [("garbage", "missing port number"), ("http://127.0.0.1:8786", "unknown "
+                                           "address scheme 'http'"), ("tls://127.0.0.1:8786", "needs Dask's TLS")])
+def test_a_malformed_scheduler_address_is_one_error_line_at_once(walks, tmp_path, address, says):
+    """Refused before a client is made: a client that failed on the address waited 20 s at exit, then printed a
+    traceback ("Exception ignored in Client.__del__"); tls:// with no TLS settings was "a bug in lmap"."""
+    started = time.monotonic()
+    result = lmap_build(walks, tmp_path / "out", "--scheduler", address, "--quiet", check=False)
+    assert result.returncode == 1, result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith(f"error: --scheduler {address}: ") and says in lines[0], lines
+    assert time.monotonic() - started < 15
+
+
 def free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
