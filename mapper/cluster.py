@@ -55,6 +55,9 @@ class ClusterOptions:
     serial: bool = False  # no Dask at all: every step in this process, one after the other (as before Dask)
     retries: int = 2  # runs again of a task whose worker died or that raised a non-input error, before the build stops
     connect_timeout: float = 10.0  # seconds to reach --scheduler and to see a worker there (a LAN answers in ms)
+    # Seconds a task waits with no worker left in the cluster before the build stops (resumable): a nanny restarts a
+    # dead worker in seconds, a batch system's replacement may queue for a minute; waiting for ever says nothing.
+    no_worker_timeout: float = 120.0
     # Fewer frames in the walks to build, all together: in-process, unless --workers or --scheduler asks for Dask.
     # The embedded cluster's start costs ~7 s CPU (two workers and their nannies importing distributed and lmap; two
     # rendered walks of 11 frames: 27 s CPU against 20 serial), more than two short walks at once save.
@@ -367,6 +370,7 @@ class DaskExecutor(Executor):
         """The future's TaskResult; gives up (cancels it) when the build is stopping."""
         from distributed import TimeoutError as DaskTimeout
 
+        checked, workerless = time.monotonic(), None  # when the cluster was first seen with no worker
         while True:
             if self.abort.is_set():
                 future.cancel()
@@ -374,9 +378,23 @@ class DaskExecutor(Executor):
             try:
                 return future.result(timeout=0.5)
             except (DaskTimeout, TimeoutError):
-                continue
+                pass
             except Exception as error:  # noqa: BLE001 - the task's own error, or the cluster's
                 raise _failure(label, error, self.options.retries) from None
+            now = time.monotonic()
+            if now - checked < min(5.0, self.options.no_worker_timeout / 2):
+                continue
+            checked = now
+            try:
+                workers = len(self._client.nthreads())
+            except Exception:  # noqa: BLE001 - the scheduler gone: the future says so on its next wait
+                continue
+            workerless = None if workers else workerless if workerless is not None else now
+            if workerless is not None and now - workerless >= self.options.no_worker_timeout:
+                future.cancel()
+                raise LmapError(f"{label}: the Dask cluster has had no worker for {now - workerless:.0f} s (the last "
+                                "one died or left); the steps that finished stay in OUT.partial: start workers and "
+                                "run the same build again to resume from them")
 
     def _say(self, result: TaskResult) -> TaskResult:
         if result.console:

@@ -293,3 +293,44 @@ def test_a_worker_killed_mid_build_the_build_still_finishes(walks, serial, sched
     # the fingerprints do not depend on where the steps ran: the same build, serial, reuses every step
     lmap_build(walks, tmp_path / "out", "--serial", "--quiet")
     assert all(status == "reused" for walk, step, status in steps_of(tmp_path / "out") if step != "read_input")
+
+
+def sleep_step(seconds, _inputs, _out_dir) -> dict:
+    """A step that only takes time (run on a worker)."""
+    time.sleep(seconds)
+    return {}
+
+
+def test_a_task_whose_last_worker_died_stops_the_build(tmp_path):
+    """The cluster's only worker killed while it runs a task: one error line once ``no_worker_timeout`` has passed
+    with no worker (the build waited for ever before, saying nothing)."""
+    import threading
+
+    from mapper import cluster
+    from mapper.errors import LmapError
+
+    port = free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    processes = [start(*dask_command("scheduler"), "--host", "127.0.0.1", "--port", str(port),
+                       "--dashboard-address", ":0", log=tmp_path / "scheduler.log")]
+    try:
+        processes.append(start(*dask_command("worker"), address, "--nthreads", "1", "--no-nanny", "--host",
+                               "127.0.0.1", "--dashboard-address", ":0", log=tmp_path / "worker.log"))
+        options = cluster.ClusterOptions(scheduler=address, connect_timeout=60, no_worker_timeout=2)
+        with cluster.open_executor(options, tmp_path, [], quiet=True, walks=2) as executor:
+            def kill_when_running():
+                deadline = time.monotonic() + 60
+                while not any(executor.client.processing().values()) and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                kill(processes[1])
+
+            killer = threading.Thread(target=kill_when_running)
+            killer.start()
+            started = time.monotonic()
+            with pytest.raises(LmapError, match="walk T, sleep: the Dask cluster has had no worker for"):
+                executor.run_step(sleep_step, 300, {}, None, key="sleep", label="walk T, sleep")
+            killer.join()
+            assert time.monotonic() - started < 60
+    finally:
+        for process in reversed(processes):
+            kill(process)
