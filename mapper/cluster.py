@@ -523,8 +523,11 @@ def _start(stack: contextlib.ExitStack, executor: DaskExecutor, options: Cluster
     import dask
     from distributed import Client, LocalCluster
 
-    for name in ("distributed", "tornado", "bokeh"):
-        logging.getLogger(name).setLevel(logging.CRITICAL)  # the cluster's chatter is not the build's console
+    # The cluster's chatter is not the build's console: its own loggers too (dask's config gives distributed.client
+    # a level of its own, whose tracebacks a scheduler going away printed before the build's one error line).
+    for name in ("distributed", "tornado", "bokeh", *logging.root.manager.loggerDict):
+        if name.split(".")[0] in ("distributed", "tornado", "bokeh"):
+            logging.getLogger(name).setLevel(logging.CRITICAL)
     stack.enter_context(dask.config.set({"distributed.scheduler.allowed-failures": options.retries,
                                          "distributed.admin.system-monitor.gil.enabled": False}))
     if options.scheduler is None:

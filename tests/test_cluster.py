@@ -334,3 +334,40 @@ def test_a_task_whose_last_worker_died_stops_the_build(tmp_path):
     finally:
         for process in reversed(processes):
             kill(process)
+
+
+def test_a_scheduler_gone_mid_build_is_one_error_line(walks, tmp_path):
+    """The scheduler killed while the walks' steps run: the build stops with one error line and no traceback
+    (dask's distributed.client logger, with a level of its own, printed its reconnection tracebacks)."""
+    port = free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    scheduler = start(*dask_command("scheduler"), "--host", "127.0.0.1", "--port", str(port), "--dashboard-address",
+                      ":0", log=tmp_path / "scheduler.log")
+    processes = [scheduler]
+    build = None
+    try:
+        processes.append(start(*dask_command("worker"), address, "--nthreads", "1", "--no-nanny", "--host",
+                               "127.0.0.1", "--dashboard-address", ":0", log=tmp_path / "worker.log"))
+        from distributed import Client
+
+        with Client(address, timeout=60) as client:
+            client.wait_for_workers(1, timeout=60)
+            build = subprocess.Popen(build_args(walks, tmp_path / "out", "--scheduler", address),
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV,
+                                     start_new_session=True)
+            deadline = time.monotonic() + 120
+            while build.poll() is None and time.monotonic() < deadline and not any(
+                    str(key).startswith(("features-", "matching-"))
+                    for keys in client.processing().values() for key in keys):
+                time.sleep(0.05)
+        kill(scheduler)
+        _out, err = build.communicate(timeout=120)
+    finally:
+        if build is not None and build.poll() is None:
+            os.killpg(build.pid, signal.SIGKILL)
+            build.wait()
+        for process in reversed(processes):
+            kill(process)
+    assert build.returncode == 1, err[-3000:]
+    assert "Traceback" not in err and " - ERROR - " not in err, err[-3000:]
+    assert err.splitlines()[-1].startswith("error: walk "), err[-3000:]
