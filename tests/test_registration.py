@@ -144,3 +144,27 @@ def test_a_frame_whose_pnp_fails_leaves_the_triangulation_of_the_others(keyframe
     assert [u.name for u in result.unregistered] == [failing] and "pose estimation" in result.unregistered[0].reason
     assert result.registered == 3 and failing not in sfm.world_from_cam_poses(model)
     assert result.triangulation["points_after"] > result.triangulation["points_before"]
+
+
+def test_frames_the_model_holds_without_matches_in_the_database(keyframe_walk, tmp_path):
+    """A site's registration: its model holds frames that were registered against their walk's own database, whose
+    matches the site database lacks, and registers the rest against every frame the model holds (the site step's
+    anchors). When every frame of the walk is in the model after the PnP, the triangulation must still see them all
+    (pycolmap's ObservationManager needs every model image in the correspondence graph: IndexError
+    'unordered_map::at' in a real two-walk build whose walks did not join)."""
+    full, first = register(keyframe_walk, tmp_path / "a", sfm.RegistrationOptions())
+    assert first.registered == 4
+    names = keyframe_walk["traversal"].names()
+    last = names[8]
+    full.deregister_frame(full.find_image_with_name(last).frame_id)  # the image stays, without a pose
+    anchors = [name for name in names if name != last]
+    # The keyframes' database: frames 1, 3 and 5 have a pose in the model but no verified match there.
+    database = tmp_path / "b" / "database.db"
+    database.parent.mkdir()
+    shutil.copy(keyframe_walk["root"] / "database.db", database)
+    result = sfm.register_frames(database, full, keyframe_walk["traversal"], keyframe_walk["camera"], anchors,
+                                 keyframe_walk["options"], sfm.RegistrationOptions(), tmp_path / "b" / "work",
+                                 tmp_path / "b" / "log.txt", progress=False)
+    assert result.registered == 1 and not result.unregistered
+    assert sorted(sfm.world_from_cam_poses(full)) == names
+    assert result.triangulation["points_after"] >= result.triangulation["points_before"]

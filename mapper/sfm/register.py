@@ -262,10 +262,13 @@ def register_frames(database_path: Path, reconstruction: pycolmap.Reconstruction
     if options.triangulate and added:
         start = _clock()
         in_model = {image.name for image in reconstruction.images.values()}
-        if in_model != set(names):
+        in_cache = {image.name for image in cache.images.values()}
+        if in_model != in_cache:
             # pycolmap's ObservationManager looks up every image of the graph's pairs in the model and every model
-            # image in the graph (IndexError for a frame that has verified matches but no pose, or, in a site model,
-            # another walk's frame): triangulate over exactly the frames the model holds, also those without matches.
+            # image in the graph (IndexError for a frame that has verified matches but no pose, in a site model for
+            # another walk's frame, or for a frame the model holds without a verified match in this database: a
+            # site's frames registered in their walk's own database): triangulate over exactly the frames the model
+            # holds, also those without matches.
             cache, _, _ = _read_walk(database_path, sorted(in_model), [], sfm_options.min_pair_inliers, log_path,
                                      load_all_images=True)
         triangulation = triangulate_registered(reconstruction, cache, added, max_error_px=options.max_error_px,
