@@ -24,6 +24,7 @@ import contextlib
 import dataclasses
 import errno
 import fcntl
+import hashlib
 import importlib.util
 import io
 import logging
@@ -224,10 +225,101 @@ def _cpu_seconds() -> float:
     return times.user + times.system + times.children_user + times.children_system
 
 
+class StepLock:
+    """One task at a time writes a step's outputs: an exclusive ``flock`` on a lock file in the step's folder, held
+    for the whole task. A cancelled future's task runs on to its end on its worker (Dask cannot stop a running
+    thread: a build stopped by another walk's failure leaves its other walks' tasks running on a ``--scheduler``
+    cluster), and a worker the scheduler gave up on may still be running the task it retried elsewhere; the next
+    attempt waits for them (outside the worker's thread pool), then clears what they wrote. The file goes with its
+    lock (the holder unlinks it; a waiter that finds another file at the path tries again); one a killed worker left
+    is removed by the next build (:func:`remove_stale_lock`)."""
+
+    def __init__(self, out_dir: Path, label: str) -> None:
+        self.path = out_dir / f".{hashlib.sha256(label.encode()).hexdigest()[:12]}{STEP_LOCK_SUFFIX}"
+        self.handle: int | None = None
+
+    def acquire(self) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        while self.handle is None:
+            handle = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o600)
+            try:
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                with _seceded():  # the wait holds no slot of the worker's thread pool (the holder may need one)
+                    fcntl.flock(handle, fcntl.LOCK_EX)
+            try:
+                same = os.fstat(handle).st_ino == os.stat(self.path).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                self.handle = handle
+            else:  # its holder unlinked the file this descriptor locked: lock the one at the path now
+                os.close(handle)
+
+    def release(self) -> None:
+        if self.handle is not None:
+            self.path.unlink(missing_ok=True)  # while held: a waiter then sees another file (or none) and retries
+            os.close(self.handle)
+            self.handle = None
+
+
+STEP_LOCK_SUFFIX = ".lmap-task.lock"
+
+
+def remove_stale_lock(path: Path) -> bool:
+    """Remove a step's lock file that no task holds (a killed worker's); True when removed."""
+    try:
+        handle = os.open(path, os.O_RDWR)
+    except FileNotFoundError:
+        return True
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        path.unlink(missing_ok=True)  # while held, as StepLock.release does
+        return True
+    except BlockingIOError:
+        return False  # a task still runs
+    finally:
+        os.close(handle)
+
+
+@contextlib.contextmanager
+def _seceded() -> Iterator[None]:
+    """Out of the Dask worker's thread pool for the duration (in this thread's task), when on a worker."""
+    if "distributed" not in sys.modules:
+        yield
+        return
+    from distributed import rejoin, secede
+    from distributed.worker import get_worker
+
+    try:
+        get_worker()
+    except ValueError:
+        yield
+        return
+    secede()
+    try:
+        yield
+    finally:
+        rejoin()
+
+
 def run_task(function: Callable, args: tuple, kwargs: dict, cores: int, label: str, retries: int,
              clear: Sequence[str] = (), out_dir: str | None = None) -> TaskResult:
-    """One task on a worker: the cores it may use held, OpenCV's threads set to them, its console captured;
-    ``clear``: outputs under ``out_dir`` an earlier attempt (a worker killed mid-step) left, removed first."""
+    """One task on a worker: its step's lock (:class:`StepLock`) taken, then the cores it may use; OpenCV's threads
+    set to them, its console captured; ``clear``: outputs under ``out_dir`` an earlier attempt (a worker killed
+    mid-step) left, removed first."""
+    step_lock = StepLock(Path(out_dir), label) if out_dir is not None else None
+    if step_lock is not None:
+        step_lock.acquire()  # before the cores: a waiter holding cores would starve the holder's segments
+    try:
+        return _run_task(function, args, kwargs, cores, label, retries, clear, out_dir)
+    finally:
+        if step_lock is not None:
+            step_lock.release()
+
+
+def _run_task(function: Callable, args: tuple, kwargs: dict, cores: int, label: str, retries: int,
+              clear: Sequence[str], out_dir: str | None) -> TaskResult:
     import cv2
     from threadpoolctl import threadpool_limits
 
@@ -300,7 +392,18 @@ class Executor:
                  outputs: Sequence[str] = (), cores: int | None = None) -> tuple[dict, dict | None]:
         """``run(options, inputs, out_dir)`` -> (its record, where it ran as a task: ``cpu_seconds``, ``cores`` it
         held, ``worker``; None: here, measured by the caller)."""
-        return run(options, inputs, out_dir), None
+        if out_dir is None:
+            return run(options, inputs, out_dir), None
+        from mapper.steps import remove_path
+
+        lock = StepLock(Path(out_dir), label)
+        lock.acquire()  # a task of a stopped --scheduler build may still be writing this step's outputs
+        try:
+            for name in outputs:
+                remove_path(Path(out_dir) / name)  # what it wrote while we waited
+            return run(options, inputs, out_dir), None
+        finally:
+            lock.release()
 
     def map_tasks(self, function: Callable, tasks: Sequence[tuple], on_done: Callable[[int, Any], None], *,
                   key: str, labels: Sequence[str], workers: int) -> list[Any]:

@@ -44,6 +44,7 @@ from typing import Any
 
 from export.buildfiles import TOOL
 from export.files import write_text_atomic
+from mapper.cluster import STEP_LOCK_SUFFIX, remove_stale_lock
 from mapper.console import info
 from mapper.outdir import MARKER_FILE
 
@@ -331,6 +332,9 @@ class StepRunner:
                 path = root_path / name
                 if path.parent == self.staging and name.startswith(MARKER_FILE):
                     continue  # the marker (outdir's), or its atomic writer's temporary file
+                if name.endswith(STEP_LOCK_SUFFIX):
+                    remove_stale_lock(path)  # kept while a task of an earlier run still holds it (mapper.cluster)
+                    continue
                 if path not in keep:
                     path.unlink()
             for name in dirs:

@@ -371,3 +371,56 @@ def test_a_scheduler_gone_mid_build_is_one_error_line(walks, tmp_path):
     assert build.returncode == 1, err[-3000:]
     assert "Traceback" not in err and " - ERROR - " not in err, err[-3000:]
     assert err.splitlines()[-1].startswith("error: walk "), err[-3000:]
+
+
+def write_step(options, _inputs, out_dir) -> dict:
+    """A step that writes its output after ``options["wait"]`` seconds."""
+    time.sleep(options["wait"])
+    (out_dir / "out.txt").write_text(options["text"], encoding="utf-8")
+    return {"text": options["text"]}
+
+
+@pytest.mark.parametrize("where", ["task", "serial"])
+def test_a_step_waits_for_an_earlier_attempt_still_writing_its_outputs(tmp_path, where):
+    """A task of a stopped build runs on to its end on its worker (a cancelled future is not stopped): the same
+    step run again meanwhile, as a task or in this process, waits for it, then clears what it wrote, so the
+    outputs its record lists are its own. Before, the earlier attempt's late write replaced them."""
+    import threading
+
+    from mapper import cluster
+
+    out_dir = tmp_path / "walks" / "A"
+    label = "walk A, features"
+    orphan = threading.Thread(target=cluster.run_task, args=(
+        cluster._step_call, (write_step,), {"options": {"wait": 1.0, "text": "orphan"}, "inputs": {},
+                                            "out_dir": str(out_dir)}, 1, label, 0, ("out.txt",), str(out_dir)))
+    orphan.start()
+    time.sleep(0.3)  # the orphan holds its step
+    options = {"wait": 0.0, "text": "new"}
+    if where == "task":
+        result = cluster.run_task(cluster._step_call, (write_step,), {"options": options, "inputs": {},
+                                                                    "out_dir": str(out_dir)}, 1, label, 0,
+                                  ("out.txt",), str(out_dir))
+        assert result.value == {"text": "new"}
+    else:
+        record, _ = cluster.SerialExecutor().run_step(write_step, options, {}, out_dir, key="features-A",
+                                                      label=label, outputs=("out.txt",))
+        assert record == {"text": "new"}
+    orphan.join()
+    assert (out_dir / "out.txt").read_text(encoding="utf-8") == "new"
+    assert sorted(p.name for p in out_dir.iterdir()) == ["out.txt"]  # no lock file left
+
+
+def test_the_next_build_removes_a_dead_tasks_lock_and_keeps_a_held_one(tmp_path):
+    from mapper import cluster
+    from mapper.steps import StepRunner
+
+    walk = tmp_path / "walks" / "A"
+    held, dead = cluster.StepLock(walk, "walk A, mapping"), cluster.StepLock(walk, "walk A, features")
+    held.acquire()
+    dead.acquire()
+    os.close(dead.handle)  # its worker killed: the kernel dropped the lock, the file stayed
+    StepRunner(tmp_path).begin()
+    assert held.path.exists() and not dead.path.exists()
+    held.release()
+    assert not held.path.exists()
