@@ -419,12 +419,13 @@ class SerialExecutor(Executor):
         self.processes = processes
 
 
-def _failure(label: str, error: BaseException, retries: int) -> BaseException:
+def _failure(label: str, error: BaseException, retries: int | None) -> BaseException:
     """A task's error as the build reports it: a dead worker (after the retries) as an LmapError naming the step
     and its walk or segment; a bug keeps its own type and traceback, with the task named in a note."""
     name = type(error).__name__
     if name == "KilledWorker":
-        return LmapError(f"{label}: its worker died while running it ({retries + 1} tries); the steps that finished "
+        tries = f"{retries + 1} tries" if retries is not None else "each try its scheduler allows"
+        return LmapError(f"{label}: its worker died while running it ({tries}); the steps that finished "
                          "stay in OUT.partial: run the same build again to resume from them")
     if name in ("CancelledError", "FutureCancelledError"):
         return LmapError(f"{label}: the cluster cancelled it (its scheduler restarted or the client lost it); "
@@ -483,7 +484,10 @@ class DaskExecutor(Executor):
             except (DaskTimeout, TimeoutError):
                 pass
             except Exception as error:  # noqa: BLE001 - the task's own error, or the cluster's
-                raise _failure(label, error, self.options.retries) from None
+                # a dead worker's task is tried as often as the scheduler's allowed-failures says: the embedded
+                # one's is set to the retries, an existing one's is its own (3 by default)
+                embedded = self.options.scheduler is None and not isinstance(self, WorkerExecutor)
+                raise _failure(label, error, self.options.retries if embedded else None) from None
             now = time.monotonic()
             if now - checked < min(5.0, self.options.no_worker_timeout / 2):
                 continue
