@@ -643,6 +643,7 @@ def _start(stack: contextlib.ExitStack, executor: DaskExecutor, options: Cluster
             n_workers=workers, threads_per_worker=threads, processes=True, memory_limit=0,
             dashboard_address=":0", silence_logs=logging.CRITICAL, scheduler_port=0, host="127.0.0.1"))
         client = stack.enter_context(Client(cluster, set_as_default=False))
+        client.register_plugin(_ctrl_c_plugin(), name="lmap-ctrl-c")
         executor.description = (f"embedded Dask cluster, {workers} worker{'s' if workers > 1 else ''} x {threads} "
                                 f"thread{'s' if threads > 1 else ''}")
     else:
@@ -656,6 +657,22 @@ def _start(stack: contextlib.ExitStack, executor: DaskExecutor, options: Cluster
                                                     "pip install bokeh for it)"))
     check_workers(client, staging, paths)
     return client
+
+
+def _ctrl_c_plugin():
+    """A worker plugin that makes the embedded cluster's workers (and the ones their nannies start again) ignore
+    SIGINT: Ctrl-C reaches the terminal's whole process group, the workers' tracebacks filled the console before the
+    build's "interrupted" line; the build itself stops them when it closes the cluster."""
+    from distributed.diagnostics.plugin import WorkerPlugin
+
+    class IgnoreCtrlC(WorkerPlugin):
+        def setup(self, worker) -> None:
+            import signal
+
+            if threading.current_thread() is threading.main_thread():  # where a worker's event loop runs
+                signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    return IgnoreCtrlC()
 
 
 def _has_bokeh() -> bool:

@@ -7,6 +7,7 @@ The walks are two overlapping stretches of one small rendered walk (tests/scenes
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -424,3 +425,32 @@ def test_the_next_build_removes_a_dead_tasks_lock_and_keeps_a_held_one(tmp_path)
     assert held.path.exists() and not dead.path.exists()
     held.release()
     assert not held.path.exists()
+
+
+def test_ctrl_c_stops_an_embedded_cluster_build_quietly(walks, tmp_path):
+    """Ctrl-C reaches the whole process group (the build and its embedded cluster's workers): one "interrupted"
+    line, exit 130, no worker left behind; the workers' KeyboardInterrupt tracebacks filled the console before."""
+    log = tmp_path / "build.log"
+    with open(log, "wb") as handle:
+        build = subprocess.Popen(build_args(walks, tmp_path / "out", "--workers", "2"), stdout=handle,
+                                 stderr=subprocess.STDOUT, env=ENV, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while build.poll() is None and time.monotonic() < deadline and "features" not in log.read_text():
+            time.sleep(0.05)
+        os.killpg(build.pid, signal.SIGINT)
+        build.wait(timeout=60)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and subprocess.run(["pgrep", "-s", str(build.pid)]).returncode == 0:
+            time.sleep(0.2)
+        left = subprocess.run(["pgrep", "-s", str(build.pid)], capture_output=True, text=True).stdout.split()
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(build.pid, signal.SIGKILL)
+        build.wait()
+    text = log.read_text()
+    assert build.returncode == 130, text[-3000:]
+    assert "Traceback" not in text, text[-3000:]
+    assert text.splitlines()[-1].startswith("interrupted: nothing was published"), text[-3000:]
+    assert not left, f"processes of the build left running: {left}"
+    assert not (tmp_path / "out").exists()
