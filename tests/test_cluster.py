@@ -396,7 +396,9 @@ def test_a_step_waits_for_an_earlier_attempt_still_writing_its_outputs(tmp_path,
         cluster._step_call, (write_step,), {"options": {"wait": 1.0, "text": "orphan"}, "inputs": {},
                                             "out_dir": str(out_dir)}, 1, label, 0, ("out.txt",), str(out_dir)))
     orphan.start()
-    time.sleep(0.3)  # the orphan holds its step
+    deadline = time.monotonic() + 30
+    while not list(out_dir.glob(f"*{cluster.STEP_LOCK_SUFFIX}")) and time.monotonic() < deadline:
+        time.sleep(0.01)  # until the orphan holds its step
     options = {"wait": 0.0, "text": "new"}
     if where == "task":
         result = cluster.run_task(cluster._step_call, (write_step,), {"options": options, "inputs": {},
