@@ -639,11 +639,16 @@ def _start(stack: contextlib.ExitStack, executor: DaskExecutor, options: Cluster
                                          "distributed.admin.system-monitor.gil.enabled": False}))
     if options.scheduler is None:
         workers, threads = local_layout(options)
-        cluster = stack.enter_context(LocalCluster(
-            n_workers=workers, threads_per_worker=threads, processes=True, memory_limit=0,
-            dashboard_address=":0", silence_logs=logging.CRITICAL, scheduler_port=0, host="127.0.0.1"))
-        client = stack.enter_context(Client(cluster, set_as_default=False))
-        client.register_plugin(_ctrl_c_plugin(), name="lmap-ctrl-c")
+        try:
+            cluster = stack.enter_context(LocalCluster(
+                n_workers=workers, threads_per_worker=threads, processes=True, memory_limit=0,
+                dashboard_address=":0", silence_logs=logging.CRITICAL, scheduler_port=0, host="127.0.0.1"))
+            client = stack.enter_context(Client(cluster, set_as_default=False))
+            client.register_plugin(_ctrl_c_plugin(), name="lmap-ctrl-c")
+        except Exception as error:  # noqa: BLE001 - Dask's own (a worker that cannot start, a port, a timeout)
+            text = str(error).splitlines()[0] if str(error) else "no reason given"
+            raise LmapError(f"the embedded Dask cluster did not start ({type(error).__name__}: {text}); --serial "
+                            "builds without it, in this process") from None
         executor.description = (f"embedded Dask cluster, {workers} worker{'s' if workers > 1 else ''} x {threads} "
                                 f"thread{'s' if threads > 1 else ''}")
     else:

@@ -456,3 +456,15 @@ def test_ctrl_c_stops_an_embedded_cluster_build_quietly(walks, tmp_path):
     assert text.splitlines()[-1].startswith("interrupted: nothing was published"), text[-3000:]
     assert not left, f"processes of the build left running: {left}"
     assert not (tmp_path / "out").exists()
+
+
+def test_an_embedded_cluster_that_cannot_start_is_one_error_line(walks, tmp_path):
+    """Its workers cannot start (here: a preload module that does not exist): one line naming --serial, not "a bug
+    in lmap" with a crash log."""
+    env = {**ENV, "DASK_DISTRIBUTED__WORKER__PRELOAD": '["lmap_no_such_module"]'}
+    result = subprocess.run(build_args(walks, tmp_path / "out", "--workers", "2", "--quiet"), capture_output=True,
+                            text=True, env=env, timeout=300)
+    assert result.returncode == 1, result.stderr
+    line = result.stderr.splitlines()[-1]
+    assert line.startswith("error: the embedded Dask cluster did not start (") and "--serial" in line, line
+    assert "a bug in lmap" not in result.stderr and "Traceback" not in result.stderr
