@@ -406,7 +406,8 @@ class Executor:
             lock.release()
 
     def map_tasks(self, function: Callable, tasks: Sequence[tuple], on_done: Callable[[int, Any], None], *,
-                  key: str, labels: Sequence[str], workers: int) -> list[Any]:
+                  key: str, labels: Sequence[str], workers: int, folders: Sequence[Path] | None = None) -> list[Any]:
+        """``folders``: where each task writes; one task at a time per folder (:class:`StepLock` in its parent)."""
         raise NotImplementedError
 
 
@@ -528,12 +529,15 @@ class DaskExecutor(Executor):
             raise
         return result.value, {"cpu_seconds": result.cpu_seconds, "cores": result.cores, "worker": result.worker}
 
-    def map_tasks(self, function, tasks, on_done, *, key, labels, workers):
+    def map_tasks(self, function, tasks, on_done, *, key, labels, workers, folders=None):
         from distributed import as_completed
 
         token = secrets.token_hex(3)
-        futures = {self.client.submit(run_task, function, tuple(task), {}, 1, labels[k], self.options.retries,
-                                      key=f"{key}-{k}-{token}",
+        # A task's lock beside its folder: a segment of an earlier attempt of its mapping (a worker that died, a
+        # stopped build) may still run on another worker, writing there.
+        parents = [None if folders is None else str(Path(folders[k]).parent) for k in range(len(tasks))]
+        futures = {self.client.submit(run_task, function, tuple(task), {}, 1, labels[k], self.options.retries, (),
+                                      parents[k], key=f"{key}-{k}-{token}",
                                       retries=self.options.retries, pure=False): k for k, task in enumerate(tasks)}
         results: list[Any] = [None] * len(tasks)
         try:
@@ -552,7 +556,7 @@ class WorkerExecutor(DaskExecutor):
     """Inside a task on a worker: more tasks (a walk's segments) through the worker's own client, this task's
     cores given back while it waits for them."""
 
-    def map_tasks(self, function, tasks, on_done, *, key, labels, workers):
+    def map_tasks(self, function, tasks, on_done, *, key, labels, workers, folders=None):
         from distributed import worker_client
 
         state = getattr(_task, "state", None)
@@ -564,7 +568,8 @@ class WorkerExecutor(DaskExecutor):
             client = stack.enter_context(worker_client())
             outer, self.client = self.client, client
             try:
-                return super().map_tasks(function, tasks, on_done, key=key, labels=labels, workers=workers)
+                return super().map_tasks(function, tasks, on_done, key=key, labels=labels, workers=workers,
+                                         folders=folders)
             finally:
                 self.client = outer
 

@@ -50,3 +50,49 @@ def test_serial_runs_segments_in_this_process():
 
     with cluster.using(cluster.SerialExecutor(processes=False)):  # --serial
         assert run_tasks(os.getpid, [(), (), ()], workers=2) == [os.getpid()] * 3
+
+
+def write_segment(folder: Path, text: str, wait: float) -> str:
+    """A segment's task: replaces its folder (as map_segment does), then writes into it after ``wait`` seconds."""
+    import shutil
+    import time
+
+    if folder.exists():
+        shutil.rmtree(folder)
+    folder.mkdir(parents=True)
+    time.sleep(wait)
+    (folder / "model.txt").write_text(text, encoding="utf-8")
+    return text
+
+
+def segments_step(_options, inputs: dict, _out_dir: Path) -> dict:
+    """A mapping step (a task) whose one segment is the cluster's task."""
+    from mapper.sfm import run_tasks
+
+    folder = Path(inputs["folder"])
+    return {"texts": run_tasks(write_segment, [(folder, "new", 0.0)], workers=1, folders=[folder]),
+            "on_cluster": isinstance(cluster.current(), cluster.WorkerExecutor)}
+
+
+def test_a_segment_waits_for_an_earlier_attempts_segment_still_writing(tmp_path):
+    """A segment task of an earlier attempt of its mapping (its mapping's worker died; a stopped build) runs on to
+    its end: the segment of the attempt that counts waits for it, so the model it returns is its own. Before, the
+    earlier one's late write replaced it."""
+    import threading
+    import time
+
+    folder = tmp_path / "work" / "segment-000"
+    label = "walk test, mapping, segment 1 of 1"  # as the mapping task labels it
+    orphan = threading.Thread(target=cluster.run_task, args=(write_segment, (folder, "orphan", 2.0), {}, 1, label, 0,
+                                                             (), str(folder.parent)))
+    orphan.start()
+    deadline = time.monotonic() + 30
+    while not list(folder.parent.glob(f"*{cluster.STEP_LOCK_SUFFIX}")) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    with cluster.open_executor(cluster.ClusterOptions(workers=1), tmp_path, [tmp_path], quiet=True,
+                               walks=2) as executor:
+        record, _task = executor.run_step(segments_step, None, {"folder": str(folder)}, tmp_path / "walk",
+                                          key="mapping-test", label="walk test, mapping")
+    assert record == {"texts": ["new"], "on_cluster": True}
+    orphan.join()
+    assert (folder / "model.txt").read_text(encoding="utf-8") == "new"

@@ -324,7 +324,7 @@ def _map_segments(database_path: Path, image_dir: Path, names: list[str], plan: 
         done_names.update(record.names)
         stage.set(len(done_names))
 
-    records = run_tasks(map_segment, tasks, options.segment_workers, on_done)
+    records = run_tasks(map_segment, tasks, options.segment_workers, on_done, folders=[t[-1] for t in tasks])
     if log_path is not None:
         with open(log_path, "ab") as log:  # the segments' logs in segment order, whoever finished first
             for record in records:

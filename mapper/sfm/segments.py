@@ -8,6 +8,7 @@ import multiprocessing
 import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from pathlib import Path
 from typing import Any
 
 from mapper.errors import InputError
@@ -33,7 +34,8 @@ def plan_segments(num_frames: int, segment_frames: int, overlap: int) -> list[tu
 
 
 def run_tasks(function: Callable[..., Any], tasks: Sequence[tuple], workers: int,
-              on_done: Callable[[int, Any], None] = lambda index, result: None) -> list[Any]:
+              on_done: Callable[[int, Any], None] = lambda index, result: None,
+              folders: Sequence[Path] | None = None) -> list[Any]:
     """``function(*task)`` for every task, the results in task order whatever order they finish in.
 
     ``workers`` > 1: that many processes (at most one per task and per core), started with ``spawn`` (a fork of a
@@ -41,15 +43,16 @@ def run_tasks(function: Callable[..., Any], tasks: Sequence[tuple], workers: int
     take and return picklable values (paths and small records). 1: in this process, one after the other.
     ``on_done(index, result)`` runs here as each task finishes (progress). Inside a build on a Dask cluster
     (``mapper.cluster.current()``: a step running as a task), the tasks are the cluster's, all at once, each holding
-    one core, ``workers`` not used; with ``--serial`` (a serial executor without processes), one after the other
-    here."""
+    one core, ``workers`` not used, each holding the lock of its folder in ``folders`` (where it writes: a task of an
+    earlier attempt still running there finishes first); with ``--serial`` (a serial executor without processes),
+    one after the other here."""
     from mapper import cluster
 
     executor = cluster.current()
     if executor is not None and executor.distributed and tasks:
         return executor.map_tasks(function, tasks, on_done, key=function.__name__.replace("_", "-"),
                                   labels=[f"segment {k + 1} of {len(tasks)}" for k in range(len(tasks))],
-                                  workers=workers)
+                                  workers=workers, folders=folders)
     if executor is not None and not getattr(executor, "processes", True):
         workers = 1  # --serial: one process
     workers = max(1, min(workers, len(tasks), os.cpu_count() or 1))
