@@ -471,31 +471,26 @@ class DaskExecutor(Executor):
     def client(self, client) -> None:
         self._client = client
 
-    def _wait(self, future, label: str):
-        """The future's TaskResult; gives up (cancels it) when the build is stopping."""
-        from distributed import TimeoutError as DaskTimeout
+    poll = 0.5  # seconds between looks at the build's abort flag (and, every 5 s, at the cluster's workers)
 
+    def _wait(self, future, label: str):
+        """The future's TaskResult; gives up (cancels it) when the build is stopping. Waits for the future to be
+        done, then takes its result with no timeout: ``future.result(timeout=...)`` raised UnboundLocalError from
+        inside distributed whenever fetching the result took longer than the timeout (a large result, a slow link)."""
+        done = threading.Event()
+        future.add_done_callback(lambda _future: done.set())
         checked, workerless = time.monotonic(), None  # when the cluster was first seen with no worker
-        while True:
+        while not done.wait(self.poll):
             if self.abort.is_set():
                 future.cancel()
                 raise LmapError(f"{label}: stopped, another task of the build failed")
-            try:
-                return future.result(timeout=0.5)
-            except (DaskTimeout, TimeoutError):
-                pass
-            except Exception as error:  # noqa: BLE001 - the task's own error, or the cluster's
-                # a dead worker's task is tried as often as the scheduler's allowed-failures says: the embedded
-                # one's is set to the retries, an existing one's is its own (3 by default)
-                embedded = self.options.scheduler is None and not isinstance(self, WorkerExecutor)
-                raise _failure(label, error, self.options.retries if embedded else None) from None
             now = time.monotonic()
             if now - checked < min(5.0, self.options.no_worker_timeout / 2):
                 continue
             checked = now
             try:
                 workers = len(self._client.nthreads())
-            except Exception:  # noqa: BLE001 - the scheduler gone: the future says so on its next wait
+            except Exception:  # noqa: BLE001 - the scheduler gone: the future says so when it is cancelled
                 continue
             workerless = None if workers else workerless if workerless is not None else now
             if workerless is not None and now - workerless >= self.options.no_worker_timeout:
@@ -503,6 +498,13 @@ class DaskExecutor(Executor):
                 raise LmapError(f"{label}: the Dask cluster has had no worker for {now - workerless:.0f} s (the last "
                                 "one died or left); the steps that finished stay in OUT.partial: start workers and "
                                 "run the same build again to resume from them")
+        try:
+            return future.result()
+        except Exception as error:  # noqa: BLE001 - the task's own error, or the cluster's
+            # a dead worker's task is tried as often as the scheduler's allowed-failures says: the embedded one's is
+            # set to the retries, an existing one's is its own (3 by default)
+            embedded = self.options.scheduler is None and not isinstance(self, WorkerExecutor)
+            raise _failure(label, error, self.options.retries if embedded else None) from None
 
     def _say(self, result: TaskResult) -> TaskResult:
         if result.console:

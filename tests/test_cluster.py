@@ -468,3 +468,21 @@ def test_an_embedded_cluster_that_cannot_start_is_one_error_line(walks, tmp_path
     line = result.stderr.splitlines()[-1]
     assert line.startswith("error: the embedded Dask cluster did not start (") and "--serial" in line, line
     assert "a bug in lmap" not in result.stderr and "Traceback" not in result.stderr
+
+
+def large_step(size, _inputs, _out_dir) -> dict:
+    return {"bytes": b"x" * size}
+
+
+def test_a_task_whose_result_takes_long_to_fetch_is_waited_for(tmp_path):
+    """A result that takes longer to fetch than one look at the build's abort flag (here: 20 MB, looks every
+    millisecond; on a real cluster a large result or a slow link): the executor waited with future.result(timeout),
+    which then raised UnboundLocalError from inside distributed."""
+    from mapper import cluster
+
+    with cluster.open_executor(cluster.ClusterOptions(workers=1), tmp_path, [tmp_path], quiet=True,
+                               walks=2) as executor:
+        executor.poll = 0.001
+        record, task = executor.run_step(large_step, 20 << 20, {}, tmp_path / "walk", key="large",
+                                         label="walk T, large")
+    assert len(record["bytes"]) == 20 << 20 and task["worker"].startswith("tcp://127.0.0.1:")
