@@ -156,6 +156,7 @@ def test_a_bad_scheduler_address_is_one_error_line(walks, tmp_path):
     assert time.monotonic() - started < 60
 
 
+@pytest.mark.slow  # a build subprocess each: the default suite keeps the cheaper cluster tests
 @pytest.mark.parametrize("address, says", [("garbage", "missing port number"), ("http://127.0.0.1:8786", "unknown "
                                            "address scheme 'http'"), ("tls://127.0.0.1:8786", "needs Dask's TLS")])
 def test_a_malformed_scheduler_address_is_one_error_line_at_once(walks, tmp_path, address, says):
@@ -337,6 +338,7 @@ def test_a_task_whose_last_worker_died_stops_the_build(tmp_path):
             kill(process)
 
 
+@pytest.mark.slow  # a build subprocess each: the default suite keeps the cheaper cluster tests
 def test_a_scheduler_gone_mid_build_is_one_error_line(walks, tmp_path):
     """The scheduler killed while the walks' steps run: the build stops with one error line and no traceback
     (dask's distributed.client logger, with a level of its own, printed its reconnection tracebacks)."""
@@ -429,6 +431,7 @@ def test_the_next_build_removes_a_dead_tasks_lock_and_keeps_a_held_one(tmp_path)
     assert not held.path.exists()
 
 
+@pytest.mark.slow  # a build subprocess each: the default suite keeps the cheaper cluster tests
 def test_ctrl_c_stops_an_embedded_cluster_build_quietly(walks, tmp_path):
     """Ctrl-C reaches the whole process group (the build and its embedded cluster's workers): one "interrupted"
     line, exit 130, no worker left behind; the workers' KeyboardInterrupt tracebacks filled the console before."""
