@@ -543,7 +543,7 @@ class DaskExecutor(Executor):
                                       retries=self.options.retries, pure=False): k for k, task in enumerate(tasks)}
         results: list[Any] = [None] * len(tasks)
         try:
-            for future in as_completed(list(futures)):
+            for future in as_completed(list(futures), loop=self.client.loop):  # our client is no default one
                 index = futures[future]
                 results[index] = self._say(self._wait(future, labels[index])).value
                 on_done(index, results[index])

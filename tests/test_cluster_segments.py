@@ -96,3 +96,16 @@ def test_a_segment_waits_for_an_earlier_attempts_segment_still_writing(tmp_path)
     assert record == {"texts": ["new"], "on_cluster": True}
     orphan.join()
     assert (folder / "model.txt").read_text(encoding="utf-8") == "new"
+
+
+def test_tasks_started_in_the_client_run_on_the_cluster(tmp_path):
+    """run_tasks in the build's process with the Dask executor current (not from within a task): the cluster's
+    tasks, results in task order. as_completed asked for a default client, which the build's client is not."""
+    import os
+
+    from mapper.sfm import run_tasks
+
+    with cluster.open_executor(cluster.ClusterOptions(workers=1), tmp_path, [tmp_path], quiet=True,
+                               walks=2) as executor, cluster.using(executor):
+        pids = run_tasks(os.getpid, [(), ()], workers=2)
+    assert len(set(pids)) == 1 and pids[0] != os.getpid()
