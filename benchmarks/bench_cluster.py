@@ -25,10 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -37,6 +34,7 @@ if str(ROOT) not in sys.path:
 
 import numpy as np  # noqa: E402
 
+from benchmarks.bench_walks import run_one as walk_run  # noqa: E402
 from benchmarks.bench_walks import split_walks  # noqa: E402
 
 MARKER = ".bench-cluster"  # marks a work folder as this script's: only then are its old runs replaced
@@ -61,27 +59,10 @@ def runs(part: str, data: Path, work: Path, seed: int) -> list[tuple[str, list, 
 
 
 def run_one(name: str, arguments: list, work: Path) -> dict:
-    folder = work / "runs" / name
-    if folder.exists():
-        shutil.rmtree(folder)  # this script's own earlier run (the work folder carries its marker)
-    cache = folder / "cache"
-    cache.mkdir(parents=True)
-    out = folder / "out"
-    env = dict(os.environ, XDG_CACHE_HOME=str(cache))
-    env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    command = [sys.executable, "-m", "mapper.cli", *[str(a) for a in arguments], "-o", str(out)]
-    with open(folder / "lmap.log", "wb") as handle:
-        start = time.perf_counter()
-        process = subprocess.Popen(command, stdout=handle, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
-        _, status, usage = os.wait4(process.pid, 0)
-        seconds = time.perf_counter() - start
-    code = os.waitstatus_to_exitcode(status)
-    result = {"run": name, "command": "lmap " + " ".join(str(a) for a in arguments) + f" -o {out}",
-              "seconds": round(seconds, 2), "cpu_seconds": round(usage.ru_utime + usage.ru_stime, 2), "exit": code,
-              "out": str(out)}
-    if code != 0:
-        lines = [line for line in (folder / "lmap.log").read_text(errors="replace").splitlines() if line.strip()]
-        result["error"] = ([line for line in lines if line.startswith("error:")] or lines or ["(no output)"])[-1]
+    """bench_walks' cold subprocess run, into WORK/runs/NAME/out (the figures read it from ``out``)."""
+    out = work / "runs" / name / "out"
+    result = walk_run(name, [*arguments, "-o", out], work)
+    result.update(seconds=round(result["seconds"], 2), cpu_seconds=round(result["cpu_seconds"], 2), out=str(out))
     return result
 
 
