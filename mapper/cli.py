@@ -783,8 +783,8 @@ console.
                    "(0.6,1.0,2.0 adds the map's upsampled octave: more queries localized, ~400 ms for one that "
                    "fails every pass). [default: 0.6,1.0]")
 @click.option("--keep-gone", "keep_gone", is_flag=True,
-              help="Also match the landmarks the map's last walk judged gone (lmap changes); by default they are "
-                   "left out, their points describing what is no longer there.")
+              help="Also match the landmarks the map's last walk judged gone, and the old places of moved ones "
+                   "(lmap changes); by default they are left out, their points describing what is no longer there.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @user_errors
 def localize(map_path, queries, results_path, calibration, camera, against, guided, height_offset, no_height_check,

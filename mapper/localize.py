@@ -45,7 +45,8 @@ from landmarks.options import DetectorOptions
 from landmarks.labeling import inside
 from landmarks.patches import (crop, decode_png, histogram_intersection, hsv_histogram, ncc_vector,
                                patch_distance)
-from landmarks.types import CHANGE_GONE, Keyframe, LandmarkMap, MapCamera
+from landmarks.changes import ChangeOptions
+from landmarks.types import CHANGE_GONE, CHANGE_MOVED, Keyframe, LandmarkChange, LandmarkMap, MapCamera
 from mapper import sfm
 from mapper.errors import InputError
 from mapper.outdir import read_manifest_tool
@@ -122,8 +123,9 @@ class LocalizeOptions:
     patch_ncc_size: int = 32
     min_image_std: float = 2.0  # grey-level standard deviation under which an image is "blank" (black, white)
     seed: int = 0  # RANSAC seed
-    # Landmarks the map's last walk judged "gone" (map file 1.5, landmark_changes) are left out: their points
-    # describe what is no longer there. True (--keep-gone) matches them like every other landmark.
+    # Landmarks the map's last walk judged "gone", and the old place of a "moved" pair (map file 1.5,
+    # landmark_changes), are left out: their points describe what is no longer there. True (--keep-gone) matches
+    # them like every other landmark.
     keep_gone: bool = False
 
 
@@ -662,10 +664,18 @@ def landmark_patch_vectors(landmark_map: LandmarkMap, ncc_size: int) -> dict[int
             for lid, rows in by_landmark.items()}
 
 
+def no_longer_there(change: LandmarkChange) -> bool:
+    """A landmark the judged walks say is no longer where the map has it: ``gone``, or the old place of a ``moved``
+    pair (the earlier walks found it there, the judged walks did not; its new place is the pair's other half)."""
+    there = ChangeOptions().min_found  # judge_changes' "there": found in at least this many frames
+    return change.status == CHANGE_GONE or (change.status == CHANGE_MOVED and change.earlier_found >= there
+                                            and change.found < there)
+
+
 def without_gone_landmarks(landmark_map: LandmarkMap) -> LandmarkMap:
-    """The map without the landmarks whose stored status is "gone" (their points, views and patches); the map itself
-    when it has none."""
-    gone = {c.landmark_id for c in landmark_map.changes if c.status == CHANGE_GONE}
+    """The map without the landmarks no longer where it has them (:func:`no_longer_there`: gone, and the old place of
+    a moved pair), their points, views and patches; the map itself when it has none."""
+    gone = {c.landmark_id for c in landmark_map.changes if no_longer_there(c)}
     if not gone:
         return landmark_map
     return replace(

@@ -499,9 +499,12 @@ def test_a_1_4_file_reads_with_no_evidence_and_the_1_4_code_reads_a_1_5_file(tmp
 
 def test_localization_leaves_out_gone_landmarks_unless_kept():
     m = judged_map()
-    gone = {c.landmark_id for c in m.changes if c.status == CHANGE_GONE}
-    assert gone == {13}
+    # 13 is gone; 11 is the old place of the moved pair 11 + 12 (A found it, B did not): both left out, 12 (its new
+    # place) kept
+    gone = {c.landmark_id for c in m.changes if c.status == CHANGE_GONE} | {11}
+    assert gone == {11, 13}
     default = Localizer.from_landmark_map(m)
+    assert 12 in set(default.point_landmark.tolist())
     assert gone.isdisjoint(set(default.point_landmark.tolist()))
     assert set(default.point_landmark.tolist()) == {p.landmark_id for p in m.points} - gone
     kept = Localizer.from_landmark_map(m, LocalizeOptions(keep_gone=True))
