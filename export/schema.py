@@ -157,6 +157,7 @@ WALK_NAME_SEPARATOR = "/"  # a map of two or more walks names every keyframe LAB
 # landmark_changes.status (landmarks.types.CHANGE_STATUSES; docs/landmarks.md, Changes between walks)
 CHANGE_STATUSES = ("stable", "gone", "new", "moved", "unknown")
 MOVED_STATUS = "moved"
+UNKNOWN_STATUS = "unknown"  # the only status of a judgement with no earlier walk (rule changes)
 # |displacement - (partner centre - own centre)| per component, relative: at most this x (1 + |own centre|)
 DISPLACEMENT_TOLERANCE = 1e-6
 
@@ -226,7 +227,9 @@ RULES: tuple[tuple[str, str], ...] = (
                 "`stable`, `gone`, `new`, `moved` or `unknown`; a `moved` row has a `partner_id` (another "
                 "landmark, whose row is `moved` with this one as its partner) and a displacement equal to the "
                 "partner's centre minus its own (per component within 1e-6 x (1 + the length of its centre)); any "
-                "other row has neither"),
+                "other row has neither; in a map of two or more walks, when `since_walk_id` is the first walk "
+                "(every walk judged, nothing to compare with) every `status` is `unknown` (localization ignores "
+                "such a judgement in any map)"),
 )
 RULE_NAMES = tuple(name for name, _ in RULES)
 

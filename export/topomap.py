@@ -413,9 +413,13 @@ def _check_changes(landmark_map: LandmarkMap, unique: Callable[[list, str], set]
         if not walks or list(walks) != [w for w in walk_ids if w >= walks[0]]:
             raise ValueError(f"changes judged for walks {list(walks)}: the map file stores the walks from one walk "
                              f"on (a suffix of {walk_ids}): judge_changes' default, or every walk added after a label")
+    compared = all(walks and walks[0] > walk_ids[0] for walks in judged)  # an earlier walk to compare with
     change_of = {c.landmark_id: c for c in landmark_map.changes}
     for c in landmark_map.changes:
         what = f"change of landmark {c.landmark_id}"
+        if not compared and c.status != schema.UNKNOWN_STATUS:
+            raise ValueError(f"{what}: status {c.status!r}, but every walk of the map is judged: with no earlier walk "
+                             f"to compare, every status is {schema.UNKNOWN_STATUS}")
         if c.landmark_id not in objects:
             raise ValueError(f"{what}: not a landmark of the map (the ground has no status)")
         if c.status not in schema.CHANGE_STATUSES:
@@ -1340,6 +1344,18 @@ class MapReader:
         if bad:
             self._fail(f"landmark_changes row landmark_change_id={bad[0][0]}: status {_show(bad[0][1])} is not one "
                        f"of {', '.join(schema.CHANGE_STATUSES)}", "changes")
+        earliest, walk_count = self._rows("SELECT MIN(walk_id), COUNT(*) FROM walks")[0] if "walks" in self.tables \
+            else (None, 0)
+        if since and walk_count >= 2 and since[0][0] <= earliest:
+            # Every walk of a site judged: nothing was compared, so nothing can have changed (a 'gone' here would make
+            # localization leave the landmark out on no evidence; localize also ignores such a judgement, and a map
+            # of one walk, where lmap writes only unknown).
+            bad = self._rows("SELECT landmark_change_id, status FROM landmark_changes WHERE status != ? "
+                             "ORDER BY landmark_change_id LIMIT 1", (schema.UNKNOWN_STATUS,))
+            if bad:
+                self._fail(f"landmark_changes row landmark_change_id={bad[0][0]}: status {_show(bad[0][1])}, but "
+                           f"the walks judged (from walk {since[0][0]} on) are every walk of the map: with no earlier "
+                           f"walk to compare, every status is {schema.UNKNOWN_STATUS}", "changes")
         moved = schema.MOVED_STATUS
         bad = self._rows("SELECT landmark_change_id, status FROM landmark_changes WHERE (status = ?) != "
                          "(partner_id IS NOT NULL) OR (status = ?) != (displacement_x IS NOT NULL) OR "

@@ -584,11 +584,12 @@ def validate(map_paths):
 Examples:
   lmap changes out/site                  (the latest walk against the earlier ones)
   lmap changes out/site/map.lmap --json > changes.json
-  lmap changes out/site --since monday   (every walk after monday against monday and before)
+  lmap changes out/site --since 2026-03-02   (every walk after it against it and those before)
 \b
-Which walk is judged: the latest walk added (the highest walk id: the last walk of an
-`lmap build`, or the last one an `lmap extend` added), against every earlier walk, as the
-build judged it. --since LABEL judges again, from the evidence the map stores, the walks
+Which walk is judged: the latest walk added (the highest walk id: in one `lmap build` of
+several walks, the last by label, as plain text sorts: name walks so that this order is the
+order of the surveys, e.g. by date 2026-03-02, 2026-03-09; after an `lmap extend`, the last
+walk it added), against every earlier walk, as the build judged it. --since LABEL judges again, from the evidence the map stores, the walks
 added after LABEL against LABEL and the walks before it (after an extend that added several
 walks: --since the earlier map's last walk judges them all).
 \b

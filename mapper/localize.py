@@ -675,7 +675,10 @@ def no_longer_there(change: LandmarkChange) -> bool:
 def without_gone_landmarks(landmark_map: LandmarkMap) -> LandmarkMap:
     """The map without the landmarks no longer where it has them (:func:`no_longer_there`: gone, and the old place of
     a moved pair), their points, views and patches; the map itself when it has none."""
-    gone = {c.landmark_id for c in landmark_map.changes if no_longer_there(c)}
+    walk_ids = sorted(w.walk_id for w in landmark_map.walks_or_implicit())
+    # A judgement of every walk compared nothing: its statuses say nothing (lmap writes only unknown then)
+    compared = [c for c in landmark_map.changes if c.judged_walk_ids and min(c.judged_walk_ids) > walk_ids[0]]
+    gone = {c.landmark_id for c in compared if no_longer_there(c)}
     if not gone:
         return landmark_map
     return replace(

@@ -585,3 +585,18 @@ def test_a_few_stray_points_of_a_removed_object_do_not_find_it(site):
         assert seen[0].found_by_points[removed, crate].any() == expect_found
         status = statuses(judge_changes(site.landmark_map, rows, options=options))[site.landmark_of[CRATE]]
         assert status == (CHANGE_STABLE if expect_found else CHANGE_GONE)
+
+
+def test_the_writer_refuses_a_change_where_nothing_was_compared(tmp_path):
+    """A judgement of every walk (no earlier walk) can only say unknown: the writer refuses another status, as the
+    validator does (rule changes), so localization never drops a 'gone' landmark that nothing was compared for."""
+    m = judged_map()
+    every = tuple(sorted(w.walk_id for w in m.walks_or_implicit()))
+    for c in m.changes:
+        c.judged_walk_ids = every
+    with pytest.raises(Exception, match="no earlier walk"):
+        write_map(m, tmp_path / "map.lmap")
+    for c in m.changes:
+        c.status, c.partner_id, c.displacement = CHANGE_UNKNOWN, None, None
+    write_map(m, tmp_path / "map.lmap")
+    assert {c.status for c in read_map(tmp_path / "map.lmap").changes} == {CHANGE_UNKNOWN}

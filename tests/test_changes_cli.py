@@ -363,7 +363,7 @@ def test_changes_help_teaches_the_statuses():
     result = run("changes", "--help")
     assert result.exit_code == 0
     for words in ("stable", "gone", "new", "moved", "unknown", "the latest walk added", "--since LABEL",
-                  "JSON keys", "lmap changes out/site --since monday"):
+                  "JSON keys", "lmap changes out/site --since 2026-03-02", "as plain text sorts"):
         assert words in result.output, words
 
 
@@ -550,7 +550,14 @@ def test_a_stored_judgement_of_every_walk_compares_nothing(changed, tmp_path):
     with sqlite3.connect(out / "map.lmap") as db:
         db.execute("UPDATE landmark_changes SET since_walk_id = 1")
     db.close()
-    assert run("validate", out / "map.lmap").exit_code == 0  # the format allows it
+    # Statuses other than unknown with no earlier walk are refused (localization would drop 'gone' on no evidence)
+    refused = run("validate", out / "map.lmap")
+    assert refused.exit_code == 1 and "with no earlier walk to compare, every status is unknown" in refused.output
+    with sqlite3.connect(out / "map.lmap") as db:
+        db.execute("UPDATE landmark_changes SET status = 'unknown', partner_id = NULL, displacement_x = NULL, "
+                   "displacement_y = NULL, displacement_z = NULL")
+    db.close()
+    assert run("validate", out / "map.lmap").exit_code == 0  # the format allows a judgement of every walk
     result = run("changes", out)
     assert result.exit_code == 0, result.output
     assert result.output.strip() == (f"{out / 'map.lmap'}: 2 walks, but its stored judgement judges all of them "
