@@ -464,6 +464,8 @@ class DaskExecutor(Executor):
                     self._failed = error
                     raise
             if self._client is None and getattr(self, "_failed", None) is not None:
+                if isinstance(self._failed, LmapError):  # the same line whichever walk's thread is reported
+                    raise LmapError(str(self._failed)) from None
                 raise LmapError(f"the Dask cluster did not start ({self._failed})")
             return self._client
 
