@@ -211,6 +211,18 @@ def box_footprint(center: np.ndarray, axes: np.ndarray, extent: np.ndarray, to_p
         return outline[[np.argmin(outline[:, 0]), np.argmax(outline[:, 0])]]
 
 
+def fit_to_extents(figure, axis, extents: list[np.ndarray]) -> None:
+    """A plot from above framed on ``extents`` ((k, 2) arrays) with a 5 % margin, equal axes, and the figure sized to
+    the scene's shape (9 inches wide, little white)."""
+    low, high = np.min([e.min(0) for e in extents], 0), np.max([e.max(0) for e in extents], 0)
+    margin = 0.05 * max(float(np.max(high - low)), 1e-6)
+    axis.set_xlim(low[0] - margin, high[0] + margin)
+    axis.set_ylim(low[1] - margin, high[1] + margin)
+    axis.set_aspect("equal")
+    width, height = high - low + 2 * margin
+    figure.set_size_inches(9, float(np.clip(8 * height / width + 1, 3.5, 11)))
+
+
 def topdown_png(build: BuildFolder) -> bytes:
     """Trajectory (solid where frames registered, dashed across unregistered gaps), SfM points in grey, and each
     landmark's points, outline, id and normal (planar) coloured by kind."""
@@ -236,13 +248,7 @@ def topdown_png(build: BuildFolder) -> bytes:
     draw_trajectory(axis, [position_of[n] for n in ordered], to_plane(poses[:, :3, 3]))
     if build.landmark_map is not None:
         extents += draw_landmarks(axis, build.landmark_map, to_plane)
-    low, high = np.min([e.min(0) for e in extents], 0), np.max([e.max(0) for e in extents], 0)
-    margin = 0.05 * max(float(np.max(high - low)), 1e-6)
-    axis.set_xlim(low[0] - margin, high[0] + margin)
-    axis.set_ylim(low[1] - margin, high[1] + margin)
-    axis.set_aspect("equal")
-    width, height = high - low + 2 * margin
-    figure.set_size_inches(9, float(np.clip(8 * height / width + 1, 3.5, 11)))  # the scene's shape, little white
+    fit_to_extents(figure, axis, extents)
     unit = "m" if build.manifest.get("units") == "metres" else "SfM units"
     axis.set_xlabel(f"along the walk's main direction ({unit})")
     axis.set_ylabel(f"across ({unit})")
@@ -776,13 +782,7 @@ def changes_topdown_png(build: BuildFolder, view) -> bytes:
         extents += outlines
     for status in CHANGE_STATUSES:
         axis.plot([], [], "s", color=CHANGE_COLOURS[status], label=f"{status} ({counts.get(status, 0)})")
-    low, high = np.min([e.min(0) for e in extents], 0), np.max([e.max(0) for e in extents], 0)
-    margin = 0.05 * max(float(np.max(high - low)), 1e-6)
-    axis.set_xlim(low[0] - margin, high[0] + margin)
-    axis.set_ylim(low[1] - margin, high[1] + margin)
-    axis.set_aspect("equal")
-    width, height = high - low + 2 * margin
-    figure.set_size_inches(9, float(np.clip(8 * height / width + 1, 3.5, 11)))
+    fit_to_extents(figure, axis, extents)
     unit = "m" if landmark_map.units == "metres" else "SfM units"
     axis.set_xlabel(f"along the walks' main direction ({unit})")
     axis.set_ylabel(f"across ({unit})")
