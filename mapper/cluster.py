@@ -220,11 +220,6 @@ class TaskResult:
         return error
 
 
-def _cpu_seconds() -> float:
-    times = os.times()
-    return times.user + times.system + times.children_user + times.children_system
-
-
 class StepLock:
     """One task at a time writes a step's outputs: an exclusive ``flock`` on a lock file in the step's folder, held
     for the whole task. A cancelled future's task runs on to its end on its worker (Dask cannot stop a running
@@ -323,7 +318,7 @@ def _run_task(function: Callable, args: tuple, kwargs: dict, cores: int, label: 
     import cv2
     from threadpoolctl import threadpool_limits
 
-    from mapper.steps import remove_path
+    from mapper.steps import cpu_seconds, remove_path
 
     router = _capture()
     lease = CoreLease(cores)
@@ -332,7 +327,7 @@ def _run_task(function: Callable, args: tuple, kwargs: dict, cores: int, label: 
     router.local.buffer = buffer
     previous = getattr(_task, "state", None)
     _task.state = (lease, label, retries)
-    started = _cpu_seconds()
+    started = cpu_seconds()
     try:
         for name in clear:
             remove_path(Path(out_dir) / name)
@@ -358,7 +353,7 @@ def _run_task(function: Callable, args: tuple, kwargs: dict, cores: int, label: 
         worker = get_worker().address
     except (ImportError, ValueError):
         worker = "this process"
-    return TaskResult(value, error, buffer.getvalue(), _cpu_seconds() - started, worker, share)
+    return TaskResult(value, error, buffer.getvalue(), cpu_seconds() - started, worker, share)
 
 
 def _step_call(run: Callable, options: Any, inputs: Any, out_dir: str | None) -> dict:
