@@ -15,12 +15,12 @@ Runs (``--runs``, in this order):
            centre, size, expected / found per walk, its own views' frames per walk and the frames of the judged walk
            that looked at its place (centre in the frame, distance and angle like its views; the occlusion test is
            not repeated here), so that each can be explained by eye.
-  painted  picks a landmark of ``same``'s map that both walks saw from similar distances (views in each walk, the
-           ratio of their median view distances nearest 1), and writes ``WORK/painted/B/``: walk B's frames, those
-           where the landmark appears covered with a flat colour: the landmark's own 3-D points (the map's
-           landmark points, those within 5-95 % of their spread along its axes: no stray match stretches the hull)
-           projected with that frame's pose from the map; a frame with at least 3 of them inside the image and in
-           front is one where it appears (not only the frames with detector views); the convex hull of those is
+  painted  picks a landmark of ``same``'s map that both walks saw from similar distances (``choose_landmark``,
+           below; ``--landmark ID`` paints another that passes its tests), and writes ``WORK/painted/B/``: walk B's
+           frames, those where the landmark appears covered with a flat colour: the landmark's own 3-D points (the
+           map's landmark points, those within 5-95 % of their spread along its axes: no stray match stretches the
+           hull) projected with that frame's pose from the map; a frame with at least 3 of them inside the image and
+           in front is one where it appears (not only the frames with detector views); the convex hull of those is
            filled, grown by ``--margin`` of its diagonal; the colour is the median of a ring around it; a frame where
            the map's points inside the hull are mostly nearer than the landmark is occluded there and left alone; a
            frame without a pose in the map is left unpainted and listed), every other frame a symlink of the
@@ -29,12 +29,23 @@ Runs (``--runs``, in this order):
            new map's landmark nearest its old centre) must be ``gone``, nothing else flagged. Prints which landmark
            and which frames were painted; ``WORK/painted/side_by_side.png`` shows one painted frame beside its original.
 
+Which landmark (the rule since session 23; before it, the ratio of the two walks' median view distances nearest 1,
+within 1.5, picked #17 and #1 of the no-change map, and both broke B's mapping when painted): stable, at least 3
+views in each walk, and at least MIN_COMPARABLE frames of B that look at it the way A's views did (the frames the
+judgement will ask once B's views of it are painted away: "seen from similar distances" in the judgement's own
+terms; B's median distance may differ, as B also walks closer). Those candidates go in order of ``harm``, the share
+of the inlier matches of B's own verified pairs touching a painted frame that the cover removes, least first: a
+landmark B's frames stand on breaks B's mapping or its join when painted, and the frames to be asked lose their
+poses. Each candidate is printed with its harm, the B pairs it drops under 15 inliers and the cross-walk inlier
+matches it leaves, so the order can be checked.
+
 ``--json FILE`` keeps every figure. Prints; asserts nothing. Never writes outside ``--work``.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import subprocess
@@ -211,11 +222,10 @@ def flagged_details(out: Path, report: dict) -> list[dict]:
 
 
 def choose_landmark(out: Path, report: dict, only: int | None = None) -> dict | None:
-    """The landmark of a no-change build both walks saw from similar distances, and that B will be asked about
-    once it is painted out: stable, views in A and in B (at least 3 each), the ratio of their median view distances
-    nearest 1 (within DISTANCE_RATIO), with at least MIN_COMPARABLE frames of B that look at it like A's own views
-    did (what B would be expected to see of an object only A boxed), ties broken by more such frames. ``only``: that
-    landmark (it must still pass those tests)."""
+    """The landmark of a no-change build to paint out of B (the module's docstring, "Which landmark"): stable, at
+    least 3 views in A and 3 in B, at least MIN_COMPARABLE frames of B that look at it like A's own views did,
+    least ``harm`` first (:func:`cover_harm`), ties by more such frames; every candidate listed in ``candidates``.
+    ``only``: that landmark (it must still pass the tests)."""
     site = SiteMap(out)
     flagged = {entry["id"] for entry in report.get("landmarks", [])}
     candidates = []
@@ -224,24 +234,110 @@ def choose_landmark(out: Path, report: dict, only: int | None = None) -> dict | 
         if (only is not None and lid != only) or lid in flagged or len(views.get("A", [])) < 3 \
                 or len(views.get("B", [])) < 3:
             continue
-        median = {label: float(np.median([v.distance for v in views[label]])) for label in ("A", "B")}
-        ratio = max(median.values()) / min(median.values())
         comparable = site.looked(lid, "B", like_walk="A")
-        if ratio <= DISTANCE_RATIO and len(comparable) >= MIN_COMPARABLE:
-            candidates.append((ratio, -len(comparable), lid, median, comparable))
+        if len(comparable) >= MIN_COMPARABLE:
+            median = {label: float(np.median([v.distance for v in views[label]])) for label in ("A", "B")}
+            candidates.append({"id": lid, "median": median, "comparable": comparable, **cover_harm(out, site, lid)})
     if not candidates:
         return None
-    ratio, _, lid, median, comparable = min(candidates)
-    lm = site.landmarks[lid]
-    views = site.views_by_walk(lid)
-    return {"id": lid, "kind": lm.kind, "colour": lm.colour_name, "size": round(float(lm.size), 3),
-            "center": [round(float(c), 3) for c in lm.center], "distance_ratio": round(ratio, 3),
-            "median_distance": {k: round(v, 2) for k, v in median.items()},
-            "comparable_b_frames": frame_ranges(comparable),
-            "candidates": [{"id": c[2], "size": round(float(site.landmarks[c[2]].size), 3),
-                            "distance_ratio": round(c[0], 3), "comparable": -c[1]} for c in sorted(candidates)],
+    candidates.sort(key=lambda c: (c["harm"], -len(c["comparable"]), c["id"]))
+    best = candidates[0]
+    lm = site.landmarks[best["id"]]
+    views = site.views_by_walk(best["id"])
+    return {"id": best["id"], "kind": lm.kind, "colour": lm.colour_name, "size": round(float(lm.size), 3),
+            "center": [round(float(c), 3) for c in lm.center],
+            "distance_ratio": round(max(best["median"].values()) / min(best["median"].values()), 3),
+            "median_distance": {k: round(v, 2) for k, v in best["median"].items()},
+            "comparable_b_frames": frame_ranges(best["comparable"]),
+            "candidates": [{"id": c["id"], "size": round(float(site.landmarks[c["id"]].size), 3),
+                            "distance_ratio": round(max(c["median"].values()) / min(c["median"].values()), 3),
+                            "comparable": len(c["comparable"]), "harm": c["harm"], "pairs_broken": c["pairs_broken"],
+                            "cross_kept": c["cross_kept"]} for c in candidates],
             "views": {label: frame_ranges([site.keyframes[v.keyframe_id].name for v in views[label]])
                       for label in ("A", "B")}}
+
+
+def cover_masks(out: Path, site: SiteMap, landmark_id: int, margin: float = 0.05) -> dict[str, np.ndarray]:
+    """B frame name -> the cover paint_landmark would paint (bool mask; occlusion not tested)."""
+    from export.topomap import MapReader
+
+    with MapReader(out / "map.lmap") as reader:
+        core = site.core_points(landmark_id, np.array([p.xyz for p in reader.points(landmark_id)]))
+    lm = site.landmarks[landmark_id]
+    masks = {}
+    for name, keyframe in site.by_name.items():
+        if site.label(keyframe) != "B" or (lm.normal is not None and
+                                           float(lm.normal @ (keyframe.world_from_cam[:3, 3] - lm.center)) <= 0):
+            continue
+        cover = landmark_cover(site, keyframe, core, margin)
+        if cover is not None:
+            masks[name] = cover[1].astype(bool)
+    return masks
+
+
+def cover_harm(out: Path, site: SiteMap, landmark_id: int) -> dict:
+    """What the cover takes from B's own verified pairs (WALK database of the build) and from the cross-walk pairs
+    (site database): see choose_landmark."""
+    import sqlite3
+
+    masks = cover_masks(out, site, landmark_id)
+
+    def kept(name: str, xy: np.ndarray) -> np.ndarray:
+        mask = masks.get(name)
+        if mask is None:
+            return np.ones(len(xy), bool)
+        pixel = np.clip(np.round(xy - 0.5).astype(int), 0, [mask.shape[1] - 1, mask.shape[0] - 1])  # COLMAP -> OpenCV
+        return ~mask[pixel[:, 1], pixel[:, 0]]
+
+    def pairs(database: Path, prefix: str):
+        with contextlib.closing(sqlite3.connect(f"file:{database}?mode=ro", uri=True)) as db:
+            names = {i: prefix + n for i, n in db.execute("SELECT image_id, name FROM images")}
+            keypoints = {i: np.frombuffer(blob, np.float32).reshape(rows, cols)[:, :2]
+                         for i, rows, cols, blob in db.execute("SELECT image_id, rows, cols, data FROM keypoints")
+                         if rows}
+            for pair_id, rows, blob in db.execute("SELECT pair_id, rows, data FROM two_view_geometries WHERE rows > 0"):
+                j = pair_id % 2147483647
+                i = (pair_id - j) // 2147483647
+                matches = np.frombuffer(blob, np.uint32).reshape(rows, 2)
+                yield names[i], names[j], keypoints[i][matches[:, 0]], keypoints[j][matches[:, 1]]
+
+    touched = lost = 0
+    broken = []
+    for a, b, xy_a, xy_b in pairs(out / "walks" / "B" / "database.db", "B/"):
+        if a not in masks and b not in masks:
+            continue
+        keep = int((kept(a, xy_a) & kept(b, xy_b)).sum())
+        touched, lost = touched + len(xy_a), lost + len(xy_a) - keep
+        if len(xy_a) >= 15 > keep:
+            broken.append(f"{Path(a).stem}-{Path(b).stem}")
+    cross = cross_kept = 0
+    for a, b, xy_a, xy_b in pairs(out / "site" / "database.db", ""):
+        if a.split("/")[0] == b.split("/")[0]:
+            continue
+        name, xy = (a, xy_a) if a.startswith("B/") else (b, xy_b)
+        cross, cross_kept = cross + len(xy), cross_kept + int(kept(name, xy).sum())
+    return {"harm": round(lost / max(touched, 1), 3), "pairs_broken": len(broken),
+            "cross_kept": f"{cross_kept}/{cross}", "painted_frames": len(masks)}
+
+
+def landmark_cover(site: SiteMap, keyframe, core: np.ndarray, margin: float):
+    """(hull mask, cover mask, depths of the points inside) of the landmark's core points in a frame: their convex
+    hull, grown by ``margin`` of its diagonal (at least 3 px); None with fewer than MIN_PAINT_POINTS inside the frame
+    and in front."""
+    camera = site.cameras[keyframe.camera_id]
+    pixels, depth = site.project(keyframe, core)
+    inside = (depth > NEAR) & (pixels[:, 0] >= 0) & (pixels[:, 0] < camera.width) & (pixels[:, 1] >= 0) \
+        & (pixels[:, 1] < camera.height)
+    if inside.sum() < MIN_PAINT_POINTS:
+        return None
+    hull = cv2.convexHull(pixels[inside].astype(np.float32)).reshape(-1, 2)
+    x0, y0 = hull.min(axis=0)
+    x1, y1 = hull.max(axis=0)
+    grow = int(round(max(3.0, margin * float(np.hypot(x1 - x0, y1 - y0)))))
+    mask = np.zeros((camera.height, camera.width), np.uint8)
+    cv2.fillConvexPoly(mask, np.round(hull).astype(np.int32), 1)
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1))
+    return mask, cv2.dilate(mask, kernel), depth[inside]
 
 
 def occluded_share(reconstruction, keyframe, hull_mask: np.ndarray, near_depth: float, site: SiteMap,
@@ -303,24 +399,14 @@ def paint_landmark(out: Path, landmark_id: int, walk_b: Path, target: Path, marg
         elif lm.normal is not None and float(lm.normal @ (keyframe.world_from_cam[:3, 3] - lm.center)) <= 0:
             pass  # a planar landmark seen from behind: not there to see
         else:
-            camera = site.cameras[keyframe.camera_id]
-            pixels, depth = site.project(keyframe, core)
-            inside = (depth > NEAR) & (pixels[:, 0] >= 0) & (pixels[:, 0] < camera.width) & (pixels[:, 1] >= 0) \
-                & (pixels[:, 1] < camera.height)
-            if inside.sum() >= MIN_PAINT_POINTS:
-                hull = cv2.convexHull(pixels[inside].astype(np.float32)).reshape(-1, 2)
-                x0, y0 = hull.min(axis=0)
-                x1, y1 = hull.max(axis=0)
-                grow = int(round(max(3.0, margin * float(np.hypot(x1 - x0, y1 - y0)))))
-                mask = np.zeros((camera.height, camera.width), np.uint8)
-                cv2.fillConvexPoly(mask, np.round(hull).astype(np.int32), 1)
-                share, count = occluded_share(reconstruction, keyframe, mask.astype(bool),
-                                              float(depth[inside].min()), site, landmark_points)
+            found = landmark_cover(site, keyframe, core, margin)
+            if found is not None:
+                mask, cover, depth_inside = found
+                share, count = occluded_share(reconstruction, keyframe, mask.astype(bool), float(depth_inside.min()),
+                                              site, landmark_points)
                 if share > 0.3 and count >= 8:
                     occluded.append(name)
                 else:
-                    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1))
-                    cover = cv2.dilate(mask, kernel)
                     ring = cv2.dilate(cover, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (17, 17))) & ~cover & 1
                     frame = cv2.imread(str(source))
                     original = frame.copy()
@@ -329,7 +415,7 @@ def paint_landmark(out: Path, landmark_id: int, walk_b: Path, target: Path, marg
                     cover_share[name] = round(float(cover.mean()), 4)
                     pairs[name] = (original, frame, cover_share[name])
                     painted.append(name)
-                    if inside.sum() < len(core):
+                    if len(depth_inside) < len(core):
                         partial.append(name)
         if frame is not None:
             jpeg = source.suffix.lower() in (".jpg", ".jpeg")
@@ -452,19 +538,21 @@ def main(argv: list[str] | None = None) -> None:
         report = results["same"]["changes"]
         chosen = choose_landmark(same_out, report, args.landmark)
         if chosen is None:
-            print("painted: no landmark both walks saw from similar distances (views >= 3 in each, distance ratio "
-                  f"<= {DISTANCE_RATIO}, >= {MIN_COMPARABLE} frames of B looking at it like A's views)")
+            print("painted: no landmark both walks saw from similar distances (views >= 3 in each, "
+                  f">= {MIN_COMPARABLE} frames of B looking at it like A's views)")
         else:
             print(f"painted: landmark #{chosen['id']} ({chosen['kind']} {chosen['colour']} {chosen['size']} m at "
                   f"{chosen['center']}), median view distance A {chosen['median_distance']['A']} m, "
                   f"B {chosen['median_distance']['B']} m; its views A: {chosen['views']['A']}; B: "
                   f"{chosen['views']['B']}", flush=True)
             print(f"   frames of B that look at it like A's views: {chosen['comparable_b_frames']}; candidates (id, "
-                  "size m, distance ratio, such frames): " + "; ".join(
-                      f"#{c['id']} {c['size']} {c['distance_ratio']} {c['comparable']}" for c in chosen["candidates"])
+                  "size m, median distance ratio, such frames, harm = share of B's own inlier matches in painted "
+                  "frames the cover removes, B pairs dropping under 15, cross-walk matches kept): " + "; ".join(
+                      f"#{c['id']} {c['size']} {c['distance_ratio']} {c['comparable']} harm {c['harm']} "
+                      f"{c['pairs_broken']} {c['cross_kept']}" for c in chosen["candidates"])
                   + (f"; chosen #{chosen['id']}: given by --landmark (it passes the tests)" if args.landmark is not None
-                     else f"; chosen #{chosen['id']}: its distance ratio is the nearest 1 of those with >= "
-                          f"{MIN_COMPARABLE} such frames"), flush=True)
+                     else f"; chosen #{chosen['id']}: the least harm of those with >= {MIN_COMPARABLE} such frames"),
+                  flush=True)
             paint = paint_landmark(same_out, chosen["id"], walks["B"], work / "painted" / "B", args.margin)
             print(f"   painted from {paint['core_points']} of its {paint['points']} points (5-95 % along its axes): "
                   f"{len(paint['painted'])} frames of B: {paint['painted_frames']}; of them with part of the points "
