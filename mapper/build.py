@@ -37,6 +37,7 @@ from export.pcd import write_pcd
 from export.report import write_report
 from export.schema import SCHEMA_VERSION
 from export.topomap import write_map
+from landmarks.changes import ChangeOptions
 from landmarks.landmark_options import LandmarkOptions
 from landmarks.options import DetectorOptions
 from mapper import __version__, outdir, sfm
@@ -71,6 +72,7 @@ class BuildOptions:
     camera: str | None = None  # "MODEL W H p1,p2,..." in COLMAP's convention
     detector: DetectorOptions = field(default_factory=DetectorOptions)  # the live detector (paper 3.1)
     landmarks: LandmarkOptions = field(default_factory=LandmarkOptions)  # views -> landmarks (paper 3, 3.2)
+    changes: ChangeOptions = field(default_factory=ChangeOptions)  # what changed between walks (issue 15)
     keyframes: KeyframeOptions = field(default_factory=KeyframeOptions)  # which frames SfM maps (the tracker's rule)
     registration: RegistrationOptions = field(default_factory=RegistrationOptions)  # the other frames, by PnP
     site: SiteOptions = field(default_factory=SiteOptions)  # two or more walks: how they are joined
@@ -166,6 +168,10 @@ def build(traversal_path: str | Path | None, out_dir: str | Path, options: Build
     published OUT (``mapper.steps``), unless ``options.fresh``. ``walks``: the walks of a site build (two or
     more, or one with ``earlier``); None: the one walk ``traversal_path`` with the options' inputs.
     ``earlier``: ``lmap extend``'s earlier build (``mapper.site_steps.EarlierSite``), joined as the anchor."""
+    try:
+        options.changes.validate()  # out of range: one error line before any work, not a failed landmark step
+    except ValueError as error:
+        raise InputError(str(error)) from None
     walks = walks if walks is not None else [single_walk(traversal_path, options)]
     described = walks[0].path if len(walks) == 1 else [w.path for w in walks]
     with (contextlib.nullcontext(claimed) if claimed
@@ -403,7 +409,8 @@ def build_into(staging: Path, build_id: str, traversal_path: str | Path | list, 
     landmark_options = LandmarksStep(landmarks=options.landmarks, units=units, source=str(traversal.source),
                                      source_sha256=frames.digest, detector=options.detector,
                                      sift={"max_num_features": options.sfm.max_num_features,
-                                           "sift_peak_threshold": options.sfm.sift_peak_threshold})
+                                           "sift_peak_threshold": options.sfm.sift_peak_threshold},
+                                     changes=options.changes)
     landmarks = runner.run(Step(
         name="landmarks_and_map", out_dir=staging, run=landmarks_step, options=(landmark_options, run),
         key=landmark_options, inputs={"frames": frames, "model": Produced(map_model), "database": Produced(walk / DATABASE),
@@ -536,6 +543,7 @@ class LandmarksStep:
     source_sha256: str  # the frames' fingerprint, as the map file's meta says
     detector: DetectorOptions = field(default_factory=DetectorOptions)  # recorded in the map for the localizer
     sift: dict = field(default_factory=dict)  # the SIFT options the map's descriptors had, recorded in the map
+    changes: ChangeOptions = field(default_factory=ChangeOptions)  # the evidence and judgement of what changed
     # The map file's format: a newer one runs the step again (reused, a rebuild into the same OUT kept the older file,
     # e.g. a 1.4 map without the change evidence of 1.5)
     map_schema: str = SCHEMA_VERSION
@@ -705,7 +713,7 @@ def landmarks_step(options: tuple[LandmarksStep, StepContext], inputs: dict, out
         walks["carry_from"] = earlier
     landmark_map, summary = build_landmarks(point_map, traversal, detections, options.landmarks, out, options.units,
                                             run.progress, detector_options=options.detector, sift_options=options.sift,
-                                            **walks)
+                                            change_options=options.changes, **walks)
     landmark_map.meta.update({"tool_version": __version__, "source": options.source,
                               "source_sha256": options.source_sha256, "built_unix": f"{time.time():.0f}"})
     map_summary = write_map(landmark_map, out / "map.lmap", tool_version=__version__)

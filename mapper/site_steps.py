@@ -137,7 +137,8 @@ def site_into(runner: StepRunner, staging: Path, build_id: str, built: list[Walk
                                      source=", ".join(str(w.traversal.source) for w in built),
                                      source_sha256=frames.digest, detector=options.detector,
                                      sift={"max_num_features": options.sfm.max_num_features,
-                                           "sift_peak_threshold": options.sfm.sift_peak_threshold})
+                                           "sift_peak_threshold": options.sfm.sift_peak_threshold},
+                                     changes=options.changes)
     walks_table = map_walks_table(built, join["walks"], earlier)
     landmarks = runner.run(Step(
         name="landmarks_and_map", out_dir=staging, run=landmarks_step, options=(landmark_options, run),
