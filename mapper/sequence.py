@@ -19,8 +19,9 @@ at a small part of a single image's cost:
    from the previous frame.
 
 Global localization (``Localizer.localize``, the single-image path) runs on the first frame, on a frame whose
-tracking failed (the same frame, at once), on the frame after a failure, and every ``recheck`` frames (where
-tracking still runs when the single-image path finds nothing). A frame without enough verified map matches is not
+tracking failed (the same frame, at once), on the frame after a failure (while lost, on every
+``global_retry_every``-th frame only, when that is above 1), and every ``recheck`` frames (where tracking still runs
+when the single-image path finds nothing). A frame without enough verified map matches is not
 localized: no pose is carried forward. Each result says how it was
 obtained (``method``: ``global`` or ``tracked``) and, when tracking was dropped, why (``tracking_lost``).
 """
@@ -78,6 +79,11 @@ class SequenceOptions:
     # than detect_below_matches. Detection is most of a tracked frame's cost.
     detect_below_tracks: int = 60
     detect_below_matches: int = 30
+    # While lost (the start of a stream, or after a frame neither tracking nor the single-image path localized),
+    # the single-image path runs on every this-many-th frame only; the frames between are `localized: false`
+    # ("lost, waiting for the global retry", method "lost") at almost no cost. It cuts the median time of a stream
+    # with long lost stretches but gives those frames up unseen. 1 (every frame): no frame is given up.
+    global_retry_every: int = 1
     # Matches carried to the next frame (the best by descriptor distance). LK, descriptors and PnP grow with them:
     # 400 -> 150 took a tracked frame from 25-32 to 18-20 ms (CPU, loaded machine) on the rendered stream and from
     # 34-42 to 31-32 ms on mod5, with the same poses.
@@ -91,6 +97,7 @@ class SequenceOptions:
                   (self.search_radius_px > 0, "search_radius_px must be positive"),
                   (self.search_neighbours >= 1, "search_neighbours must be 1 or more"),
                   (self.max_tracked_points >= 1, "max_tracked_points must be 1 or more"),
+                  (self.global_retry_every >= 1, "global_retry_every must be 1 (every frame) or more"),
                   (self.refine_radius_px >= 0, "refine_radius_px must be 0 (off) or more"),
                   (self.motion_model_tolerance_px >= 0, "motion_model_tolerance_px must be 0 or more"),
                   (self.max_distance > 0, "max_distance must be positive"),
@@ -177,8 +184,25 @@ class FrameSift:
         if not len(xy):
             return np.zeros((0, 128), np.uint8)
         _, descriptors = self._sift.compute(gray, self._keypoints(xy, size, angle))
-        root = np.sqrt(descriptors / np.maximum(descriptors.sum(axis=1, keepdims=True), 1e-9))  # L1 then sqrt
+        return self.root_sift(descriptors)
+
+    @staticmethod
+    def root_sift(descriptors: np.ndarray) -> np.ndarray:
+        """OpenCV SIFT descriptors (float) in the map's form: RootSIFT (L1, then sqrt) scaled to uint8 (norm 512)."""
+        root = np.sqrt(descriptors / np.maximum(descriptors.sum(axis=1, keepdims=True), 1e-9))
         return np.minimum(np.rint(512.0 * root), 255).astype(np.uint8)
+
+    def detect_full(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """SIFT keypoints and descriptors of the whole frame from its upsampled octave on (OpenCV doubles its input:
+        the octave -1 the map's SIFT has; ~47 ms of one core at 540x360). Not used by tracking (see docs/localize.md,
+        "Sequence mode": on hololens-000 mod5 as a stream it cost a gross error and doubled the median for no frame
+        gained on `return`); benchmarks/ceiling_return.py counts what it would find. (xy (n, 2), size (n,),
+        angle (n,), descriptors (n, 128) uint8)."""
+        keypoints, descriptors = self._sift.detectAndCompute(gray, None)
+        if not keypoints:
+            return np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros((0, 128), np.uint8)
+        return (np.array([k.pt for k in keypoints], dtype=np.float64), np.array([k.size for k in keypoints]),
+                np.array([k.angle for k in keypoints]), self.root_sift(descriptors))
 
     def detect(self, gray: np.ndarray, half_mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray,
                                                                                    np.ndarray]:
@@ -211,6 +235,7 @@ class SequenceTracker:
         """Forget the stream: the next frame is localized globally."""
         self._index = -1
         self._track: _Track | None = None
+        self._lost_frames = 0  # unlocalized frames since the stream was last localized (global_retry_every)
         self._last_global = 0  # the stream's frame number of the last global localization
         self._features: _Features | None = None  # the current frame's keypoints and descriptors
         self._levels: int | None = None
@@ -243,6 +268,11 @@ class SequenceTracker:
                 self._track = state
                 return tracked
             lost = tracked.reason
+        elif self._lost_frames % o.global_retry_every:
+            self._lost_frames += 1
+            return SequenceResult(image=name, localized=False, world_from_cam=None, method="lost",
+                                  reason=f"lost, waiting for the global retry (every {o.global_retry_every} frames "
+                                         "while lost)")
         result = SequenceResult.of(self.localizer.localize(image, name), method="global", tracking_lost=lost)
         self._last_global = self._index
         if recheck and not result.localized:  # the check found nothing: tracking still may
@@ -254,6 +284,7 @@ class SequenceTracker:
         previous = self._track.cam_from_world if self._track is not None and self._track.index == self._index - 1 \
             else None
         self._track = self._seed(gray, pyramid, result, previous) if result.localized else None
+        self._lost_frames = 0 if result.localized else self._lost_frames + 1
         return result
 
     def _pyramid_levels(self, gray: np.ndarray) -> int:
