@@ -26,8 +26,14 @@ Counts: at the pose used, within 4 and 8 px, at descriptor distance 200 (the seq
 single-image guided matching's); and the landmarks holding >= 5 of them (the landmark map).
 
 A query is reachable by a localizer that never carries a pose without map support only if it has at least the
-PnP inliers the acceptance needs (min_inliers 20; 12 is the guided-matching seed). Prints the table; --json writes
-every figure. Runs on one core; about a minute for 47 queries.
+PnP inliers the acceptance needs (min_inliers 20; 12 is the guided-matching seed).
+
+Then the ceiling under the acceptance rules: each query matched as a tracked frame is (mapper.sequence's matching
+near the projections: 10 px, ratio 0.85 among the nearby features, distance 200 / 250) with the pose used above as
+its prior (the best prior a tracker could have), and judged by the single-image checks (Localizer._judge: 20
+inliers, inlier ratio, >= 2 landmarks or the lone-landmark rule, the height check): within (0.25 m, 5 deg), off,
+gross, or the check that refused it. Prints both tables; --json writes every figure. Runs on one core; about a
+minute for 47 queries.
 """
 
 from __future__ import annotations
@@ -130,7 +136,41 @@ def frame_figures(localizer, keypoints: np.ndarray, descriptors: np.ndarray, tru
             if localizer.point_landmark is not None and len(p):
                 ids, counts = np.unique(localizer.point_landmark[p], return_counts=True)
                 figures[f"landmarks_{key}"] = int((counts >= 5).sum())
+    for max_distance in DISTANCES:
+        figures[f"judged_{max_distance:g}"] = judged(localizer, keypoints, descriptors, cam_from_world, truth,
+                                                     max_distance)
     return figures
+
+
+# What stopped a judged frame: the first of these found in the localizer's reason.
+REFUSALS = [("too few verified", "matches"), ("too few PnP inliers", "inliers"), ("inlier ratio", "ratio"),
+            ("landmark(s) with", "landmarks"), ("above the ground", "height"), ("behind the camera", "behind"),
+            ("no pose", "no pose")]
+
+
+def judged(localizer, keypoints: np.ndarray, descriptors: np.ndarray, cam_from_world: np.ndarray,
+           truth: np.ndarray, max_distance: float) -> str:
+    """The frame matched as a tracked frame is with ``cam_from_world`` as its prior (mapper.sequence: features
+    within search_radius_px of the projections, ratio test among them, descriptor distance < ``max_distance``) and
+    judged by the single-image checks (Localizer._judge): "within" (0.25 m, 5 deg), "off", "gross" (> 0.5 m or
+    > 10 deg), or what refused it (REFUSALS)."""
+    from mapper.evaluate import GROSS_ERROR
+    from mapper.sequence import SequenceOptions, SequenceTracker, _Features
+
+    tracker = SequenceTracker(localizer, SequenceOptions(max_distance=max_distance))
+    features = _Features(keypoints, np.zeros(len(keypoints)), np.zeros(len(keypoints)), descriptors)
+    visible, projected = tracker._visible(cam_from_world)
+    feature, point, distance = tracker._guided(features, visible, projected, tracker.options.search_radius_px)
+    if len(point) < localizer.options.min_inliers:
+        return "matches"
+    order = np.argsort(distance, kind="stable")
+    result, _ = localizer._judge("", keypoints, feature[order], point[order])
+    if not result.localized:
+        return next((label for text, label in REFUSALS if text in (result.reason or "")), "refused")
+    error_m, error_deg = pose_error(result.world_from_cam, truth)
+    if error_m > GROSS_ERROR[0] or error_deg > GROSS_ERROR[1]:
+        return "gross"
+    return "within" if error_m <= WITHIN[0] and error_deg <= WITHIN[1] else "off"
 
 
 def main() -> None:
@@ -190,9 +230,21 @@ def main() -> None:
         for key in ("4px_200", "8px_250"):
             values = np.array([row[c][key] for row in rows])
             summary[f"{c} {key}"] = {f">={n}": int((values >= n).sum()) for n in (12, 20, 30)}
+    print("\njudged as a tracked frame with the pose used as its prior (mapper.sequence's matching, the single-image "
+          "checks): per query, distance 200 / 250")
+    for row in rows:
+        print(f"{row['image']:<10} " + "  ".join(f"{c}: {row[c]['judged_200']}/{row[c]['judged_250']}"
+                                               for c in columns))
+    for c in columns:
+        for max_distance in DISTANCES:
+            outcomes = [row[c][f"judged_{max_distance:g}"] for row in rows]
+            tally = {o: outcomes.count(o) for o in sorted(set(outcomes))}
+            summary[f"{c} judged {max_distance:g}"] = tally
+            print(f"  {c} distance {max_distance:g}: " + ", ".join(f"{k} {v}" for k, v in tally.items()))
     print(f"\nqueries with at least N correct correspondences (of {len(rows)}; 70 % = {int(np.ceil(0.7 * len(rows)))})")
     for name, counts in summary.items():
-        print(f"  {name:<28} " + "  ".join(f"{k} {v:>2}" for k, v in counts.items()))
+        if "judged" not in name:
+            print(f"  {name:<28} " + "  ".join(f"{k} {v:>2}" for k, v in counts.items()))
     if args.json:
         args.json.write_text(json.dumps({"rows": rows, "summary": summary}, indent=1))
         print(f"figures: {args.json}")
