@@ -1,7 +1,7 @@
 """Benchmark of live localization (issue 18): sequences and single images, on one core, and the landmark checks' worth.
 
     .venv/bin/python benchmarks/bench_localize.py --data ../shared/data [--work /tmp/lmap-bench-localize] [--reuse]
-        [--protocols return mod5 kitti] [--recheck N] [--core 0] [--json results.json]
+        [--protocols return mod5 kitti] [--recheck N] [--global-retry-every N] [--core 0] [--json results.json]
 
 Builds (`lmap build ... --align-to` the ground truth, both cores, minutes each; with --reuse a finished build in
 --work is used again) come first; then the process pins itself to one core (--core, os.sched_setaffinity) with one
@@ -232,12 +232,15 @@ def read_queries(folder: Path) -> list:
     return query_images([str(folder)], folder.parent / "decoded")
 
 
-def run_sequence(localizer, queries: list, recheck: int | None) -> tuple[list, list[float], int]:
+def run_sequence(localizer, queries: list, recheck: int | None,
+                 global_retry_every: int = 1) -> tuple[list, list[float], int]:
     """The queries as one stream in recording order (`lmap localize --sequence`: Localizer.track): the results, CPU
-    ms and the recheck interval used."""
+    ms and the recheck interval used. ``global_retry_every``: SequenceOptions' (the single-image path on every N-th
+    frame only while lost)."""
     from mapper.sequence import SequenceOptions
 
-    options = SequenceOptions() if recheck is None else SequenceOptions(recheck=recheck)
+    options = SequenceOptions(global_retry_every=global_retry_every) if recheck is None else \
+        SequenceOptions(recheck=recheck, global_retry_every=global_retry_every)
     localizer.start_sequence(options)
     return (*localize_each(localizer.track, queries), options.recheck)
 
@@ -278,9 +281,10 @@ def run_protocol(name: str, protocol: Protocol, args, work: Path, out: Path) -> 
     if protocol.sequence and not args.no_sequence:
         localizer = Localizer.from_landmark_map(landmark_map, LocalizeOptions())
         start = time.perf_counter()
-        results, cpu_ms, recheck = run_sequence(localizer, queries, args.recheck)
+        results, cpu_ms, recheck = run_sequence(localizer, queries, args.recheck, args.global_retry_every)
         summary = summarise(results, cpu_ms, work / "results-sequence.jsonl", ground_truth)
-        summary.update(recheck=recheck, seconds=round(time.perf_counter() - start, 1))
+        summary.update(recheck=recheck, global_retry_every=args.global_retry_every,
+                       seconds=round(time.perf_counter() - start, 1))
         report["methods"] = {"sequence": summary, **report["methods"]}
         print(f"  sequence (recheck {recheck}): {summary['localized']}/{summary['queries']} localized, within "
               f"{summary['within']}, gross {summary['gross_errors']}, frames by method {summary['methods']}, "
@@ -337,6 +341,9 @@ def main() -> None:
     parser.add_argument("--protocols", nargs="*", default=list(PROTOCOLS), choices=list(PROTOCOLS))
     parser.add_argument("--recheck", type=int, default=None,
                         help="sequence mode: global localization every N frames (default: the localizer's)")
+    parser.add_argument("--global-retry-every", type=int, default=1,
+                        help="sequence mode: while lost, global localization on every N-th frame only (default 1: "
+                             "every frame)")
     parser.add_argument("--no-sequence", action="store_true", help="single images only")
     parser.add_argument("--no-ablation", action="store_true", help="only the defaults of the ablation (single)")
     parser.add_argument("--core", type=int, default=0, help="the one core the localization runs on")
