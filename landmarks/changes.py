@@ -278,7 +278,8 @@ class _Appearance:
         return self._descriptors[landmark_id]
 
     def descriptor_matches(self, a: int, b: int) -> int:
-        """Mutual nearest neighbours between a's and b's descriptors that pass Lowe's ratio test (both ways)."""
+        """Mutual nearest neighbours between a's and b's descriptors whose a -> b match passes Lowe's ratio test
+        (the ratio is tested on a's side only; mutuality is both ways)."""
         da, db = self.descriptors(a), self.descriptors(b)
         if len(da) < 2 or len(db) < 2:
             return 0
