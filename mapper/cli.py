@@ -774,11 +774,16 @@ console.
               help="QUERIES are one stream in recording order: after a localized frame the next is tracked (LK, "
                    "the pose predicted, the map's points matched near their projections, every inlier verified in "
                    "its frame, the same checks); the single-image path runs only at the start, when tracking is "
-                   "lost and every --recheck frames. Each result says its method (global, tracked) and why "
+                   "lost and every --recheck frames. Each result says its method (global, tracked; lost with "
+                   "--global-retry-every) and why "
                    "tracking was dropped (tracking_lost).")
 @click.option("--recheck", type=click.IntRange(min=0), default=None, metavar="N",
               help="With --sequence: localize with the single-image path every N frames even while tracking "
                    "holds (0: only when tracking is lost). [default: 30]")
+@click.option("--global-retry-every", "global_retry_every", type=click.IntRange(min=1), default=None, metavar="N",
+              help="With --sequence, while lost: try the single-image path on every N-th frame only; the frames "
+                   "between come back not localized (method lost) at almost no cost. Cuts a robot's CPU on long "
+                   "lost stretches, and gives those frames up. [default: 1, every frame]")
 @click.option("--query-scales", "query_scales", default=None, metavar="S1,S2,...",
               help="SIFT passes, coarse to fine: the query resized by each factor in turn until one localizes it "
                    "(0.6,1.0,2.0 adds the map's upsampled octave: more queries localized, ~400 ms for one that "
@@ -789,7 +794,7 @@ console.
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @user_errors
 def localize(map_path, queries, results_path, calibration, camera, against, guided, height_offset, no_height_check,
-             max_pixels, topic, sequence, recheck, query_scales, keep_gone, quiet):
+             max_pixels, topic, sequence, recheck, global_retry_every, query_scales, keep_gone, quiet):
     """Localize query images against a prebuilt map.
 
     QUERIES are image files, image folders, videos or ROS bags (frames named SEC.NANOSEC). The camera defaults to the map's; give
@@ -804,6 +809,9 @@ def localize(map_path, queries, results_path, calibration, camera, against, guid
 
     if recheck is not None and not sequence:
         raise click.UsageError("--recheck applies to --sequence only (single images are all localized globally)")
+    if global_retry_every is not None and not sequence:
+        raise click.UsageError("--global-retry-every applies to --sequence only (single images are all localized "
+                               "globally)")
     check_overwritable(results_path, RESULTS_SIGNATURE, "a results file")  # before the work, not after it
     log_path = Path(results_path).with_suffix(".pycolmap.log")
     check_overwritable(log_path, LOCALIZE_LOG_SIGNATURE, "a localize log")
@@ -842,7 +850,8 @@ def localize(map_path, queries, results_path, calibration, camera, against, guid
         if sequence:
             from mapper.sequence import SequenceOptions
 
-            localizer.start_sequence(SequenceOptions() if recheck is None else SequenceOptions(recheck=recheck))
+            chosen = {"recheck": recheck, "global_retry_every": global_retry_every}
+            localizer.start_sequence(SequenceOptions(**{k: v for k, v in chosen.items() if v is not None}))
         with tempfile.TemporaryDirectory(prefix="lmap-queries-") as frames_dir:
             results = localize_queries(localizer, query_images(list(queries), Path(frames_dir), max_pixels, topic),
                                        progress=not quiet, max_pixels=max_pixels, sequence=sequence)

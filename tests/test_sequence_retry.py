@@ -50,3 +50,27 @@ def test_a_missing_frame_makes_the_next_one_try_at_once(localizer):
 def test_global_retry_every_must_be_one_or_more():
     with pytest.raises(InputError, match="global_retry_every must be 1"):
         SequenceOptions(global_retry_every=0).validate()
+
+
+def test_the_cli_gives_lost_frames_up_between_retries(tmp_path):
+    import json
+
+    import cv2
+    from click.testing import CliRunner
+
+    from export.topomap import write_map
+    from mapper.cli import main
+
+    write_map(make_landmark_map(), tmp_path / "map.lmap")
+    (tmp_path / "stream").mkdir()
+    for i in range(5):
+        cv2.imwrite(str(tmp_path / "stream" / f"{i:05d}.png"), BLANK)
+    args = ["localize", str(tmp_path / "map.lmap"), str(tmp_path / "stream"), "-o", str(tmp_path / "r.jsonl"),
+            "--quiet"]
+    refused = CliRunner().invoke(main, [*args, "--global-retry-every", "2"])
+    assert refused.exit_code == 2 and "--global-retry-every applies to --sequence only" in refused.output
+    ran = CliRunner().invoke(main, [*args, "--sequence", "--global-retry-every", "2"])
+    assert ran.exit_code == 0, ran.output
+    records = [json.loads(line) for line in (tmp_path / "r.jsonl").read_text().splitlines()]
+    assert [r["method"] for r in records] == ["global", "lost", "global", "lost", "global"]
+    assert not any(r["localized"] for r in records)
