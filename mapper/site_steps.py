@@ -374,8 +374,13 @@ def site_report(join, built: list[WalkBuilt]) -> dict:
             if name in missing:
                 unregistered.append({**missing[name], "name": full})
             else:
-                reason = component[label]["reason"] if not component[label]["joined"] else \
-                    "left out by the site's adjustment"
+                if not component[label]["joined"]:
+                    reason = component[label]["reason"]
+                elif component[label].get("piecewise"):  # its frames were placed one by one: not this one
+                    reason = (f"no pose against the site model (walk {label} is placed frame by frame: its own "
+                              "model did not join)")
+                else:
+                    reason = "left out by the site's adjustment"
                 unregistered.append({"name": full, "features": 0, "verified_pairs": 0, "best_inliers": 0,
                                      "reason": f"walk {label} is not in the site model: {reason}"
                                      if component[label]["component"] != 0 else reason})

@@ -173,11 +173,12 @@ def test_the_order_the_walks_are_given_in_changes_nothing(joined):
 
 
 def test_a_walk_under_min_inliers_is_its_own_component_with_the_figures(walks, joined):
-    """The same site database, a Sim3 bar no bridge reaches: three components, each walk with its best attempt."""
+    """The same site database, a Sim3 bar no bridge reaches and no piecewise placement: three components, each walk
+    with its best attempt."""
     _, _, out = joined["ABC"]
     parts = [sfm.SitePart(**walks["parts"][label]) for label in "ABC"]
-    result = sfm.join_walks(parts, out / "site.db", OPTIONS, sfm.SiteOptions(min_inliers=100_000), out / "work2",
-                            None, False)
+    result = sfm.join_walks(parts, out / "site.db", OPTIONS, sfm.SiteOptions(min_inliers=100_000, place_unjoined=False),
+                            out / "work2", None, False)
     walk = {w["label"]: w for w in result.walks}
     assert [c["labels"] for c in result.components] == [["A"], ["B"], ["C"]]  # ties on frames: smallest label first
     assert not any(w["joined"] for w in result.walks)
@@ -186,6 +187,37 @@ def test_a_walk_under_min_inliers_is_its_own_component_with_the_figures(walks, j
     assert walk["C"]["reason"] == "no verified pair with another walk"
     assert {image.name[0] for image in result.reconstruction.images.values()} == {"A"}
     assert walk["B"]["registered"] == walk["C"]["registered"] == 0
+
+
+def test_a_walk_whose_model_does_not_join_is_placed_keyframe_by_keyframe(walks, joined):
+    """The same Sim3 bar no bridge reaches: B's own model stays out, but its keyframes that see what A saw are
+    placed one by one by PnP against A's model (each checked against B's frames placed before it), B is joined in
+    component 0 with those frames, near the truth; C (another room) stays apart; A is joined to B."""
+    _, _, out = joined["ABC"]
+    parts = [sfm.SitePart(**walks["parts"][label]) for label in "ABC"]
+    # The rendered walks' cross-walk pairs are weak (15-36 inliers: B sees the room from the other side), under
+    # the 50 PnP inliers the first keyframe of a walk needs by default; 25 lets the first one in.
+    result = sfm.join_walks(parts, out / "site.db", OPTIONS,
+                            sfm.SiteOptions(min_inliers=100_000, pnp_min_inliers_unvouched=25), out / "work3", None,
+                            False)
+    walk = {w["label"]: w for w in result.walks}
+    assert walk["B"]["joined"] and walk["B"]["component"] == 0 and walk["B"].get("piecewise")
+    placed = [image.name for image in result.reconstruction.images.values() if image.has_pose and image.name[0] == "B"]
+    assert walk["B"]["registered"] == len(placed) >= 2
+    assert set(placed) <= {f"B/{name}" for name in walks["parts"]["B"]["keyframes"]}  # keyframes only, at the join
+    assert re.fullmatch(r"\d+ keyframes placed one by one by PnP against the site model; its own model did not "
+                        r"join: \d+ Sim3 inliers of \d+ correspondences with A, under min_inliers 100000",
+                        walk["B"]["reason"])
+    assert walk["A"]["joined"] and walk["A"]["reason"] == "B placed one by one against it"
+    assert not walk["C"]["joined"] and walk["C"]["registered"] == 0
+    assert [(c["id"], c["labels"]) for c in result.components] == [(0, ["A", "B"]), (1, ["C"])]
+    assert walk["C"]["component"] == 1
+    assert walk["A"]["frames"] == walk["A"]["registered"] == FRAMES  # A's own figures: B's frames are not A's
+    # B's camera came into the model with its first frame; the placed frames are where they belong.
+    assert len(result.reconstruction.cameras) == 2
+    poses = sfm.world_from_cam_poses(result.reconstruction)
+    error = trajectory_error(poses, {n: walks["truth"][n] for n in poses})
+    assert error.rmse < 0.03, error
 
 
 def test_extend_keeps_the_earlier_site_as_the_base_and_places_its_lost_keyframes(walks, tmp_path):

@@ -87,6 +87,12 @@ class SiteOptions:
     # keyframe placed of a fragment its walk left out): twice pnp_min_inliers, the agreement check's stand-in.
     pnp_min_inliers_unvouched: int = 50
     pnp_rounds: int = 10  # rounds of it (each round's new keyframes triangulated, so the next can use their points)
+    # A walk whose own model does not join (no bridge, or one under min_inliers) still gets the keyframes the site
+    # model can place one by one by the same PnP (the first through pnp_min_inliers_unvouched, the next checked
+    # against those of its walk already placed); with one placed it is joined, and the site registration adds its
+    # other frames. A walk whose own map broke where the other walks look (hololens-000 B with a landmark painted
+    # out of it: 19 Sim3 inliers, under 20) is then in the map frame by frame instead of not at all.
+    place_unjoined: bool = True
 
 
 @dataclass(kw_only=True)
@@ -373,11 +379,15 @@ def _combine(models: list[pycolmap.Reconstruction], keypoints: dict[int, np.ndar
 
 
 def _register_keyframes(reconstruction: pycolmap.Reconstruction, parts: list[SitePart], site_db: Path, stats: dict,
-                        sfm_options: SfmOptions, options: SiteOptions, log_path: Path | None) -> list[str]:
+                        sfm_options: SfmOptions, options: SiteOptions, log_path: Path | None,
+                        cameras: dict[int, pycolmap.Camera] | None = None) -> list[str]:
     """The keyframes of ``parts`` that the site model lacks (their walk's own model could not hold them: a fragment
-    its bridging left out), registered by PnP through their verified pairs with the model's frames (any walk's: the
-    other walk that sees the place is what places them) and triangulated, in rounds (changed in place). Their walk's
-    frames between keyframes can then be registered against them. Returns their names."""
+    its bridging left out, or the whole walk when its model did not join), registered by PnP through their verified
+    pairs with the model's frames (any walk's: the other walk that sees the place is what places them) and
+    triangulated, in rounds (changed in place). Their walk's frames between keyframes can then be registered
+    against them. ``cameras``: by id, those of walks the model does not hold yet (added with their first frame).
+    Returns their names."""
+    cameras = cameras or {}
     candidates = sorted({part.site_name(name) for part in parts for name in part.keyframes}, key=_site_order)
     in_model = {image.name for image in reconstruction.images.values() if image.has_pose}
     with contextlib.closing(pycolmap.Database.open(site_db)) as db:
@@ -407,7 +417,9 @@ def _register_keyframes(reconstruction: pycolmap.Reconstruction, parts: list[Sit
             frame_keypoints, frame_points = _correspondences(partners, matches, point_ids, model_ids)
             if len(frame_points) < options.pnp_min_inliers:
                 continue
-            camera = reconstruction.cameras[site_images[name].camera_id]
+            camera_id = site_images[name].camera_id
+            camera = (reconstruction.cameras[camera_id] if reconstruction.exists_camera(camera_id)
+                      else cameras[camera_id])
             xyz = np.array([reconstruction.points3D[int(p)].xyz for p in frame_points])
             pose = estimate_absolute_pose(keypoints[name][frame_keypoints] - 0.5, xyz, camera, options.pnp_max_error_px,
                                           sfm_options.seed, options.pnp_min_inlier_ratio)
@@ -426,6 +438,8 @@ def _register_keyframes(reconstruction: pycolmap.Reconstruction, parts: list[Sit
             if not errors and pose.num_inliers < options.pnp_min_inliers_unvouched:
                 continue  # none of its own walk's frames can check it: only a pose far above chance
             image_id = site_images[name].image_id
+            if not reconstruction.exists_camera(camera_id):
+                reconstruction.add_camera_with_trivial_rig(camera)
             _add_frame(reconstruction, name, image_id, keypoints[name], camera, pycolmap.Rigid3d(pose.cam_from_world))
             for keypoint, point in zip(frame_keypoints[pose.inliers], frame_points[pose.inliers]):
                 reconstruction.add_observation(int(point), pycolmap.TrackElement(image_id, int(keypoint)))
@@ -548,8 +562,24 @@ def join_walks(parts: list[SitePart], site_db: Path, sfm_options: SfmOptions, op
         models[k].transform(site_group.world_from_fragment[k])
     base = next(iter(site_group.world_from_fragment))
     counts: dict = {}
+    # The walks outside the site model (new ones: an earlier site is never placed piecewise) whose keyframes may
+    # still be placed one by one (SiteOptions.place_unjoined).
+    outside = [k for k in range(len(parts)) if k not in site_group.world_from_fragment and parts[k].new
+               and options.place_unjoined]
+    placed_outside: list[str] = []
+    outside_cameras = {camera_id: camera for k in outside for camera_id, camera in models[k].cameras.items()}
     if len(members) == 1:
-        reconstruction = models[base]
+        # A copy when frames of other walks may come in: models[base] stays the base walk's own (its records).
+        reconstruction = pycolmap.Reconstruction(models[base]) if outside else models[base]
+        if outside:
+            t0 = time.perf_counter()
+            placed_outside = _register_keyframes(reconstruction, [parts[k] for k in outside], Path(site_db), stats,
+                                                 sfm_options, options, log_path, outside_cameras)
+            counts["placed_unjoined_keyframes"] = len(placed_outside)
+            seconds["keyframe_pnp"] = time.perf_counter() - t0
+        if placed_outside:
+            _settle(reconstruction, models[base], parts, members + outside, site_db, sfm_options, options, work_dir,
+                    log_path, seconds)
     else:
         reconstruction = _combine([models[k] for k in members], keypoints)
         counts["points_combined"] = reconstruction.num_points3D()
@@ -574,75 +604,111 @@ def join_walks(parts: list[SitePart], site_db: Path, sfm_options: SfmOptions, op
         recovered = _register_keyframes(reconstruction, [parts[k] for k in members], Path(site_db), stats,
                                         sfm_options, options, log_path)
         counts["recovered_keyframes"] = len(recovered)
+        if outside:
+            placed_outside = _register_keyframes(reconstruction, [parts[k] for k in outside], Path(site_db), stats,
+                                                 sfm_options, options, log_path, outside_cameras)
+            counts["placed_unjoined_keyframes"] = len(placed_outside)
         seconds["keyframe_pnp"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        # The gauge: the base's first two frames (site-name order) keep their poses, so the base's frame (an
-        # earlier site's map frame) is the site model's.
-        base_frames = sorted((image.name for image in models[base].images.values()), key=_site_order)[:2]
-        constant = [reconstruction.images[image_ids[name]].frame_id for name in base_frames]
-        with native_log_to(log_path):
-            adjust_globally(reconstruction, sfm_options, options.refine_intrinsics, options.ba_max_iterations,
-                            constant_frames=constant)
-        seconds["adjustment"] = time.perf_counter() - t0
+        _settle(reconstruction, models[base], parts, members + outside, site_db, sfm_options, options, work_dir,
+                log_path, seconds)
+    if len(members) > 1 or placed_outside:
         counts["points_after_adjustment"] = reconstruction.num_points3D()
-        t0 = time.perf_counter()
-        with native_log_to(log_path):
-            reconstruction.extract_colors_for_all_images(str(_image_root([parts[k] for k in members], work_dir)))
-        seconds["colours"] = time.perf_counter() - t0
     counts["mean_reprojection_error_px"] = float(reconstruction.compute_mean_reprojection_error())
 
     return _records(parts, models, frames, groups, attempts, linked, reconstruction, options.min_inliers, seconds,
-                    counts)
+                    counts, placed_outside)
+
+
+def _settle(reconstruction: pycolmap.Reconstruction, base_model: pycolmap.Reconstruction, parts: list[SitePart],
+            holding: list[int], site_db: Path, sfm_options: SfmOptions, options: SiteOptions, work_dir: Path,
+            log_path: Path | None, seconds: dict) -> None:
+    """The site model's bounded global adjustment and colours (changed in place), in the base's gauge: the base's
+    first two frames (site-name order) keep their poses, so the base's frame (an earlier site's map frame) is the
+    site model's. ``holding``: the parts with frames in it (for the colours' image folders)."""
+    t0 = time.perf_counter()
+    frame_of = {image.name: image.frame_id for image in reconstruction.images.values() if image.has_pose}
+    base_frames = sorted((image.name for image in base_model.images.values() if image.name in frame_of),
+                         key=_site_order)[:2]
+    with native_log_to(log_path):
+        adjust_globally(reconstruction, sfm_options, options.refine_intrinsics, options.ba_max_iterations,
+                        constant_frames=[frame_of[name] for name in base_frames])
+    seconds["adjustment"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    with native_log_to(log_path):
+        reconstruction.extract_colors_for_all_images(str(_image_root([parts[k] for k in holding], Path(work_dir))))
+    seconds["colours"] = time.perf_counter() - t0
 
 
 def _records(parts: list[SitePart], models: list[pycolmap.Reconstruction], frames: list[int], groups: list,
              attempts: dict, linked: set[tuple[int, int]], reconstruction: pycolmap.Reconstruction,
-             min_inliers: int, seconds: dict, counts: dict) -> SiteJoin:
-    """The walks', components' and bridges' records of a join."""
+             min_inliers: int, seconds: dict, counts: dict, placed_outside: list[str]) -> SiteJoin:
+    """The walks', components' and bridges' records of a join. ``placed_outside``: the keyframes of walks outside
+    the site model placed one by one (their walks are joined, in component 0)."""
     def name_of(k: int) -> str:
         return "+".join(parts[k].labels)
 
+    def unjoined_reason(k: int) -> str:
+        tried = [(attempts[key][1], attempts[key][2], name_of(key[1] if key[0] == k else key[0]))
+                 for key in sorted(attempts) if k in key and (min(key), max(key)) in linked]
+        if not tried:
+            return "no verified pair with another walk"
+        inliers, correspondences, other = max(tried, key=lambda t: (t[0], t[1]))
+        return f"{_bridge_text(inliers, correspondences)} with {other}, under min_inliers {min_inliers}"
+
     component_of = {k: c for c, group in enumerate(groups) for k in group.world_from_fragment}
     registered_names = {image.name for image in reconstruction.images.values() if image.has_pose}
-    parts_in_model = set(groups[0].world_from_fragment)
     how: dict[int, str] = {}
     for group in groups:
         for i, j, inliers, correspondences in group.accepted:
             how[i] = f"joined to {name_of(j)}: {_bridge_text(inliers, correspondences)}"
             how.setdefault(j, f"joined to {name_of(i)}: {_bridge_text(inliers, correspondences)}")
     total_walks = sum(len(part.labels) for part in parts)
+    placed_of: dict[str, int] = {}  # walk label -> its keyframes placed one by one
+    for name in placed_outside:
+        label = next(part.walk_of(name) for part in parts if _holds(part, name))
+        placed_of[label] = placed_of.get(label, 0) + 1
     walks = []
     for k, part in enumerate(parts):
         group = groups[component_of[k]]
         for label in sorted(part.labels):
             own = [image.name for image in models[k].images.values() if part.walk_of(image.name) == label]
-            in_site = [name for name in registered_names
-                       if k in parts_in_model and _holds(part, name) and part.walk_of(name) == label]
+            in_site = [name for name in registered_names if _holds(part, name) and part.walk_of(name) == label]
+            placed = placed_of.get(label, 0)
             registered = len(in_site)
             record = {"label": label, "frames": len(own), "registered": registered,
                       # frames its own model lacks, registered in the site model (by the join's keyframe PnP)
                       "recovered": registered - sum(1 for n in own if n in registered_names),
-                      "component": component_of[k]}
+                      "component": 0 if placed else component_of[k]}
             if total_walks == 1:
                 record.update(joined=False, reason="only walk")
+            elif placed:
+                record.update(joined=True, piecewise=True,
+                              reason=f"{placed} keyframes placed one by one by PnP against the site model; its own "
+                                     f"model did not join: {unjoined_reason(k)}")
             elif len(group.world_from_fragment) > 1:
                 record.update(joined=True, reason=how[k])
+            elif component_of[k] == 0 and placed_of:
+                record.update(joined=True, reason=f"{', '.join(sorted(placed_of))} placed one by one against it")
             elif len(part.labels) > 1:
                 record.update(joined=True, reason="joined in the earlier site map")
             else:
-                tried = [(attempts[key][1], attempts[key][2], name_of(key[1] if key[0] == k else key[0]))
-                         for key in sorted(attempts) if k in key and (min(key), max(key)) in linked]
-                if not tried:
-                    reason = "no verified pair with another walk"
-                else:
-                    inliers, correspondences, other = max(tried, key=lambda t: (t[0], t[1]))
-                    reason = (f"{_bridge_text(inliers, correspondences)} with {other}, under min_inliers "
-                              f"{min_inliers}")
-                record.update(joined=False, reason=reason)
+                record.update(joined=False, reason=unjoined_reason(k))
             walks.append(record)
-    components = [{"id": c, "labels": sorted(label for k in group.world_from_fragment for label in parts[k].labels),
-                   "frames": sum(frames[k] for k in group.world_from_fragment),
-                   "base": name_of(next(iter(group.world_from_fragment)))} for c, group in enumerate(groups)]
+    # A walk placed piecewise is in component 0 (the map) with its placed frames, not in a component of its own.
+    piecewise = {w["label"]: w["registered"] for w in walks if w.get("piecewise")}
+    components, renumbered = [], {}
+    for c, group in enumerate(groups):
+        labels = [label for k in group.world_from_fragment for label in parts[k].labels]
+        kept = [label for label in labels if label not in piecewise]
+        if not kept and c != 0:
+            continue
+        renumbered[c] = len(components)
+        components.append({"id": len(components), "labels": sorted(kept + (list(piecewise) if c == 0 else [])),
+                           "frames": sum(frames[k] for k in group.world_from_fragment if parts[k].labels[0] in kept)
+                           + (sum(piecewise.values()) if c == 0 else 0),
+                           "base": name_of(next(iter(group.world_from_fragment)))})
+    for record in walks:  # the components' ids stay 0, 1, ... without the ones left empty
+        record["component"] = renumbered[record["component"]]
     accepted = {(i, j) for group in groups for i, j, _, _ in group.accepted}
     bridges = [{"walk": name_of(i), "to": name_of(j), "correspondences": correspondences, "inliers": inliers,
                 "accepted": (i, j) in accepted} for (i, j), (_, inliers, correspondences) in sorted(attempts.items())]
