@@ -664,10 +664,11 @@ def landmark_patch_vectors(landmark_map: LandmarkMap, ncc_size: int) -> dict[int
             for lid, rows in by_landmark.items()}
 
 
-def no_longer_there(change: LandmarkChange) -> bool:
+def no_longer_there(change: LandmarkChange, there: int | None = None) -> bool:
     """A landmark the judged walks say is no longer where the map has it: ``gone``, or the old place of a ``moved``
-    pair (the earlier walks found it there, the judged walks did not; its new place is the pair's other half)."""
-    there = ChangeOptions().min_found  # judge_changes' "there": found in at least this many frames
+    pair (the earlier walks found it there, the judged walks did not; its new place is the pair's other half).
+    ``there``: judge_changes' "there", found in at least this many frames (the build's ``min_found``)."""
+    there = ChangeOptions().min_found if there is None else there
     return change.status == CHANGE_GONE or (change.status == CHANGE_MOVED and change.earlier_found >= there
                                             and change.found < there)
 
@@ -678,7 +679,12 @@ def without_gone_landmarks(landmark_map: LandmarkMap) -> LandmarkMap:
     walk_ids = sorted(w.walk_id for w in landmark_map.walks_or_implicit())
     # A judgement of every walk compared nothing: its statuses say nothing (lmap writes only unknown then)
     compared = [c for c in landmark_map.changes if c.judged_walk_ids and min(c.judged_walk_ids) > walk_ids[0]]
-    gone = {c.landmark_id for c in compared if no_longer_there(c)}
+    if not compared:
+        return landmark_map
+    from export.changes_view import recorded_options
+
+    there = recorded_options(landmark_map, Path("the map")).min_found  # as the build judged it
+    gone = {c.landmark_id for c in compared if no_longer_there(c, there)}
     if not gone:
         return landmark_map
     return replace(

@@ -516,6 +516,17 @@ def test_localization_leaves_out_gone_landmarks_unless_kept():
         Localizer.from_landmark_map(m)
 
 
+def test_localization_judges_a_moved_old_place_with_the_builds_min_found():
+    """The old place of a moved pair is left out when the judged walks found it fewer than min_found times: the
+    build's min_found, recorded in the map, not the default (2)."""
+    m = judged_map()
+    old_place = next(c for c in m.changes if c.landmark_id == 11)
+    old_place.found = 2  # found twice by the judged walk: "there" by the default min_found 2, not by 3
+    assert 11 in set(Localizer.from_landmark_map(m).point_landmark.tolist())
+    m.build_options = {**m.build_options, "changes": {**(m.build_options.get("changes") or {}), "min_found": 3}}
+    assert 11 not in set(Localizer.from_landmark_map(m).point_landmark.tolist())
+
+
 def test_without_detector_boxes_the_projected_box_is_patch_tested(site):
     column = {lm.landmark_id: j for j, lm in enumerate(site.landmark_map.objects)}
     poster, crate = column[site.landmark_of[POSTER]], column[site.landmark_of[CRATE]]
