@@ -81,7 +81,8 @@ class LocalizationEvaluation:
     median_ms: float
     aligned_with_map_keyframes: bool
     # Each gross error, in query order: image, translation_m, rotation_deg, and what the result said of it (inliers,
-    # landmarks; for a sequence its method, "global" or "tracked", and tracking_lost: why tracking was dropped).
+    # landmarks; for a sequence its method, "global", "tracked" or "lost", and tracking_lost: why tracking was
+    # dropped).
     gross_error_queries: list[dict] = field(default_factory=list)
     # Each failure, in query order: image, the localizer's reason (no error: a failure has no pose), and for a
     # sequence its method and tracking_lost.
@@ -248,8 +249,8 @@ def _what_the_result_said(record: dict) -> dict:
 
 
 def _method_of(record: dict) -> dict:
-    """How a sequence's result was obtained (``method``: "global", "tracked") and why tracking was dropped on that
-    frame (``tracking_lost``), when the results file says; {} for single images."""
+    """How a sequence's result was obtained (``method``: "global", "tracked", "lost") and why tracking was dropped on
+    that frame (``tracking_lost``), when the results file says; {} for single images."""
     return {key: _one_line(record[key], 200) for key in ("method", "tracking_lost") if isinstance(record.get(key), str)}
 
 

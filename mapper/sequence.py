@@ -23,7 +23,8 @@ tracking failed (the same frame, at once), on the frame after a failure (while l
 ``global_retry_every``-th frame only, when that is above 1), and every ``recheck`` frames (where tracking still runs
 when the single-image path finds nothing). A frame without enough verified map matches is not
 localized: no pose is carried forward. Each result says how it was
-obtained (``method``: ``global`` or ``tracked``) and, when tracking was dropped, why (``tracking_lost``).
+obtained (``method``: ``global``, ``tracked``, or ``lost`` for a frame skipped while waiting for the global retry)
+and, when tracking was dropped, why (``tracking_lost``).
 """
 
 from __future__ import annotations
@@ -111,7 +112,7 @@ class SequenceOptions:
 class SequenceResult(LocalizationResult):
     """A frame of a sequence: how its pose was obtained and, when tracking was dropped on it, why."""
 
-    method: str = "global"  # "global" (the single-image path) or "tracked"
+    method: str = "global"  # "global" (the single-image path), "tracked", or "lost" (skipped: global_retry_every)
     tracking_lost: str | None = None  # why tracking was dropped on this frame (None: it held, or there was none)
     tracked_points: int = 0  # previous matches tracked into this frame by LK (tracked frames)
 
@@ -252,11 +253,19 @@ class SequenceTracker:
 
     def _frame(self, image: np.ndarray, name: str) -> SequenceResult:
         o = self.options
+        if self._track is None and self._lost_frames % o.global_retry_every:  # before any work on the frame
+            self._lost_frames += 1
+            return SequenceResult(image=name, localized=False, world_from_cam=None, method="lost",
+                                  reason=f"lost, waiting for the global retry (every {o.global_retry_every} frames "
+                                         "while lost)")
         gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
         camera = self.localizer.camera
-        if gray.shape != (camera.height, camera.width):
+        if gray.shape != (camera.height, camera.width):  # not the stream's size: this frame alone, no track
             self._track = None
-            return SequenceResult.of(self.localizer.localize(image, name), method="global")
+            result = SequenceResult.of(self.localizer.localize(image, name), method="global")
+            self._last_global = self._index
+            self._lost_frames = 0 if result.localized else self._lost_frames + 1
+            return result
         pyramid = build_pyramid(gray, self._pyramid_levels(gray), 0.6)
         lost = None
         recheck = self._track is not None and o.recheck and self._index - self._last_global >= o.recheck
@@ -268,11 +277,6 @@ class SequenceTracker:
                 self._track = state
                 return tracked
             lost = tracked.reason
-        elif self._lost_frames % o.global_retry_every:
-            self._lost_frames += 1
-            return SequenceResult(image=name, localized=False, world_from_cam=None, method="lost",
-                                  reason=f"lost, waiting for the global retry (every {o.global_retry_every} frames "
-                                         "while lost)")
         result = SequenceResult.of(self.localizer.localize(image, name), method="global", tracking_lost=lost)
         self._last_global = self._index
         if recheck and not result.localized:  # the check found nothing: tracking still may

@@ -74,3 +74,12 @@ def test_the_cli_gives_lost_frames_up_between_retries(tmp_path):
     records = [json.loads(line) for line in (tmp_path / "r.jsonl").read_text().splitlines()]
     assert [r["method"] for r in records] == ["global", "lost", "global", "lost", "global"]
     assert not any(r["localized"] for r in records)
+
+
+def test_frames_of_another_size_count_as_lost_frames_and_skipped_ones_cost_nothing(localizer):
+    """A frame not of the camera's size takes the single-image path alone; it counts like any lost frame, so a
+    stream at another size still retries every N-th frame only."""
+    small = np.full((180, 270, 3), 128, np.uint8)
+    localizer.start_sequence(SequenceOptions(global_retry_every=3))
+    got = [localizer.track(frame, f"{i}.png").method for i, frame in enumerate([BLANK, small, small, BLANK, small])]
+    assert got == ["global", "lost", "lost", "global", "lost"]
