@@ -55,6 +55,10 @@ def load_earlier(out: str | os.PathLike) -> tuple[EarlierSite, BuildOptions, lis
         options = options_from_dict(BuildOptions, manifest.get("options") or {})
     except (TypeError, ValueError, KeyError, InputError) as error:
         raise rebuild_hint(out, f"its manifest's options are not this lmap's ({error})") from None
+    try:
+        options.changes.validate()  # now, naming the manifest, not as if the user had given them
+    except ValueError as error:
+        raise rebuild_hint(out, f"its manifest's change options are out of range ({error})") from None
     specs, joined = earlier_walks(out, manifest, options)
     if len(specs) == 1:
         label = specs[0].label

@@ -73,6 +73,16 @@ def test_a_damaged_option_in_the_manifest_is_refused_before_any_work(tmp_path):
         load_earlier(folder)
 
 
+def test_change_options_out_of_range_in_the_manifest_are_the_earlier_builds_fault(tmp_path):
+    folder = fake_build(tmp_path / "out", [])
+    manifest = json.loads((folder / "manifest.json").read_text())
+    manifest["options"]["changes"]["min_expected"] = 0
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(InputError, match="cannot be extended: its manifest's change options are out of range "
+                                         ".*min_expected"):
+        load_earlier(folder)
+
+
 def test_extend_into_out_through_a_symlinked_parent_is_refused(tmp_path):
     from click.testing import CliRunner
 
