@@ -60,6 +60,7 @@ for path in (ROOT, ROOT / "benchmarks"):
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 from bench_walks import SPLIT, manifest_walks, run_one, split_walks  # noqa: E402
+from export.files import write_text_atomic  # noqa: E402
 
 RUNS = ("same", "painted")
 MARKER = ".bench-changes"  # marks a work folder as this script's: only then are its old runs replaced
@@ -221,7 +222,7 @@ def flagged_details(out: Path, report: dict) -> list[dict]:
 # ---------------------------------------------------------------- painting a landmark out of walk B
 
 
-def choose_landmark(out: Path, report: dict, only: int | None = None) -> dict | None:
+def choose_landmark(out: Path, report: dict, only: int | None = None, margin: float = 0.05) -> dict | None:
     """The landmark of a no-change build to paint out of B (the module's docstring, "Which landmark"): stable, at
     least 3 views in A and 3 in B, at least MIN_COMPARABLE frames of B that look at it like A's own views did,
     least ``harm`` first (:func:`cover_harm`), ties by more such frames; every candidate listed in ``candidates``.
@@ -237,7 +238,7 @@ def choose_landmark(out: Path, report: dict, only: int | None = None) -> dict | 
         comparable = site.looked(lid, "B", like_walk="A")
         if len(comparable) >= MIN_COMPARABLE:
             median = {label: float(np.median([v.distance for v in views[label]])) for label in ("A", "B")}
-            candidates.append({"id": lid, "median": median, "comparable": comparable, **cover_harm(out, site, lid)})
+            candidates.append({"id": lid, "median": median, "comparable": comparable, **cover_harm(out, site, lid, margin)})
     if not candidates:
         return None
     candidates.sort(key=lambda c: (c["harm"], -len(c["comparable"]), c["id"]))
@@ -275,12 +276,12 @@ def cover_masks(out: Path, site: SiteMap, landmark_id: int, margin: float = 0.05
     return masks
 
 
-def cover_harm(out: Path, site: SiteMap, landmark_id: int) -> dict:
+def cover_harm(out: Path, site: SiteMap, landmark_id: int, margin: float = 0.05) -> dict:
     """What the cover takes from B's own verified pairs (WALK database of the build) and from the cross-walk pairs
     (site database): see choose_landmark."""
     import sqlite3
 
-    masks = cover_masks(out, site, landmark_id)
+    masks = cover_masks(out, site, landmark_id, margin)  # the cover that will be painted (--margin)
 
     def kept(name: str, xy: np.ndarray) -> np.ndarray:
         mask = masks.get(name)
@@ -536,7 +537,7 @@ def main(argv: list[str] | None = None) -> None:
         results["same"] = {"reused": str(same_out), "changes": lmap_changes(same_out)}
     if "painted" in runs:
         report = results["same"]["changes"]
-        chosen = choose_landmark(same_out, report, args.landmark)
+        chosen = choose_landmark(same_out, report, args.landmark, args.margin)
         if chosen is None:
             print("painted: no landmark both walks saw from similar distances (views >= 3 in each, "
                   f">= {MIN_COMPARABLE} frames of B looking at it like A's views)")
@@ -579,7 +580,7 @@ def main(argv: list[str] | None = None) -> None:
                           f"{near['status']}, expected/found per walk {near['expected/found']}, views {near['views']}")
             results["painted"] = result
     if args.json:
-        args.json.write_text(json.dumps(results, indent=2, default=str), encoding="utf-8")
+        write_text_atomic(args.json, json.dumps(results, indent=2, default=str))
 
 
 def finish(result: dict, out: Path) -> dict:

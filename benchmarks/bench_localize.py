@@ -63,6 +63,7 @@ import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from export.files import write_text_atomic  # noqa: E402
 LMAP = [sys.executable, "-m", "mapper.cli"]
 WITHIN = "0.25m/5deg"  # the issue's recall threshold (a key of mapper.evaluate's recall)
 LOOSE = "0.5m/10deg"  # the loosest (kitti00's maps are aligned to its ground truth within ~0.5 m)
@@ -349,6 +350,8 @@ def main() -> None:
     parser.add_argument("--core", type=int, default=0, help="the one core the localization runs on")
     parser.add_argument("--json", type=Path, default=None, help="write every figure to this JSON file")
     args = parser.parse_args()
+    if args.global_retry_every < 1:
+        parser.error("--global-retry-every must be 1 (every frame) or more")
     started = time.perf_counter()
     load_before = os.getloadavg()
     prepared = {}
@@ -384,7 +387,7 @@ def main() -> None:
           + " ".join(f"{v:.2f}" for v in report["load_average_after"]))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(report, indent=1, default=float))
+        write_text_atomic(args.json, json.dumps(report, indent=1, default=float))
         print(f"figures: {args.json}")
 
 

@@ -54,6 +54,7 @@ import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from export.files import write_text_atomic  # noqa: E402
 
 SEARCH_PX = 25.0  # candidates for the refined pose, around the ground-truth projection
 RADII = (4.0, 8.0)
@@ -219,6 +220,8 @@ def main() -> None:
         print(path.name, " ".join(f"{k}:{row[k]['4px_200']}/{row[k]['8px_250']}({row[k]['pose'][0]})"
                                   for k in row if "/" in k), flush=True)
 
+    if not rows:
+        raise SystemExit(f"error: no query of {args.queries} has a pose in --gt: give the queries' ground truth")
     columns = [k for k in rows[0] if "/" in k]
     print("\ncorrect correspondences per query (4 px & distance 200 / 8 px & 250; pose r = refined, t = truth)")
     print("image      " + "  ".join(f"{c:>16}" for c in columns))
@@ -246,7 +249,7 @@ def main() -> None:
         if "judged" not in name:
             print(f"  {name:<28} " + "  ".join(f"{k} {v:>2}" for k, v in counts.items()))
     if args.json:
-        args.json.write_text(json.dumps({"rows": rows, "summary": summary}, indent=1))
+        write_text_atomic(args.json, json.dumps({"rows": rows, "summary": summary}, indent=1))
         print(f"figures: {args.json}")
 
 
