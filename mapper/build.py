@@ -410,6 +410,8 @@ def build_into(staging: Path, build_id: str, traversal_path: str | Path | list, 
                                      source_sha256=frames.digest, detector=options.detector,
                                      sift={"max_num_features": options.sfm.max_num_features,
                                            "sift_peak_threshold": options.sfm.sift_peak_threshold},
+                                     # every field, as a site build's: one walk compares nothing, so a changed
+                                     # judging option reruns this step for the same map (seconds; one rule)
                                      changes=options.changes)
     landmarks = runner.run(Step(
         name="landmarks_and_map", out_dir=staging, run=landmarks_step, options=(landmark_options, run),

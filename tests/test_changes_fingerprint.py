@@ -69,3 +69,38 @@ def test_a_change_option_out_of_range_is_an_input_error_before_any_work(tmp_path
     with pytest.raises(InputError, match="ChangeOptions.min_expected = 0 is out of range"):
         build(SAMPLE / "images", tmp_path / "out", options)
     assert not any(tmp_path.iterdir())
+
+
+def test_a_changed_change_option_reruns_the_landmark_step_of_a_site_build(tmp_path, monkeypatch):
+    """Two walks (the sample's first frames, overlapping): the site's landmark step is judged with the build's
+    change options and runs again, alone, when one changes; the map records the new value."""
+    from export.topomap import read_map
+    from mapper.build import WalkSpec
+
+    for label, frames in (("A", range(0, 10)), ("B", range(5, 15))):
+        (tmp_path / label).mkdir()
+        for path in [sorted((SAMPLE / "images").iterdir())[i] for i in frames]:
+            (tmp_path / label / path.name).symlink_to(path)
+    walks = [WalkSpec(label=label, path=str(tmp_path / label), calibration=str(SAMPLE / "K.txt")) for label in "AB"]
+    judged_with = []
+    real = build_module.build_landmarks
+
+    def recording(*args, **kwargs):
+        judged_with.append(kwargs.get("change_options"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(build_module, "build_landmarks", recording)
+
+    def options(min_found: int) -> BuildOptions:
+        chosen = BuildOptions(align_to=str(SAMPLE / "poses.txt"), progress=False, sfm=SfmOptions(max_num_features=1024))
+        chosen.changes.min_found = min_found
+        return chosen
+
+    out = tmp_path / "out"
+    build(None, out, options(2), walks=walks)
+    assert judged_with[-1].min_found == 2
+    build(None, out, options(3), walks=walks)
+    status = step_status(out)
+    assert status["landmarks_and_map"] == "ran" and judged_with[-1].min_found == 3
+    assert {s for s, v in status.items() if v == "ran"} <= {"landmarks_and_map", "write_outputs"}, status
+    assert read_map(out / "map.lmap").build_options["changes"]["min_found"] == 3
