@@ -17,8 +17,10 @@ Every walk is first mapped alone (features, keyframe matches, SfM, the other fra
    model lacks (a fragment its bridging left out) registered by PnP through their verified pairs with the site
    model (another walk's frames place them) when their own walk's matches agree; then one bounded global bundle
    adjustment with free poses (:func:`mapper.sfm.bridging.adjust_globally`; two frames of the base fixed, so an
-   extend keeps the earlier map's frame). The earlier model is re-adjusted, never rebuilt. A part no bridge
-   reaches is its own component, never forced in: none of its frames is in the site model.
+   extend keeps the earlier map's frame). The earlier model is re-adjusted, never rebuilt. A new walk no bridge
+   reaches, alone in its component, is never forced in whole: only its keyframes that the same PnP places one by
+   one against the site model come in (``SiteOptions.place_unjoined``; it is then joined "piecewise"); with none
+   placed, none of its frames is in the site model.
 """
 
 from __future__ import annotations
@@ -132,9 +134,12 @@ class SiteJoin:
 
     reconstruction: pycolmap.Reconstruction  # the site model: the largest component, site names, one camera per walk
     # Per walk: label, frames (registered in its own model), registered (in the site model), component (int id,
-    # 0 = the site model's), joined (shares its component with another walk), reason (why it is where it is).
+    # 0 = the site model's), joined (shares its component with another walk, or placed piecewise into component 0:
+    # then also piecewise True), reason (why it is where it is).
     walks: list[dict]
-    components: list[dict]  # id, labels, frames (registered in the walks' own models), base (the part kept fixed)
+    # id, labels, frames (registered in the walks' own models; a piecewise walk's: those placed at the join), base
+    # (the part kept fixed)
+    components: list[dict]
     bridges: list[dict]  # each attempted walk-to-walk Sim3: walk, to, correspondences, inliers, accepted
     seconds: dict = field(default_factory=dict)  # wall seconds: "load", "placement", "combine", "tracks", "adjustment"
     counts: dict = field(default_factory=dict)  # points before and after the track merge and the adjustment
@@ -564,8 +569,10 @@ def join_walks(parts: list[SitePart], site_db: Path, sfm_options: SfmOptions, op
     counts: dict = {}
     # The walks outside the site model (new ones: an earlier site is never placed piecewise) whose keyframes may
     # still be placed one by one (SiteOptions.place_unjoined).
-    outside = [k for k in range(len(parts)) if k not in site_group.world_from_fragment and parts[k].new
-               and options.place_unjoined]
+    # Only walks alone in their component: a group of walks joined to each other but not to the map stays one.
+    alone = {k for group in groups if len(group.world_from_fragment) == 1 for k in group.world_from_fragment}
+    outside = [k for k in range(len(parts)) if k not in site_group.world_from_fragment and k in alone
+               and parts[k].new and options.place_unjoined]
     placed_outside: list[str] = []
     outside_cameras = {camera_id: camera for k in outside for camera_id, camera in models[k].cameras.items()}
     if len(members) == 1:
@@ -683,14 +690,14 @@ def _records(parts: list[SitePart], models: list[pycolmap.Reconstruction], frame
                 record.update(joined=False, reason="only walk")
             elif placed:
                 record.update(joined=True, piecewise=True,
-                              reason=f"{placed} keyframes placed one by one by PnP against the site model; its own "
-                                     f"model did not join: {unjoined_reason(k)}")
+                              reason=f"{placed} keyframe{'s' if placed > 1 else ''} placed one by one by PnP "
+                                     f"against the site model; its own model did not join: {unjoined_reason(k)}")
             elif len(group.world_from_fragment) > 1:
                 record.update(joined=True, reason=how[k])
-            elif component_of[k] == 0 and placed_of:
-                record.update(joined=True, reason=f"{', '.join(sorted(placed_of))} placed one by one against it")
             elif len(part.labels) > 1:
                 record.update(joined=True, reason="joined in the earlier site map")
+            elif component_of[k] == 0 and placed_of:
+                record.update(joined=True, reason=f"{', '.join(sorted(placed_of))} placed one by one against it")
             else:
                 record.update(joined=False, reason=unjoined_reason(k))
             walks.append(record)
