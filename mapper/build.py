@@ -779,6 +779,10 @@ def align_to_priors(reconstruction, priors: dict[str, np.ndarray], source: str, 
                          "a similarity needs a trajectory that spans at least a plane")
     sim, inliers = robust_umeyama(src, tgt)
     residuals = np.linalg.norm(sim.apply(src) - tgt, axis=1)[inliers]
+    if (~inliers).sum() * 4 > len(inliers):  # a few bad priors are a handful; a quarter is the map, or the file
+        warn(f"--align-to {source}: {int((~inliers).sum())} of the {len(inliers)} mapped frames are off their "
+             "priors by more than the rest; the map may be broken there (lmap evaluate-map, the report) or the "
+             "pose file may not be this walk's")
     sfm.apply_sim3(reconstruction, sim.matrix())
     return Alignment(source=str(source), frames_used=int(inliers.sum()), frames_rejected=int((~inliers).sum()),
                      scale=sim.scale, residual_rmse=float(np.sqrt(np.mean(residuals ** 2))),

@@ -137,14 +137,24 @@ def umeyama(source: np.ndarray, target: np.ndarray, with_scale: bool = True) -> 
 
 
 def robust_umeyama(source: np.ndarray, target: np.ndarray, threshold: float | None = None,
-                   iterations: int = 3) -> tuple[Similarity, np.ndarray]:
+                   iterations: int = 3, samples: int = 200, seed: int = 0) -> tuple[Similarity, np.ndarray]:
     """Umeyama, then refit on the centres within ``threshold``.
 
     Default threshold: 3x the median residual, but never under 2 % of the target trajectory's extent, so
     that a well-fitting map does not lose frames to noise-level residuals.
+
+    The start is the fit of every centre unless a fit of three of them (``samples`` seeded draws, least median
+    residual) has a smaller median residual: a few frames far off (a fragment's tail mapped at another scale)
+    pull the fit of all of them to a scale near 0, where every residual is the trajectory's radius and none
+    stands out (a synthetic 1,000-frame walk: 17 keyframes at 8e5 units collapsed 942 frames into 5e-5 m).
     """
     inliers = np.ones(len(source), dtype=bool)
     sim = umeyama(source, target)
+    least_median = _least_median_fit(source, target, samples, seed)
+    if least_median is not None and _median_residual(least_median, source, target) < _median_residual(sim, source,
+                                                                                                         target):
+        sim = least_median
+        inliers = np.zeros(len(source), dtype=bool)  # not fitted on any set yet: the first round refits
     extent = float(np.linalg.norm(target.max(0) - target.min(0)))
     for _ in range(iterations):
         residuals = np.linalg.norm(sim.apply(source) - target, axis=1)
@@ -155,6 +165,32 @@ def robust_umeyama(source: np.ndarray, target: np.ndarray, threshold: float | No
         inliers = new
         sim = umeyama(source[inliers], target[inliers])
     return sim, inliers
+
+
+def _median_residual(sim: Similarity, source: np.ndarray, target: np.ndarray) -> float:
+    return float(np.median(np.linalg.norm(sim.apply(source) - target, axis=1)))
+
+
+def _least_median_fit(source: np.ndarray, target: np.ndarray, samples: int, seed: int) -> Similarity | None:
+    """The similarity of three centres with the least median residual over all (seeded draws); None with fewer
+    than 4 centres (then the fit of all is the only one)."""
+    if len(source) < 4 or samples < 1:
+        return None
+    rng = np.random.default_rng(seed)
+    best, best_median = None, np.inf
+    for _ in range(samples):
+        pick = rng.choice(len(source), 3, replace=False)
+        spread = np.linalg.norm(np.cross(source[pick[1]] - source[pick[0]], source[pick[2]] - source[pick[0]]))
+        if spread <= 1e-12:  # three centres on a line fix no rotation about it
+            continue
+        try:
+            sim = umeyama(source[pick], target[pick])
+        except InputError:
+            continue
+        median = _median_residual(sim, source, target)
+        if median < best_median:
+            best, best_median = sim, median
+    return best
 
 
 @dataclass

@@ -67,6 +67,20 @@ def test_robust_umeyama_ignores_outliers():
     assert sim.scale == pytest.approx(0.5, rel=1e-6)
 
 
+def test_robust_umeyama_is_not_pulled_to_a_point_by_a_far_off_tail():
+    """A map whose last frames sit 1e5 units away (a fragment's tail mapped at another scale): the fit of every
+    centre shrinks the map to nearly a point, where no residual stands out; the least-median start does not."""
+    angles = np.linspace(0, 4 * np.pi, 200)
+    target = np.column_stack([5 * np.cos(angles), 5 * np.sin(angles), 0.1 * angles])  # two laps, metres
+    source = (target - [1.0, 2.0, 0.0]) / 3.0  # the map: another frame, a third of the scale
+    source[-10:] *= 1e5  # its tail, far off
+    plain = umeyama(source, target)
+    assert plain.scale < 1e-3  # the trap: every centre's fit
+    sim, inliers = robust_umeyama(source, target)
+    assert sim.scale == pytest.approx(3.0, rel=1e-6)
+    assert not inliers[-10:].any() and inliers[:-10].all()
+
+
 def test_trajectory_error_is_zero_for_a_similar_copy():
     poses = random_poses(20)
     rotation = Rotation.from_rotvec([0.0, 0.7, 0.0]).as_matrix()
