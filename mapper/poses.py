@@ -150,9 +150,8 @@ def robust_umeyama(source: np.ndarray, target: np.ndarray, threshold: float | No
     """
     inliers = np.ones(len(source), dtype=bool)
     sim = umeyama(source, target)
-    least_median = _least_median_fit(source, target, samples, seed)
-    if least_median is not None and _median_residual(least_median, source, target) < _median_residual(sim, source,
-                                                                                                         target):
+    least_median, its_median = _least_median_fit(source, target, samples, seed)
+    if least_median is not None and its_median < _median_residual(sim, source, target):
         sim = least_median
         inliers = np.zeros(len(source), dtype=bool)  # not fitted on any set yet: the first round refits
     extent = float(np.linalg.norm(target.max(0) - target.min(0)))
@@ -171,11 +170,12 @@ def _median_residual(sim: Similarity, source: np.ndarray, target: np.ndarray) ->
     return float(np.median(np.linalg.norm(sim.apply(source) - target, axis=1)))
 
 
-def _least_median_fit(source: np.ndarray, target: np.ndarray, samples: int, seed: int) -> Similarity | None:
-    """The similarity of three centres with the least median residual over all (seeded draws); None with fewer
-    than 4 centres (then the fit of all is the only one)."""
+def _least_median_fit(source: np.ndarray, target: np.ndarray, samples: int,
+                      seed: int) -> tuple[Similarity | None, float]:
+    """The similarity of three centres with the least median residual over all (seeded draws), and that median;
+    (None, inf) with fewer than 4 centres (then the fit of all is the only one)."""
     if len(source) < 4 or samples < 1:
-        return None
+        return None, np.inf
     rng = np.random.default_rng(seed)
     best, best_median = None, np.inf
     for _ in range(samples):
@@ -190,7 +190,7 @@ def _least_median_fit(source: np.ndarray, target: np.ndarray, samples: int, seed
         median = _median_residual(sim, source, target)
         if median < best_median:
             best, best_median = sim, median
-    return best
+    return best, best_median
 
 
 @dataclass

@@ -574,19 +574,10 @@ def join_walks(parts: list[SitePart], site_db: Path, sfm_options: SfmOptions, op
     outside = [k for k in range(len(parts)) if k not in site_group.world_from_fragment and k in alone
                and parts[k].new and options.place_unjoined]
     placed_outside: list[str] = []
-    outside_cameras = {camera_id: camera for k in outside for camera_id, camera in models[k].cameras.items()}
     if len(members) == 1:
         # A copy when frames of other walks may come in: models[base] stays the base walk's own (its records).
         reconstruction = pycolmap.Reconstruction(models[base]) if outside else models[base]
-        if outside:
-            t0 = time.perf_counter()
-            placed_outside = _register_keyframes(reconstruction, [parts[k] for k in outside], Path(site_db), stats,
-                                                 sfm_options, options, log_path, outside_cameras)
-            counts["placed_unjoined_keyframes"] = len(placed_outside)
-            seconds["keyframe_pnp"] = time.perf_counter() - t0
-        if placed_outside:
-            _settle(reconstruction, models[base], parts, members + outside, site_db, sfm_options, options, work_dir,
-                    log_path, seconds)
+        t0 = time.perf_counter()
     else:
         reconstruction = _combine([models[k] for k in members], keypoints)
         counts["points_combined"] = reconstruction.num_points3D()
@@ -611,13 +602,16 @@ def join_walks(parts: list[SitePart], site_db: Path, sfm_options: SfmOptions, op
         recovered = _register_keyframes(reconstruction, [parts[k] for k in members], Path(site_db), stats,
                                         sfm_options, options, log_path)
         counts["recovered_keyframes"] = len(recovered)
-        if outside:
-            placed_outside = _register_keyframes(reconstruction, [parts[k] for k in outside], Path(site_db), stats,
-                                                 sfm_options, options, log_path, outside_cameras)
-            counts["placed_unjoined_keyframes"] = len(placed_outside)
+    if outside:
+        cameras = {camera_id: camera for k in outside for camera_id, camera in models[k].cameras.items()}
+        placed_outside = _register_keyframes(reconstruction, [parts[k] for k in outside], Path(site_db), stats,
+                                             sfm_options, options, log_path, cameras)
+        counts["placed_unjoined_keyframes"] = len(placed_outside)
+    if len(members) > 1 or outside:
         seconds["keyframe_pnp"] = time.perf_counter() - t0
-        _settle(reconstruction, models[base], parts, members + outside, site_db, sfm_options, options, work_dir,
-                log_path, seconds)
+    if len(members) > 1 or placed_outside:
+        _settle(reconstruction, models[base], parts, members + outside, sfm_options, options, work_dir, log_path,
+                seconds)
     if len(members) > 1 or placed_outside:
         counts["points_after_adjustment"] = reconstruction.num_points3D()
     counts["mean_reprojection_error_px"] = float(reconstruction.compute_mean_reprojection_error())
@@ -627,7 +621,7 @@ def join_walks(parts: list[SitePart], site_db: Path, sfm_options: SfmOptions, op
 
 
 def _settle(reconstruction: pycolmap.Reconstruction, base_model: pycolmap.Reconstruction, parts: list[SitePart],
-            holding: list[int], site_db: Path, sfm_options: SfmOptions, options: SiteOptions, work_dir: Path,
+            holding: list[int], sfm_options: SfmOptions, options: SiteOptions, work_dir: Path,
             log_path: Path | None, seconds: dict) -> None:
     """The site model's bounded global adjustment and colours (changed in place), in the base's gauge: the base's
     first two frames (site-name order) keep their poses, so the base's frame (an earlier site's map frame) is the
