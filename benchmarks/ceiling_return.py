@@ -63,16 +63,11 @@ WITHIN = (0.25, 5.0)  # the issue's recall threshold: a refined pose this close 
 
 
 def visible_points(localizer, cam_from_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Map points in front of the camera that project inside the frame: (index, OpenCV pixel)."""
-    from mapper import sfm
+    """Map points in front of the camera that project inside the frame: (index, OpenCV pixel), as the sequence's
+    guided matching sees them."""
+    from mapper.sequence import SequenceTracker
 
-    camera = localizer.camera
-    points_cam = localizer.point_xyz @ cam_from_world[:, :3].T + cam_from_world[:, 3]
-    front = np.flatnonzero(points_cam[:, 2] > 1e-6)
-    xy = sfm.project_to_image(points_cam[front], camera)
-    inside = (xy[:, 0] >= 0) & (xy[:, 0] <= camera.width - 1) & (xy[:, 1] >= 0) & (xy[:, 1] <= camera.height - 1)
-    keep = inside & (localizer._point_row_count[front] > 0)
-    return front[keep], xy[keep]
+    return SequenceTracker(localizer)._visible(cam_from_world)
 
 
 def correspondences(localizer, keypoints: np.ndarray, descriptors: np.ndarray, cam_from_world: np.ndarray,
