@@ -35,7 +35,9 @@ mapped before they were joined, and how many of them were left out; its output i
 times, and per group of sizes (the synthetic walks; the prefixes of one recording) the growth table: per size
 the frames SfM mapped (keyframes) and its segments, s/frame and CPU s/frame and peak RSS with their ratio to the
 smallest size, ATE %; lmap's steps' wall and CPU seconds per frame (the manifest's ``steps`` entries) and the
-mapping's parts (``sfm.seconds``, retrieval, registration) with their ratios; and the issue's targets for the
+mapping's parts (``sfm.seconds``, retrieval, registration) with their ratios; each step's peak RSS in MB (its
+entries' ``peak_rss_mb``, the high-water mark of the process it ran in during the step, plus
+``peak_children_rss_mb``, its child processes' sampled sum) with its ratio; and the issue's targets for the
 largest size (s/frame within 1.3x of the smallest's, peak RSS <= 4 GB, one model with ATE < 0.5 % of the path).
 ``--json FILE`` keeps every figure.
 
@@ -88,6 +90,9 @@ class Run:
     ate: float = float("nan")
     stages: dict = field(default_factory=dict)  # lmap: seconds per step (the manifest's "steps" entries)
     stage_cpu: dict = field(default_factory=dict)  # lmap: CPU seconds per step (the entries' cpu_seconds)
+    # lmap: MB per step, the largest of its entries' peak_rss_mb (the RSS high-water mark of the process it ran in,
+    # during the step) + peak_children_rss_mb (its child processes' summed RSS, sampled: the segment workers)
+    stage_rss: dict = field(default_factory=dict)
     sfm_seconds: dict = field(default_factory=dict)  # lmap: the manifest's sfm.seconds (mapping's parts)
     keyframes: int = 0  # lmap: frames SfM mapped
     segments: int = 1  # lmap: segments mapped on their own, then joined
@@ -197,6 +202,9 @@ def run_lmap(dataset: Dataset, work: Path, repo: Path, seed: int, fresh_flag: bo
         run.stages[entry["step"]] = run.stages.get(entry["step"], 0.0) + float(entry["seconds"])
         if isinstance(entry.get("cpu_seconds"), (int, float)):
             run.stage_cpu[entry["step"]] = run.stage_cpu.get(entry["step"], 0.0) + float(entry["cpu_seconds"])
+        if isinstance(entry.get("peak_rss_mb"), (int, float)):
+            peak = float(entry["peak_rss_mb"]) + float(entry.get("peak_children_rss_mb") or 0.0)
+            run.stage_rss[entry["step"]] = max(run.stage_rss.get(entry["step"], 0.0), peak)
     sfm = manifest.get("sfm") or {}
     run.sfm_seconds = {k: v for k, v in (sfm.get("seconds") or {}).items() if isinstance(v, (int, float))}
     counts = sfm.get("counts") or {}
@@ -375,6 +383,20 @@ def growth_table(group: str, method: str, sized: list[tuple[Dataset, Run]]) -> l
                         continue
                     ratio = (value / d.frames) / (base_value / base_d.frames) if base_value else float("nan")
                     cells.append(f" {value / d.frames:>7.3f} x{ratio:<5.2f}"[:15].rjust(15))
+                lines.append(f"{name:<26}" + "".join(cells))
+        names = list(dict.fromkeys(k for _, r in sized for k in r.stage_rss))
+        if names:  # MB, not per frame: what a step holds at once is the bound the issue asks for
+            lines.append(f"{'step peak RSS MB':<26}" + "".join(f" {d.frames:>14}" for d, _ in sized))
+            for name in names:
+                cells = []
+                base_value = base.stage_rss.get(name)
+                for _d, r in sized:
+                    value = r.stage_rss.get(name)
+                    if value is None:
+                        cells.append(f" {'-':>14}")
+                        continue
+                    ratio = value / base_value if base_value else float("nan")
+                    cells.append(f" {value:>7.0f} x{ratio:<5.2f}"[:15].rjust(15))
                 lines.append(f"{name:<26}" + "".join(cells))
     if len(sized) >= 2:
         top_d, top = sized[-1]

@@ -13,7 +13,8 @@ returns a small JSON-able record. The runner, for every step:
   the build's executor (``mapper.cluster``: a Dask worker runs ``run`` alone; the fingerprint, the reuse and the
   record stay here, the record written only once the task has succeeded);
 * times it, records it into the build's ``BuildProgress`` (what a failed build's manifest and report show), says
-  on the console what it reused, and keeps a manifest entry per step: ``ran`` or ``reused``, fingerprint, seconds.
+  on the console what it reused, and keeps a manifest entry per step: ``ran`` or ``reused``, fingerprint, seconds,
+  CPU seconds and, for a step that ran, its peak memory where it ran (``peak_rss_mb``: :func:`measure_memory`).
 
 A step's record lives beside its outputs, ``OUT_DIR/steps/NAME.json``, and is written only after the step has
 finished: a step cut short leaves no record, so it runs again. Outputs are never changed after their step has
@@ -30,6 +31,7 @@ from __future__ import annotations
 
 import errno
 import fcntl
+import functools
 import hashlib
 import json
 import os
@@ -250,6 +252,102 @@ def remove_path(path: Path) -> None:
         shutil.rmtree(path)
 
 
+MEMORY_SAMPLE_SECONDS = 0.2  # how often a step's child processes' RSS is sampled (their peak can only be sampled)
+_memory_lock = threading.Lock()
+_memory_state = {"active": 0, "started": 0}  # steps measured in this process now, and since it started
+
+
+def _status_kb(field: str, pid: str = "self") -> int | None:
+    """A ``kB`` field of /proc/PID/status (VmHWM, VmRSS), or None (not Linux, the process gone)."""
+    try:
+        with open(f"/proc/{pid}/status", "rb") as handle:
+            for line in handle:
+                if line.startswith(field.encode() + b":"):
+                    return int(line.split()[1])
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def _reset_peak_rss() -> bool:
+    """Reset this process's RSS high-water mark (VmHWM) to its current RSS: "5" into /proc/self/clear_refs (Linux
+    4.0+, no privilege needed for one's own process). False where that is refused or missing."""
+    try:
+        with open("/proc/self/clear_refs", "w") as handle:
+            handle.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def _descendants(pid: int) -> list[int]:
+    """Every live descendant of ``pid`` (/proc/PID/task/TID/children)."""
+    found, stack = [], [pid]
+    while stack:
+        parent = stack.pop()
+        try:
+            tasks = os.listdir(f"/proc/{parent}/task")
+        except OSError:
+            continue
+        for tid in tasks:
+            try:
+                with open(f"/proc/{parent}/task/{tid}/children", "rb") as handle:
+                    children = [int(c) for c in handle.read().split()]
+            except (OSError, ValueError):
+                continue
+            found += children
+            stack += children
+    return found
+
+
+def children_rss_kb() -> int:
+    """The summed RSS (kB) of this process's live descendants (a long walk's segment workers)."""
+    return sum(_status_kb("VmRSS", str(child)) or 0 for child in _descendants(os.getpid()))
+
+
+def measure_memory(function: Callable, *args) -> tuple[Any, dict]:
+    """``function(*args)`` and the memory it took where it ran: ``peak_rss_mb``, this process's RSS high-water mark
+    during the call (VmHWM, reset when the call starts: exact, whatever the allocation's length); with child
+    processes (segment workers), ``peak_children_rss_mb``, the peak of their summed RSS, sampled every
+    ``MEMORY_SAMPLE_SECONDS``. The high-water mark is one per process: when another measured call ran in this
+    process at the same time (walks' steps in threads of their own), the figure covers both and ``peak_rss_shared``
+    says so. Where the mark cannot be reset, the figure is the process's peak so far (``peak_rss_since_start``)."""
+    with _memory_lock:
+        alone = _memory_state["active"] == 0
+        reset = _reset_peak_rss() if alone else True
+        _memory_state["active"] += 1
+        _memory_state["started"] += 1
+        started = _memory_state["started"]
+    children = [0]
+    done = threading.Event()
+
+    def sample() -> None:
+        while not done.wait(MEMORY_SAMPLE_SECONDS):
+            children[0] = max(children[0], children_rss_kb())
+
+    sampler = threading.Thread(target=sample, name="lmap-step-memory", daemon=True)
+    sampler.start()
+    try:
+        value = function(*args)
+    finally:
+        done.set()
+        sampler.join()
+        with _memory_lock:
+            _memory_state["active"] -= 1
+            shared = not alone or _memory_state["started"] != started
+            peak = _status_kb("VmHWM")
+    memory: dict[str, Any] = {}
+    if peak is not None:
+        memory["peak_rss_mb"] = round(peak / 1024, 1)
+        if shared:
+            memory["peak_rss_shared"] = True
+        if not reset:
+            memory["peak_rss_since_start"] = True
+    if children[0]:
+        memory["peak_children_rss_mb"] = round(children[0] / 1024, 1)
+    return value, memory
+
+
 def cpu_seconds() -> float:
     """User + system CPU seconds of this process and of its finished child processes (segment workers): a step's
     cost that a loaded machine changes far less than its wall seconds."""
@@ -402,7 +500,7 @@ class StepRunner:
         with self._lock:
             if self.progress is not None:
                 self.progress.start(step.name)
-        started, cpu_started, task = time.perf_counter(), cpu_seconds(), None
+        started, cpu_started, task, memory = time.perf_counter(), cpu_seconds(), None, {}
         found = None if self.fresh else self._find(step, fingerprint)
         if found is not None:
             source, stored = found
@@ -417,11 +515,11 @@ class StepRunner:
             inputs = {k: v.value if isinstance(v, Content) else v.path if isinstance(v, Produced) else v
                       for k, v in step.inputs.items()}
             if step.walk is not None and self.executor is not None:  # a walk's step: the executor's task
-                record, task = self.executor.run_step(
-                    step.run, step.options, inputs, step.out_dir, key=f"{step.name}-{step.walk}-{fingerprint[:8]}",
+                (record, memory), task = self.executor.run_step(
+                    functools.partial(_measured_step, step.run), step.options, inputs, step.out_dir, key=f"{step.name}-{step.walk}-{fingerprint[:8]}",
                     label=f"walk {step.walk}, {step.name}", outputs=step.outputs, cores=step.cores)
             else:
-                record = step.run(step.options, inputs, step.out_dir)
+                record, memory = measure_memory(step.run, step.options, inputs, step.out_dir)
             # Written here, after the task has succeeded: a worker lost mid-step leaves no record, the step runs again.
             outputs = list(step.outputs) + [o for o in record.get("outputs", []) if o not in step.outputs]
             stored = {"tool": TOOL, "format": RECORD_FORMAT, "step": step.name, "walk": step.walk,
@@ -438,7 +536,7 @@ class StepRunner:
             self._records.add(record_path)
             self._outputs.update(step.out_dir / name for name in stored["files"])
             entry = {"step": step.name, "walk": step.walk, "status": status, "fingerprint": fingerprint,
-                     "seconds": round(seconds, 3), "cpu_seconds": round(spent, 3)}
+                     "seconds": round(seconds, 3), "cpu_seconds": round(spent, 3), **memory}
             if task is not None:  # where it ran: a cluster's worker, with how many cores
                 entry.update(worker=task["worker"], cores=task["cores"])
             if status == "reused":
@@ -464,15 +562,15 @@ class StepRunner:
                 self.progress.start(name)
         started, cpu_started = time.perf_counter(), cpu_seconds()
         if task and walk is not None and self._parallel():
-            (value, figures), task = self.executor.run_step(
-                _call_work, work, args, None, key=f"{name}-{walk}", label=f"walk {walk}, {name}", cores=cores)
+            ((value, figures), memory), task = self.executor.run_step(
+                functools.partial(_measured_step, _call_work), work, args, None, key=f"{name}-{walk}", label=f"walk {walk}, {name}", cores=cores)
         else:
-            (value, figures), task = work(*args), None
+            ((value, figures), memory), task = measure_memory(work, *args), None
         seconds = time.perf_counter() - started
         spent = cpu_seconds() - cpu_started if task is None else task["cpu_seconds"]
         with self._lock:
             self._add_entry({"step": name, "walk": walk, "status": "ran", "fingerprint": None,
-                             "seconds": round(seconds, 3), "cpu_seconds": round(spent, 3),
+                             "seconds": round(seconds, 3), "cpu_seconds": round(spent, 3), **memory,
                              **({"worker": task["worker"], "cores": task["cores"]} if task else {})})
             if self.progress is not None:
                 self.progress.finish(name, seconds, **figures)
@@ -514,6 +612,12 @@ class StepRunner:
             clone_or_copy(source_dir / name, step.out_dir / name)
         stored["files"] = list_outputs(step.out_dir, stored["outputs"], known=stored["files"])
         write_text_atomic(record_path, json.dumps(stored, indent=1) + "\n")
+
+
+def _measured_step(run: Callable, options: Any, inputs: Any, out_dir: Path | None) -> tuple[Any, dict]:
+    """A step's ``run`` as the executor calls it, measured where it runs (a Dask worker's process, or this one):
+    (its record, :func:`measure_memory`'s figures)."""
+    return measure_memory(run, options, inputs, out_dir)
 
 
 def _call_work(work: Callable[..., tuple[Any, dict]], args: tuple, _out_dir) -> tuple[Any, dict]:
