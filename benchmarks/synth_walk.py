@@ -14,9 +14,10 @@ the outer walls. Every wall face, floor cell and ceiling cell has its own proced
 noise, posters and frames with their own noise and gradients, text-like glyph strokes, plank floors): natural
 image statistics, no copyrighted photo, and no two places alike, so SIFT matches and retrieval can tell them
 apart. Except where a real building is hard too: runs of 2-4 cells (``plain_share`` 15 % of the loop) have
-plain painted walls (a skirting board, a switch: a few dozen SIFT features on a wall), and runs of
-``repeat_share`` 10 % one wallpaper panel tiled over every wall of the run (lockers, panelling: the same
-features again and again, within a wall and from wall to wall).
+plain painted walls (a skirting board, a switch: a few dozen SIFT features on a wall), and ``repeat_share``
+10 % of the cells one wallpaper panel tiled over every wall of the cell (lockers, panelling: the same features
+again and again, within a wall and from wall to wall), each cell its own panel, spread along the loop, never
+two side by side. Both shares are exact cell counts (rounded) at every length (``wall_styles``).
 
 The walk: two laps along the loop, swaying sideways, looking around (yaw) and down (pitch), with hand-held
 jitter, quick glances to one side (``glance_deg`` 30 degrees and back over 2.5 m, about every 10 m) and a pace
@@ -101,7 +102,7 @@ class WalkOptions:
     glance_deg: float = 30.0  # a glance's largest yaw (0.6-1x of it, either side): ~4 degrees per frame at its peak
     glance_length: float = 2.5  # metres of path a glance takes, there and back
     plain_share: float = 0.15  # share of loop cells whose walls are plain paint (runs of 2-4 cells): few features
-    repeat_share: float = 0.10  # share of loop cells whose walls repeat one wallpaper panel (runs of 2-4 cells)
+    repeat_share: float = 0.10  # share of loop cells whose walls repeat a wallpaper panel (single cells, spread)
     exposure_time: float = 0.2  # shutter open for this share of the frame interval at full light: motion blur
     lap_gain: tuple[float, float] = (1.0, 0.7)  # scene brightness per lap: lap 2 under dimmer, warmer light ...
     lap_cast: tuple[tuple[float, float, float], ...] = ((1.0, 1.0, 1.0), (0.86, 0.96, 1.06))  # ... (BGR gains)
@@ -250,19 +251,64 @@ def plan_site(num_frames: int, options: WalkOptions, seed: int) -> Site:
 
 
 def wall_styles(num_cells: int, options: WalkOptions, rng: np.random.Generator) -> list[str]:
-    """Per loop cell, its walls' style: runs of 2-4 cells of plain paint or of one repeated wallpaper panel
-    (about ``plain_share`` and ``repeat_share`` of the cells), the rest posters and notices."""
-    mean_run = 3.0
-    rates = np.array([options.plain_share, options.repeat_share]) / mean_run
-    rates = rates / max(1.0 - (mean_run - 1) * rates.sum(), 0.05)  # a run's start per cell left ordinary
-    styles: list[str] = []
-    while len(styles) < num_cells:
-        draw = rng.random()
-        if draw < rates[0] + rates[1]:
-            styles += ["plain" if draw < rates[0] else "repeat"] * int(rng.integers(2, 5))
-        else:
-            styles.append("wall")
-    return styles[:num_cells]
+    """Per loop cell, its walls' style: ``repeat_share`` of the cells (rounded) each with its own repeated
+    wallpaper panel, spread along the loop with no two next to each other (unless the share is over half),
+    ``plain_share`` of them (rounded) plain paint in runs of 2-4 cells, the rest posters and notices.
+
+    The counts are exact for every loop length, not the expectation of a draw per cell: with a draw per cell, a
+    28-cell loop (1,000 frames, seed 0) got 10 repeated cells (36 %) in two back-to-back runs of 6 and 4 cells
+    that each shared one panel, 12 m of nothing but one panel, harder than the building it stands in for."""
+    n = num_cells
+    styles = ["wall"] * n
+    num_repeat = min(n, int(math.floor(options.repeat_share * n + 0.5)))
+    if num_repeat:
+        position = int(rng.integers(n))
+        for gap in spread_gaps(n - num_repeat, num_repeat, rng):  # ordinary cells after each repeated one
+            styles[position % n] = "repeat"
+            position += 1 + gap
+    num_plain = min(styles.count("wall"), int(math.floor(options.plain_share * n + 0.5)))
+    runs: list[int] = []
+    while sum(runs) < num_plain:
+        runs.append(min(int(rng.integers(2, 5)), num_plain - sum(runs)))
+    if len(runs) > 1 and runs[-1] == 1:  # a lone plain cell joins a shorter run (or stays alone if none is)
+        shorter = [i for i, length in enumerate(runs[:-1]) if length < 4]
+        if shorter:
+            runs[shorter[0]] += runs.pop()
+    for length in runs:
+        place_run(styles, length, "plain", rng)
+    return styles
+
+
+def spread_gaps(total: int, parts: int, rng: np.random.Generator) -> list[int]:
+    """``parts`` gaps summing to ``total``. Each at least 1 when ``total >= parts``, the rest shared in proportion
+    to weights drawn in 0.5-1.5 (seeded): the spacing varies without clumping. With fewer gaps to give than parts,
+    gaps of 0 and 1 as even as can be (runs of repeated cells differ by at most one cell)."""
+    if total < parts:
+        return [(i + 1) * total // parts - i * total // parts for i in range(parts)]
+    weights = rng.uniform(0.5, 1.5, parts)
+    shares = weights / weights.sum() * (total - parts)
+    gaps = np.floor(shares).astype(int)
+    for i in np.argsort(gaps - shares, kind="stable")[: int(total - parts - gaps.sum())]:
+        gaps[i] += 1  # largest remainders first
+    return [1 + int(g) for g in gaps]
+
+
+def place_run(styles: list[str], length: int, kind: str, rng: np.random.Generator) -> None:
+    """Turn a random run of ``length`` ordinary cells of the loop into ``kind``: one with an ordinary cell on
+    either side if there is one (runs stay apart, and off the repeated cells), else any ordinary run, else
+    cell by cell."""
+    n = len(styles)
+    for margin in (1, 0):
+        starts = [s for s in range(n) if all(styles[(s + k) % n] == "wall" for k in range(-margin, length + margin))]
+        if starts and length + 2 * margin <= n:
+            start = starts[int(rng.integers(len(starts)))]
+            for k in range(length):
+                styles[(start + k) % n] = kind
+            return
+    for _ in range(length):
+        ordinary = [i for i in range(n) if styles[i] == "wall"]
+        if ordinary:
+            styles[ordinary[int(rng.integers(len(ordinary)))]] = kind
 
 
 def site_tiles(site: Site, options: WalkOptions) -> list[Tile]:

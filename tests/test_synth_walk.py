@@ -14,7 +14,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
 from synth_walk import (Renderer, WalkOptions, frame_looks, plain_texture, plan_site, repeat_texture,  # noqa: E402
-                        walk_poses, walk_samples, wall_texture, write_synthetic_walk)
+                        walk_poses, walk_samples, wall_styles, wall_texture, write_synthetic_walk)
 
 from mapper.poses import read_pose_file  # noqa: E402
 
@@ -47,7 +47,13 @@ def test_files_in_the_project_formats(walk):
     assert K.shape == (3, 3) and K[0, 0] == pytest.approx(495) and K[:2, 2] == pytest.approx([269.5, 179.5])
 
 
-def test_frames_are_textured_540x360(walk):
+def test_frames_are_textured_540x360(walk, tmp_path):
+    """Every frame is 540x360; ordinary walls (posters, notices) give SIFT plenty to find: measured on the walk
+    with no plain or repeated walls (in an 8-cell loop a frame in 4 stands in front of one)."""
+    for name in walk.names:
+        assert cv2.imread(str(walk.images / name)).shape == (360, 540, 3)
+    walk = write_synthetic_walk(tmp_path / "ordinary", 12, seed=3, options=WalkOptions(plain_share=0, repeat_share=0))
+    assert walk.styles == ["wall"] * len(walk.styles)
     sift = cv2.SIFT_create()
     counts = []
     for name in walk.names[::3]:
@@ -139,9 +145,13 @@ def test_plain_and_repeated_walls():
     site = plan_site(3000, options, seed=0)
     styles = np.array(site.styles)
     assert 0.08 < np.mean(styles == "plain") < 0.25 and 0.05 < np.mean(styles == "repeat") < 0.18
-    # a run of repeated walls shares one texture; every other face has its own
+    # every wall of a repeated cell shows that cell's one panel (at least its two sides); every other face has
+    # its own texture
     repeated = [t for t in site.tiles if t.kind == "repeat"]
-    assert len({t.texture for t in repeated}) < len({t.face for t in repeated}) / 3
+    faces_per_panel = {texture: {t.face for t in repeated if t.texture == texture} for texture in
+                       {t.texture for t in repeated}}
+    assert len(faces_per_panel) == np.sum(styles == "repeat")
+    assert min(len(faces) for faces in faces_per_panel.values()) >= 2
     others = [t for t in site.tiles if t.kind != "repeat"]
     assert all(t.texture == t.face for t in others)
     sift = cv2.SIFT_create()
@@ -152,3 +162,42 @@ def test_plain_and_repeated_walls():
     assert max(plain) < 0.2 * min(walls), (plain, walls)
     panel = repeat_texture(rng, shape).astype(np.float32)
     assert np.abs(panel[:, :135] - panel[:, 135:270]).mean() < 1.0  # the panel is tiled
+
+
+def longest_run(styles, kind: str) -> int:
+    """The longest run of ``kind`` cells around the loop (the last cell is the first one's neighbour)."""
+    flags = [style == kind for style in styles]
+    if all(flags):
+        return len(flags)
+    start = flags.index(False)  # walk from an other cell so that a run across the loop's seam is counted once
+    longest = run = 0
+    for flag in flags[start:] + flags[:start]:
+        run = run + 1 if flag else 0
+        longest = max(longest, run)
+    return longest
+
+
+def test_repeated_and_plain_cells_honour_their_shares_at_every_length():
+    """The layout alone (no rendering). With a random draw per cell, seed 0 gave the 1,000-frame loop 10 of 28
+    cells of repeated wallpaper (36 %, repeat_share asks 10 %) in runs of 6 and 4 cells."""
+    options = WalkOptions()
+    for frames in (300, 1000, 3000):
+        for seed in (0, 1):
+            styles = plan_site(frames, options, seed=seed).styles
+            n = len(styles)
+            assert styles.count("repeat") == round(options.repeat_share * n), (frames, seed, styles)
+            assert styles.count("plain") == round(options.plain_share * n), (frames, seed, styles)
+            assert longest_run(styles, "repeat") == 1, (frames, seed, styles)
+            assert longest_run(styles, "plain") <= 4, (frames, seed, styles)
+            if styles.count("repeat") >= 3:  # spread: no stretch of the loop holds much more than its share
+                positions = [i for i, style in enumerate(styles) if style == "repeat"]
+                gaps = np.diff(positions + [positions[0] + n])
+                assert gaps.max() <= 2.5 * n / len(positions), (frames, seed, styles)
+
+
+def test_wall_styles_seeded_and_neighbours_only_when_the_share_forces_them():
+    options = WalkOptions()
+    assert wall_styles(28, options, np.random.default_rng(7)) == wall_styles(28, options, np.random.default_rng(7))
+    for share, longest in ((0.5, 1), (0.6, 2), (1.0, 28)):
+        styles = wall_styles(28, replace(options, repeat_share=share), np.random.default_rng(7))
+        assert styles.count("repeat") == round(share * 28) and longest_run(styles, "repeat") == longest, styles
