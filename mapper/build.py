@@ -312,14 +312,16 @@ def walk_steps(runner: StepRunner, spec: WalkSpec, options: BuildOptions, stagin
         name="keyframes", walk=label, out_dir=walk, run=keyframes_step, options=options.keyframes,
         inputs={"frames": frames, "tracks": Produced(walk / DETECTION_OUTPUTS[1])}, after=("detect_landmarks",)))
     keyframe_names = keyframes["selection"]["names"]
-    # Every frame's SIFT. Only when the frames between keyframes get cheaper SIFT does the choice of keyframes
-    # decide the features; otherwise a change of keyframe options reuses them.
-    by_keyframes = options.sfm.cheaper_frame_sift()
+    # Every frame's SIFT. Only when the frames between keyframes get cheaper SIFT, or are tracked from the
+    # keyframes instead (frame_matching "tracks"), does the choice of keyframes decide the features; otherwise a
+    # change of keyframe options reuses them.
+    tracked = options.sfm.tracked_frames()
+    by_keyframes = options.sfm.cheaper_frame_sift() or tracked
     features = runner.run(Step(
         name="features", walk=label, out_dir=walk, run=features_step, options=(options.sfm, run), cores=None,
         key=sfm_fields(options.sfm, SFM_FEATURE_FIELDS),
         inputs={"frames": frames, "camera": camera_input, **({"keyframes": keyframe_names} if by_keyframes else {})},
-        after=("keyframes",) if by_keyframes else (), outputs=(FEATURES_DB,)))
+        after=("keyframes",) if by_keyframes else (), outputs=(FEATURES_DB,) + ((FRAME_TRACKS,) if tracked else ())))
     matching = runner.run(Step(
         name="matching", walk=label, out_dir=walk, run=matching_step, options=(options.sfm, run), cores=None,
         key=sfm_fields(options.sfm, SFM_MATCHING_FIELDS), inputs={"frames": frames, "keyframes": keyframe_names},
@@ -335,7 +337,8 @@ def walk_steps(runner: StepRunner, spec: WalkSpec, options: BuildOptions, stagin
         name="registration", walk=label, out_dir=walk, run=registration_step, cores=None,
         options=(options.sfm, options.registration, run), key=(sfm_fields(options.sfm), options.registration),
         inputs={"frames": frames, "camera": camera_input, "keyframes": keyframe_names,
-                "model": Produced(walk / WALK_MODEL), "database": Produced(walk / DATABASE), "sfm": mapping["sfm"]},
+                "model": Produced(walk / WALK_MODEL), "database": Produced(walk / DATABASE), "sfm": mapping["sfm"],
+                **({"tracks": Produced(walk / FRAME_TRACKS)} if tracked else {})},
         after=("features", "keyframes", "matching", "mapping"), outputs=(REGISTERED_MODEL,)))
     return WalkBuilt(spec=spec, folder=walk, traversal=traversal, camera=camera, priors=priors,
                      priors_source=priors_source, frames=frames, keyframes=keyframes, features=features,
@@ -466,6 +469,7 @@ def finish_manifest(staging: Path, manifest: dict, navigation_outputs: dict) -> 
 
 WALKS_DIR = Path("walks")  # OUT/walks/LABEL/: everything that depends on one walk alone (GUIDE.md section 9)
 FEATURES_DB = "features.db"  # COLMAP database after feature extraction (cameras, images, keypoints, descriptors)
+FRAME_TRACKS = "frame_tracks.npz"  # frame_matching "tracks": the tracked frames' matches (mapper.frame_tracks)
 DATABASE = "database.db"  # the same plus matches and verified geometries: matching works on its own copy
 WALK_MODEL = "model"  # the walk's COLMAP model as mapping made it from the keyframes (SfM frame)
 REGISTERED_MODEL = "registered_model"  # the same with every other frame registered into it (OUT/sparse: map frame)
@@ -476,13 +480,14 @@ LANDMARK_OUTPUTS = ("map.lmap", "map.glb", "landmarks_gallery.png", "landmarks_t
 # fingerprint: a stale cache is wrong, a missed reuse is only slower. num_threads is how many cores, not what
 # comes out (every frame and every pair is computed alone).
 SFM_FEATURE_FIELDS = {"max_num_features", "sift_peak_threshold", "frame_first_octave", "frame_max_num_features",
-                      "frame_min_features"}
+                      "frame_min_features", "frame_matching", "frame_tracks"}
 SFM_MATCHING_FIELDS = {"seed", "pairs_per_frame", "sequential_overlap", "long_links", "retrieval", "min_pair_inliers",
                        "match_block_size"}
 SFM_NOT_OUTPUTS = {"num_threads", "segment_workers"}  # segments map the same in one process or several (a test)
 SFM_MAPPING_FIELDS = {"mapping_threads", "refine_intrinsics", "init_min_inliers", "init_good_angle_deg",
-                      "init_min_angle_deg", "init_max_forward_motion", "init_fallback", "fallback_min_inliers",
-                      "fallback_min_angle_deg", "fallback_max_forward_motion", "abs_pose_min_inliers",
+                      "init_min_angle_deg", "init_max_forward_motion", "init_calibrated_only", "init_fallback",
+                      "fallback_min_inliers", "fallback_min_angle_deg", "fallback_max_forward_motion",
+                      "abs_pose_min_inliers",
                       "min_fragment_frames", "bridge_margin", "max_fragments", "bridge_min_inliers",
                       "global_ba_rounds", "max_reprojection_error", "segment_frames", "segment_overlap",
                       "segment_ba_rounds", "segment_ba_max_iterations"}
@@ -583,20 +588,68 @@ def read_input(spec: WalkSpec, options: BuildOptions, walk: Path, site: bool = F
 
 def features_step(options: tuple[sfm.SfmOptions, StepContext], inputs: dict, out: Path) -> dict:
     """SIFT of every frame into ``features.db``; with ``SfmOptions.cheaper_frame_sift()`` (the keyframes among the
-    inputs), the frames only registered by PnP get the cheaper options (``frame_first_octave``)."""
+    inputs), the frames only registered by PnP get the cheaper options (``frame_first_octave``); with
+    ``frame_matching`` "tracks", SIFT of the keyframes only, the other frames tracked from them (:func:`track_frames`),
+    their matches in ``frame_tracks.npz``."""
     sfm_options, run = options
     database = out / FEATURES_DB
     keyframes = set(inputs["keyframes"]) if "keyframes" in inputs else None  # None: every frame the same SIFT
-    sfm.extract_features(database, inputs["frames"], inputs["camera"], sfm_options, run.log, run.progress,
-                         keyframes=keyframes)
     names = inputs["frames"].names()
+    tracked = sfm_options.tracked_frames() and keyframes is not None
+    sfm.extract_features(database, inputs["frames"], inputs["camera"], sfm_options, run.log, run.progress,
+                         keyframes=keyframes, without_sift=[n for n in names if n not in keyframes] if tracked else ())
+    tracking = track_frames(database, inputs["frames"], inputs["camera"], inputs["keyframes"], sfm_options, run,
+                            out / FRAME_TRACKS) if tracked else None
     counts = sfm.feature_counts(database, names)
     figures = {"frames": len(counts), "features": int(sum(counts)),
                "median_per_frame": int(np.median(counts)) if counts else 0}
     if keyframes is not None:
         keyframe_counts = [c for n, c in zip(names, counts) if n in keyframes]
         figures["median_per_keyframe"] = int(np.median(keyframe_counts)) if keyframe_counts else 0
+    if tracking is not None:
+        figures.update(tracking)
     return {"figures": figures}
+
+
+def track_frames(database: Path, traversal: Traversal, camera: CameraModel, keyframes: list[str],
+                 options: sfm.SfmOptions, run: StepContext, tracks_path: Path) -> dict:
+    """``frame_matching`` "tracks": the frames between keyframes tracked from the keyframes' SIFT keypoints
+    (mapper.frame_tracks), their keypoints and copied descriptors into ``database``, their matches into
+    ``tracks_path`` (the registration step writes them into its database); a frame the tracking lost gets SIFT of
+    its own (and is SIFT-matched by the registration). The tracking's figures."""
+    from mapper.console import Stage
+    from mapper.frame_tracks import track_between_keyframes
+
+    names = traversal.names()
+    frame_of = {f.name: f for f in traversal.frames}
+    chosen = set(keyframes)
+    with Stage("features (tracking)", sum(1 for n in names if n not in chosen), quiet=not run.progress) as stage:
+        tracks = track_between_keyframes(
+            names, [n for n in names if n in chosen], lambda name: traversal.read(frame_of[name], grayscale=True),
+            lambda name: sfm.read_keypoints(database, [name])[0] - 0.5, options.frame_tracks, advance=stage.advance)
+    untracked = [n for n in names if n in tracks.untracked]
+    sfm.sift_frames(database, traversal, camera, options, untracked, run.log)
+    sfm.write_tracked_features(database, tracks)
+    counts = np.array([len(m) for _, _, m in tracks.matches], np.int64)
+    np.savez(tracks_path, tracked=np.array(list(tracks.frames), dtype=str),
+             first=np.array([a for a, _, _ in tracks.matches], dtype=str),
+             second=np.array([b for _, b, _ in tracks.matches], dtype=str), counts=counts,
+             matches=np.concatenate([m for _, _, m in tracks.matches]).astype(np.int32) if len(counts)
+             else np.zeros((0, 2), np.int32))
+    if untracked:
+        warn(f"{len(untracked)} frames between keyframes could not be tracked from them (first: {untracked[0]}, "
+             f"{tracks.untracked[untracked[0]]} points left); they got SIFT of their own")
+    return {**tracks.figures(), "untracked": untracked[:20]}
+
+
+def read_frame_tracks(path: Path) -> tuple[list[str], list[tuple[str, str, np.ndarray]]]:
+    """What :func:`track_frames` wrote: (the tracked frames, their matches (a, b, (m, 2) keypoint indices))."""
+    with np.load(path, allow_pickle=False) as data:
+        bounds = np.concatenate([[0], np.cumsum(data["counts"])])
+        matches = data["matches"]
+        pairs = [(str(a), str(b), matches[bounds[i]:bounds[i + 1]].astype(np.int64))
+                 for i, (a, b) in enumerate(zip(data["first"], data["second"]))]
+        return [str(n) for n in data["tracked"]], pairs
 
 
 def matching_step(options: tuple[sfm.SfmOptions, StepContext], inputs: dict, out: Path) -> dict:
@@ -660,9 +713,14 @@ def registration_step(options: tuple[sfm.SfmOptions, RegistrationOptions, StepCo
     scratch = out / "registration.db"
     remove_path(scratch)  # an attempt cut short (a worker killed mid-step) left its copy
     clone_or_copy(inputs["database"], scratch)
+    tracked, tracked_pairs = [], 0
     try:
+        if "tracks" in inputs:  # frame_matching "tracks": the tracked frames' matches, verified already
+            tracked, matches = read_frame_tracks(inputs["tracks"])
+            tracked_pairs = sfm.write_tracked_matches(scratch, matches, sfm_options.min_pair_inliers)
         result = sfm.register_frames(scratch, reconstruction, inputs["frames"], inputs["camera"], inputs["keyframes"],
-                                     sfm_options, registration, out / "work", run.log, run.progress, report=report)
+                                     sfm_options, registration, out / "work", run.log, run.progress, report=report,
+                                     matched_frames=tracked)
     finally:
         remove_path(scratch)  # with SQLite's side files
         shutil.rmtree(out / "work", ignore_errors=True)
@@ -670,10 +728,13 @@ def registration_step(options: tuple[sfm.SfmOptions, RegistrationOptions, StepCo
     if result.unregistered:
         warn(f"{len(result.unregistered)} of the {result.frames} frames between keyframes could not be registered "
              f"(first: {result.unregistered[0].name}, {result.unregistered[0].reason}); see the manifest")
-    return {"sfm": report.to_dict(), "registration": result.to_dict(),
+    record = result.to_dict()
+    if "tracks" in inputs:
+        record.update(tracked_frames=len(tracked), tracked_pairs=tracked_pairs)
+    return {"sfm": report.to_dict(), "registration": record,
             "figures": {"frames": result.frames, "registered": result.registered,
                         "pairs_matched": result.pairs_matched, "median_inliers": result.median_inliers,
-                        "points": report.num_points}}
+                        "points": report.num_points, **({"tracked_pairs": tracked_pairs} if "tracks" in inputs else {})}}
 
 
 def alignment_step(source: str, inputs: dict, out: Path) -> dict:

@@ -308,6 +308,9 @@ the steps ran.
                    "into their model afterwards. Off: SfM on every frame.")
 @click.option("--max-keyframe-gap", type=click.IntRange(min=1), default=3, show_default=True, metavar="N",
               help="At most N frames from one keyframe to the next.")
+@click.option("--frame-matching", type=click.Choice(["sift", "tracks"]), default="sift", show_default=True,
+              help="How the frames between keyframes are matched to them: SIFT of their own, or the keyframes' "
+                   "SIFT keypoints tracked into them by LK (no SIFT on them; docs/sfm.md, Keyframes).")
 @click.option("--fresh", is_flag=True,
               help="Reuse nothing of an earlier build of OUT (its OUT.partial is deleted, OUT is replaced at the end).")
 @cluster_options
@@ -315,7 +318,7 @@ the steps ran.
 @user_errors
 def build(traversal, out_dir, site_file, calibration, camera, frame_range, every, max_frames, max_pixels, topic,
           time_range, align_to, align_to_topic, camera_mount, seed, init_min_inliers, init_min_angle, init_fallback,
-          keyframes, max_keyframe_gap, fresh, scheduler, workers, serial, quiet):
+          keyframes, max_keyframe_gap, frame_matching, fresh, scheduler, workers, serial, quiet):
     """Reconstruct one or more recorded walks into one map.
 
     TRAVERSAL is an image folder (frames in natural name order: 2.png before 10.png), a video file, a TUM-style list file
@@ -354,7 +357,8 @@ def build(traversal, out_dir, site_file, calibration, camera, frame_range, every
 
         options = BuildOptions(traversal=selection,
                                sfm=SfmOptions(seed=seed, init_min_inliers=init_min_inliers,
-                                              init_min_angle_deg=init_min_angle, init_fallback=init_fallback),
+                                              init_min_angle_deg=init_min_angle, init_fallback=init_fallback,
+                                              frame_matching=frame_matching),
                                calibration=calibration, camera=camera,
                                align_to=align_to, align_to_topic=align_to_topic, camera_mount=camera_mount,
                                progress=not quiet, fresh=fresh, cluster=cluster)

@@ -30,7 +30,7 @@ from mapper.sfm.bridging import (  # noqa: F401
     Placement, adjust_globally, merge_fragments, place_fragments, triangulate_and_adjust,
 )
 from mapper.sfm.features import (  # noqa: F401
-    QueryFeatureExtractor, extract_features, feature_counts, read_descriptors, read_keypoints,
+    QueryFeatureExtractor, extract_features, feature_counts, read_descriptors, read_keypoints, sift_frames,
 )
 from mapper.sfm.mapping import (  # noqa: F401
     PYCOLMAP_RELAXATIONS, FragmentRun, InitLimits, SegmentRecord, choose_initial_pair, fallback_levels,
@@ -62,6 +62,7 @@ from mapper.sfm.records import (  # noqa: F401
 from mapper.sfm.site import (  # noqa: F401
     SiteJoin, SiteOptions, SitePart, join_walks, match_across_walks, site_database,
 )
+from mapper.sfm.tracked import write_tracked_features, write_tracked_matches  # noqa: F401
 from mapper.sfm.triangulate import (  # noqa: F401
     TriangulationReport, triangulate_registered,
 )

@@ -22,13 +22,15 @@ from mapper.sfm.options import SfmOptions
 def extract_features(database_path: Path, traversal: Traversal, camera: CameraModel, options: SfmOptions,
                      log_path: Path | None = None, progress: bool = True,
                      names: list[str] | None = None, append: bool = False,
-                     keyframes: Collection[str] | None = None) -> Stage:
+                     keyframes: Collection[str] | None = None, without_sift: Collection[str] = ()) -> Stage:
     """Import the frames (one camera, ids in recording order) and extract SIFT into ``database_path``.
     ``names``: the frames to import, in recording order (None: every frame of the traversal). ``append``: add
     them to an existing database (its one camera, ids after its images': the frames registered after the
     keyframes' SfM) instead of starting a new one. ``keyframes``: the frames SfM maps; the others (registered by
     PnP only) get the cheaper SIFT of ``frame_first_octave`` / ``frame_max_num_features``. None: every frame is
-    extracted as a keyframe."""
+    extracted as a keyframe. ``without_sift``: frames imported but not extracted (``frame_matching`` "tracks":
+    their keypoints are tracked from the keyframes', :mod:`mapper.sfm.tracked`; :func:`sift_frames` for those
+    that could not be)."""
     names = traversal.names() if names is None else list(names)
     existing_camera = None
     if append:
@@ -54,10 +56,11 @@ def extract_features(database_path: Path, traversal: Traversal, camera: CameraMo
         pycolmap.Database.open(database_path).close()
         pycolmap.import_images(database_path, traversal.image_dir, pycolmap.CameraMode.SINGLE, names, reader)
     mapped = set(names if keyframes is None else keyframes)
-    groups = [([n for n in names if n in mapped], sift_extraction(options, keyframe=True)),
-              ([n for n in names if n not in mapped], sift_extraction(options, keyframe=False))]
+    skipped = set(without_sift)
+    groups = [([n for n in names if n in mapped and n not in skipped], sift_extraction(options, keyframe=True)),
+              ([n for n in names if n not in mapped and n not in skipped], sift_extraction(options, keyframe=False))]
     chunk = 16
-    with Stage("features (SIFT)", len(names), quiet=not progress) as stage:
+    with Stage("features (SIFT)", sum(len(group) for group, _ in groups), quiet=not progress) as stage:
         for group, extraction in groups:
             for start in range(0, len(group), chunk):
                 with native_log_to(log_path):
@@ -77,6 +80,23 @@ def extract_features(database_path: Path, traversal: Traversal, camera: CameraMo
                                           camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
                                           extraction_options=groups[0][1], device=pycolmap.Device.cpu)
     return stage
+
+
+def sift_frames(database_path: Path, traversal: Traversal, camera: CameraModel, options: SfmOptions,
+                names: list[str], log_path: Path | None = None) -> None:
+    """Keyframe SIFT of ``names``, frames the database holds without features (tracked frames whose tracking
+    failed)."""
+    if not names:
+        return
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = camera.model
+    if camera.calibrated:
+        reader.camera_params = camera.colmap_params_text()
+    with native_log_to(log_path):
+        pycolmap.extract_features(database_path, traversal.image_dir, image_names=list(names),
+                                  camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+                                  extraction_options=sift_extraction(options, keyframe=True),
+                                  device=pycolmap.Device.cpu)
 
 
 def _forget_features(database_path: Path, names: list[str]) -> None:

@@ -6,6 +6,8 @@ from dataclasses import dataclass, field
 
 import pycolmap
 
+from mapper.errors import InputError
+from mapper.frame_tracks import FrameTrackOptions
 from mapper.retrieval import RetrievalOptions
 
 
@@ -14,6 +16,9 @@ CALIBRATED = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
 
 
 UNCALIBRATED = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
+
+
+FRAME_MATCHING = ("sift", "tracks")  # SfmOptions.frame_matching's values
 
 
 @dataclass(kw_only=True)
@@ -37,6 +42,11 @@ class SfmOptions:
     frame_first_octave: int = -1
     frame_max_num_features: int = 4096  # at most this many SIFT features on a frame that is not a keyframe
     frame_min_features: int = 200  # fewer on such a frame: extracted again as a keyframe (registration needs 100)
+    # How those frames are matched to the keyframes: "sift" (their own SIFT, matched with pycolmap), or "tracks"
+    # (no SIFT of their own: the keyframes' keypoints followed into them by LK, mapper.frame_tracks; docs/sfm.md
+    # "Keyframes"). "sift" stays the default until "tracks" is shown to keep the ATE and the landmarks.
+    frame_matching: str = "sift"
+    frame_tracks: FrameTrackOptions = field(default_factory=FrameTrackOptions)  # the LK tracking of "tracks"
     # matching
     # The matching budget: at most pairs_per_frame pairs per frame, so matching grows linearly with the walk
     # (about 20 ms a pair of 4096-feature frames on 2 cores): the window, the long links, and what remains for
@@ -57,6 +67,10 @@ class SfmOptions:
     init_good_angle_deg: float = 16.0  # triangulation angle at which a pair scores fully (COLMAP's init_min_tri_angle)
     init_min_angle_deg: float = 3.0  # pairs under this angle are never used to start a fragment
     init_max_forward_motion: float = 1.0  # COLMAP's test on the chosen pair: |t_z| / |t| under this (COLMAP: 0.95); 1.0 = off
+    # With a given calibration only CALIBRATED pairs (an essential matrix explains the matches as well as a
+    # fundamental one) start a fragment: F beating E under a known K is the mark of wrong matches (a synthetic
+    # walk's repeated wallpaper: median 27 % of such a pair's inliers right; a fragment started from one collapsed).
+    init_calibrated_only: bool = True  # False: UNCALIBRATED pairs may start one too (always so, K estimated)
     # When lmap's rule starts no fragment at all, plain pycolmap's incremental mapping runs instead: its own
     # initial-pair search with its own limits (below), relaxed as it relaxes them (inliers halved, then the angle
     # halved, twice: down to 25 inliers and 4 degrees), several models bridged as fragments. A weak start, said
@@ -79,6 +93,13 @@ class SfmOptions:
     segment_workers: int = 2  # segments mapped at once, one process each (mapping itself is single-threaded)
     segment_ba_rounds: int = 2  # re-triangulate + global BA rounds after joining segments (1: ATE 0.051 m, not 0.037)
     segment_ba_max_iterations: int = 20  # Ceres iterations per global BA after joining (Ceres: 100; same ATE at 20)
+
+    def tracked_frames(self) -> bool:
+        """Whether the frames that are not keyframes are tracked from the keyframes (``frame_matching``
+        "tracks") rather than given SIFT of their own ("sift")."""
+        if self.frame_matching not in FRAME_MATCHING:
+            raise InputError(f"frame_matching {self.frame_matching!r}: give one of {', '.join(FRAME_MATCHING)}")
+        return self.frame_matching == "tracks"
 
     def cheaper_frame_sift(self) -> bool:
         """Whether the frames that are not keyframes get other SIFT options than the keyframes (then which frames

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import bisect
 import time
+from collections.abc import Collection
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -154,11 +155,13 @@ def register_frames(database_path: Path, reconstruction: pycolmap.Reconstruction
                     camera: CameraModel, keyframes: list[str], sfm_options: SfmOptions,
                     options: RegistrationOptions | None = None, work_dir: Path | None = None,
                     log_path: Path | None = None, progress: bool = True,
-                    report: SfmReport | None = None) -> RegistrationReport:
+                    report: SfmReport | None = None, matched_frames: Collection[str] = ()) -> RegistrationReport:
     """Register every frame of ``traversal`` that the keyframes' model ``reconstruction`` lacks (the frames between
     keyframes and the keyframes SfM could not map) into it (changed in place), then triangulate their matches, as
     the module says. ``report``: the keyframes' SfM report, updated to cover the walk (registered frames,
-    unregistered ones with their reasons, point and track figures)."""
+    unregistered ones with their reasons, point and track figures). ``matched_frames``: frames whose verified
+    matches the database holds already (tracked from the keyframes, :mod:`mapper.sfm.tracked`): no pair of theirs
+    is matched here."""
     options = options or RegistrationOptions()
     names = traversal.names()
     keyframe_set = set(keyframes)
@@ -189,6 +192,8 @@ def register_frames(database_path: Path, reconstruction: pycolmap.Reconstruction
     position = {name: i for i, name in enumerate(names)}
     chosen = {tuple(sorted((frame, k), key=position.__getitem__)) for frame, ks in neighbours.items() for k in ks}
     chosen |= {(a, b) for i, a in enumerate(targets) for b in targets[i + 1:i + 1 + options.frame_pairs]}
+    matched = set(matched_frames)
+    chosen = {p for p in chosen if p[0] not in matched and p[1] not in matched}
     pairs = sorted(chosen, key=lambda p: (position[p[0]], position[p[1]]))
     pairs_file = work_dir / "registration_pairs.txt"
     match_pairs(database_path, names, pairs, sfm_options, pairs_file, "matching (registration)", log_path, progress)
