@@ -25,18 +25,26 @@ from mapper.sfm.segments import plan_segments, run_tasks
 
 
 
+def initial_configs(options: SfmOptions, calibrated: bool) -> tuple[int, ...]:
+    """The two-view configurations a pair may have to start a fragment: general geometry (neither planar nor a
+    pure rotation); with a given calibration (``calibrated``) and ``init_calibrated_only``, CALIBRATED alone."""
+    return (CALIBRATED,) if calibrated and options.init_calibrated_only else (CALIBRATED, UNCALIBRATED)
+
+
 def choose_initial_pair(stats: dict[tuple[int, int], PairStat], names_allowed: set[str],
-                        options: SfmOptions, tried: set[tuple[int, int]]) -> PairStat | None:
+                        options: SfmOptions, tried: set[tuple[int, int]], calibrated: bool = False) -> PairStat | None:
     """The verified pair best suited to start a fragment, among frames in ``names_allowed``.
 
     Score = inliers x min(angle / good angle, 1): many matches AND enough parallax. Only pairs that
-    COLMAP's verification classified as general (not planar, not pure rotation) qualify.
+    COLMAP's verification classified as general (not planar, not pure rotation) qualify; with a given calibration
+    (``calibrated``: the camera's intrinsics given, not estimated) only CALIBRATED ones (``init_calibrated_only``).
     """
+    configs = initial_configs(options, calibrated)
     best, best_score = None, 0.0
     for key, pair in stats.items():
         if key in tried or pair.name1 not in names_allowed or pair.name2 not in names_allowed:
             continue
-        if pair.config not in (CALIBRATED, UNCALIBRATED) or pair.num_inliers < options.init_min_inliers:
+        if pair.config not in configs or pair.num_inliers < options.init_min_inliers:
             continue
         if pair.tri_angle_deg is None or pair.tri_angle_deg < options.init_min_angle_deg:
             continue
@@ -188,10 +196,12 @@ class FragmentRun:
 
 def map_fragments(database_path: Path, image_dir: Path, names: list[str], stats: dict[tuple[int, int], PairStat],
                   options: SfmOptions, refine: bool, work: Path, log_path: Path | None,
-                  on_progress: Callable[[int], None] = lambda registered: None) -> FragmentRun:
+                  on_progress: Callable[[int], None] = lambda registered: None,
+                  calibrated: bool = False) -> FragmentRun:
     """Incremental mapping of ``names`` one fragment at a time (each from the best pair left, offered with a margin
     of mapped frames), plain pycolmap's mapping once when lmap's rule starts nothing. ``stats``: the verified pairs
-    with their triangulation angles measured; ``on_progress(frames registered so far)``."""
+    with their triangulation angles measured; ``on_progress(frames registered so far)``; ``calibrated``: the
+    camera's intrinsics were given (:func:`choose_initial_pair`)."""
     fragments: list[Fragment] = []
     registered: set[str] = set()
     tried: set[tuple[int, int]] = set()
@@ -200,7 +210,7 @@ def map_fragments(database_path: Path, image_dir: Path, names: list[str], stats:
                         "plain pycolmap's incremental mapping was not tried (init_fallback off: --no-init-fallback)")
     for attempt in range(options.max_fragments):
         allowed = {n for n in names if n not in registered}
-        pair = choose_initial_pair(stats, allowed, options, tried)
+        pair = choose_initial_pair(stats, allowed, options, tried, calibrated)
         offered = _offered_names(names, registered, options.bridge_margin)
         counter = {"n": 0, "before": len(registered)}
 
@@ -297,7 +307,7 @@ def map_segment(database_path: Path, image_dir: Path, names: list[str], camera: 
     measure_triangulation_angles(stats, database_path, camera, options.init_min_inliers)
     pycolmap.set_random_seed(options.seed)
     run = map_fragments(database_path, image_dir, names, stats, options, _refine_intrinsics(camera, options),
-                        work_dir / "fragments", log_path)
+                        work_dir / "fragments", log_path, calibrated=camera.calibrated)
     model_dirs = []
     for k, fragment in enumerate(run.fragments):
         model_dir = work_dir / f"model-{k:02d}"
@@ -372,7 +382,7 @@ def reconstruct_walk(database_path: Path, traversal: Traversal, camera: CameraMo
                                                      options, work, log_path, stage)
         else:
             run = map_fragments(database_path, traversal.image_dir, names, stats, options, refine, work, log_path,
-                                stage.set)
+                                stage.set, calibrated=camera.calibrated)
     report.seconds["incremental_mapping"] = time.perf_counter() - start
     fragments = run.fragments
     report.fallback = run.fallback
@@ -448,8 +458,10 @@ def initialisation_diagnosis(database_path: Path, names: list[str], stats: dict[
         measure_triangulation_angles(stats, database_path, camera, options.min_pair_inliers)
     pairs = sorted(stats.values(), key=lambda p: (-p.num_inliers, p.image_id1, p.image_id2))
     general = [p for p in pairs if p.config in (CALIBRATED, UNCALIBRATED)]
-    enough = [p for p in general if p.num_inliers >= options.init_min_inliers]
-    measured = [p for p in general if p.tri_angle_deg is not None]
+    configs = initial_configs(options, camera.calibrated)
+    starting = [p for p in general if p.config in configs]  # general pairs of the configurations that may start
+    enough = [p for p in starting if p.num_inliers >= options.init_min_inliers]
+    measured = [p for p in starting if p.tri_angle_deg is not None]
     median_features = int(np.median(features)) if features else 0
     widest = max((p for p in enough if p.tri_angle_deg is not None), key=lambda p: p.tri_angle_deg, default=None)
     widest_any = max(measured, key=lambda p: p.tri_angle_deg, default=None)
@@ -463,13 +475,20 @@ def initialisation_diagnosis(database_path: Path, names: list[str], stats: dict[
         parts.append(f"Best pair {widest.name1}-{widest.name2}: {widest.num_inliers} inliers, triangulation angle "
                      f"{_below(widest.tri_angle_deg, options.init_min_angle_deg)} deg (needs "
                      f"{options.init_min_angle_deg:g} deg).")
-    elif general:
-        best = general[0]
+    elif starting:
+        best = starting[0]
         parts.append(f"Best pair {best.name1}-{best.name2}: {best.num_inliers} inliers (needs "
                      f"{options.init_min_inliers}), triangulation angle {_angle_text(best.tri_angle_deg)}.")
     if widest_any is not None and widest_any is not widest and widest_any.tri_angle_deg >= options.init_min_angle_deg:
         parts.append(f"Widest angle {widest_any.name1}-{widest_any.name2}: {widest_any.tri_angle_deg:.1f} deg, but "
                      f"{widest_any.num_inliers} inliers (needs {options.init_min_inliers}).")
+    refused = [p for p in general if p.config not in configs and p.num_inliers >= options.init_min_inliers
+               and p.tri_angle_deg is not None and p.tri_angle_deg >= options.init_min_angle_deg]
+    if refused:
+        parts.append(f"{len(refused)} general pairs pass the limits but are UNCALIBRATED (a fundamental matrix fits "
+                     "many more of their matches than any essential matrix of the given calibration: wrong matches "
+                     "on repeated texture, or a wrong calibration), and with a given calibration only CALIBRATED "
+                     "pairs start a fragment (SfmOptions.init_calibrated_only).")
     if pairs and pairs[0].config not in (CALIBRATED, UNCALIBRATED):
         parts.append(f"Most inliers {pairs[0].name1}-{pairs[0].name2}: {pairs[0].num_inliers}, but "
                      f"{geometry_name(pairs[0].config)} (lmap starts only from general geometry).")
@@ -483,12 +502,12 @@ def initialisation_diagnosis(database_path: Path, names: list[str], stats: dict[
         advice.append("every pair's matches fit one plane or a pure rotation (the camera turned on the spot, faced one "
                       "flat surface, or moved straight ahead with little parallax): move past the scene, sideways as "
                       "well as forward, so that near and far things shift against each other")
-    if general and (widest is None or widest.tri_angle_deg < options.init_min_angle_deg) and \
+    if starting and (widest is None or widest.tri_angle_deg < options.init_min_angle_deg) and \
             (widest is not None or (widest_any is not None and widest_any.tri_angle_deg < options.init_min_angle_deg)):
         advice.append("add sideways motion: a camera moving straight ahead (a corridor, a road) sees almost no "
                       "parallax near the centre of its view; walk a gentle zig-zag or sidestep, or keep fewer frames "
                       "(--every 2) so that the frames of a pair are farther apart")
-    if general and not enough:
+    if starting and not enough:
         advice.append("move slower or record more frames per second, so that neighbouring frames share more matches")
     advice.append("or lower --init-min-angle / --init-min-inliers to accept a weaker start")
     message = " ".join(parts) + " To record it again: " + "; ".join(advice) + "."
@@ -496,7 +515,8 @@ def initialisation_diagnosis(database_path: Path, names: list[str], stats: dict[
             "verified_pairs": len(stats), "general_pairs": len(general),
             "limits": {"min_inliers": options.init_min_inliers, "min_angle_deg": options.init_min_angle_deg,
                        "good_angle_deg": options.init_good_angle_deg},
-            "best_pair": _pair_record(widest) if widest is not None else (_pair_record(general[0]) if general else None),
+            "best_pair": _pair_record(widest) if widest is not None else (_pair_record(starting[0]) if starting
+                                                                          else None),
             "widest_angle": _pair_record(widest_any) if widest_any is not None else None,
             "most_inliers": _pair_record(pairs[0]) if pairs else None,
             # For the report's table: the pairs with most inliers, then the general pairs with the widest angles.
