@@ -97,13 +97,18 @@ def lk_step(previous: np.ndarray, current: np.ndarray, xy: np.ndarray, options: 
                   criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, options.max_iterations, options.epsilon))
     start = np.ascontiguousarray(xy, np.float32).reshape(-1, 1, 2)
     forward, status, _ = cv2.calcOpticalFlowPyrLK(previous, current, start, None, **params)
-    back, back_status, _ = cv2.calcOpticalFlowPyrLK(current, previous, forward, None, **params)
-    forward, back = forward.reshape(-1, 2).astype(np.float64), back.reshape(-1, 2).astype(np.float64)
+    forward = forward.reshape(-1, 2).astype(np.float64)
     height, width = current.shape[:2]
-    alive = ((status.ravel() == 1) & (back_status.ravel() == 1)
-             & (np.linalg.norm(back - xy, axis=1) <= options.max_forward_backward_px)
-             & (forward[:, 0] >= 0) & (forward[:, 1] >= 0) & (forward[:, 0] <= width - 1)
+    alive = ((status.ravel() == 1) & (forward[:, 0] >= 0) & (forward[:, 1] >= 0) & (forward[:, 0] <= width - 1)
              & (forward[:, 1] <= height - 1))
+    index = np.flatnonzero(alive)
+    if len(index):  # back only from where LK found a point (a third to a half of SIFT's blobs are not)
+        back, back_status, _ = cv2.calcOpticalFlowPyrLK(
+            current, previous, np.ascontiguousarray(forward[index], np.float32).reshape(-1, 1, 2), None, **params)
+        returned = (back_status.ravel() == 1) & (
+            np.linalg.norm(back.reshape(-1, 2).astype(np.float64) - xy[index], axis=1)
+            <= options.max_forward_backward_px)
+        alive[index[~returned]] = False
     index = np.flatnonzero(alive)
     if len(index) >= 8:
         cv2.setRNGSeed(options.seed)
