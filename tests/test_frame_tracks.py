@@ -40,6 +40,9 @@ def test_tracked_positions_follow_the_plane_within_half_a_pixel(posters):
     tracks = track_run([sequence.frames[i] for i in RUN], names, keypoints[RUN[0]], keypoints[RUN[-1]],
                        FrameTrackOptions())
     assert sorted(tracks.frames) == ["3", "6"] and not tracks.untracked
+    again = track_run([sequence.frames[i] for i in RUN], names, keypoints[RUN[0]], keypoints[RUN[-1]],
+                      FrameTrackOptions())  # the same frames, the same tracks (the RANSAC is seeded)
+    assert all(np.array_equal(tracks.frames[n].xy, again.frames[n].xy) for n in tracks.frames)
     for i in RUN[1:-1]:
         frame = tracks.frames[str(i)]
         from_before, from_after = frame.before >= 0, frame.after >= 0
