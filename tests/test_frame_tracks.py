@@ -139,3 +139,16 @@ def test_a_build_with_tracked_frames_registers_every_frame(tmp_path):
 def test_an_unknown_frame_matching_is_an_input_error():
     with pytest.raises(InputError, match="frame_matching 'flow': give one of sift, tracks"):
         SfmOptions(frame_matching="flow").tracked_frames()
+
+
+def test_frame_matching_and_the_tracking_options_decide_the_features():
+    """Both enter the features step's fingerprint (and so every later step's): a cache of the other mode is never
+    reused."""
+    from mapper.build import SFM_FEATURE_FIELDS, SFM_MATCHING_FIELDS, sfm_fields
+
+    default = sfm_fields(SfmOptions(), SFM_FEATURE_FIELDS)
+    assert sfm_fields(SfmOptions(frame_matching="tracks"), SFM_FEATURE_FIELDS) != default
+    assert sfm_fields(SfmOptions(frame_tracks=FrameTrackOptions(window=15)), SFM_FEATURE_FIELDS) != default
+    # the keyframes' matching does not depend on them
+    assert sfm_fields(SfmOptions(frame_matching="tracks"), SFM_MATCHING_FIELDS) == sfm_fields(SfmOptions(),
+                                                                                            SFM_MATCHING_FIELDS)
