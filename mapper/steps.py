@@ -29,6 +29,7 @@ SHA-256 of its bytes with those counters zeroed, checked when its mtime has move
 
 from __future__ import annotations
 
+import ctypes
 import errno
 import fcntl
 import functools
@@ -280,6 +281,21 @@ def _reset_peak_rss() -> bool:
         return False
 
 
+def release_free_memory() -> bool:
+    """Give the heap's free pages back to the kernel (glibc's ``malloc_trim(0)``, every arena). Freed memory otherwise
+    stays in this process's RSS: glibc keeps large freed blocks in its heaps (its mmap threshold rises with each
+    large free) and one arena per thread that allocated (pycolmap's matcher and Ceres run thread pools), so each
+    step would start from the previous one's peak instead of what is still in use. False: no glibc here."""
+    try:
+        libc = ctypes.CDLL(None)
+        trim = libc.malloc_trim
+    except (OSError, AttributeError):
+        return False
+    trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
+    trim(0)
+    return True
+
+
 def _descendants(pid: int) -> list[int]:
     """Every live descendant of ``pid`` (/proc/PID/task/TID/children)."""
     found, stack = [], [pid]
@@ -309,12 +325,16 @@ def measure_memory(function: Callable, *args) -> tuple[Any, dict]:
     """``function(*args)`` and the memory it took where it ran: ``peak_rss_mb``, this process's RSS high-water mark
     during the call (VmHWM, reset when the call starts: exact, whatever the allocation's length); with child
     processes (segment workers), ``peak_children_rss_mb``, the peak of their summed RSS, sampled every
-    ``MEMORY_SAMPLE_SECONDS``. The high-water mark is one per process: when another measured call ran in this
+    ``MEMORY_SAMPLE_SECONDS``; ``rss_at_start_mb``, this process's RSS when it started (what earlier steps and the
+    build still hold, after :func:`release_free_memory`). The high-water mark is one per process: when another measured call ran in this
     process at the same time (walks' steps in threads of their own), the figure covers both and ``peak_rss_shared``
     says so. Where the mark cannot be reset, the figure is the process's peak so far (``peak_rss_since_start``)."""
     with _memory_lock:
         alone = _memory_state["active"] == 0
+        if alone:  # another step's working memory is not this one's to give back
+            release_free_memory()
         reset = _reset_peak_rss() if alone else True
+        at_start = _status_kb("VmRSS")
         _memory_state["active"] += 1
         _memory_state["started"] += 1
         started = _memory_state["started"]
@@ -339,6 +359,8 @@ def measure_memory(function: Callable, *args) -> tuple[Any, dict]:
     memory: dict[str, Any] = {}
     if peak is not None:
         memory["peak_rss_mb"] = round(peak / 1024, 1)
+        if at_start is not None:
+            memory["rss_at_start_mb"] = round(at_start / 1024, 1)  # what earlier steps still hold
         if shared:
             memory["peak_rss_shared"] = True
         if not reset:

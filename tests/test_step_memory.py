@@ -112,3 +112,28 @@ def test_overlapping_calls_say_their_peak_is_shared():
     for thread in threads:
         thread.join()
     assert results["a"]["peak_rss_shared"] and results["b"]["peak_rss_shared"]
+
+
+def fragmenting_step(_options, _inputs, out: Path) -> dict:
+    """300 MB in blocks below glibc's mmap threshold, each followed by a small block that outlives the step: freeing
+    the big ones leaves holes in the heap that glibc does not give back on its own."""
+    big = [np.ones(100_000 // 8) for _ in range(3000)]
+    KEPT.extend(np.ones(64) for _ in range(len(big)))
+    (out / "frag.txt").write_text("x")
+    return {"blocks": len(big)}
+
+
+KEPT: list = []
+
+
+def test_the_next_step_starts_from_what_is_still_in_use(tmp_path):
+    runner = _runner(tmp_path)
+    staging = tmp_path / "staging"
+    runner.run(Step(name="small", out_dir=staging, run=small_step, outputs=("small.txt",)))
+    runner.run(Step(name="frag", out_dir=staging, run=fragmenting_step, outputs=("frag.txt",)))
+    runner.call("after", lambda: (None, {}))
+    small, frag, after = runner.entries
+    assert frag["peak_rss_mb"] >= frag["rss_at_start_mb"] + 250
+    # the heap's holes given back before the next step: without malloc_trim its start would be ~300 MB higher
+    assert after["rss_at_start_mb"] < small["rss_at_start_mb"] + 60
+    KEPT.clear()
