@@ -18,10 +18,10 @@ from pathlib import Path
 import numpy as np
 
 from mapper import sfm
-from mapper.build import (DATABASE, LANDMARK_OUTPUTS, REGISTERED_MODEL, SFM_MATCHING_FIELDS, BuildOptions,
-                          BuildProgress, LandmarksStep, StepContext, WalkBuilt, alignment_step, finish_manifest,
-                          landmarks_step, make_manifest, priors_digest, sfm_fields, walk_entry, walk_outputs,
-                          write_outputs_step)
+from mapper.build import (DATABASE, FRAME_TRACKS, LANDMARK_OUTPUTS, REGISTERED_MODEL, SFM_MATCHING_FIELDS,
+                          BuildOptions, BuildProgress, LandmarksStep, StepContext, WalkBuilt, alignment_step,
+                          finish_manifest, landmarks_step, make_manifest, priors_digest, read_frame_tracks,
+                          sfm_fields, walk_entry, walk_outputs, write_outputs_step)
 from mapper.console import native_log_to, warn
 from mapper.detect import read_detections
 from mapper.errors import InputError
@@ -297,7 +297,10 @@ def site_registration_step(options, inputs: dict, out: Path) -> dict:
     """Every frame of a joined walk that the site model lacks (its walk's own model could not hold it: a fragment
     the walk's bridging left out, now placed through another walk, or a frame between keyframes there) registered
     by PnP against its walk's neighbouring frames in the site model (``sfm.register_frames``, walk by walk), its
-    matches triangulated: ``registered_model/``. The matches go into a scratch copy of the site database."""
+    matches triangulated: ``registered_model/``. The matches go into a scratch copy of the site database. With
+    ``frame_matching`` "tracks", a tracked frame whose keyframe before or after is in the site model is registered
+    through its walk's tracked matches (``frame_tracks.npz``, as the walk's registration step does:
+    :func:`site_tracked_matches`), not by matching its copied descriptors again."""
     sfm_options, registration, site_options, run, built = options
     registration = dataclasses.replace(registration, neighbours=site_options.registration_neighbours,
                                        frame_pairs=site_options.registration_frame_pairs)
@@ -313,6 +316,12 @@ def site_registration_step(options, inputs: dict, out: Path) -> dict:
             if label not in joined:
                 continue
             traversal = SiteTraversal([walk])
+            tracks = walk.folder / FRAME_TRACKS
+            registered = set(sfm.world_from_cam_poses(reconstruction))
+            matched, tracked_pairs = [], 0
+            if sfm_options.tracked_frames() and tracks.is_file() and not set(traversal.names()) <= registered:
+                matched, pairs = site_tracked_matches(label, *read_frame_tracks(tracks), registered)
+                tracked_pairs = sfm.write_tracked_matches(scratch, pairs, sfm_options.min_pair_inliers)
             rounds = []
             for _ in range(site_options.registration_rounds):
                 registered = set(sfm.world_from_cam_poses(reconstruction))
@@ -321,13 +330,16 @@ def site_registration_step(options, inputs: dict, out: Path) -> dict:
                 # Its neighbours: every frame of the walk the site model holds (keyframes or not), recording order.
                 anchors = [name for name in traversal.names() if name in registered]
                 result = sfm.register_frames(scratch, reconstruction, traversal, walk.camera, anchors, sfm_options,
-                                             registration, out / "work", run.log, run.progress)
+                                             registration, out / "work", run.log, run.progress,
+                                             matched_frames=matched)
                 rounds.append(result.to_dict())
                 if not result.registered:
                     break
             if rounds:
                 results[label] = {"frames": rounds[0]["frames"], "registered": sum(r["registered"] for r in rounds),
-                                  "rounds": rounds}
+                                  "rounds": rounds,
+                                  **({"tracked_frames": len(matched), "tracked_pairs": tracked_pairs}
+                                     if tracks.is_file() and sfm_options.tracked_frames() else {})}
     finally:
         remove_path(scratch)  # with SQLite's side files
         shutil.rmtree(out / "work", ignore_errors=True)
@@ -351,6 +363,25 @@ def site_registration_step(options, inputs: dict, out: Path) -> dict:
     figures = {"frames": sum(r["frames"] for r in results.values()),
                "registered": sum(r["registered"] for r in results.values()), "points": report.get("num_points", 0)}
     return {"registration": results, "sfm": report, "registered_names": sorted(names), "figures": figures}
+
+
+def site_tracked_matches(label: str, tracked: list[str], matches: list[tuple[str, str, np.ndarray]],
+                         in_model: set[str]) -> tuple[list[str], list[tuple[str, str, np.ndarray]]]:
+    """Walk ``label``'s tracked frames (``mapper.build.read_frame_tracks``: bare names) that the site model lacks
+    while it holds the keyframe before or after them, by site name, and the tracked matches of those frames (site
+    names), for ``sfm.write_tracked_matches``. A run of frames between two keyframes the model both lacks (a walk
+    placed keyframe by keyframe that did not place them) is left out: its frames' copied descriptors are matched
+    with the frames the model holds, as SIFT-matched frames are."""
+    tracked_set = set(tracked)
+    keyframes_of: dict[str, set[str]] = {}
+    for a, b, _ in matches:
+        for frame, other in ((a, b), (b, a)):
+            if frame in tracked_set and other not in tracked_set:
+                keyframes_of.setdefault(frame, set()).add(other)
+    chosen = {name for name in tracked if site_name(label, name) not in in_model
+              and any(site_name(label, k) in in_model for k in keyframes_of.get(name, ()))}
+    pairs = [(site_name(label, a), site_name(label, b), m) for a, b, m in matches if a in chosen or b in chosen]
+    return sorted(site_name(label, name) for name in chosen), pairs
 
 
 def site_report(join, built: list[WalkBuilt]) -> dict:
