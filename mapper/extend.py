@@ -55,6 +55,10 @@ def load_earlier(out: str | os.PathLike) -> tuple[EarlierSite, BuildOptions, lis
         options = options_from_dict(BuildOptions, manifest.get("options") or {})
     except (TypeError, ValueError, KeyError, InputError) as error:
         raise rebuild_hint(out, f"its manifest's options are not this lmap's ({error})") from None
+    if "frame_matching" not in (manifest.get("options") or {}).get("sfm", {}):
+        # A build from before the option matched its frames by SIFT (not today's default): so its walks' steps are
+        # reused and the new walks are built alike.
+        options.sfm.frame_matching = "sift"
     try:
         options.changes.validate()  # now, naming the manifest, not as if the user had given them
     except ValueError as error:
