@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import bisect
 import time
+from collections.abc import Callable, Iterator
 from collections.abc import Collection
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -202,25 +203,27 @@ def register_frames(database_path: Path, reconstruction: pycolmap.Reconstruction
     _lap(result, "matching", start)
 
     start = _clock()
-    # One read of the database after matching: keypoints and verified matches of the whole walk, for the PnP
-    # correspondences here and the triangulation after it.
-    cache, image_ids, keypoints = _read_walk(database_path, names, targets, sfm_options.min_pair_inliers, log_path)
-    graph = cache.correspondence_graph
-    result.verified_pairs = sum(1 for a, b in pairs if graph.num_matches_between_images(image_ids[a], image_ids[b]))
+    # The PnP reads the database one frame at a time (its keypoints, its verified matches with its neighbouring
+    # keyframes): no correspondence graph of the whole walk while the frames are registered (docs/sfm.md "Memory").
+    image_ids, verified_counts = _database_ids(database_path)
+    result.verified_pairs = sum(1 for a, b in pairs if verified_counts.get(
+        pycolmap.image_pair_to_pair_id(image_ids[a], image_ids[b]), 0) >= sfm_options.min_pair_inliers)
+    del verified_counts
     _lap(result, "database", start)
 
     start = _clock()
     point_ids = _point_ids(reconstruction, {images[k].image_id for k in registered_keyframes})
     first_camera = next(iter(reconstruction.cameras.values()))
     correspondences, inliers, added = [], [], []
+    keyframe_ids = {k: images[k].image_id for k in registered_keyframes}
+    frames = frames_from_database(database_path, targets, image_ids,
+                                  lambda frame: [(k, keyframe_ids[k]) for k in neighbours.get(frame, [])],
+                                  sfm_options.min_pair_inliers)
     with Stage("registration (PnP)", len(targets), quiet=not progress) as stage:
-        for frame in targets:
+        for frame, frame_all_keypoints, matches in frames:
             frame_id = image_ids[frame]
-            matches = {k: graph.extract_matches_between_images(images[k].image_id, frame_id)
-                       for k in neighbours.get(frame, []) if graph.num_matches_between_images(images[k].image_id,
-                                                                                            frame_id) > 0}
             frame_keypoints, frame_points = _correspondences(neighbours.get(frame, []), matches, point_ids,
-                                                             {k: images[k].image_id for k in registered_keyframes})
+                                                             keyframe_ids)
             verified, best = len(matches), max((len(m) for m in matches.values()), default=0)
             failure = None
             pose = None
@@ -228,7 +231,7 @@ def register_frames(database_path: Path, reconstruction: pycolmap.Reconstruction
                 reconstruction.cameras else first_camera  # its walk's camera (a frame extracted here: the first)
             if not registered_keyframes:
                 failure = "no registered keyframe to register against"
-            elif len(keypoints[frame]) < 100:
+            elif len(frame_all_keypoints) < 100:
                 failure = "too few features (blur or a textureless view)"
             elif not verified:
                 failure = "no verified pair with its neighbouring keyframes"
@@ -238,17 +241,17 @@ def register_frames(database_path: Path, reconstruction: pycolmap.Reconstruction
             else:
                 xyz = np.array([reconstruction.points3D[int(p)].xyz for p in frame_points])
                 # OpenCV pixels for the shared PnP (it adds COLMAP's half pixel back: exact in float64).
-                pose = estimate_absolute_pose(keypoints[frame][frame_keypoints] - 0.5, xyz, model_camera,
+                pose = estimate_absolute_pose(frame_all_keypoints[frame_keypoints] - 0.5, xyz, model_camera,
                                               options.max_error_px, sfm_options.seed, options.min_inlier_ratio)
                 count = 0 if pose is None else pose.num_inliers
                 if count < options.min_inliers:
                     failure = (f"pose estimation: {count} PnP inliers of {len(frame_points)} 2-D/3-D "
                                f"correspondences (needs {options.min_inliers})")
             if failure is not None:
-                result.unregistered.append(UnregisteredFrame(frame, len(keypoints[frame]), verified, best, failure))
+                result.unregistered.append(UnregisteredFrame(frame, len(frame_all_keypoints), verified, best, failure))
                 stage.advance()
                 continue
-            _add_frame(reconstruction, frame, frame_id, keypoints[frame], model_camera,
+            _add_frame(reconstruction, frame, frame_id, frame_all_keypoints, model_camera,
                        pycolmap.Rigid3d(pose.cam_from_world))
             for keypoint, point in zip(frame_keypoints[pose.inliers], frame_points[pose.inliers]):
                 reconstruction.add_observation(int(point), pycolmap.TrackElement(frame_id, int(keypoint)))
@@ -267,15 +270,13 @@ def register_frames(database_path: Path, reconstruction: pycolmap.Reconstruction
     if options.triangulate and added:
         start = _clock()
         in_model = {image.name for image in reconstruction.images.values()}
-        in_cache = {image.name for image in cache.images.values()}
-        if in_model != in_cache:
-            # pycolmap's ObservationManager looks up every image of the graph's pairs in the model and every model
-            # image in the graph (IndexError for a frame that has verified matches but no pose, in a site model for
-            # another walk's frame, or for a frame the model holds without a verified match in this database: a
-            # site's frames registered in their walk's own database): triangulate over exactly the frames the model
-            # holds, also those without matches.
-            cache, _, _ = _read_walk(database_path, sorted(in_model), [], sfm_options.min_pair_inliers, log_path,
-                                     load_all_images=True)
+        # pycolmap's ObservationManager looks up every image of the graph's pairs in the model and every model
+        # image in the graph (IndexError for a frame that has verified matches but no pose, in a site model for
+        # another walk's frame, or for a frame the model holds without a verified match in this database: a
+        # site's frames registered in their walk's own database): the one correspondence graph of the registration
+        # is over exactly the frames the model holds, also those without matches.
+        cache, _, _ = _read_walk(database_path, sorted(in_model), [], sfm_options.min_pair_inliers, log_path,
+                                 load_all_images=True)
         triangulation = triangulate_registered(reconstruction, cache, added, max_error_px=options.max_error_px,
                                                min_angle_deg=options.min_angle_deg,
                                                ba_iterations=options.ba_iterations,
@@ -285,6 +286,44 @@ def register_frames(database_path: Path, reconstruction: pycolmap.Reconstruction
         _lap(result, "triangulation", start)
     _update_report(report, reconstruction, names, result)
     return result
+
+
+def _database_ids(database_path: Path) -> tuple[dict[str, int], dict[int, int]]:
+    """The database's image ids by name and its verified pairs' inlier counts by pair id."""
+    db = pycolmap.Database.open(database_path)
+    try:
+        image_ids = {image.name: image.image_id for image in db.read_all_images()}
+        pair_ids, counts = db.read_two_view_geometry_num_inliers()
+    finally:
+        db.close()
+    return image_ids, dict(zip(pair_ids, counts))
+
+
+def frames_from_database(database_path: Path, frames: list[str], image_ids: dict[str, int],
+                         partners: Callable[[str], list[tuple[str, int]]], min_num_matches: int
+                         ) -> Iterator[tuple[str, np.ndarray, dict[str, np.ndarray]]]:
+    """Per frame of ``frames``, in that order: (its name, its keypoints (n x 2, COLMAP pixels), its verified inlier
+    matches with each of ``partners(frame)`` ((name, image id) pairs) as (partner keypoint, frame keypoint) rows).
+    The matches are those the correspondence graph of ``pycolmap.DatabaseCache`` would give
+    (``extract_matches_between_images(partner, frame)``): pairs with fewer than ``min_num_matches`` inliers left
+    out, rows in the partner's keypoint order. Read from the database one frame at a time: it holds one frame's
+    keypoints and matches whatever the walk's length."""
+    db = pycolmap.Database.open(database_path)
+    try:
+        for frame in frames:
+            frame_id = image_ids[frame]
+            keypoints = np.asarray(db.read_keypoints(frame_id))[:, :2].astype(np.float64)
+            matches = {}
+            for partner, partner_id in partners(frame):
+                if not db.exists_two_view_geometry(partner_id, frame_id):
+                    continue
+                rows = np.asarray(db.read_two_view_geometry(partner_id, frame_id).inlier_matches).reshape(-1, 2)
+                if len(rows) >= max(min_num_matches, 1):
+                    matches[partner] = rows[np.argsort(rows[:, 0], kind="stable")]
+            yield frame, keypoints, matches
+            del keypoints, matches
+    finally:
+        db.close()
 
 
 def _read_walk(database_path: Path, names: list[str], targets: list[str], min_num_matches: int,
