@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from mapper.cluster import SerialExecutor
 from mapper.steps import Step, StepRunner, measure_memory
@@ -137,3 +138,21 @@ def test_the_next_step_starts_from_what_is_still_in_use(tmp_path):
     # the heap's holes given back before the next step: without malloc_trim its start would be ~300 MB higher
     assert after["rss_at_start_mb"] < small["rss_at_start_mb"] + 60
     KEPT.clear()
+
+
+@pytest.mark.slow  # an embedded Dask cluster: ~10 s to start on a loaded machine
+def test_a_task_on_a_dask_worker_is_measured_on_that_worker(tmp_path):
+    from mapper import cluster
+
+    staging = tmp_path / "staging"
+    staging.mkdir()
+    with cluster.open_executor(cluster.ClusterOptions(workers=1), staging, [tmp_path], quiet=True,
+                               walks=2) as executor:
+        runner = StepRunner(staging, versions={"lmap": "test"}, executor=executor)
+        runner.begin()
+        runner.run(Step(name="big", walk="w", out_dir=staging / "w", run=big_step, options={"megabytes": 220},
+                        outputs=("big.txt",)))
+        runner.run(Step(name="small", walk="w", out_dir=staging / "w", run=small_step, outputs=("small.txt",)))
+    big, small = runner.entries
+    assert big["worker"].startswith("tcp://") and small["worker"] == big["worker"]
+    assert big["peak_rss_mb"] >= small["peak_rss_mb"] + 200
