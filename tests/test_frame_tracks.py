@@ -147,8 +147,9 @@ def test_frame_matching_and_the_tracking_options_decide_the_features():
     from mapper.build import SFM_FEATURE_FIELDS, SFM_MATCHING_FIELDS, sfm_fields
 
     default = sfm_fields(SfmOptions(), SFM_FEATURE_FIELDS)
-    assert sfm_fields(SfmOptions(frame_matching="tracks"), SFM_FEATURE_FIELDS) != default
+    assert sfm_fields(SfmOptions(frame_matching="sift"), SFM_FEATURE_FIELDS) != \
+        sfm_fields(SfmOptions(frame_matching="tracks"), SFM_FEATURE_FIELDS)
     assert sfm_fields(SfmOptions(frame_tracks=FrameTrackOptions(window=15)), SFM_FEATURE_FIELDS) != default
     # the keyframes' matching does not depend on them
-    assert sfm_fields(SfmOptions(frame_matching="tracks"), SFM_MATCHING_FIELDS) == sfm_fields(SfmOptions(),
-                                                                                            SFM_MATCHING_FIELDS)
+    assert sfm_fields(SfmOptions(frame_matching="sift"), SFM_MATCHING_FIELDS) == \
+        sfm_fields(SfmOptions(frame_matching="tracks"), SFM_MATCHING_FIELDS)
