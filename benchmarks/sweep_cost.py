@@ -63,7 +63,7 @@ SETTINGS: dict[str, dict[str, object]] = {
     "survival0.1": {"keyframes.min_survival": 0.1},
     "parallax90": {"keyframes.max_parallax_px": 90.0},
     "pairs12": {"sfm.pairs_per_frame": 12},
-    "pairs8": {"sfm.pairs_per_frame": 8},
+    "pairs8": {"sfm.pairs_per_frame": 8, "sfm.sequential_overlap": 6},  # 8 cannot hold the window of 10 + 2 links
     "overlap6": {"sfm.sequential_overlap": 6},
     "links0": {"sfm.long_links": 0},
     "retrieval3": {"sfm.retrieval.num_neighbors": 3},
@@ -260,6 +260,8 @@ def main() -> None:
     parser.add_argument("--work", type=Path, help="work folder (kept); default: a temporary one, removed")
     parser.add_argument("--table", type=Path, help="write the tables here after every build (markdown)")
     parser.add_argument("--json", type=Path, help="every figure, after every build")
+    parser.add_argument("--resume", action="store_true",
+                        help="take the builds --json holds (with their OUT in --work) instead of running them again")
     parser.add_argument("--list", action="store_true", help="print the settings and exit")
     args = parser.parse_args()
     for text in args.set:
@@ -278,6 +280,11 @@ def main() -> None:
     data = args.data.resolve()
     print(f"work folder {work}; {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}", flush=True)
     results: dict[str, list[Result]] = {}
+    earlier: dict[tuple[str, str], Result] = {}  # --resume: the builds --json holds already (not run again)
+    if args.resume and args.json and args.json.exists():
+        for dataset, rows in json.loads(args.json.read_text()).items():
+            earlier.update({(dataset, r["setting"]): Result(**r) for r in rows if not r["error"]
+                            and (work / dataset / r["setting"] / "out").is_dir()})
 
     def write_out() -> None:
         text = []
@@ -297,7 +304,9 @@ def main() -> None:
             rows = results.setdefault(dataset, [])
             base_out, base = None, None
             for name in names:
-                result = run_build(dataset, data, name, SETTINGS[name], work, args.seed, base_out, base)
+                result = earlier.get((dataset, name))
+                if result is None:
+                    result = run_build(dataset, data, name, SETTINGS[name], work, args.seed, base_out, base)
                 rows.append(result)
                 if result.error and name == names[0]:
                     print(f"{dataset}: the first setting failed, the others skipped", flush=True)
