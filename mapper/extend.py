@@ -59,6 +59,9 @@ def load_earlier(out: str | os.PathLike) -> tuple[EarlierSite, BuildOptions, lis
         # A build from before the option matched its frames by SIFT (not today's default): so its walks' steps are
         # reused and the new walks are built alike.
         options.sfm.frame_matching = "sift"
+    if "init_calibrated_only" not in (manifest.get("options") or {}).get("sfm", {}):
+        # Likewise a build from before that rule started fragments from any verified pair, as it did then.
+        options.sfm.init_calibrated_only = False
     try:
         options.changes.validate()  # now, naming the manifest, not as if the user had given them
     except ValueError as error:

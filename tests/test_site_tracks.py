@@ -88,3 +88,25 @@ def test_an_extend_of_a_build_from_before_frame_matching_keeps_sift(tmp_path):
         (folder / "manifest.json").write_text(json.dumps(manifest))
         _, options, _ = load_earlier(folder)
         assert options.sfm.frame_matching == expected, stored
+
+
+def test_an_extend_of_a_build_from_before_init_calibrated_only_keeps_the_old_rule(tmp_path):
+    """An earlier build whose manifest has no init_calibrated_only started fragments from any verified pair: lmap
+    extend keeps that rule for it (False), so its walks' mapping is reused; one that says it, what it says."""
+    from mapper.extend import load_earlier
+    from tests.test_extend_options import fake_build
+
+    for stored, expected in ((None, False), (True, True), (False, False)):
+        folder = tmp_path / str(stored)
+        spec = WalkSpec(label="A", path=str(tmp_path / "A")).to_dict()
+        fake_build(folder, [{"label": "A", "component": 0, "input": spec}])
+        (folder / "walks" / "A").mkdir(parents=True)
+        (folder / "walks" / "A" / "database.db").write_bytes(b"")
+        manifest = json.loads((folder / "manifest.json").read_text())
+        if stored is None:
+            del manifest["options"]["sfm"]["init_calibrated_only"]
+        else:
+            manifest["options"]["sfm"]["init_calibrated_only"] = stored
+        (folder / "manifest.json").write_text(json.dumps(manifest))
+        _, options, _ = load_earlier(folder)
+        assert options.sfm.init_calibrated_only is expected, stored
