@@ -238,8 +238,18 @@ def parse_set(text: str) -> tuple[str, dict]:
     changes = {}
     for item in filter(None, body.split(",")):
         key, _, value = item.partition("=")
-        changes[key.strip()] = json.loads(value) if value.strip() not in ("", "true", "false") else value == "true"
+        changes[key.strip()] = parse_value(value.strip())
     return name, changes
+
+
+def parse_value(text: str):
+    """A --set value: true/false, a JSON number or string, or else the bare text (``frame_matching=tracks``)."""
+    if text in ("true", "false"):
+        return text == "true"
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text
 
 
 def main() -> None:
