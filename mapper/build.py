@@ -491,6 +491,8 @@ SFM_MAPPING_FIELDS = {"mapping_threads", "refine_intrinsics", "init_min_inliers"
                       "min_fragment_frames", "bridge_margin", "max_fragments", "bridge_min_inliers",
                       "global_ba_rounds", "max_reprojection_error", "segment_frames", "segment_overlap",
                       "segment_ba_rounds", "segment_ba_max_iterations"}
+# Fields added after builds were cached, with the value those builds ran with (sfm_fields leaves them out then)
+SFM_BEFORE_FIELDS = {"frame_matching": "sift", "init_calibrated_only": False}
 GENERIC_FOLDER_NAMES = {"images", "image", "frames", "rgb", "color", "colour", "imgs", "img", "cam0", "data"}
 
 
@@ -528,6 +530,11 @@ def sfm_fields(options: sfm.SfmOptions, fields: set[str] | None = None) -> dict:
     """The SfmOptions that decide a step's outputs: ``fields`` plus every unclassified field (None: all that
     decide outputs)."""
     data = asdict(options)
+    # A field at the value every build had before the field existed is left out, so that those builds' steps
+    # are still reused; the tracking options only count when frames are tracked.
+    data = {k: v for k, v in data.items() if k not in SFM_BEFORE_FIELDS or v != SFM_BEFORE_FIELDS[k]}
+    if not options.tracked_frames():
+        data.pop("frame_tracks", None)
     classified = SFM_FEATURE_FIELDS | SFM_MATCHING_FIELDS | SFM_MAPPING_FIELDS | SFM_NOT_OUTPUTS
     return {k: v for k, v in data.items()
             if k not in SFM_NOT_OUTPUTS and (fields is None or k in fields or k not in classified)}

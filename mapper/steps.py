@@ -40,7 +40,7 @@ import shutil
 import stat
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Collection, Iterable
 from dataclasses import asdict, dataclass, field, is_dataclass
 from pathlib import Path
 from typing import Any
@@ -316,9 +316,10 @@ def _descendants(pid: int) -> list[int]:
     return found
 
 
-def children_rss_kb() -> int:
-    """The summed RSS (kB) of this process's live descendants (a long walk's segment workers)."""
-    return sum(_status_kb("VmRSS", str(child)) or 0 for child in _descendants(os.getpid()))
+def children_rss_kb(before: Collection[int] = ()) -> int:
+    """The summed RSS (kB) of this process's live descendants (a long walk's segment workers), but those in
+    ``before``: processes that ran before the step (a local Dask cluster's nanny and workers) are not its memory."""
+    return sum(_status_kb("VmRSS", str(child)) or 0 for child in _descendants(os.getpid()) if child not in before)
 
 
 def measure_memory(function: Callable, *args) -> tuple[Any, dict]:
@@ -340,10 +341,11 @@ def measure_memory(function: Callable, *args) -> tuple[Any, dict]:
         started = _memory_state["started"]
     children = [0]
     done = threading.Event()
+    earlier = set(_descendants(os.getpid()))  # pids are not reused while their processes live
 
     def sample() -> None:
         while not done.wait(MEMORY_SAMPLE_SECONDS):
-            children[0] = max(children[0], children_rss_kb())
+            children[0] = max(children[0], children_rss_kb(earlier))
 
     sampler = threading.Thread(target=sample, name="lmap-step-memory", daemon=True)
     sampler.start()

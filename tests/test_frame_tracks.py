@@ -149,7 +149,25 @@ def test_frame_matching_and_the_tracking_options_decide_the_features():
     default = sfm_fields(SfmOptions(), SFM_FEATURE_FIELDS)
     assert sfm_fields(SfmOptions(frame_matching="sift"), SFM_FEATURE_FIELDS) != \
         sfm_fields(SfmOptions(frame_matching="tracks"), SFM_FEATURE_FIELDS)
-    assert sfm_fields(SfmOptions(frame_tracks=FrameTrackOptions(window=15)), SFM_FEATURE_FIELDS) != default
+    tracked = sfm_fields(SfmOptions(frame_matching="tracks"), SFM_FEATURE_FIELDS)
+    assert sfm_fields(SfmOptions(frame_matching="tracks", frame_tracks=FrameTrackOptions(window=15)),
+                      SFM_FEATURE_FIELDS) != tracked
+    # in "sift" mode the tracking options change nothing, so they do not re-run SIFT
+    assert sfm_fields(SfmOptions(frame_matching="sift", frame_tracks=FrameTrackOptions(window=15)),
+                      SFM_FEATURE_FIELDS) == sfm_fields(SfmOptions(frame_matching="sift"), SFM_FEATURE_FIELDS)
+    assert default == sfm_fields(SfmOptions(frame_matching=SfmOptions().frame_matching), SFM_FEATURE_FIELDS)
     # the keyframes' matching does not depend on them
     assert sfm_fields(SfmOptions(frame_matching="sift"), SFM_MATCHING_FIELDS) == \
         sfm_fields(SfmOptions(frame_matching="tracks"), SFM_MATCHING_FIELDS)
+
+
+def test_builds_from_before_the_new_fields_keep_their_fingerprints():
+    """A build cached before frame_matching and init_calibrated_only existed ran SIFT on every frame and let any
+    verified pair start a fragment: options with those values give the keys such a build has (neither field in
+    any step's key), so its steps are reused; other values are in the key."""
+    from mapper.build import sfm_fields
+
+    before = sfm_fields(SfmOptions(frame_matching="sift", init_calibrated_only=False))
+    assert not {"frame_matching", "frame_tracks", "init_calibrated_only"} & set(before)
+    assert sfm_fields(SfmOptions(frame_matching="sift", init_calibrated_only=True))["init_calibrated_only"] is True
+    assert sfm_fields(SfmOptions(frame_matching="tracks", init_calibrated_only=False))["frame_matching"] == "tracks"

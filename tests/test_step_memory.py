@@ -91,7 +91,7 @@ def test_child_processes_are_sampled(tmp_path):
                     outputs=("child.txt",)))
     (entry,) = runner.entries
     assert entry["peak_children_rss_mb"] >= 200
-    assert entry["peak_rss_mb"] < entry["peak_children_rss_mb"]  # the parent itself did not hold it
+    assert entry["peak_rss_mb"] - entry["rss_at_start_mb"] < 100  # the parent itself did not hold it
 
 
 def test_overlapping_calls_say_their_peak_is_shared():

@@ -29,9 +29,9 @@ dropped silently.
 from __future__ import annotations
 
 import bisect
+import contextlib
 import time
-from collections.abc import Callable, Iterator
-from collections.abc import Collection
+from collections.abc import Callable, Collection, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -207,7 +207,7 @@ def register_frames(database_path: Path, reconstruction: pycolmap.Reconstruction
     # keyframes): no correspondence graph of the whole walk while the frames are registered (docs/sfm.md "Memory").
     image_ids, verified_counts = _database_ids(database_path)
     result.verified_pairs = sum(1 for a, b in pairs if verified_counts.get(
-        pycolmap.image_pair_to_pair_id(image_ids[a], image_ids[b]), 0) >= sfm_options.min_pair_inliers)
+        pycolmap.image_pair_to_pair_id(image_ids[a], image_ids[b]), 0) >= max(sfm_options.min_pair_inliers, 1))
     del verified_counts
     _lap(result, "database", start)
 
@@ -216,10 +216,11 @@ def register_frames(database_path: Path, reconstruction: pycolmap.Reconstruction
     first_camera = next(iter(reconstruction.cameras.values()))
     correspondences, inliers, added = [], [], []
     keyframe_ids = {k: images[k].image_id for k in registered_keyframes}
-    frames = frames_from_database(database_path, targets, image_ids,
-                                  lambda frame: [(k, keyframe_ids[k]) for k in neighbours.get(frame, [])],
-                                  sfm_options.min_pair_inliers)
-    with Stage("registration (PnP)", len(targets), quiet=not progress) as stage:
+    # closing(): the reader's open database is closed also when the PnP loop raises
+    frames = contextlib.closing(frames_from_database(
+        database_path, targets, image_ids, lambda frame: [(k, keyframe_ids[k]) for k in neighbours.get(frame, [])],
+        sfm_options.min_pair_inliers))
+    with frames as frames, Stage("registration (PnP)", len(targets), quiet=not progress) as stage:
         for frame, frame_all_keypoints, matches in frames:
             frame_id = image_ids[frame]
             frame_keypoints, frame_points = _correspondences(neighbours.get(frame, []), matches, point_ids,

@@ -38,12 +38,10 @@ def write_tracked_features(database_path: Path, tracks: FrameTracks) -> None:
         for frame in tracks.frames.values():
             before, after = source(frame.keyframe_before), source(frame.keyframe_after)
             which, keypoint = frame.source()
-            columns = before[0].shape[1]
-            keypoints = np.where((which == 0)[:, None], before[0][np.where(which == 0, keypoint, 0)],
-                                 after[0][np.where(which == 1, keypoint, 0)]).astype(np.float32).reshape(-1, columns)
+            columns = max(before[0].shape[1], after[0].shape[1])
+            keypoints = _gather(which, keypoint, before[0], after[0]).astype(np.float32).reshape(-1, columns)
             keypoints[:, :2] = frame.xy + 0.5  # OpenCV -> COLMAP pixels
-            data = np.where((which == 0)[:, None], np.asarray(before[1].data)[np.where(which == 0, keypoint, 0)],
-                            np.asarray(after[1].data)[np.where(which == 1, keypoint, 0)]).astype(np.uint8)
+            data = _gather(which, keypoint, np.asarray(before[1].data), np.asarray(after[1].data)).astype(np.uint8)
             image_id = ids[frame.name]
             if db.exists_keypoints(image_id) or db.exists_descriptors(image_id):
                 raise ValueError(f"{database_path}: {frame.name} has features already; tracked frames have none")
@@ -51,6 +49,17 @@ def write_tracked_features(database_path: Path, tracks: FrameTracks) -> None:
             db.write_descriptors(image_id, pycolmap.FeatureDescriptors(before[1].type, np.ascontiguousarray(data)))
     finally:
         db.close()
+
+
+def _gather(which: np.ndarray, index: np.ndarray, before: np.ndarray, after: np.ndarray) -> np.ndarray:
+    """Row ``index[i]`` of ``before`` where ``which[i]`` is 0, of ``after`` where it is 1. A keyframe without
+    keypoints (a blank frame) is the source of none of them, so it is never indexed."""
+    out = np.zeros((len(which), max(before.shape[1], after.shape[1])), np.result_type(before, after))
+    for side, rows in ((0, before), (1, after)):
+        chosen = which == side
+        if chosen.any():
+            out[chosen] = rows[index[chosen]]
+    return out
 
 
 def write_tracked_matches(database_path: Path, matches: list[tuple[str, str, np.ndarray]],
