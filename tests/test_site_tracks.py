@@ -68,13 +68,17 @@ def test_a_walk_placed_keyframe_by_keyframe_registers_its_tracked_frames_by_thei
     assert len(poses) == len(A_FRAMES) + len(B_FRAMES) and error.rmse < 0.01, error
 
 
-def test_an_extend_of_a_build_from_before_frame_matching_keeps_sift(tmp_path):
-    """An earlier build whose manifest has no frame_matching SIFT-matched its frames: lmap extend takes "sift" for
-    it (its walks' steps reused, the new walks built alike), whatever the default; one that says it, what it says."""
+@pytest.mark.parametrize("field,before", [("frame_matching", "sift"), ("init_calibrated_only", False)])
+def test_an_extend_of_a_build_from_before_a_field_keeps_the_value_it_ran_with(tmp_path, field, before):
+    """An earlier build whose manifest lacks a field added since ran with its old value (frame_matching: SIFT on
+    every frame; init_calibrated_only: any verified pair started a fragment): lmap extend takes that value for it
+    (its walks' steps reused, the new walks built alike), whatever today's default; a manifest that says it, what
+    it says."""
     from mapper.extend import load_earlier
     from tests.test_extend_options import fake_build
 
-    for stored, expected in ((None, "sift"), ("tracks", "tracks"), ("sift", "sift")):
+    other = {"frame_matching": "tracks", "init_calibrated_only": True}[field]
+    for stored, expected in ((None, before), (other, other), (before, before)):
         folder = tmp_path / str(stored)
         spec = WalkSpec(label="A", path=str(tmp_path / "A")).to_dict()
         fake_build(folder, [{"label": "A", "component": 0, "input": spec}])
@@ -82,31 +86,9 @@ def test_an_extend_of_a_build_from_before_frame_matching_keeps_sift(tmp_path):
         (folder / "walks" / "A" / "database.db").write_bytes(b"")
         manifest = json.loads((folder / "manifest.json").read_text())
         if stored is None:
-            del manifest["options"]["sfm"]["frame_matching"]
+            del manifest["options"]["sfm"][field]
         else:
-            manifest["options"]["sfm"]["frame_matching"] = stored
+            manifest["options"]["sfm"][field] = stored
         (folder / "manifest.json").write_text(json.dumps(manifest))
         _, options, _ = load_earlier(folder)
-        assert options.sfm.frame_matching == expected, stored
-
-
-def test_an_extend_of_a_build_from_before_init_calibrated_only_keeps_the_old_rule(tmp_path):
-    """An earlier build whose manifest has no init_calibrated_only started fragments from any verified pair: lmap
-    extend keeps that rule for it (False), so its walks' mapping is reused; one that says it, what it says."""
-    from mapper.extend import load_earlier
-    from tests.test_extend_options import fake_build
-
-    for stored, expected in ((None, False), (True, True), (False, False)):
-        folder = tmp_path / str(stored)
-        spec = WalkSpec(label="A", path=str(tmp_path / "A")).to_dict()
-        fake_build(folder, [{"label": "A", "component": 0, "input": spec}])
-        (folder / "walks" / "A").mkdir(parents=True)
-        (folder / "walks" / "A" / "database.db").write_bytes(b"")
-        manifest = json.loads((folder / "manifest.json").read_text())
-        if stored is None:
-            del manifest["options"]["sfm"]["init_calibrated_only"]
-        else:
-            manifest["options"]["sfm"]["init_calibrated_only"] = stored
-        (folder / "manifest.json").write_text(json.dumps(manifest))
-        _, options, _ = load_earlier(folder)
-        assert options.sfm.init_calibrated_only is expected, stored
+        assert getattr(options.sfm, field) == expected, stored
