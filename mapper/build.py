@@ -741,7 +741,8 @@ def registration_step(options: tuple[sfm.SfmOptions, RegistrationOptions, StepCo
     return {"sfm": report.to_dict(), "registration": record,
             "figures": {"frames": result.frames, "registered": result.registered,
                         "pairs_matched": result.pairs_matched, "median_inliers": result.median_inliers,
-                        "points": report.num_points, **({"tracked_pairs": tracked_pairs} if "tracks" in inputs else {})}}
+                        "points": report.num_points,
+                        **({"tracked_pairs": tracked_pairs} if "tracks" in inputs else {})}}
 
 
 def alignment_step(source: str, inputs: dict, out: Path) -> dict:

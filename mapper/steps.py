@@ -327,9 +327,9 @@ def measure_memory(function: Callable, *args) -> tuple[Any, dict]:
     during the call (VmHWM, reset when the call starts: exact, whatever the allocation's length); with child
     processes (segment workers), ``peak_children_rss_mb``, the peak of their summed RSS, sampled every
     ``MEMORY_SAMPLE_SECONDS``; ``rss_at_start_mb``, this process's RSS when it started (what earlier steps and the
-    build still hold, after :func:`release_free_memory`). The high-water mark is one per process: when another measured call ran in this
-    process at the same time (walks' steps in threads of their own), the figure covers both and ``peak_rss_shared``
-    says so. Where the mark cannot be reset, the figure is the process's peak so far (``peak_rss_since_start``)."""
+    build still hold, after :func:`release_free_memory`). The high-water mark is one per process: when another
+    measured call ran in this process at the same time (walks' steps in threads of their own), the figure covers
+    both and ``peak_rss_shared`` says so. Where the mark cannot be reset, the figure is the process's peak so far (``peak_rss_since_start``)."""
     with _memory_lock:
         alone = _memory_state["active"] == 0
         if alone:  # another step's working memory is not this one's to give back
@@ -540,8 +540,9 @@ class StepRunner:
                       for k, v in step.inputs.items()}
             if step.walk is not None and self.executor is not None:  # a walk's step: the executor's task
                 (record, memory), task = self.executor.run_step(
-                    functools.partial(_measured_step, step.run), step.options, inputs, step.out_dir, key=f"{step.name}-{step.walk}-{fingerprint[:8]}",
-                    label=f"walk {step.walk}, {step.name}", outputs=step.outputs, cores=step.cores)
+                    functools.partial(_measured_step, step.run), step.options, inputs, step.out_dir,
+                    key=f"{step.name}-{step.walk}-{fingerprint[:8]}", label=f"walk {step.walk}, {step.name}",
+                    outputs=step.outputs, cores=step.cores)
             else:
                 record, memory = measure_memory(step.run, step.options, inputs, step.out_dir)
             # Written here, after the task has succeeded: a worker lost mid-step leaves no record, the step runs again.
@@ -587,7 +588,8 @@ class StepRunner:
         started, cpu_started = time.perf_counter(), cpu_seconds()
         if task and walk is not None and self._parallel():
             ((value, figures), memory), task = self.executor.run_step(
-                functools.partial(_measured_step, _call_work), work, args, None, key=f"{name}-{walk}", label=f"walk {walk}, {name}", cores=cores)
+                functools.partial(_measured_step, _call_work), work, args, None, key=f"{name}-{walk}",
+                label=f"walk {walk}, {name}", cores=cores)
         else:
             ((value, figures), memory), task = measure_memory(work, *args), None
         seconds = time.perf_counter() - started
