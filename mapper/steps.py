@@ -329,7 +329,8 @@ def measure_memory(function: Callable, *args) -> tuple[Any, dict]:
     ``MEMORY_SAMPLE_SECONDS``; ``rss_at_start_mb``, this process's RSS when it started (what earlier steps and the
     build still hold, after :func:`release_free_memory`). The high-water mark is one per process: when another
     measured call ran in this process at the same time (walks' steps in threads of their own), the figure covers
-    both and ``peak_rss_shared`` says so. Where the mark cannot be reset, the figure is the process's peak so far (``peak_rss_since_start``)."""
+    both and ``peak_rss_shared`` says so. Where the mark cannot be reset, the figure is the process's peak so far
+    (``peak_rss_since_start``)."""
     with _memory_lock:
         alone = _memory_state["active"] == 0
         if alone:  # another step's working memory is not this one's to give back
