@@ -34,8 +34,20 @@ def synthetic_scene(tmp_path: Path, frames: int = 12, points: int = 600, with_da
     database_path = tmp_path / "synthetic.db"
     if with_database:
         db = pycolmap.Database.open(database_path)
-        truth = pycolmap.synthesize_dataset(options, db)
-        db.close()
+        try:
+            truth = pycolmap.synthesize_dataset(options, db)
+            # As a build with the known K (CAMERA) writes it: the focal length a prior, so that verification calls
+            # pairs of general geometry CALIBRATED (the synthesizer marks them UNCALIBRATED, which
+            # SfmOptions.init_calibrated_only would refuse to start a fragment from).
+            for camera in db.read_all_cameras():
+                camera.has_prior_focal_length = True
+                db.update_camera(camera)
+            for pair_id, geometry in zip(*db.read_two_view_geometries()):
+                if geometry.config == sfm.UNCALIBRATED:
+                    geometry.config = sfm.CALIBRATED
+                    db.update_two_view_geometry(*pycolmap.pair_id_to_image_pair(pair_id), geometry)
+        finally:
+            db.close()
     else:
         truth = pycolmap.synthesize_dataset(options)
     images = tmp_path / "images"
