@@ -317,9 +317,10 @@ def site_registration_step(options, inputs: dict, out: Path) -> dict:
                 continue
             traversal = SiteTraversal([walk])
             tracks = walk.folder / FRAME_TRACKS
+            has_tracks = sfm_options.tracked_frames() and tracks.is_file()
             registered = set(sfm.world_from_cam_poses(reconstruction))
             matched, tracked_pairs = [], 0
-            if sfm_options.tracked_frames() and tracks.is_file() and not set(traversal.names()) <= registered:
+            if has_tracks and not set(traversal.names()) <= registered:
                 matched, pairs = site_tracked_matches(label, *read_frame_tracks(tracks), registered)
                 tracked_pairs = sfm.write_tracked_matches(scratch, pairs, sfm_options.min_pair_inliers)
             rounds = []
@@ -339,7 +340,7 @@ def site_registration_step(options, inputs: dict, out: Path) -> dict:
                 results[label] = {"frames": rounds[0]["frames"], "registered": sum(r["registered"] for r in rounds),
                                   "rounds": rounds,
                                   **({"tracked_frames": len(matched), "tracked_pairs": tracked_pairs}
-                                     if tracks.is_file() and sfm_options.tracked_frames() else {})}
+                                     if has_tracks else {})}
     finally:
         remove_path(scratch)  # with SQLite's side files
         shutil.rmtree(out / "work", ignore_errors=True)
